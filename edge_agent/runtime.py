@@ -61,6 +61,9 @@ class RuntimeConfig:
     replaced by `home_radius_m` above so refill and RTL agree on what "home" is."""
     fence: Geofence | None = None
     """Every commanded velocity and activity target stays inside it; None: no fence (the swarm)."""
+    greedy: bool = False
+    """Act on the most probable action instead of sampling (evaluation); recorded log-probs
+    are still those of the chosen action under the policy."""
 
 
 class AgentRuntime:
@@ -195,7 +198,7 @@ class AgentRuntime:
                 runner = self.store.runner(Group(int(g)), a)
                 if runner is None:
                     continue  # no policy yet: hover until one is installed
-                actions, logp = runner.sample(obs[idx], self.rng)
+                actions, logp = runner.sample(obs[idx], self.rng, greedy=self.cfg.greedy)
                 vel[idx], spray[idx] = decode_actions(actions, self.max_speed[idx])
                 key = np.full(len(idx), int(a) * 1_000_000 + runner.manifest.version)
                 self.recorder.record(idx, obs[idx], actions, logp, key)

@@ -11,6 +11,8 @@ COMMANDS = {
     "swarm": ("sim.cli", "run a swarm of virtual agents against a station"),
     "sim": ("sim.cli_tools", "simulator tools (e.g. `firefleet sim vehicle`)"),
     "demo": ("firefleet.demo", "station and swarm together on loopback, nothing else to start"),
+    "train": ("firefleet.train", "train the policies with the two-phase loop in one process (TOML settings)"),
+    "eval": ("firefleet.eval_cli", "evaluate fleets on the held-out scenarios (CSV + Markdown with 95 % CIs)"),
 }
 
 

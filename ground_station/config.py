@@ -39,6 +39,11 @@ class StationConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     min_transitions: int = 32
     """Fewer merged transitions than this for a (group, activity) and no new version is made."""
     seed: int = 0
+    promotion: str = "newest"
+    """Which trained version the station serves: "newest" (every update is promoted and
+    announced) or "manual" (updates are stored as candidates; an operator promotes one with
+    `firefleet ground bank promote`, typically after `firefleet eval` scored it, and can roll
+    back with `firefleet ground bank rollback`)."""
     detector_dir: str = ""
     """Detector release directory (`firefleet ground train-detector --out`); when set, the
     station serves its newest valid release to the agents and announces every newer one
@@ -59,6 +64,8 @@ def load_station_config(path: Path | None, overrides: dict | None = None) -> Sta
         raise ConfigError(f"station config {path or '(defaults)'}: {e}") from None
     if cfg.merge not in MERGE_STRATEGIES:
         raise ConfigError(f"station config {path or '(defaults)'}: `merge` must be one of {MERGE_STRATEGIES}, got {cfg.merge!r}")
+    if cfg.promotion not in ("newest", "manual"):
+        raise ConfigError(f"station config {path or '(defaults)'}: `promotion` must be 'newest' or 'manual', got {cfg.promotion!r}")
     if cfg.kappa < 1 or cfg.map_cell_m <= 0 or cfg.map_size_m < cfg.map_cell_m:
         raise ConfigError(f"station config {path or '(defaults)'}: need kappa >= 1 and 0 < map_cell_m <= map_size_m")
     return cfg

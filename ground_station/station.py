@@ -21,14 +21,13 @@ from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 
 from ground_station.config import StationConfig
 from ground_station.detector.releases import DetectorRelease, DetectorReleases
 from ground_station.phase1.assign import LsapDistributor
-from ground_station.phase1.check import check_assignment
-from ground_station.phase1.decompose import AgentInfo, DecomposeConfig, decompose
+from ground_station.phase1.decompose import DecomposeConfig
 from ground_station.phase1.fusion import FireMap
+from ground_station.phase1.planner import plan_round
 from ground_station.phase2.bank import PolicyBank
 from ground_station.phase2.learner import SharedLearner
 from ground_station.phase2.merge import MergeStrategy
@@ -163,7 +162,7 @@ class Station:
                 if a_sel not in ("*", "**", activity.key):
                     continue
                 if which == "latest":
-                    entry = self.bank.latest(group, activity)
+                    entry = self.bank.served(group, activity)
                 elif which.isdigit():
                     entry = self.bank.get(group, activity, int(which))
                 else:
@@ -279,17 +278,14 @@ class Station:
 
     def plan_round(self, round_s: float) -> None:
         self._rounds.pop(round_s, None)
-        agents = [AgentInfo(a, r.group, r.east_m, r.north_m) for a, r in sorted(self.fleet.items())]
-        wind = self._mean_wind()
-        activities = decompose(self.firemap, agents, wind, round_s, self.decompose_cfg)
-        assignment = self.distributor.assign(activities, agents, kappa=self.cfg.kappa, previous=self.previous)
-        violations = check_assignment(activities, agents, assignment, self.cfg.kappa)
-        self.stats.assignment_violations += violations.total
+        plan = plan_round(self.firemap, self.fleet, self.previous, self.distributor, round_s,
+                          self.cfg.kappa, self.decompose_cfg)
+        self.stats.assignment_violations += plan.violations.total
         for kind in ("capability", "coverage", "kappa", "unknown"):
-            self.stats.violations_by_kind[kind] += int(getattr(violations, kind))
-        self.previous = {a: acts[0].id for a, acts in assignment.items() if acts}
-        for a in agents:
-            acts = assignment.get(a.agent_id, [])
+            self.stats.violations_by_kind[kind] += int(getattr(plan.violations, kind))
+        self.previous = plan.previous()
+        for a in plan.agents:
+            acts = plan.assignment.get(a.agent_id, [])
             self._seq += 1
             msg = Assignment(**header(self.cfg.station_id, self._seq, self.clock.now()),
                              agent_id=a.agent_id, round_s=round_s, activities=acts)
@@ -298,14 +294,6 @@ class Station:
         self.stats.rounds_planned += 1
         self._round_s = round_s
         self.publish_status()
-
-    def _mean_wind(self) -> np.ndarray:
-        if not self.fleet:
-            return np.zeros(2)
-        sp = np.array([r.wind_speed_mps for r in self.fleet.values()])
-        frm = np.radians([r.wind_from_deg for r in self.fleet.values()])
-        # "from" direction -> vector the air moves towards (east, north)
-        return np.array([-np.mean(sp * np.sin(frm)), -np.mean(sp * np.cos(frm))])
 
     # -- phase 2 -----------------------------------------------------------------------------
     def _due_episode(self) -> int | None:
@@ -325,7 +313,9 @@ class Station:
             if steps < self.cfg.min_transitions:
                 log.info("episode %d %s/%s: %d transitions, too few to update", episode, g.key, a.key, steps)
                 continue
-            result = self.learner.update(g, a, batches, episode, self.clock.now())
+            served = self.bank.served(g, a)
+            result = self.learner.update(g, a, batches, episode, self.clock.now(),
+                                         parent_version=served.manifest.version if served is not None else None)
             if result.skipped_total:
                 for reason, n in result.skipped.items():
                     for _ in range(n):
@@ -335,14 +325,18 @@ class Station:
                 continue
             self.stats.updates.append({"episode": episode, "policy": f"{g.key}/{a.key}",
                                        "version": result.manifest.version, **result.stats})
-            self._announce(result.manifest)
+            if self.cfg.promotion == "newest":
+                self.bank.promote(g, a, result.manifest.version, f"trained on episode {episode}")
+                self._announce(result.manifest)
+            else:  # "manual": stored as a candidate; `firefleet ground bank promote` serves it
+                log.info("episode %d %s/%s: v%d stored as a candidate (promotion = manual)", episode, g.key, a.key, result.manifest.version)
             log.info("episode %d %s/%s -> v%d (%d transitions)", episode, g.key, a.key, result.manifest.version, steps)
         self.stats.episodes_trained.append(episode)
         self.publish_status()
 
     # -- status ------------------------------------------------------------------------------
     def agents_on_latest(self) -> int:
-        latest = self.bank.versions()
+        latest = self.bank.served_versions()
         n = 0
         for r in self.fleet.values():
             if r.activity_type is not None and r.policy_version == latest.get(f"{r.group.key}/{r.activity_type.key}", -1):
@@ -357,7 +351,7 @@ class Station:
             round_s=self._round_s,
             known_agents=len(self.known_agents()),
             episodes_trained=list(self.stats.episodes_trained),
-            policy_versions=self.bank.versions(),
+            policy_versions=self.bank.served_versions(),
             drops=self.drops.snapshot(),
             assignments_sent=self.stats.assignments_sent,
             assignment_violations=self.stats.assignment_violations,
@@ -386,7 +380,7 @@ class Station:
             self.publish_status()
 
     def run(self, stop: threading.Event) -> None:
-        log.info("station %s serving; bank %s", self.cfg.station_id, self.bank.versions())
+        log.info("station %s serving; bank %s", self.cfg.station_id, self.bank.served_versions())
         while not stop.is_set():
             self.step()
             stop.wait(0.002)

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import copy
 import io
+import json
 import logging
 import os
 import pickle
@@ -48,6 +49,12 @@ log = logging.getLogger(__name__)
 ONNX_FILE = "policy.onnx"
 STATE_FILE = "state.pt"
 MANIFEST_FILE = "manifest.json"
+LINEAGE_FILE = "lineage.json"
+"""Where a version came from: parent, algorithm, episodes, merge (written before the manifest)."""
+EVAL_FILE = "eval.json"
+"""Held-out evaluation score of a version (written by `PolicyBank.record_eval`, may come later)."""
+SERVED_FILE = "served.json"
+"""Per (group, activity): the version served now and the ones served before (rollback)."""
 SEED_ALGORITHM = "bc"
 """`algorithm` of the version-1 policies cloned from the heuristic."""
 
@@ -188,6 +195,113 @@ class PolicyBank:
                     out[bank_key(g, a)] = e.manifest.version
         return out
 
+    def lineage(self, entry: BankEntry) -> dict:
+        """Where a version came from (parent, algorithm, episodes, merge); {} for old versions."""
+        try:
+            return json.loads((entry.path / LINEAGE_FILE).read_text())
+        except (OSError, ValueError):
+            return {}
+
+    def eval_score(self, entry: BankEntry) -> float | None:
+        """The held-out score recorded for a version (higher is better), or None."""
+        try:
+            return float(json.loads((entry.path / EVAL_FILE).read_text())["score"])
+        except (OSError, ValueError, KeyError, TypeError):
+            return None
+
+    def all_versions(self, group: Group, activity: ActivityType) -> list[BankEntry]:
+        """Every good version, oldest first."""
+        with self._lock:
+            out = [self._load(group, activity, v, p) for v, p in self._version_dirs(group, activity)]
+            return [e for e in reversed(out) if e is not None]
+
+    def served(self, group: Group, activity: ActivityType) -> BankEntry | None:
+        """The version the station hands out: the one promoted last (`promote`, `rollback`)
+        if it is still good; else the best held-out score; else the newest."""
+        with self._lock:
+            pointer = self._served_pointer(group, activity)
+            if pointer.get("version") is not None:
+                entry = self.get(group, activity, int(pointer["version"]))
+                if entry is not None:
+                    return entry
+                self._skip(self._dir(group, activity) / SERVED_FILE, f"served version v{pointer['version']} is gone")
+            scored = [(sc, e.manifest.version, e) for e in self.all_versions(group, activity)
+                      if (sc := self.eval_score(e)) is not None]
+            if scored:
+                return max(scored, key=lambda t: (t[0], t[1]))[2]
+            return self.latest(group, activity)
+
+    def served_versions(self) -> dict[str, int]:
+        """"group/activity" -> served version, for every pair that has one."""
+        out: dict[str, int] = {}
+        for g in Group:
+            for a in ActivityType:
+                e = self.served(g, a)
+                if e is not None:
+                    out[bank_key(g, a)] = e.manifest.version
+        return out
+
+    def _served_pointer(self, group: Group, activity: ActivityType) -> dict:
+        try:
+            return json.loads((self._dir(group, activity) / SERVED_FILE).read_text())
+        except (OSError, ValueError):
+            return {}
+
+    def record_eval(self, group: Group, activity: ActivityType, version: int, score: float, details: dict | None = None) -> None:
+        """Store a version's held-out score (higher is better)."""
+        entry = self.get(group, activity, version)
+        if entry is None:
+            raise PolicyNotFound(f"{bank_key(group, activity)} v{version} is not in the bank")
+        atomic_write(entry.path / EVAL_FILE, json.dumps({"score": float(score), **(details or {})}, indent=1).encode())
+
+    def promote(self, group: Group, activity: ActivityType, version: int, why: str) -> None:
+        """Serve `version` from now on (kept across restarts); the previous one is remembered."""
+        with self._lock:
+            if self.get(group, activity, version) is None:
+                raise PolicyNotFound(f"{bank_key(group, activity)} v{version} is not in the bank")
+            cur = self.served(group, activity)
+            pointer = self._served_pointer(group, activity)
+            history = list(pointer.get("history", []))
+            if cur is not None and cur.manifest.version != version:
+                history.append(cur.manifest.version)
+            self._dir(group, activity).mkdir(parents=True, exist_ok=True)
+            atomic_write(self._dir(group, activity) / SERVED_FILE,
+                         json.dumps({"version": version, "why": why, "history": history[-50:]}, indent=1).encode())
+            log.info("policy bank: serving %s v%d (%s)", bank_key(group, activity), version, why)
+
+    def promote_if_better(self, group: Group, activity: ActivityType, version: int) -> bool:
+        """Promote a scored version if it scores at least as well as the served one."""
+        cand = self.get(group, activity, version)
+        cur = self.served(group, activity)
+        if cand is None:
+            raise PolicyNotFound(f"{bank_key(group, activity)} v{version} is not in the bank")
+        c_score = self.eval_score(cand)
+        if c_score is None:
+            raise ValueError(f"{bank_key(group, activity)} v{version} has no held-out score; record_eval first")
+        inc = self.eval_score(cur) if cur is not None else None
+        if cur is None or inc is None or c_score >= inc:
+            self.promote(group, activity, version, f"held-out score {c_score:.4g} >= incumbent {inc}")
+            return True
+        return False
+
+    def rollback(self, group: Group, activity: ActivityType, to_version: int | None = None) -> int:
+        """Serve an earlier version again: `to_version`, else the one served before; returns it."""
+        with self._lock:
+            pointer = self._served_pointer(group, activity)
+            history = list(pointer.get("history", []))
+            if to_version is None:
+                while history and self.get(group, activity, history[-1]) is None:
+                    history.pop()
+                if not history:
+                    raise PolicyNotFound(f"{bank_key(group, activity)}: nothing served before to roll back to")
+                to_version = history.pop()
+            if self.get(group, activity, to_version) is None:
+                raise PolicyNotFound(f"{bank_key(group, activity)} v{to_version} is not in the bank")
+            atomic_write(self._dir(group, activity) / SERVED_FILE,
+                         json.dumps({"version": to_version, "why": "rollback", "history": history}, indent=1).encode())
+            log.warning("policy bank: rolled %s back to v%d", bank_key(group, activity), to_version)
+            return to_version
+
     # -- writing -----------------------------------------------------------------------
 
     def add(
@@ -202,6 +316,8 @@ class PolicyBank:
         algorithm: str,
         trained_on_episode: int,
         created_s: float,
+        extra_state: dict | None = None,
+        lineage: dict | None = None,
     ) -> PolicyManifest:
         """Store a new version (latest + 1) and return its manifest.
 
@@ -243,11 +359,14 @@ class PolicyBank:
                 "obs_dim": actor.obs_dim,
                 "n_actions": actor.n_actions,
                 "hidden": actor.hidden,
+                **(extra_state or {}),
             }
             buf = io.BytesIO()
             torch.save(state, buf)
             atomic_write(path / ONNX_FILE, onnx_bytes)
             atomic_write(path / STATE_FILE, buf.getvalue())
+            atomic_write(path / LINEAGE_FILE, json.dumps({"version": version, "parent_version": parent_version,
+                                                          "algorithm": algorithm, **(lineage or {})}, indent=1).encode())
             atomic_write(path / MANIFEST_FILE, msgspec.json.encode(manifest))  # the commit point
             log.info("policy bank: stored %s v%d (%s, parent v%d)", bank_key(group, activity), version, algorithm, parent_version)
             return manifest

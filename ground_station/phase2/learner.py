@@ -24,13 +24,16 @@ from ground_station.phase2.bank import PolicyBank, PolicyNotFound, bank_key, res
 from ground_station.phase2.export import export_actor_onnx, verify_onnx
 from ground_station.phase2.merge import MergeStrategy, merge
 from ground_station.phase2.ppo import PPOConfig, Segment, ppo_update
+from ground_station.phase2.returns import ValueNorm
 from shared.action import N_ACTIONS
 from shared.activities import ActivityType
 from shared.codec import unpack_array
 from shared.errors import BadMessage
 from shared.groups import Group
 from shared.messages import PolicyManifest, TrajectoryBatch
-from shared.observation import OBS_DIM
+from shared.observation import LAYOUT, OBS_DIM
+
+WATER = LAYOUT.slices["water"].start
 
 log = logging.getLogger(__name__)
 
@@ -95,22 +98,47 @@ def segment_from_batch(batch: TrajectoryBatch) -> Segment:
         raise _Skip(NON_FINITE)
     if logp.max() > 1e-4:  # a log-probability is <= 0 (small slack for float error)
         raise _Skip(BAD_LOGP, f"max {logp.max()}")
+    # A segment that ends with an empty tank ends that tank's work: the drone stops acting,
+    # flies home and refills, and nothing it records later follows from this state. Treat
+    # it as terminal instead of bootstrapping from a value of a state no segment starts in.
+    empty_tank = bool(obs[-1, WATER] <= 0.0)
     # frombuffer arrays are read-only views of the message; copy so the segment owns its data.
-    return Segment(obs.copy(), actions.copy(), logp.copy(), rewards.copy(), bool(batch.terminated))
+    return Segment(obs.copy(), actions.copy(), logp.copy(), rewards.copy(), bool(batch.terminated) or empty_tank,
+                   agent_id=batch.agent_id)
 
 
-def budget_repeats(repeats: Sequence[int], steps: Sequence[int], budget: int) -> list[int]:
-    """Scale merge weights so the repeated batch stays within `budget` transitions.
+def agent_merge_weights(segments: Sequence[Segment], strategy: MergeStrategy, n: int | None) -> tuple[list[float], dict[str, float]]:
+    """Per-segment loss weights from ranking the reporting *agents* (paper A.3.7).
 
-    Weighted-N's rank weights sum to about N^2, and N is a quarter of the reporting agents,
-    so a large swarm would make one update quadratic in its size. Scaling keeps the weights'
-    proportions (every selected segment still appears at least once) and bounds the cost.
+    An agent's score is the mean per-step reward over all its segments of this (group,
+    activity); the strategy picks and weights agents (N = a quarter of them by default),
+    and every segment of a picked agent carries its agent's weight.
     """
-    total = sum(r * s for r, s in zip(repeats, steps))
-    if total <= budget or total == 0:
-        return list(repeats)
-    f = budget / total
-    return [max(1, int(round(r * f))) for r in repeats]
+    agents: dict[str, list[int]] = {}
+    for i, seg in enumerate(segments):
+        agents.setdefault(seg.agent_id, []).append(i)
+    names = list(agents)
+    scores = [float(sum(segments[i].rewards.sum() for i in agents[a]) / max(1, sum(segments[i].steps for i in agents[a])))
+              for a in names]
+    selection = merge(scores, strategy, n)
+    weights = [0.0] * len(segments)
+    for j, w in selection:
+        for i in agents[names[j]]:
+            weights[i] = float(w)
+    chosen = [scores[j] for j, _ in selection]
+    stats = {
+        "merge/agents": float(len(names)),
+        "merge/selected_agents": float(len(selection)),
+        "merge/segments": float(len(segments)),
+        "merge/selected_segments": float(sum(1 for w in weights if w > 0)),
+        "merge/mean_score": float(np.mean(scores)),
+        "merge/selected_mean_score": float(np.mean(chosen)) if chosen else 0.0,
+    }
+    return weights, stats
+
+
+ALGORITHMS = ("ppo",)
+"""Learners `SharedLearner` can run; A2C and DQN register beside PPO."""
 
 
 class SharedLearner:
@@ -122,16 +150,48 @@ class SharedLearner:
         ppo_cfg: PPOConfig | None = None,
         merge_strategy: MergeStrategy | str = MergeStrategy.WEIGHTED,
         merge_n: int | None = None,
-        max_batch_transitions: int = 20_000,
+        algorithm: str = ALGORITHM,
     ) -> None:
+        if algorithm not in ALGORITHMS:
+            raise ValueError(f"unknown learning algorithm {algorithm!r}; expected one of {list(ALGORITHMS)}")
         self.bank = bank
-        self.max_batch_transitions = max_batch_transitions
+        self.algorithm = algorithm
         self.ppo_cfg = ppo_cfg or PPOConfig()
         self.merge_strategy = MergeStrategy.parse(merge_strategy) if isinstance(merge_strategy, str) else merge_strategy
         self.merge_n = merge_n
         # One update at a time: two concurrent updates of one policy would both start from
         # the same version and the second would silently discard the first.
         self._lock = threading.Lock()
+
+    def _validate(self, group: Group, activity: ActivityType, batches: Sequence[TrajectoryBatch], key: str
+                  ) -> tuple[list[Segment], list[int], Counter[str]]:
+        segments: list[Segment] = []
+        ran_versions: list[int] = []
+        skipped: Counter[str] = Counter()
+        for b in batches:
+            try:
+                if b.group != group:
+                    raise _Skip(WRONG_GROUP, f"{b.group!r}")
+                if b.activity_type != activity:
+                    raise _Skip(WRONG_ACTIVITY, f"{b.activity_type!r}")
+                segments.append(segment_from_batch(b))
+                ran_versions.append(int(b.policy_version))
+            except _Skip as e:
+                if skipped[e.reason] == 0:
+                    log.warning("shared learning %s: skipping batch from %s (part %d): %s", key, b.agent_id, b.part, e)
+                skipped[e.reason] += 1
+        return segments, ran_versions, skipped
+
+    def _start_entry(self, group: Group, activity: ActivityType, parent_version: int | None, ran_versions: list[int]):
+        """The version to refine: the one asked for, else the newest the drones ran, else the latest."""
+        for v in ([parent_version] if parent_version is not None else []) + sorted(set(ran_versions), reverse=True):
+            entry = self.bank.get(group, activity, v)
+            if entry is not None:
+                return entry
+        entry = self.bank.latest(group, activity)
+        if entry is None:
+            raise PolicyNotFound(f"no policy for {bank_key(group, activity)}; call PolicyBank.ensure_seeded first")
+        return entry
 
     def update(
         self,
@@ -140,59 +200,40 @@ class SharedLearner:
         batches: Sequence[TrajectoryBatch],
         episode: int,
         now_s: float,
+        parent_version: int | None = None,
     ) -> UpdateResult:
         """Refine the (group, activity) policy from `batches`; stores and returns the next version.
 
-        Raises PolicyNotFound if the bank has no version to start from (seed it first).
+        Starts from `parent_version` if given (the version the station serves), else from
+        the newest version the batches were recorded under. Raises PolicyNotFound if the
+        bank has no version to start from (seed it first).
         """
         key = bank_key(group, activity)
         with self._lock:
             # 1. Validate and unpack.
-            segments: list[Segment] = []
-            ran_versions: list[int] = []
-            skipped: Counter[str] = Counter()
-            for b in batches:
-                try:
-                    if b.group != group:
-                        raise _Skip(WRONG_GROUP, f"{b.group!r}")
-                    if b.activity_type != activity:
-                        raise _Skip(WRONG_ACTIVITY, f"{b.activity_type!r}")
-                    segments.append(segment_from_batch(b))
-                    ran_versions.append(int(b.policy_version))
-                except _Skip as e:
-                    if skipped[e.reason] == 0:
-                        log.warning("shared learning %s: skipping batch from %s (part %d): %s", key, b.agent_id, b.part, e)
-                    skipped[e.reason] += 1
+            segments, ran_versions, skipped = self._validate(group, activity, batches, key)
             result = UpdateResult(group, activity, None, used_batches=len(segments), skipped=dict(skipped))
             if not segments:
                 result.reason = NO_VALID_BATCHES
                 return result
 
-            # 2. Merge: which segments, how many times each.
-            scores = [s.score for s in segments]
-            selection = merge(scores, self.merge_strategy, self.merge_n)
-            chosen = [segments[i] for i, _ in selection]
-            repeats = budget_repeats([r for _, r in selection], [s.steps for s in chosen], self.max_batch_transitions)
-            merge_stats = {
-                "merge/segments": float(len(segments)),
-                "merge/selected": float(len(selection)),
-                "merge/mean_score": float(np.mean(scores)),
-                "merge/selected_mean_score": float(np.mean([scores[i] for i, _ in selection])),
-                "merge/skipped_batches": float(result.skipped_total),
-                "merge/repeated_transitions": float(sum(r * s.steps for r, s in zip(repeats, chosen))),
-            }
+            # 2. Merge: rank agents, weight their segments (loss weights, no duplication).
+            weights, merge_stats = agent_merge_weights(segments, self.merge_strategy, self.merge_n)
+            merge_stats["merge/skipped_batches"] = float(result.skipped_total)
 
-            # 3. Start from the latest good version. Batches recorded under an older version
-            # are still usable: PPO's importance ratio pi_new(a|o) / pi_behaviour(a|o) uses
-            # the log-probabilities the drone recorded, which corrects for the behaviour
-            # policy; the clip bounds how far a stale batch can pull.
-            entry = self.bank.latest(group, activity)
-            if entry is None:
-                raise PolicyNotFound(f"no policy for {key}; call PolicyBank.ensure_seeded first")
-            actor, critic, optimizer = restore(self.bank.load_state(entry))
+            # 3. Start from the version the drones flew. Batches recorded under an older
+            # version are still usable: PPO's importance ratio pi_new(a|o) / pi_behaviour(a|o)
+            # uses the log-probabilities the drone recorded; the clip bounds how far they pull.
+            entry = self._start_entry(group, activity, parent_version, ran_versions)
+            state = self.bank.load_state(entry)
+            actor, critic, optimizer = restore(state)
+            value_norm = ValueNorm.from_state(state.get("value_norm")) if self.ppo_cfg.value_norm else None
+            critic_fitted = bool(state.get("critic_fitted", False))
 
-            # 4. The PPO update; k = updates since the seed version sets the decayed lr.
-            stats = ppo_update(actor, critic, optimizer, chosen, repeats, self.ppo_cfg, version_index=entry.manifest.version - 1)
+            # 4. The update; k = updates since the seed version sets the decayed lr.
+            stats = ppo_update(actor, critic, optimizer, segments, weights, self.ppo_cfg,
+                               version_index=entry.manifest.version - 1, value_norm=value_norm,
+                               warmup_critic=not critic_fitted)
             stats.update(merge_stats)
             if not all(torch.isfinite(p).all() for p in [*actor.parameters(), *critic.parameters()]):
                 log.error("shared learning %s: update from v%d produced non-finite weights; not stored", key, entry.manifest.version)
@@ -203,25 +244,33 @@ class SharedLearner:
             # 5. Export, check ONNX Runtime against torch, store as the next version.
             onnx_bytes = export_actor_onnx(actor, actor.obs_dim)
             max_diff = verify_onnx(onnx_bytes, actor, actor.obs_dim)
+            lineage = {
+                "parent_version": entry.manifest.version,
+                "ran_versions": sorted(set(ran_versions)),
+                "algorithm": self.algorithm,
+                "episodes": [episode],
+                "merge": self.merge_strategy.value,
+                "merge_n": self.merge_n,
+                "agents": int(merge_stats["merge/agents"]),
+                "selected_agents": int(merge_stats["merge/selected_agents"]),
+                "transitions": int(stats["data/transitions"]),
+            }
             manifest = self.bank.add(
-                group,
-                activity,
-                actor,
-                critic,
-                optimizer,
-                onnx_bytes,
-                # The version the drones ran (the newest among the batches, if they differ).
-                parent_version=max(ran_versions),
-                algorithm=ALGORITHM,
+                group, activity, actor, critic, optimizer, onnx_bytes,
+                parent_version=entry.manifest.version,
+                algorithm=self.algorithm,
                 trained_on_episode=episode,
                 created_s=now_s,
+                extra_state={"value_norm": value_norm.state() if value_norm else None, "critic_fitted": True},
+                lineage=lineage,
             )
             stats["export/max_abs_diff"] = max_diff
             result.manifest = manifest
             result.stats = stats
             log.info(
-                "shared learning %s: v%d -> v%d from %d/%d segments (%s), approx_kl %.4f",
-                key, entry.manifest.version, manifest.version, len(selection), len(segments),
-                self.merge_strategy.value, stats["losses/approx_kl"],
+                "shared learning %s: v%d -> v%d from %d/%d agents (%s), approx_kl %.4f, EV %.2f",
+                key, entry.manifest.version, manifest.version, int(merge_stats["merge/selected_agents"]),
+                int(merge_stats["merge/agents"]), self.merge_strategy.value, stats["losses/approx_kl"],
+                stats["losses/explained_variance"],
             )
             return result

@@ -1,12 +1,23 @@
 """PPO for the shared-learning update (the paper's updateSharedLearning with PPO, A.2/A.3.5).
 
 Reads top to bottom in the order it runs: the config, the segment record, then
-`ppo_update`: learning rate for this version -> values -> GAE per segment -> the merged
-batch (segments repeated by their merge weight) -> clipped PPO epochs -> metrics.
+`ppo_update`: learning rate for this version -> (critic warm-up) -> values and GAE per
+segment -> the merged batch with per-row merge weights -> clipped PPO epochs with KL early
+stopping -> metrics.
 
 Unlike CleanRL, the experience was not collected here: drones ran the exported ONNX actor
 and uploaded (obs, action, log-prob, reward) segments. The update therefore starts from
 the log-probabilities the drones recorded, not from a fresh forward pass; see `ppo_update`.
+
+What differs from the first build, and why (each measured in docs/results.md):
+- rewards are scaled and clipped (`reward_scale`, `reward_clip`) and the critic learns
+  normalised targets (`returns.ValueNorm`);
+- a critic that has never been fitted is first regressed on the batch (`critic_warmup_epochs`),
+  so the first policy step does not rest on an arbitrary value function;
+- merge weights are loss weights, not repeated transitions (repeats x epochs saturated the clip);
+- advantages are scaled once over the whole merged batch, not re-centred per minibatch
+  (re-centring an all-best Best-N batch pushes half of the best actions down);
+- epochs stop early once the approximate KL exceeds `target_kl`.
 """
 
 from __future__ import annotations
@@ -20,7 +31,7 @@ import torch
 from torch import nn
 
 from ground_station.phase2.nets import Actor, Critic
-from ground_station.phase2.returns import compute_gae, minibatches
+from ground_station.phase2.returns import MergedBatch, ValueNorm, build_batch, minibatches, weighted_mean
 
 log = logging.getLogger(__name__)
 
@@ -34,7 +45,7 @@ class PPOConfig:
     gae_lambda: float = 0.95
     """Lambda of generalised advantage estimation."""
     update_epochs: int = 4
-    """Passes over the merged batch per update."""
+    """Passes over the merged batch per update (fewer if `target_kl` stops them)."""
     minibatch_size: int = 256
     """Transitions per gradient step (a smaller batch is one minibatch)."""
     learning_rate: float = 3e-4
@@ -44,17 +55,24 @@ class PPOConfig:
     ent_coef: float = 0.01
     """Weight of the entropy bonus."""
     vf_coef: float = 0.5
-    """Weight of the value loss."""
+    """Weight of the value loss (on normalised targets when `value_norm`)."""
     max_grad_norm: float = 0.5
     """Gradient-norm clip, applied to the actor and the critic separately."""
     norm_adv: bool = True
-    """Normalise advantages per minibatch (zero mean, unit std)."""
+    """Divide advantages by their (weighted) standard deviation over the whole merged batch.
+    Scale only: the mean is left in, so a batch of best segments keeps positive advantages."""
+    target_kl: float | None = 0.02
+    """Stop the epochs once a minibatch's approximate KL exceeds 1.5 x this; None = never."""
+    reward_scale: float = 0.01
+    """Rewards are multiplied by this before GAE (the per-step maximum becomes 1.2)."""
+    reward_clip: float | None = 5.0
+    """Scaled rewards are clipped to [-reward_clip, reward_clip]; None = no clip."""
+    value_norm: bool = True
+    """Critic learns normalised returns (returns.ValueNorm, stored with the policy)."""
+    critic_warmup_epochs: int = 10
+    """Value-only passes before the first policy update of a critic never fitted (the seed's)."""
     clip_vloss: bool = False
-    """CleanRL's clipped value loss (values kept within clip_coef of the collection-time
-    values). Off: the fire reward is in the tens to hundreds per step, and a 0.1 band would
-    leave the critic unable to follow its targets."""
-    target_kl: float | None = None
-    """Stop the epochs early once the approximate KL of an epoch exceeds this; None = never."""
+    """CleanRL's clipped value loss; off (the clip band is in normalised units anyway)."""
     adam_eps: float = 1e-5
     """Adam epsilon (CleanRL's value)."""
     seed: int = 0
@@ -78,6 +96,8 @@ class Segment:
     logp: np.ndarray
     rewards: np.ndarray
     terminated: bool
+    agent_id: str = ""
+    """Who recorded it: merge strategies rank agents, not segments."""
 
     @property
     def steps(self) -> int:
@@ -94,118 +114,139 @@ def make_optimizer(actor: Actor, critic: Critic, lr: float = PPOConfig.learning_
     return torch.optim.Adam([*actor.parameters(), *critic.parameters()], lr=lr, eps=eps)
 
 
+def fit_critic(critic: Critic, optimizer: torch.optim.Optimizer, segments: Sequence[Segment], weights: Sequence[float],
+               cfg: PPOConfig, value_norm: ValueNorm | None, epochs: int, rng: np.random.Generator) -> float:
+    """Regress the critic alone on the segments' TD(lambda) returns, re-estimating them each
+    pass (fitted value iteration). Returns the explained variance after the last pass.
+
+    Only the critic's parameters get gradients; Adam's state for the actor is untouched."""
+    device = next(critic.parameters()).device
+    ev = float("nan")
+    for _ in range(epochs):
+        b = build_batch(critic, segments, weights, cfg.gamma, cfg.gae_lambda, cfg.reward_scale, cfg.reward_clip, value_norm)
+        if value_norm is not None and value_norm.count == 0:
+            value_norm.update(b.ret)
+        target = value_norm.normalize(b.ret) if value_norm is not None else b.ret
+        t_obs = torch.as_tensor(b.obs, device=device)
+        t_ret = torch.as_tensor(target, dtype=torch.float32, device=device)
+        t_w = torch.as_tensor(b.weight, device=device)
+        critic.train()
+        for mb_np in minibatches(b.size, cfg.minibatch_size, rng):
+            mb = torch.as_tensor(mb_np, device=device)
+            v_loss = 0.5 * weighted_mean((critic(t_obs[mb]) - t_ret[mb]) ** 2, t_w[mb])
+            optimizer.zero_grad()
+            (cfg.vf_coef * v_loss).backward()
+            nn.utils.clip_grad_norm_(critic.parameters(), cfg.max_grad_norm)
+            optimizer.step()
+        critic.eval()
+        ev = explained_variance(b.val, b.ret)
+    return ev
+
+
+def explained_variance(pred: np.ndarray, true: np.ndarray) -> float:
+    var_y = float(np.var(true))
+    return float("nan") if var_y == 0 else 1.0 - float(np.var(true - pred)) / var_y
+
+
 def ppo_update(
     actor: Actor,
     critic: Critic,
     optimizer: torch.optim.Optimizer,
     segments: Sequence[Segment],
-    repeats: Sequence[int],
+    weights: Sequence[float],
     cfg: PPOConfig,
     version_index: int,
+    value_norm: ValueNorm | None = None,
+    warmup_critic: bool = False,
 ) -> dict[str, float]:
     """One shared-learning update of (actor, critic) on merged segments, in place.
 
-    `repeats[i]` is how many times segment i enters the batch (the merge weight; 0 drops
-    it). `version_index` k sets the learning rate lr / (1 + lr_decay * k) and the shuffle.
+    `weights[i]` is segment i's merge weight, used as a loss weight (0 drops it).
+    `version_index` k sets the learning rate lr / (1 + lr_decay * k) and the shuffle.
+    `value_norm` (updated in place) maps the critic's outputs to reward units; with
+    `warmup_critic` the critic is first fitted alone for `cfg.critic_warmup_epochs`.
     Returns CleanRL-style metrics (see docs/metrics.md).
     """
-    if len(segments) != len(repeats):
-        raise ValueError(f"{len(segments)} segments but {len(repeats)} repeat counts")
     device = next(actor.parameters()).device
+    rng = np.random.default_rng([cfg.seed, version_index])
 
     # 1. Learning rate for this version: continuously decreasing across versions.
     lr = cfg.lr_at(version_index)
     for group in optimizer.param_groups:
         group["lr"] = lr
 
-    # 2. Values and GAE, per segment (each segment bootstraps from its own last observation).
-    used = [(seg, int(rep)) for seg, rep in zip(segments, repeats) if rep > 0 and seg.steps > 0]
-    if not used:
-        raise ValueError("no transitions to learn from (all segments empty or weight 0)")
-    for seg, _ in used:
-        if seg.obs.shape[0] != seg.steps + 1 or seg.logp.shape != seg.actions.shape or seg.rewards.shape != seg.actions.shape:
-            raise ValueError(f"segment shapes obs {seg.obs.shape} actions {seg.actions.shape} logp {seg.logp.shape} rewards {seg.rewards.shape}")
-    with torch.no_grad():
-        # One critic call for every observation of every segment, then split per segment.
-        all_obs = torch.as_tensor(np.concatenate([seg.obs for seg, _ in used]), dtype=torch.float32, device=device)
-        all_v = critic(all_obs).cpu().numpy()
-    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("obs", "actions", "logp", "adv", "ret", "val", "rows")}
-    start, row = 0, 0
-    for seg, rep in used:
-        v = all_v[start : start + seg.steps + 1]
-        start += seg.steps + 1
-        adv, ret = compute_gae(seg.rewards, v[:-1], v[-1], seg.terminated, cfg.gamma, cfg.gae_lambda)
-        parts["obs"].append(seg.obs[:-1])
-        parts["actions"].append(seg.actions)
-        parts["logp"].append(seg.logp)
-        parts["adv"].append(adv)
-        parts["ret"].append(ret)
-        parts["val"].append(v[:-1])
-        # 3. The merge weight: a segment with weight w is used w times (paper, A.3.7). The
-        # repeats are row indices into the unique transitions, not copies of the data.
-        parts["rows"].append(np.tile(np.arange(row, row + seg.steps), rep))
-        row += seg.steps
+    # 2. A critic never fitted gets fitted first: every advantage rests on it.
+    warm_ev = float("nan")
+    if warmup_critic and cfg.critic_warmup_epochs > 0:
+        warm_ev = fit_critic(critic, optimizer, segments, weights, cfg, value_norm, cfg.critic_warmup_epochs, rng)
 
-    def cat(key: str, dtype: torch.dtype) -> torch.Tensor:
-        return torch.as_tensor(np.concatenate(parts[key]), dtype=dtype, device=device)
-
-    u_obs = cat("obs", torch.float32)
-    u_actions = cat("actions", torch.int64)
+    # 3. Values, GAE per segment, the merged batch (merge weights as per-row loss weights).
+    b: MergedBatch = build_batch(critic, segments, weights, cfg.gamma, cfg.gae_lambda, cfg.reward_scale, cfg.reward_clip, value_norm)
+    if value_norm is not None:
+        value_norm.update(b.ret)
+    adv = b.adv
+    if cfg.norm_adv and b.size > 1:
+        adv_std = float(np.sqrt(np.average((adv - np.average(adv, weights=b.weight)) ** 2, weights=b.weight)))
+        adv = adv / (adv_std + 1e-8)
+    target = value_norm.normalize(b.ret) if value_norm is not None else b.ret
+    u_obs = torch.as_tensor(b.obs, device=device)
+    u_actions = torch.as_tensor(b.actions, device=device)
     # The behaviour log-probabilities come from the drones. A segment recorded under an
     # older version than the one being trained is still valid: the importance ratio
     # pi_new / pi_behaviour corrects for the behaviour policy, and clipping bounds the step.
-    u_logp = cat("logp", torch.float32)
-    u_adv = cat("adv", torch.float32)
-    u_ret = cat("ret", torch.float32)
-    u_val = cat("val", torch.float32)
-    b_rows = np.concatenate(parts["rows"])
-    batch_size = int(b_rows.shape[0])
+    u_logp = torch.as_tensor(b.logp, device=device)
+    u_adv = torch.as_tensor(adv, dtype=torch.float32, device=device)
+    u_ret = torch.as_tensor(target, dtype=torch.float32, device=device)
+    u_val = torch.as_tensor(value_norm.normalize(b.val) if value_norm is not None else b.val, dtype=torch.float32, device=device)
+    u_w = torch.as_tensor(b.weight, device=device)
 
-    # 4. Clipped PPO epochs.
-    rng = np.random.default_rng([cfg.seed, version_index])
+    # 4. Clipped PPO epochs, stopped early when the policy has moved too far.
     sums: dict[str, float] = {"pg": 0.0, "v": 0.0, "ent": 0.0, "kl": 0.0, "old_kl": 0.0, "clipfrac": 0.0}
     n_mb = 0
     epochs_run = 0
+    stopped = False
     actor.train()
     critic.train()
     for _epoch in range(cfg.update_epochs):
         epochs_run += 1
-        epoch_kl, epoch_mb = 0.0, 0
-        for mb_np in minibatches(batch_size, cfg.minibatch_size, rng):
-            mb = torch.as_tensor(b_rows[mb_np], device=device)
+        epoch_steps = 0
+        for mb_np in minibatches(b.size, cfg.minibatch_size, rng):
+            mb = torch.as_tensor(mb_np, device=device)
+            w = u_w[mb]
             logits = actor(u_obs[mb])
             dist = torch.distributions.Categorical(logits=logits)
             newlogp = dist.log_prob(u_actions[mb])
-            entropy = dist.entropy().mean()
+            entropy = weighted_mean(dist.entropy(), w)
             logratio = newlogp - u_logp[mb]
             ratio = logratio.exp()
             with torch.no_grad():
                 # http://joschu.net/blog/kl-approx.html
-                old_approx_kl = (-logratio).mean()
-                approx_kl = ((ratio - 1) - logratio).mean()
-                clipfrac = ((ratio - 1.0).abs() > cfg.clip_coef).float().mean()
+                old_approx_kl = weighted_mean(-logratio, w)
+                approx_kl = weighted_mean((ratio - 1) - logratio, w)
+                clipfrac = weighted_mean(((ratio - 1.0).abs() > cfg.clip_coef).float(), w)
+            if cfg.target_kl is not None and approx_kl.item() > 1.5 * cfg.target_kl and n_mb > 0:
+                stopped = True
+                epochs_run -= int(epoch_steps == 0)  # count only epochs that stepped
+                break
 
             mb_adv = u_adv[mb]
-            if cfg.norm_adv and mb_adv.numel() > 1:
-                mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
-
             pg_loss1 = -mb_adv * ratio
             pg_loss2 = -mb_adv * torch.clamp(ratio, 1 - cfg.clip_coef, 1 + cfg.clip_coef)
-            pg_loss = torch.max(pg_loss1, pg_loss2).mean()
+            pg_loss = weighted_mean(torch.max(pg_loss1, pg_loss2), w)
 
             newvalue = critic(u_obs[mb])
             if cfg.clip_vloss:
                 v_unclipped = (newvalue - u_ret[mb]) ** 2
                 v_clipped = u_val[mb] + torch.clamp(newvalue - u_val[mb], -cfg.clip_coef, cfg.clip_coef)
-                v_loss = 0.5 * torch.max(v_unclipped, (v_clipped - u_ret[mb]) ** 2).mean()
+                v_loss = 0.5 * weighted_mean(torch.max(v_unclipped, (v_clipped - u_ret[mb]) ** 2), w)
             else:
-                v_loss = 0.5 * ((newvalue - u_ret[mb]) ** 2).mean()
+                v_loss = 0.5 * weighted_mean((newvalue - u_ret[mb]) ** 2, w)
 
             loss = pg_loss - cfg.ent_coef * entropy + cfg.vf_coef * v_loss
             optimizer.zero_grad()
             loss.backward()
-            # Separate networks, separate clips: the fire reward is in the tens to hundreds,
-            # so a joint clip would let the value gradient shrink the policy's step.
+            # Separate networks, separate clips: a joint clip would let the value gradient
+            # shrink the policy's step.
             nn.utils.clip_grad_norm_(actor.parameters(), cfg.max_grad_norm)
             nn.utils.clip_grad_norm_(critic.parameters(), cfg.max_grad_norm)
             optimizer.step()
@@ -217,29 +258,32 @@ def ppo_update(
             sums["old_kl"] += old_approx_kl.item()
             sums["clipfrac"] += clipfrac.item()
             n_mb += 1
-            epoch_kl += approx_kl.item()
-            epoch_mb += 1
-        if cfg.target_kl is not None and epoch_kl / epoch_mb > cfg.target_kl:
-            log.debug("ppo: early stop after epoch %d, approx_kl %.4f > %.4f", epochs_run, epoch_kl / epoch_mb, cfg.target_kl)
+            epoch_steps += 1
+        if stopped:
+            log.debug("ppo: early stop in epoch %d, approx_kl > %.4f", epochs_run, 1.5 * (cfg.target_kl or 0.0))
             break
     actor.eval()
     critic.eval()
 
-    # 5. Metrics (means over all minibatches of the update).
-    y_pred, y_true = u_val.cpu().numpy()[b_rows], u_ret.cpu().numpy()[b_rows]
-    var_y = float(np.var(y_true))
-    explained_var = float("nan") if var_y == 0 else 1.0 - float(np.var(y_true - y_pred)) / var_y
-    return {
-        "losses/policy_loss": sums["pg"] / n_mb,
-        "losses/value_loss": sums["v"] / n_mb,
-        "losses/entropy": sums["ent"] / n_mb,
-        "losses/approx_kl": sums["kl"] / n_mb,
-        "losses/old_approx_kl": sums["old_kl"] / n_mb,
-        "losses/clipfrac": sums["clipfrac"] / n_mb,
-        "losses/explained_variance": explained_var,
+    # 5. Metrics (means over the minibatches that stepped). Explained variance of the values
+    # the advantages were computed with, against the returns they produced.
+    n = max(n_mb, 1)
+    stats = {
+        "losses/policy_loss": sums["pg"] / n,
+        "losses/value_loss": sums["v"] / n,
+        "losses/entropy": sums["ent"] / n,
+        "losses/approx_kl": sums["kl"] / n,
+        "losses/old_approx_kl": sums["old_kl"] / n,
+        "losses/clipfrac": sums["clipfrac"] / n,
+        "losses/explained_variance": explained_variance(b.val, b.ret),
         "charts/learning_rate": lr,
-        "data/transitions": float(batch_size),
-        "data/segments": float(len(used)),
+        "charts/value_norm_std": value_norm.std if value_norm is not None else 1.0,
+        "data/transitions": float(b.size),
+        "data/segments": float(b.segments),
         "data/epochs": float(epochs_run),
         "data/minibatches": float(n_mb),
+        "data/early_stop": float(stopped),
     }
+    if warmup_critic and cfg.critic_warmup_epochs > 0:
+        stats["losses/warmup_explained_variance"] = warm_ev
+    return stats

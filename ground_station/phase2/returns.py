@@ -9,8 +9,9 @@ the value of the observation after its last action.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from typing import TypeVar
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from typing import Protocol, TypeVar
 
 import numpy as np
 import torch
@@ -80,3 +81,141 @@ def minibatches(n: int, batch_size: int, rng: np.random.Generator) -> Iterator[n
     for i, start in enumerate(starts):
         stop = starts[i + 1] if i + 1 < len(starts) else n
         yield perm[start:stop]
+
+
+class ValueNorm:
+    """Running mean and variance of the value targets (MAPPO's value normalisation).
+
+    The critic learns normalised targets (ret - mean) / std, and its outputs are mapped back
+    before they enter GAE. Without it a return scale that drifts with the fire (tens in one
+    episode, thousands in the next) leaves the critic chasing its targets: the first build
+    measured an explained variance of 0.00-0.14 after 20 updates. Statistics merge batch by
+    batch (Chan's parallel variance), travel with the policy in the bank, and are
+    deterministic for the same data.
+    """
+
+    def __init__(self, mean: float = 0.0, var: float = 1.0, count: float = 0.0) -> None:
+        self.mean, self.var, self.count = float(mean), float(var), float(count)
+
+    def update(self, x: np.ndarray) -> None:
+        x = np.asarray(x, dtype=np.float64).reshape(-1)
+        if x.size == 0:
+            return
+        b_mean, b_var, b_n = float(x.mean()), float(x.var()), float(x.size)
+        if self.count == 0:
+            self.mean, self.var, self.count = b_mean, b_var, b_n
+            return
+        n = self.count + b_n
+        delta = b_mean - self.mean
+        m2 = self.var * self.count + b_var * b_n + delta * delta * self.count * b_n / n
+        self.mean, self.var, self.count = self.mean + delta * b_n / n, m2 / n, n
+
+    @property
+    def std(self) -> float:
+        return float(np.sqrt(max(self.var, 1e-8)))
+
+    def normalize(self, x: ArrayT) -> ArrayT:
+        return (x - self.mean) / self.std
+
+    def denormalize(self, x: ArrayT) -> ArrayT:
+        return x * self.std + self.mean
+
+    def state(self) -> dict[str, float]:
+        return {"mean": self.mean, "var": self.var, "count": self.count}
+
+    @classmethod
+    def from_state(cls, state: dict | None) -> "ValueNorm":
+        return cls(**state) if state else cls()
+
+
+@dataclass
+class MergedBatch:
+    """The merged transitions of one update, flattened, with per-row loss weights.
+
+    `adv` and `ret` are in reward units after `scale_rewards`; `val` are the critic's
+    values (denormalised) before the update; `weight` is the merge weight of each row's
+    segment, scaled so that the rows' mean weight is 1.
+    """
+
+    obs: np.ndarray
+    actions: np.ndarray
+    logp: np.ndarray
+    adv: np.ndarray
+    ret: np.ndarray
+    val: np.ndarray
+    weight: np.ndarray
+    segments: int
+
+    @property
+    def size(self) -> int:
+        return int(self.actions.shape[0])
+
+
+def scale_rewards(rewards: np.ndarray, scale: float, clip: float | None) -> np.ndarray:
+    """rewards * scale, clipped to [-clip, clip]: the fire reward spans about -6000..+120 per
+    step (the ratio floor against the 0.02 cap), which no network regresses well."""
+    r = np.asarray(rewards, dtype=np.float64) * scale
+    return np.clip(r, -clip, clip) if clip is not None else r
+
+
+def build_batch(
+    critic: torch.nn.Module,
+    segments: Sequence["SegmentLike"],
+    weights: Sequence[float],
+    gamma: float,
+    lam: float,
+    reward_scale: float = 1.0,
+    reward_clip: float | None = None,
+    value_norm: ValueNorm | None = None,
+) -> MergedBatch:
+    """Values (one critic call for everything), GAE per segment, flattened rows, row weights.
+
+    Segments with weight 0 are left out. Each segment bootstraps from the value of its own
+    last observation unless it `terminated`.
+    """
+    if len(segments) != len(weights):
+        raise ValueError(f"{len(segments)} segments but {len(weights)} weights")
+    used = [(s, float(w)) for s, w in zip(segments, weights) if w > 0 and s.steps > 0]
+    if not used:
+        raise ValueError("no transitions to learn from (all segments empty or weight 0)")
+    for s, _ in used:
+        if s.obs.shape[0] != s.steps + 1 or s.logp.shape != s.actions.shape or s.rewards.shape != s.actions.shape:
+            raise ValueError(f"segment shapes obs {s.obs.shape} actions {s.actions.shape} logp {s.logp.shape} rewards {s.rewards.shape}")
+    device = next(critic.parameters()).device
+    with torch.no_grad():
+        all_obs = torch.as_tensor(np.concatenate([s.obs for s, _ in used]), dtype=torch.float32, device=device)
+        all_v = critic(all_obs).cpu().numpy().astype(np.float64)
+    if value_norm is not None:
+        all_v = value_norm.denormalize(all_v)
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("obs", "actions", "logp", "adv", "ret", "val", "weight")}
+    start = 0
+    for s, w in used:
+        v = all_v[start : start + s.steps + 1]
+        start += s.steps + 1
+        adv, ret = compute_gae(scale_rewards(s.rewards, reward_scale, reward_clip), v[:-1], v[-1], s.terminated, gamma, lam)
+        parts["obs"].append(s.obs[:-1])
+        parts["actions"].append(s.actions)
+        parts["logp"].append(s.logp)
+        parts["adv"].append(adv)
+        parts["ret"].append(ret)
+        parts["val"].append(v[:-1].astype(np.float32))
+        parts["weight"].append(np.full(s.steps, w, np.float32))
+    cat = {k: np.concatenate(v) for k, v in parts.items()}
+    weight = cat["weight"] / cat["weight"].mean()
+    return MergedBatch(cat["obs"].astype(np.float32), cat["actions"].astype(np.int64), cat["logp"].astype(np.float32),
+                       cat["adv"], cat["ret"], cat["val"], weight.astype(np.float32), len(used))
+
+
+def weighted_mean(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    return (x * w).sum() / w.sum().clamp_min(1e-8)
+
+
+class SegmentLike(Protocol):
+    obs: np.ndarray
+    actions: np.ndarray
+    logp: np.ndarray
+    rewards: np.ndarray
+    terminated: bool
+
+    @property
+    def steps(self) -> int: ...

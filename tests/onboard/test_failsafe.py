@@ -109,7 +109,7 @@ class RandomRunner:
 
     manifest = _M()
 
-    def sample(self, obs: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    def sample(self, obs: np.ndarray, rng: np.random.Generator, greedy: bool = False) -> tuple[np.ndarray, np.ndarray]:
         return rng.integers(0, N_ACTIONS, len(obs)), np.zeros(len(obs), np.float32)
 
 

@@ -131,7 +131,7 @@ def test_manifest_is_written_last(tmp_path: Path, monkeypatch: pytest.MonkeyPatc
 
     monkeypatch.setattr(bank_mod, "atomic_write", spy)
     _add(PolicyBank(tmp_path), 1, 0)
-    assert order[-1] == "manifest.json" and set(order) == {"policy.onnx", "state.pt", "manifest.json"}
+    assert order[-1] == "manifest.json" and set(order) == {"policy.onnx", "state.pt", "lineage.json", "manifest.json"}
     raw = (tmp_path / "medium" / "hotspot" / "v00001" / "manifest.json").read_bytes()
     assert msgspec.json.decode(raw, type=PolicyManifest).version == 1
 

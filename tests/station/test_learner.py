@@ -98,22 +98,28 @@ def test_update_stores_version_two_that_onnxruntime_runs(bank: PolicyBank) -> No
 
     s = result.stats
     # N = 8 / 4 = 2: Weighted-N keeps the 2 best and the 2 worst agents, weights 2, 1, 2, 1.
-    assert (s["merge/segments"], s["merge/selected"], s["merge/skipped_batches"]) == (8, 4, 5)
-    assert s["data/transitions"] == 24 * (2 + 1 + 2 + 1)
+    assert (s["merge/segments"], s["merge/selected_agents"], s["merge/skipped_batches"]) == (8, 4, 5)
+    assert s["data/transitions"] == 24 * 4  # weights are loss weights: each kept segment once
     assert s["merge/mean_score"] == pytest.approx(3.5, abs=0.3)
     assert np.isfinite([v for k, v in s.items() if k != "losses/explained_variance"]).all()
     documented = set(re.findall(r"`([a-z_]+/[a-z_]+)`", METRICS_DOC.read_text()))
     assert set(s) <= documented, set(s) - documented
 
 
-def test_stale_batches_still_train_and_parent_is_the_version_that_ran(bank: PolicyBank) -> None:
+def test_stale_batches_refine_the_version_that_ran_unless_told_otherwise(bank: PolicyBank) -> None:
     batches = _batches(bank)  # recorded under v1
     learner = SharedLearner(bank, PPOConfig(), "hybrid")
     assert learner.update(G, A, batches[:4], episode=1, now_s=1.0).manifest.version == 2
-    # The other half arrives after v2 was stored: still usable, trains v3 from v2.
+    # The other half arrives after v2 was stored: by default it refines what the drones ran (v1)...
     result = learner.update(G, A, batches[4:], episode=1, now_s=2.0)
     assert result.manifest.version == 3 and result.manifest.parent_version == 1
+    assert result.stats["charts/learning_rate"] == pytest.approx(PPOConfig().learning_rate)  # k = 0
+    # ...and the station, which serves v2, asks for v2: off-policy data, corrected by the ratio.
+    result = learner.update(G, A, batches[4:], episode=1, now_s=3.0, parent_version=2)
+    assert result.manifest.version == 4 and result.manifest.parent_version == 2
     assert result.stats["charts/learning_rate"] < PPOConfig().learning_rate  # k = 1
+    lineage = bank.lineage(bank.get(G, A, 4))
+    assert (lineage["parent_version"], lineage["ran_versions"], lineage["algorithm"], lineage["merge"], lineage["episodes"]) == (2, [1], "ppo", "hybrid", [1])
 
 
 def test_all_bad_batches_store_nothing(bank: PolicyBank) -> None:

@@ -93,10 +93,25 @@ def test_selection_properties(scores: list[float], strategy: MergeStrategy, n: i
         assert all(w == 1 for _, w in sel)
 
 
-def test_budget_scales_weights_but_keeps_every_segment() -> None:
-    from ground_station.phase2.learner import budget_repeats
+def test_agents_are_ranked_and_their_segments_share_the_weight() -> None:
+    """N = a quarter of the reporting *agents*; an agent's score is its mean per-step reward."""
+    import numpy as np
 
-    assert budget_repeats([3, 2, 1], [10, 10, 10], 1000) == [3, 2, 1]  # within budget: unchanged
-    scaled = budget_repeats([100, 50, 1], [100, 100, 100], 3000)
-    assert scaled[0] > scaled[1] >= scaled[2] == 1
-    assert sum(r * 100 for r in scaled) <= 3000 + 100
+    from ground_station.phase2.learner import agent_merge_weights
+    from ground_station.phase2.ppo import Segment
+
+    def seg(agent: str, rewards: list[float]) -> Segment:
+        t = len(rewards)
+        return Segment(np.zeros((t + 1, 2), np.float32), np.zeros(t, np.int64), np.zeros(t, np.float32),
+                       np.array(rewards, np.float32), False, agent_id=agent)
+
+    # 8 agents; agent k scores k per step. Agent 7 has two segments, one short and bad, whose
+    # mean alone would rank it low: the agent's mean over both (6.9) still ranks it first.
+    segs = [seg(f"a{k}", [float(k)] * 4) for k in range(7)] + [seg("a7", [8.0] * 9), seg("a7", [-1.0])]
+    weights, stats = agent_merge_weights(segs, MergeStrategy.BEST, None)
+    assert stats["merge/agents"] == 8 and stats["merge/selected_agents"] == 2  # N = 8 / 4
+    assert weights == [0, 0, 0, 0, 0, 0, 1, 1, 1]  # a6 and both segments of a7
+    weights, _ = agent_merge_weights(segs, MergeStrategy.WEIGHTED, None)
+    assert weights == [2, 1, 0, 0, 0, 0, 1, 2, 2]  # best (a7) and worst (a0) weigh N = 2
+    weights, _ = agent_merge_weights(segs, MergeStrategy.HYBRID, 3)
+    assert sum(w > 0 for w in weights) == 7 and set(weights) <= {0, 1}

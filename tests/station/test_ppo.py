@@ -11,7 +11,7 @@ import torch
 
 from ground_station.phase2.nets import Actor, Critic
 from ground_station.phase2.ppo import PPOConfig, Segment, make_optimizer, ppo_update
-from ground_station.phase2.returns import compute_gae, minibatches
+from ground_station.phase2.returns import ValueNorm, compute_gae, minibatches
 from ground_station.phase2.seed import sample_observations
 from shared.action import N_ACTIONS, N_MOTIONS, motion_towards
 from shared.observation import LAYOUT, OBS_DIM
@@ -90,15 +90,16 @@ def test_ppo_update_raises_expected_reward() -> None:
     held_out = sample_observations(2000, np.random.default_rng(1))
     before = expected_reward(actor, held_out)
     assert before < 0.08  # near uniform over 18 actions
+    value_norm = ValueNorm()  # the learner keeps one per policy, stored in the bank
     for k in range(10):
         segs = collect(actor, rng, 1024)
-        stats = ppo_update(actor, critic, optimizer, segs, [1] * len(segs), cfg, k)
+        stats = ppo_update(actor, critic, optimizer, segs, [1] * len(segs), cfg, k, value_norm=value_norm)
         assert np.isfinite(list(stats.values())).all()
     after = expected_reward(actor, held_out)
     assert after > 3 * before and after > 0.15, (before, after)
 
 
-def test_repeats_weight_the_batch_and_lr_decays() -> None:
+def test_weights_select_rows_and_lr_decays() -> None:
     torch.manual_seed(1)
     actor, critic = Actor(OBS_DIM, N_ACTIONS), Critic(OBS_DIM)
     optimizer = make_optimizer(actor, critic)
@@ -108,40 +109,42 @@ def test_repeats_weight_the_batch_and_lr_decays() -> None:
     seg_b = Segment(obs[6:], np.arange(4, dtype=np.int64), np.full(4, -2.9, np.float32), np.zeros(4, np.float32), True)
     cfg = PPOConfig(learning_rate=1e-3, lr_decay=0.5)
     stats = ppo_update(actor, critic, optimizer, [seg_a, seg_b], [3, 0], cfg, version_index=2)
-    assert stats["data/transitions"] == 15 and stats["data/segments"] == 1
+    # Weights are loss weights: no row is duplicated; weight 0 leaves a segment out.
+    assert stats["data/transitions"] == 5 and stats["data/segments"] == 1
     assert stats["charts/learning_rate"] == pytest.approx(1e-3 / (1 + 0.5 * 2))
     assert optimizer.param_groups[0]["lr"] == pytest.approx(5e-4)
     stats = ppo_update(actor, critic, optimizer, [seg_a, seg_b], [1, 2], cfg, version_index=0)
-    assert stats["data/transitions"] == 13 and stats["charts/learning_rate"] == pytest.approx(1e-3)
-    # target_kl = 0 stops after the first epoch.
+    assert stats["data/transitions"] == 9 and stats["charts/learning_rate"] == pytest.approx(1e-3)
+    # target_kl = 0 stops as soon as the policy has moved: after the first epoch.
     stats = ppo_update(actor, critic, optimizer, [seg_a, seg_b], [1, 1], PPOConfig(target_kl=0.0), 0)
-    assert stats["data/epochs"] == 1
+    assert stats["data/epochs"] == 1 and stats["data/early_stop"] == 1.0
+    stats = ppo_update(actor, critic, optimizer, [seg_a, seg_b], [1, 1], PPOConfig(target_kl=None), 0)
+    assert stats["data/epochs"] == PPOConfig().update_epochs and stats["data/early_stop"] == 0.0
     with pytest.raises(ValueError):
         ppo_update(actor, critic, optimizer, [seg_a], [0], cfg, 0)
 
 
 def test_weight_w_equals_w_copies_of_the_segment() -> None:
-    """The paper's weighting: "more weight causes a trajectory to be repeatedly used"."""
+    """The paper's weighting ("more weight causes a trajectory to be repeatedly used") as a
+    loss weight: in one full-batch step, weight w equals w copies, and only ratios matter."""
     segs = collect(Actor(OBS_DIM, N_ACTIONS), np.random.default_rng(3), 40)
-    merged = [Segment(np.concatenate([s.obs[:1] for s in segs[:20]] + [segs[19].obs[1:]]),
-                      np.concatenate([s.actions for s in segs[:20]]), np.concatenate([s.logp for s in segs[:20]]),
-                      np.concatenate([s.rewards for s in segs[:20]]), False)]
-    other = segs[20:]
+    cfg = PPOConfig(minibatch_size=4096, update_epochs=1, target_kl=None)
 
-    def run(segments: list[Segment], repeats: list[int]) -> list[torch.Tensor]:
+    def run(segments: list[Segment], weights: list[float]) -> list[torch.Tensor]:
         torch.manual_seed(8)
         actor, critic = Actor(OBS_DIM, N_ACTIONS), Critic(OBS_DIM)
-        stats = ppo_update(actor, critic, make_optimizer(actor, critic), segments, repeats, PPOConfig(minibatch_size=32), 0)
-        assert stats["data/transitions"] == 3 * 20 + 20
+        ppo_update(actor, critic, make_optimizer(actor, critic), segments, weights, cfg, 0, value_norm=ValueNorm())
         return [p.detach().clone() for p in [*actor.parameters(), *critic.parameters()]]
 
-    weighted = run(merged + other, [3] + [1] * 20)
-    copied = run(merged * 3 + other, [1, 1, 1] + [1] * 20)
-    once = run(merged + other + merged + merged, [1] * 21 + [1, 1])  # same multiset, other order
-    # Equal up to float rounding (the critic sees batches of different sizes).
-    diff = max((a - b).abs().max().item() for a, b in zip(weighted, copied))
-    reordered = max((a - b).abs().max().item() for a, b in zip(weighted, once))
-    assert diff < 1e-6 < reordered
+    def gap(x: list[torch.Tensor], y: list[torch.Tensor]) -> float:
+        return max((a - b).abs().max().item() for a, b in zip(x, y))
+
+    weighted = run(segs, [3.0] * 20 + [1.0] * 20)
+    copied = run(segs[:20] * 3 + segs[20:], [1.0] * 80)
+    scaled = run(segs, [6.0] * 20 + [2.0] * 20)
+    uniform = run(segs, [1.0] * 40)
+    assert gap(weighted, copied) < 1e-5 < gap(weighted, uniform)
+    assert gap(weighted, scaled) < 1e-6
 
 
 def test_same_seed_same_update() -> None:

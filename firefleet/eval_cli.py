@@ -1,0 +1,79 @@
+"""`firefleet eval`: arms x held-out scenarios x seeds -> OUT/eval.csv and OUT/eval.md.
+
+Example (the table in docs/results.md):
+
+    firefleet eval --arms none teacher bank:runs/train/bank@1 bank:runs/train/bank --seeds 10 --out runs/eval
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+from firefleet.evaluate import EVAL_SET_VERSION, FIRE_SIZES_FU, HOTSPOT_COUNTS, Arm, evaluate, held_out_set, markdown_table, write_csv
+
+
+def build_parser(prog: str) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=prog, description=(
+        "Evaluate fleets on the held-out scenarios (fresh fire per episode, run until out or --cap-s). "
+        "Arms: none | teacher | bank:DIR[@VERSION], each optionally with :greedy. Deterministic for the seeds."))
+    p.add_argument("--arms", nargs="+", default=["none", "teacher"], help="arms to evaluate (default: none teacher)")
+    p.add_argument("--sizes", nargs="+", default=list(FIRE_SIZES_FU), choices=list(FIRE_SIZES_FU), help="fire sizes (default all)")
+    p.add_argument("--hotspots", nargs="+", type=int, default=list(HOTSPOT_COUNTS), help="hotspot counts (default 10 30)")
+    p.add_argument("--seeds", type=int, default=10, help="held-out seeds per scenario (default 10)")
+    p.add_argument("--agents", type=int, default=300, help="fleet size, mix 50:35:15 (default 300)")
+    p.add_argument("--cap-s", type=float, default=1800.0, help="simulated seconds before an episode is cut (default 1800)")
+    p.add_argument("--baseline", default=None, help="arm the paired change is measured against (default: the third arm, else the first)")
+    p.add_argument("--out", type=Path, default=Path("runs/eval"), help="output directory (default runs/eval)")
+    p.add_argument("--no-progress", action="store_true", help="do not draw a progress bar")
+    p.add_argument("--log-level", default="WARNING", help="logging level (default WARNING)")
+    return p
+
+
+def main(argv: list[str] | None = None, prog: str = "firefleet eval") -> int:
+    args = build_parser(prog).parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        arms = [Arm.parse(a) for a in args.arms]
+        if len({a.name for a in arms}) != len(arms):
+            raise ValueError("--arms: an arm is listed twice")
+        for a in arms:
+            if a.kind == "bank" and not Path(a.bank_dir).is_dir():
+                raise ValueError(f"--arms {a.name}: no policy bank at {a.bank_dir}")
+        if args.seeds < 1 or args.agents < 1 or args.cap_s <= 0:
+            raise ValueError("--seeds and --agents must be >= 1 and --cap-s > 0")
+        if any(h < 0 for h in args.hotspots):
+            raise ValueError("--hotspots must be >= 0")
+        baseline = args.baseline or (arms[2].name if len(arms) > 2 else arms[0].name)
+        if baseline not in {a.name for a in arms}:
+            raise ValueError(f"--baseline {baseline!r} is not one of the arms")
+    except ValueError as e:
+        print(f"{prog}: {e}", file=sys.stderr)
+        return 2
+    import torch
+
+    torch.set_num_threads(1)
+    from firefleet.demo import _Progress
+
+    scenarios = held_out_set(args.sizes, args.hotspots, args.seeds)
+    bar = _Progress(not args.no_progress)
+    t0 = time.monotonic()
+    try:
+        rows = evaluate(arms, scenarios, args.agents, args.cap_s, progress=bar)
+    finally:
+        bar.close()
+    wall = time.monotonic() - t0
+    args.out.mkdir(parents=True, exist_ok=True)
+    write_csv(rows, args.out / "eval.csv")
+    table = markdown_table(rows, baseline)
+    header = (f"Held-out set v{EVAL_SET_VERSION}: sizes {args.sizes} x hotspots {args.hotspots} x {args.seeds} seeds, "
+              f"{args.agents} agents, cap {args.cap_s:.0f} s; means with 95 % CIs over seeds; {wall:.0f} s wall.\n\n")
+    (args.out / "eval.md").write_text(header + table)
+    (args.out / "eval_args.json").write_text(json.dumps({k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()}, indent=1))
+    print(header + table)
+    print(f"rows in {args.out / 'eval.csv'}", file=sys.stderr)
+    return 0

@@ -1,0 +1,317 @@
+"""`firefleet train`: the two-phase training regime, in one process, from a TOML file.
+
+Each iteration samples a fresh training fire (or, with mode = "continue", keeps fighting
+the same one: the operations case), flies it with the newest policies (phase 1 plans every
+report round exactly as the station does), merges each (group, activity)'s trajectories
+and refines that policy (phase 2). Every `eval_every` iterations the newest snapshot is
+evaluated on *validation* scenarios (held-out seeds that neither training nor the final
+`firefleet eval` test set uses); its score is stored in the bank and the bank serves the
+best-scoring snapshot, so selecting it does not bias the test set.
+
+Writes OUT/config.toml (the resolved settings), OUT/bank, OUT/updates.csv (one row per
+policy update), OUT/curve.csv + OUT/curve.png (validation growth over iterations).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import logging
+import sys
+import time
+import tomllib
+from collections import defaultdict
+from pathlib import Path
+
+import msgspec
+import torch
+
+from firefleet.evaluate import FIRE_SIZES_FU, HELD_OUT_SEED_BASE, Arm, EvalScenario, evaluate, mean_ci, store_from_bank, training_scenario
+from firefleet.world import World, WorldConfig, returns_by_policy
+from ground_station.phase1.assign import DISTRIBUTORS
+from ground_station.phase2.bank import PolicyBank
+from ground_station.phase2.learner import ALGORITHMS, SharedLearner
+from ground_station.phase2.merge import MergeStrategy
+from ground_station.phase2.ppo import PPOConfig
+from ground_station.phase2.seed import seed_actor
+from shared.errors import ConfigError
+from shared.messages import TrajectoryBatch
+
+log = logging.getLogger(__name__)
+
+VALIDATION_SEED_BASE = HELD_OUT_SEED_BASE + 500
+"""Validation seeds (model selection during training) are disjoint from the test seeds."""
+
+
+class TrainConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    iterations: int = 30
+    agents: int = 300
+    episode_s: float = 300.0
+    """Simulated seconds flown per iteration."""
+    mode: str = "fresh"
+    """"fresh": a new training fire every iteration; "continue": one fire fought on (operations)."""
+    train_sizes: list[str] = msgspec.field(default_factory=lambda: ["medium"])
+    train_hotspots: list[int] = msgspec.field(default_factory=lambda: [10, 30])
+    scenario_seed: int = 1
+    """Training fires use seeds scenario_seed * 1000 + iteration (always below the held-out range)."""
+    policy_seed: int = 0
+    """Seed of the behaviour-cloned initial policies, separate from the scenarios."""
+    learning: bool = True
+    """False: fly and evaluate without updating (the frozen arm)."""
+    algorithm: str = "ppo"
+    merge: str = "weighted"
+    merge_n: int | None = None
+    distributor: str = "lsap"
+    greedy: bool = False
+    """Train-time action selection; keep False (on-policy learning needs sampled actions)."""
+    eval_every: int = 5
+    eval_sizes: list[str] = msgspec.field(default_factory=lambda: ["medium"])
+    eval_hotspots: list[int] = msgspec.field(default_factory=lambda: [10])
+    eval_seeds: int = 3
+    eval_cap_s: float = 900.0
+    min_transitions: int = 32
+    ppo: dict = msgspec.field(default_factory=dict)
+    """PPOConfig fields (ground_station/phase2/ppo.py); unknown names are errors."""
+
+    def ppo_config(self) -> PPOConfig:
+        known = {f.name for f in dataclasses.fields(PPOConfig)}
+        bad = sorted(set(self.ppo) - known)
+        if bad:
+            raise ConfigError(f"train config [ppo]: unknown key {bad[0]!r}; known: {sorted(known)}")
+        return PPOConfig(**self.ppo)
+
+    def validate(self) -> None:
+        def need(ok: bool, msg: str) -> None:
+            if not ok:
+                raise ConfigError(f"train config: {msg}")
+        need(self.iterations >= 1, "`iterations` must be >= 1")
+        need(self.agents >= 1, "`agents` must be >= 1")
+        need(self.episode_s > 0, "`episode_s` must be > 0")
+        need(self.eval_every >= 0, "`eval_every` must be >= 0 (0: never)")
+        need(self.eval_seeds >= 1 and self.eval_cap_s > 0, "`eval_seeds` >= 1 and `eval_cap_s` > 0")
+        need(self.mode in ("fresh", "continue"), f"`mode` must be 'fresh' or 'continue', got {self.mode!r}")
+        need(self.algorithm in ALGORITHMS, f"`algorithm` must be one of {list(ALGORITHMS)}, got {self.algorithm!r}")
+        need(self.distributor in DISTRIBUTORS, f"`distributor` must be one of {sorted(DISTRIBUTORS)}, got {self.distributor!r}")
+        for s in self.train_sizes + self.eval_sizes:
+            need(s in FIRE_SIZES_FU, f"unknown fire size {s!r}; expected one of {list(FIRE_SIZES_FU)}")
+        need(bool(self.train_sizes and self.train_hotspots and self.eval_sizes and self.eval_hotspots), "size and hotspot lists must not be empty")
+        need((self.scenario_seed + 1) * 1000 <= HELD_OUT_SEED_BASE, "`scenario_seed` too large: training seeds would reach the held-out range")
+        try:
+            MergeStrategy.parse(self.merge)
+        except ValueError as e:
+            raise ConfigError(f"train config: `merge`: {e}") from None
+        need(self.merge_n is None or self.merge_n >= 1, "`merge_n` must be >= 1")
+        self.ppo_config()
+
+
+def load_train_config(path: Path | None, overrides: dict | None = None) -> TrainConfig:
+    raw: dict = {}
+    if path is not None:
+        try:
+            raw = tomllib.loads(Path(path).read_text())
+        except (OSError, tomllib.TOMLDecodeError) as e:
+            raise ConfigError(f"cannot read train config {path}: {e}") from None
+    raw.update({k: v for k, v in (overrides or {}).items() if v is not None})
+    try:
+        cfg = msgspec.convert(raw, TrainConfig)
+    except msgspec.ValidationError as e:
+        raise ConfigError(f"train config {path or '(defaults)'}: {e}") from None
+    cfg.validate()
+    return cfg
+
+
+def to_toml(cfg: TrainConfig) -> str:
+    lines = []
+    for k, v in msgspec.structs.asdict(cfg).items():
+        if k == "ppo" or v is None:
+            continue
+        lines.append(f"{k} = {json.dumps(v)}")
+    ppo = dataclasses.asdict(cfg.ppo_config())
+    lines += ["", "[ppo]"] + [f"{k} = {json.dumps(v)}" for k, v in ppo.items() if v is not None]
+    return "\n".join(lines) + "\n"
+
+
+def validation_set(cfg: TrainConfig) -> list[EvalScenario]:
+    return [EvalScenario(s, h, VALIDATION_SEED_BASE + i) for s in cfg.eval_sizes for h in cfg.eval_hotspots for i in range(cfg.eval_seeds)]
+
+
+@dataclasses.dataclass
+class TrainResult:
+    curve: list[dict]
+    updates: list[dict]
+    bank_dir: Path
+    served: dict[str, int]
+    wall_s: float
+
+
+def train(cfg: TrainConfig, out: Path, progress=None) -> TrainResult:
+    """Run the regime; see the module docstring. Deterministic for (scenario_seed, policy_seed)."""
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.toml").write_text(to_toml(cfg))
+    wall0 = time.monotonic()
+    bank = PolicyBank(out / "bank")
+    bank.ensure_seeded(lambda: seed_actor(seed=cfg.policy_seed), created_s=0.0)
+    learner = SharedLearner(bank, cfg.ppo_config(), cfg.merge, cfg.merge_n, algorithm=cfg.algorithm)
+    say = progress or (lambda label, frac: None)
+    newest: dict[str, int] = bank.versions()
+    updates: list[dict] = []
+    curve: list[dict] = []
+    world: World | None = None
+    vset = validation_set(cfg)
+
+    def validate(iteration: int) -> None:
+        snapshot = dict(newest)
+        rows = evaluate([Arm("snapshot", "bank", str(bank.root))], vset, cfg.agents, cfg.eval_cap_s,
+                        policies={"snapshot": store_from_bank(bank, versions=snapshot)})
+        growth = mean_ci(r.growth_km2 for r in rows)
+        score = -growth.mean
+        for key, v in snapshot.items():
+            g, a = _parse_key(key)
+            bank.record_eval(g, a, v, score, {"iteration": iteration, "metric": "-growth_km2 (validation)",
+                                              "scenarios": [f"{s.name}/{s.seed}" for s in vset]})
+            bank.promote_if_better(g, a, v)
+        curve.append({"iteration": iteration, "growth_km2": growth.mean, "growth_lo": growth.lo, "growth_hi": growth.hi,
+                      "containment_s": mean_ci(r.containment_s for r in rows).mean,
+                      "water_l": mean_ci(r.water_l for r in rows).mean, "versions": json.dumps(snapshot),
+                      "served": json.dumps(bank.served_versions())})
+        log.info("validation after %d iterations: growth %.4f km2 [%.4f, %.4f]", iteration, growth.mean, growth.lo, growth.hi)
+
+    if cfg.eval_every:
+        say("validating the seed policies", 0.0)
+        validate(0)
+    for it in range(cfg.iterations):
+        seed = cfg.scenario_seed * 1000 + it
+        if cfg.mode == "fresh" or world is None:
+            size = cfg.train_sizes[it % len(cfg.train_sizes)]
+            hot = cfg.train_hotspots[(it // len(cfg.train_sizes)) % len(cfg.train_hotspots)]
+            world = World(training_scenario(seed, size, hot), store_from_bank(bank, versions=newest),
+                          WorldConfig(agents=cfg.agents, seed=seed, greedy=cfg.greedy, distributor=cfg.distributor))
+        else:
+            world.set_policies(store_from_bank(bank, versions=newest))
+        say(f"iteration {it + 1}/{cfg.iterations}: flying", it / cfg.iterations)
+        res = world.run(cfg.episode_s, stop_when_contained=False)
+        batches = world.end_episode(it)
+        rets = returns_by_policy(batches)
+        if cfg.learning:
+            say(f"iteration {it + 1}/{cfg.iterations}: learning", (it + 0.7) / cfg.iterations)
+            by_key: dict[str, list[TrajectoryBatch]] = defaultdict(list)
+            for b in batches:
+                if b.actions.shape and b.actions.shape[0] > 0:
+                    by_key[f"{b.group.key}/{b.activity_type.key}"].append(b)
+            for key, bs in sorted(by_key.items()):
+                if sum(b.actions.shape[0] for b in bs) < cfg.min_transitions:
+                    continue
+                g, a = _parse_key(key)
+                r = learner.update(g, a, bs, it, world.now_s, parent_version=newest[key])
+                if r.manifest is None:
+                    log.warning("iteration %d %s: no new version (%s)", it, key, r.reason)
+                    continue
+                newest[key] = r.manifest.version
+                updates.append({"iteration": it, "policy": key, "version": r.manifest.version,
+                                "train_return": rets.get(key, float("nan")),
+                                **{k: v for k, v in r.stats.items() if isinstance(v, float)}})
+        log.info("iteration %d: burning %.3f fu, burnt %.3f km2, returns %s", it, res.burning_fu, res.burnt_km2, rets)
+        if cfg.eval_every and (it + 1) % cfg.eval_every == 0:
+            say(f"iteration {it + 1}/{cfg.iterations}: validating", (it + 0.9) / cfg.iterations)
+            validate(it + 1)
+    if cfg.eval_every and cfg.iterations % cfg.eval_every != 0:
+        validate(cfg.iterations)
+    if not cfg.eval_every:  # nothing scored: serve the newest
+        for key, v in newest.items():
+            g, a = _parse_key(key)
+            bank.promote(g, a, v, "newest (no validation)")
+    _write_rows(out / "updates.csv", updates)
+    _write_rows(out / "curve.csv", curve)
+    if curve:
+        plot_curve(curve, out / "curve.png", f"{cfg.algorithm}, merge {cfg.merge}, {cfg.agents} agents")
+    say("done", 1.0)
+    return TrainResult(curve, updates, bank.root, bank.served_versions(), time.monotonic() - wall0)
+
+
+def _parse_key(key: str):
+    from shared.activities import ActivityType
+    from shared.groups import Group
+
+    g, a = key.split("/")
+    return Group.parse(g), next(x for x in ActivityType if x.key == a)
+
+
+def _write_rows(path: Path, rows: list[dict]) -> None:
+    if not rows:
+        path.write_text("")
+        return
+    fields = list(dict.fromkeys(k for r in rows for k in r))
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields)
+        w.writeheader()
+        w.writerows(rows)
+
+
+def plot_curve(curve: list[dict], path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    it = [c["iteration"] for c in curve]
+    m = [c["growth_km2"] for c in curve]
+    lo = [c["growth_lo"] for c in curve]
+    hi = [c["growth_hi"] for c in curve]
+    fig, ax = plt.subplots(figsize=(6, 3.5), dpi=120)
+    ax.plot(it, m, marker="o", label="newest policies")
+    ax.fill_between(it, lo, hi, alpha=0.25, label="95 % CI over validation seeds")
+    ax.set_xlabel("training iteration")
+    ax.set_ylabel("area burnt beyond the initial fire, km²")
+    ax.set_title(title, fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def build_parser(prog: str) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=prog, description=(
+        "Train the fleet's policies with the two-phase loop in one process (deterministic for its seeds). "
+        "Settings come from a TOML file (see experiments/configs/); flags override it."))
+    p.add_argument("--config", type=Path, default=None, help="TOML settings (unknown keys are errors)")
+    p.add_argument("--out", type=Path, default=Path("runs/train"), help="output directory (default runs/train)")
+    p.add_argument("--iterations", type=int, default=None, help="override `iterations`")
+    p.add_argument("--agents", type=int, default=None, help="override `agents`")
+    p.add_argument("--merge", default=None, choices=[m.value for m in MergeStrategy], help="override `merge`")
+    p.add_argument("--no-learning", action="store_true", help="fly without updating (the frozen arm)")
+    p.add_argument("--policy-seed", type=int, default=None, help="override `policy_seed`")
+    p.add_argument("--scenario-seed", type=int, default=None, help="override `scenario_seed`")
+    p.add_argument("--no-progress", action="store_true", help="do not draw a progress bar")
+    p.add_argument("--log-level", default="WARNING", help="logging level (default WARNING)")
+    return p
+
+
+def main(argv: list[str] | None = None, prog: str = "firefleet train") -> int:
+    args = build_parser(prog).parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    overrides = {"iterations": args.iterations, "agents": args.agents, "merge": args.merge,
+                 "policy_seed": args.policy_seed, "scenario_seed": args.scenario_seed,
+                 "learning": False if args.no_learning else None}
+    try:
+        cfg = load_train_config(args.config, overrides)
+    except ConfigError as e:
+        print(f"{prog}: {e}", file=sys.stderr)
+        return 2
+    from firefleet.demo import _Progress
+
+    # One thread: the 2x128 networks gain nothing from more, and on a loaded 2-core machine
+    # torch's thread pool contends with the simulator (measured ~10x slower forward passes).
+    torch.set_num_threads(1)
+
+    bar = _Progress(not args.no_progress)
+    try:
+        res = train(cfg, args.out, progress=bar)
+    finally:
+        bar.close()
+    print(json.dumps({"served": res.served, "wall_s": round(res.wall_s, 1), "curve": [
+        {k: c[k] for k in ("iteration", "growth_km2", "growth_lo", "growth_hi")} for c in res.curve]}, indent=1))
+    print(f"bank in {res.bank_dir}; curve in {args.out / 'curve.csv'} and {args.out / 'curve.png'}", file=sys.stderr)
+    return 0

@@ -1,0 +1,230 @@
+"""The two-phase loop in one process, deterministic for a seed: for evaluation and training.
+
+`firefleet demo` runs the station and the swarm as two Zenoh peers, paced by wall-clock
+waits; that is the deployment shape, but its timing makes two runs of one seed differ
+(a round planned with 290 of 300 reports is another round). An evaluation that compares
+arms must be reproducible, so `World` wires the very same components directly:
+
+    SimulatedVehicleArray + simulated sensors (sim)         the world
+    AgentRuntime (edge_agent), one per world                 operateAgent, batched
+    FireMap.ingest + phase1.planner.plan_round (station)     every report round
+    AgentRuntime.end_episode -> TrajectoryBatch               what the learner merges
+
+Messages are the real `SensorReport` / `Assignment` / `TrajectoryBatch` structs, passed as
+objects instead of bytes. Nothing here is a second copy of station or agent logic.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import defaultdict
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from edge_agent.runtime import AgentRuntime, RuntimeConfig
+from edge_agent.vehicle.simulated import SimulatedVehicleArray
+from ground_station.phase1.assign import Distributor, make_distributor
+from ground_station.phase1.decompose import DecomposeConfig
+from ground_station.phase1.fusion import FireMap
+from ground_station.phase1.planner import plan_round
+from shared.activities import ActivityType
+from shared.groups import Group, fleet_groups
+from shared.heuristic import heuristic_actions
+from shared.ids import swarm_agent_id
+from shared.messages import Assignment, SensorReport, TrajectoryBatch, header
+from shared.units import REPORT_PERIOD_S, m2_to_fire_units
+from sim.scenario import Scenario, ScenarioConfig, build_scenario
+from sim.sensors import SimulatedEnvironmentSensor, SimulatedFireSensor
+
+STATION_ID = "inproc"
+
+
+class Runner(Protocol):
+    def sample(self, obs: np.ndarray, rng: np.random.Generator, greedy: bool = False) -> tuple[np.ndarray, np.ndarray]: ...
+
+
+class PolicySource(Protocol):
+    """What `AgentRuntime` asks of its policy store."""
+
+    def runner(self, group: Group, activity: ActivityType): ...
+
+    def version(self, group: Group, activity: ActivityType) -> int: ...
+
+
+@dataclass(frozen=True)
+class _TeacherManifest:
+    version: int = 0
+
+
+class _TeacherRunner:
+    """The scripted teacher (`shared.heuristic`) behind the policy-runner interface."""
+
+    manifest = _TeacherManifest()
+
+    def sample(self, obs: np.ndarray, rng: np.random.Generator, greedy: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        actions = heuristic_actions(obs)
+        # A deterministic policy: the chosen action has probability 1.
+        return actions.astype(np.int64), np.zeros(len(actions), np.float32)
+
+
+class TeacherPolicies:
+    """A policy store whose every (group, activity) flies the scripted teacher (version 0)."""
+
+    def runner(self, group: Group, activity: ActivityType) -> _TeacherRunner:
+        return _TeacherRunner()
+
+    def version(self, group: Group, activity: ActivityType) -> int:
+        return 0
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    agents: int = 300
+    fire_dt_s: float = 1.0
+    decision_period_s: float = 5.0
+    report_period_s: float = REPORT_PERIOD_S
+    greedy: bool = False
+    distributor: str = "lsap"
+    kappa: int = 1
+    seed: int = 1
+    """Seed of the agents' action sampling (the fire has the scenario's own seed)."""
+    id_prefix: str = "ev"
+
+
+@dataclass
+class RunResult:
+    """What one `World.run` call measured (ground truth from the simulator)."""
+
+    sim_s: float
+    wall_s: float
+    contained_s: float | None
+    """Simulated time (since the world was built) when no cell burned any more; None if it still burns."""
+    burning_fu: float
+    """Burning area at the end, fire units."""
+    burnt_km2: float
+    """Area that burned at any time since the world was built, km^2."""
+    water_l: float
+    """Litres sprayed during this run."""
+    area_curve: list[tuple[float, float]] = field(default_factory=list)
+    """(sim s, burning fire units) at every report round."""
+
+
+class World:
+    """One fire, one fleet, one policy source; `run` advances it, `end_episode` collects trajectories."""
+
+    def __init__(self, scenario: Scenario | ScenarioConfig, policies: PolicySource, cfg: WorldConfig = WorldConfig(),
+                 distributor: Distributor | None = None, decompose_cfg: DecomposeConfig = DecomposeConfig()) -> None:
+        self.sc = build_scenario(scenario) if isinstance(scenario, ScenarioConfig) else scenario
+        self.cfg = cfg
+        self.fire = self.sc.fire
+        groups: list[Group] = fleet_groups(cfg.agents)
+        self.ids = [swarm_agent_id(cfg.id_prefix, i) for i in range(cfg.agents)]
+        self.vehicles = SimulatedVehicleArray.from_groups(groups, self.sc.staging(groups))
+        self.runtime = AgentRuntime(
+            self.ids, groups, self.vehicles, SimulatedFireSensor(self.fire), SimulatedEnvironmentSensor(self.fire),
+            policies,  # type: ignore[arg-type]  # any store with runner()/version()
+            rng=np.random.default_rng([cfg.seed, 100]),
+            config=RuntimeConfig(decision_period_s=cfg.decision_period_s, greedy=cfg.greedy),
+        )
+        extent = self.sc.extent_m
+        n_cells = int(round(extent / self.sc.config.cell_m))
+        self.firemap = FireMap(float(self.fire.origin_en_m[0]), float(self.fire.origin_en_m[1]), self.sc.config.cell_m, (n_cells, n_cells))
+        self.distributor = distributor or make_distributor(cfg.distributor)
+        self.decompose_cfg = decompose_cfg
+        self.fleet: dict[str, SensorReport] = {}
+        self.previous: dict[str, str] = {}
+        self.now_s = 0.0
+        self.ever_burning = self.fire.burning().copy()
+        self.contained_s: float | None = None if self.ever_burning.any() else 0.0
+        self.violations = 0
+        self.rounds = 0
+        self._seq = 0
+        self._tick = 0
+
+    def set_policies(self, policies: PolicySource) -> None:
+        """Swap the policy source (a new bank version) without touching the world."""
+        self.runtime.store = policies  # type: ignore[assignment]
+
+    # -- phase 1, exactly as the station plans it ----------------------------------------------
+    def _report_round(self) -> None:
+        for rep in self.runtime.reports(self.now_s):
+            if rep.fire is not None:
+                self.firemap.ingest(rep.fire, rep.sent_s)
+            self.fleet[rep.agent_id] = rep
+        plan = plan_round(self.firemap, self.fleet, self.previous, self.distributor, self.now_s, self.cfg.kappa, self.decompose_cfg)
+        self.violations += plan.violations.total
+        self.previous = plan.previous()
+        for a in plan.agents:
+            self._seq += 1
+            self.runtime.on_assignment(Assignment(**header(STATION_ID, self._seq, self.now_s), agent_id=a.agent_id,
+                                                  round_s=self.now_s, activities=plan.assignment.get(a.agent_id, [])))
+        self.rounds += 1
+
+    # -- the simulation ----------------------------------------------------------------------
+    def run(self, duration_s: float, stop_when_contained: bool = True,
+            progress: Callable[[float], None] | None = None) -> RunResult:
+        """Advance `duration_s` simulated seconds (or until no cell burns, if asked)."""
+        cfg, fire = self.cfg, self.fire
+        wall0 = time.monotonic()
+        water0 = float(fire.water_applied_l)
+        steps = int(round(duration_s / cfg.fire_dt_s))
+        report_every = int(round(cfg.report_period_s / cfg.fire_dt_s))
+        decide_every = int(round(cfg.decision_period_s / cfg.fire_dt_s))
+        start_s = self.now_s
+        curve: list[tuple[float, float]] = []
+        for k in range(steps):
+            if cfg.agents > 0:
+                if self._tick % report_every == 0:
+                    self._report_round()
+                    curve.append((self.now_s, m2_to_fire_units(fire.burning_area_m2())))
+                if self._tick % decide_every == 0:
+                    self.runtime.decide(self.now_s)
+                sprayed = self.vehicles.step(cfg.fire_dt_s)
+                fire.apply_water(self.vehicles.pos_en, sprayed)
+            elif self._tick % report_every == 0:
+                curve.append((self.now_s, m2_to_fire_units(fire.burning_area_m2())))
+            fire.step(cfg.fire_dt_s)
+            self._tick += 1
+            self.now_s += cfg.fire_dt_s
+            burning = fire.burning()
+            self.ever_burning |= burning
+            if self.contained_s is None and not burning.any():
+                self.contained_s = self.now_s
+            if progress is not None and k % 60 == 0:
+                progress((k + 1) / steps)
+            if stop_when_contained and self.contained_s is not None:
+                break
+        return RunResult(
+            sim_s=self.now_s - start_s,
+            wall_s=time.monotonic() - wall0,
+            contained_s=self.contained_s,
+            burning_fu=m2_to_fire_units(fire.burning_area_m2()),
+            burnt_km2=float(self.ever_burning.sum()) * fire.cell_area_m2 / 1e6,
+            water_l=float(fire.water_applied_l) - water0,
+            area_curve=curve,
+        )
+
+    def end_episode(self, episode: int) -> list[TrajectoryBatch]:
+        """This episode's trajectory uploads, as every agent would send them."""
+        if self.cfg.agents == 0:
+            return []
+        return self.runtime.end_episode(episode, self.now_s)
+
+
+def returns_by_policy(batches: list[TrajectoryBatch]) -> dict[str, float]:
+    """"group/activity" -> mean over agents of the reward an agent collected on it this episode."""
+    from shared.codec import unpack_array
+
+    per_agent: dict[str, dict[str, float]] = defaultdict(lambda: defaultdict(float))
+    for b in batches:
+        if not b.actions.shape or b.actions.shape[0] == 0:
+            continue
+        key = f"{b.group.key}/{b.activity_type.key}"
+        per_agent[key][b.agent_id] += float(unpack_array(b.rewards, "float32", 1).sum())
+    return {k: float(np.mean(list(v.values()))) for k, v in sorted(per_agent.items())}
+
+
+__all__ = ["World", "WorldConfig", "RunResult", "TeacherPolicies", "PolicySource", "returns_by_policy"]
