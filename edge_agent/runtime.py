@@ -110,6 +110,8 @@ class AgentRuntime:
         self.last_round_s = np.full(n, -np.inf)
         # sensing memory for the reward and the reports
         self._prev: SensedFire | None = None
+        self._sprayed = np.zeros(n, dtype=bool)
+        """Whether each agent sprayed during the step that is closing (the "sprayed" reward region)."""
         self._last_sensed: SensedFire | None = None
         self._last_env = None
         self.recorder = TrajectoryRecorder(n, OBS_DIM)
@@ -195,18 +197,23 @@ class AgentRuntime:
                 idx = np.flatnonzero(acting & (self.groups == g) & (self.activity_type == int(a)))
                 if len(idx) == 0:
                     continue
-                runner = self.store.runner(Group(int(g)), a)
-                if runner is None:
-                    continue  # no policy yet: hover until one is installed
-                actions, logp = runner.sample(obs[idx], self.rng, greedy=self.cfg.greedy)
-                vel[idx], spray[idx] = decode_actions(actions, self.max_speed[idx])
-                key = np.full(len(idx), int(a) * 1_000_000 + runner.manifest.version)
-                self.recorder.record(idx, obs[idx], actions, logp, key)
+                # A store may split agents between versions (a staged rollout); a plain store
+                # gives one runner to all of them.
+                split = getattr(self.store, "runners_for", None)
+                parts = split(Group(int(g)), a, idx) if split is not None else [(idx, self.store.runner(Group(int(g)), a))]
+                for sub, runner in parts:
+                    if runner is None or len(sub) == 0:
+                        continue  # no policy yet: hover until one is installed
+                    actions, logp = runner.sample(obs[sub], self.rng, greedy=self.cfg.greedy)
+                    vel[sub], spray[sub] = decode_actions(actions, self.max_speed[sub])
+                    key = np.full(len(sub), int(a) * 1_000_000 + runner.manifest.version)
+                    self.recorder.record(sub, obs[sub], actions, logp, key)
         # Refill and RTL flights home, holds, and the fence on every velocity: edge_agent.failsafe.
         vel, spray, _ = command(decision, vel, spray, v.pos_en, v.home_en, self.max_speed,
                                 self.cfg.decision_period_s, self.cfg.home_radius_m, self.failsafe.fence)
         v.command_velocity(vel)
         v.command_spray(spray)
+        self._sprayed = np.asarray(spray, dtype=bool).copy()
         self.steps += 1
 
     def _local_reward(self, prev: SensedFire | None, cur: SensedFire) -> np.ndarray:
@@ -221,11 +228,27 @@ class AgentRuntime:
         valid = (rows >= 0) & (rows < k) & (cols >= 0) & (cols < k)
         after = cur.patch[np.arange(n)[:, None, None], np.clip(rows, 0, k - 1), np.clip(cols, 0, k - 1)]
         before = prev.patch
+        if self.cfg.reward.region == "sprayed":
+            valid = valid & self._path_cells(d, k) & self._sprayed[:, None, None]
         i0 = (before * valid).sum(axis=(1, 2))
         i1 = (after * valid).sum(axis=(1, 2))
         a0 = ((before > BURNING) & valid).sum(axis=(1, 2))
         a1 = ((after > BURNING) & valid).sum(axis=(1, 2))
         return reward(i0, i1, a0, a1, self.cfg.reward)
+
+    @staticmethod
+    def _path_cells(d: np.ndarray, k: int, samples: int = 6) -> np.ndarray:
+        """(N, k, k) mask of the previous patch's cells on the straight path from its centre
+        (where the drone was) to the centre of the current patch (where it is): the ground
+        its spray reached during the step. `d` is the patch shift in cells (east, north)."""
+        n = d.shape[0]
+        c = k // 2
+        f = np.linspace(0.0, 1.0, samples)
+        cols = np.clip(np.rint(c - f[None, :] * d[:, 0, None]).astype(np.int64), 0, k - 1)
+        rows = np.clip(np.rint(c - f[None, :] * d[:, 1, None]).astype(np.int64), 0, k - 1)
+        mask = np.zeros((n, k, k), dtype=bool)
+        mask[np.repeat(np.arange(n), samples), rows.ravel(), cols.ravel()] = True
+        return mask
 
     # -- reports and uploads -----------------------------------------------------------------
     def state_of(self, i: int) -> str:

@@ -28,6 +28,8 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--agents", type=int, default=300, help="fleet size, mix 50:35:15 (default 300)")
     p.add_argument("--cap-s", type=float, default=1800.0, help="simulated seconds before an episode is cut (default 1800)")
     p.add_argument("--baseline", default=None, help="arm the paired change is measured against (default: the third arm, else the first)")
+    p.add_argument("--adaptation", type=Path, default=None, metavar="TRAIN_OUT",
+                   help="instead of arms: the adaptation metrics (A.3.6) of a `firefleet train` run made with shift_at > 0")
     p.add_argument("--out", type=Path, default=Path("runs/eval"), help="output directory (default runs/eval)")
     p.add_argument("--no-progress", action="store_true", help="do not draw a progress bar")
     p.add_argument("--log-level", default="WARNING", help="logging level (default WARNING)")
@@ -37,6 +39,8 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None, prog: str = "firefleet eval") -> int:
     args = build_parser(prog).parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if args.adaptation is not None:
+        return adaptation_main(args, prog)
     try:
         arms = [Arm.parse(a) for a in args.arms]
         if len({a.name for a in arms}) != len(arms):
@@ -76,4 +80,55 @@ def main(argv: list[str] | None = None, prog: str = "firefleet eval") -> int:
     (args.out / "eval_args.json").write_text(json.dumps({k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()}, indent=1))
     print(header + table)
     print(f"rows in {args.out / 'eval.csv'}", file=sys.stderr)
+    return 0
+
+
+def adaptation_main(args: argparse.Namespace, prog: str) -> int:
+    """Stability KL, adaptation KL and adaptation iterations of one training run with a wind shift."""
+    import csv
+
+    from firefleet.adaptation import adaptation_iterations, collect_observations, policy_kl, shifted, stability_kl
+    from firefleet.evaluate import store_from_bank
+    from firefleet.train import load_train_config, validation_set
+    from ground_station.phase2.bank import PolicyBank
+    from shared.errors import ConfigError
+
+    run = args.adaptation
+    try:
+        cfg = load_train_config(run / "config.toml")
+        curve = list(csv.DictReader(open(run / "curve.csv")))
+    except (ConfigError, OSError) as e:
+        print(f"{prog}: --adaptation {run}: {e}", file=sys.stderr)
+        return 2
+    if cfg.shift_at <= 0:
+        print(f"{prog}: --adaptation {run}: the run has no wind shift (shift_at = 0)", file=sys.stderr)
+        return 2
+    import torch
+
+    torch.set_num_threads(1)
+    bank = PolicyBank(run / "bank")
+    pre = [r for r in curve if int(r["iteration"]) == cfg.shift_at and r["shifted"] == "False"]
+    post = [r for r in curve if r["shifted"] == "True"]
+    if not pre or not post:
+        print(f"{prog}: --adaptation {run}: curve.csv lacks the validations around the shift", file=sys.stderr)
+        return 2
+    before = store_from_bank(bank, versions=json.loads(pre[0]["versions"]))
+    after = store_from_bank(bank, versions=json.loads(post[-1]["served"]))
+    vset = validation_set(cfg)[:2]
+    obs_normal = collect_observations(after, [s.config(cfg.grid_cells) for s in vset], min(args.agents, cfg.agents))
+    obs_shift = collect_observations(after, [shifted(s.config(cfg.grid_cells), cfg.wind_shift_deg) for s in vset], min(args.agents, cfg.agents))
+    iters = adaptation_iterations(float(pre[0]["growth_km2"]),
+                                  [(int(r["iteration"]) - cfg.shift_at, float(r["growth_km2"])) for r in post])
+    result = {
+        "run": str(run),
+        "stability_kl": stability_kl(after, obs_normal)["all"],
+        "adaptation_kl": policy_kl(before, after, obs_shift)["all"],
+        "adaptation_iterations": iters,
+        "pre_change_growth_km2": float(pre[0]["growth_km2"]),
+        "post_change_growth_km2": [float(r["growth_km2"]) for r in post],
+        "observations": obs_normal.size + obs_shift.size,
+    }
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "adaptation.json").write_text(json.dumps(result, indent=1))
+    print(json.dumps(result, indent=1))
     return 0

@@ -19,7 +19,7 @@ import csv
 import logging
 import math
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -144,6 +144,7 @@ class EpisodeMetrics:
     def row(self) -> dict:
         d = asdict(self)
         rets = d.pop("returns")
+        d["return/all"] = rets.get("all", float("nan"))
         for g in Group:
             for a in ActivityType:
                 d[f"return/{g.key}/{a.key}"] = rets.get(f"{g.key}/{a.key}", float("nan"))
@@ -151,9 +152,11 @@ class EpisodeMetrics:
 
 
 def run_episode(arm: Arm, policies: PolicySource, sc: EvalScenario, agents: int, cap_s: float,
-                grid_cells: int = 200) -> EpisodeMetrics:
+                grid_cells: int = 200, wind_shift_deg: float = 0.0) -> EpisodeMetrics:
     n = 0 if arm.kind == "none" else agents
     cfg = sc.config(grid_cells)
+    if wind_shift_deg:
+        cfg = replace(cfg, wind_to_deg=(cfg.wind_to_deg + wind_shift_deg) % 360.0)
     world = World(cfg, policies, WorldConfig(agents=n, greedy=arm.greedy, seed=sc.seed))
     initial_km2 = float(world.ever_burning.sum()) * world.fire.cell_area_m2 / 1e6
     res = world.run(cap_s, stop_when_contained=True)
@@ -168,7 +171,7 @@ def run_episode(arm: Arm, policies: PolicySource, sc: EvalScenario, agents: int,
 
 def evaluate(arms: Sequence[Arm], scenarios: Sequence[EvalScenario], agents: int, cap_s: float,
              progress: Callable[[str, float], None] | None = None, grid_cells: int = 200,
-             policies: dict[str, PolicySource] | None = None) -> list[EpisodeMetrics]:
+             policies: dict[str, PolicySource] | None = None, wind_shift_deg: float = 0.0) -> list[EpisodeMetrics]:
     """Every arm on every scenario; `policies` overrides what an arm flies (by arm name)."""
     out: list[EpisodeMetrics] = []
     total = len(arms) * len(scenarios)
@@ -177,7 +180,7 @@ def evaluate(arms: Sequence[Arm], scenarios: Sequence[EvalScenario], agents: int
         for j, sc in enumerate(scenarios):
             if progress is not None:
                 progress(f"{arm.name} {sc.name} seed {sc.seed}", (i * len(scenarios) + j) / total)
-            out.append(run_episode(arm, pol, sc, agents, cap_s, grid_cells))
+            out.append(run_episode(arm, pol, sc, agents, cap_s, grid_cells, wind_shift_deg))
     if progress is not None:
         progress("done", 1.0)
     return out

@@ -29,15 +29,18 @@ import msgspec
 import torch
 
 from firefleet.evaluate import FIRE_SIZES_FU, HELD_OUT_SEED_BASE, Arm, EvalScenario, evaluate, mean_ci, store_from_bank, training_scenario
-from firefleet.world import World, WorldConfig, returns_by_policy
+from firefleet.world import StagedPolicies, World, WorldConfig, compare_rollout, returns_by_policy
 from ground_station.phase1.assign import DISTRIBUTORS
 from ground_station.phase2.bank import PolicyBank
 from ground_station.phase2.learner import ALGORITHMS, SharedLearner
 from ground_station.phase2.merge import MergeStrategy
+from ground_station.phase2.a2c import A2CConfig
+from ground_station.phase2.dqn import DQNConfig
 from ground_station.phase2.ppo import PPOConfig
 from ground_station.phase2.seed import seed_actor
 from shared.errors import ConfigError
 from shared.messages import TrajectoryBatch
+from shared.reward import REGIONS
 
 log = logging.getLogger(__name__)
 
@@ -54,6 +57,8 @@ class TrainConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     """"fresh": a new training fire every iteration; "continue": one fire fought on (operations)."""
     train_sizes: list[str] = msgspec.field(default_factory=lambda: ["medium"])
     train_hotspots: list[int] = msgspec.field(default_factory=lambda: [10, 30])
+    grid_cells: int = 200
+    """Side of the fire grid in 30 m cells (training and validation fires)."""
     scenario_seed: int = 1
     """Training fires use seeds scenario_seed * 1000 + iteration (always below the held-out range)."""
     policy_seed: int = 0
@@ -64,6 +69,9 @@ class TrainConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     merge: str = "weighted"
     merge_n: int | None = None
     distributor: str = "lsap"
+    reward_region: str = "view"
+    """Cells the agents' reward is computed over: "view" (every cell seen at both steps) or
+    "sprayed" (the cells the drone's water reached); see shared/reward.py."""
     greedy: bool = False
     """Train-time action selection; keep False (on-policy learning needs sampled actions)."""
     eval_every: int = 5
@@ -72,15 +80,31 @@ class TrainConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     eval_seeds: int = 3
     eval_cap_s: float = 900.0
     min_transitions: int = 32
+    promotion: str = "validation"
+    """How a trained version gets served: "validation" (the best validation score so far) or
+    "staged" (it first flies on `rollout_share` of the fleet beside the incumbent and is
+    promoted only if its live mean reward per step is not worse)."""
+    rollout_share: float = 0.25
+    shift_at: int = 0
+    """After this many iterations the wind turns by `wind_shift_deg` in every training and
+    validation fire (the major change of the adaptation metrics); 0: never."""
+    wind_shift_deg: float = 90.0
     ppo: dict = msgspec.field(default_factory=dict)
-    """PPOConfig fields (ground_station/phase2/ppo.py); unknown names are errors."""
+    """PPOConfig fields (ground_station/phase2/ppo.py); unknown names are errors. Its
+    reward_scale and reward_clip apply to every algorithm."""
+    a2c: dict = msgspec.field(default_factory=dict)
+    """A2CConfig fields (ground_station/phase2/a2c.py)."""
+    dqn: dict = msgspec.field(default_factory=dict)
+    """DQNConfig fields (ground_station/phase2/dqn.py)."""
 
     def ppo_config(self) -> PPOConfig:
-        known = {f.name for f in dataclasses.fields(PPOConfig)}
-        bad = sorted(set(self.ppo) - known)
-        if bad:
-            raise ConfigError(f"train config [ppo]: unknown key {bad[0]!r}; known: {sorted(known)}")
-        return PPOConfig(**self.ppo)
+        return _dataclass_from_table(PPOConfig, self.ppo, "ppo")
+
+    def a2c_config(self) -> A2CConfig:
+        return _dataclass_from_table(A2CConfig, self.a2c, "a2c")
+
+    def dqn_config(self) -> DQNConfig:
+        return _dataclass_from_table(DQNConfig, self.dqn, "dqn")
 
     def validate(self) -> None:
         def need(ok: bool, msg: str) -> None:
@@ -88,6 +112,7 @@ class TrainConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
                 raise ConfigError(f"train config: {msg}")
         need(self.iterations >= 1, "`iterations` must be >= 1")
         need(self.agents >= 1, "`agents` must be >= 1")
+        need(self.grid_cells >= 20, "`grid_cells` must be >= 20")
         need(self.episode_s > 0, "`episode_s` must be > 0")
         need(self.eval_every >= 0, "`eval_every` must be >= 0 (0: never)")
         need(self.eval_seeds >= 1 and self.eval_cap_s > 0, "`eval_seeds` >= 1 and `eval_cap_s` > 0")
@@ -103,7 +128,24 @@ class TrainConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
         except ValueError as e:
             raise ConfigError(f"train config: `merge`: {e}") from None
         need(self.merge_n is None or self.merge_n >= 1, "`merge_n` must be >= 1")
+        need(self.promotion in ("validation", "staged"), f"`promotion` must be 'validation' or 'staged', got {self.promotion!r}")
+        need(0.0 < self.rollout_share < 1.0, "`rollout_share` must be within (0, 1)")
+        need(self.reward_region in REGIONS, f"`reward_region` must be one of {REGIONS}, got {self.reward_region!r}")
+        need(0 <= self.shift_at <= self.iterations, "`shift_at` must be within 0..iterations")
         self.ppo_config()
+        self.a2c_config()
+        self.dqn_config()
+
+
+def _dataclass_from_table(cls, table: dict, name: str):
+    known = {f.name for f in dataclasses.fields(cls)}
+    bad = sorted(set(table) - known)
+    if bad:
+        raise ConfigError(f"train config [{name}]: unknown key {bad[0]!r}; known: {sorted(known)}")
+    try:
+        return cls(**table)
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"train config [{name}]: {e}") from None
 
 
 def load_train_config(path: Path | None, overrides: dict | None = None) -> TrainConfig:
@@ -125,11 +167,15 @@ def load_train_config(path: Path | None, overrides: dict | None = None) -> Train
 def to_toml(cfg: TrainConfig) -> str:
     lines = []
     for k, v in msgspec.structs.asdict(cfg).items():
-        if k == "ppo" or v is None:
+        if k in ("ppo", "a2c", "dqn") or v is None:
             continue
         lines.append(f"{k} = {json.dumps(v)}")
     ppo = dataclasses.asdict(cfg.ppo_config())
     lines += ["", "[ppo]"] + [f"{k} = {json.dumps(v)}" for k, v in ppo.items() if v is not None]
+    if cfg.algorithm == "a2c":
+        lines += ["", "[a2c]"] + [f"{k} = {json.dumps(v)}" for k, v in dataclasses.asdict(cfg.a2c_config()).items()]
+    if cfg.algorithm == "dqn":
+        lines += ["", "[dqn]"] + [f"{k} = {json.dumps(v)}" for k, v in dataclasses.asdict(cfg.dqn_config()).items()]
     return "\n".join(lines) + "\n"
 
 
@@ -153,30 +199,53 @@ def train(cfg: TrainConfig, out: Path, progress=None) -> TrainResult:
     wall0 = time.monotonic()
     bank = PolicyBank(out / "bank")
     bank.ensure_seeded(lambda: seed_actor(seed=cfg.policy_seed), created_s=0.0)
-    learner = SharedLearner(bank, cfg.ppo_config(), cfg.merge, cfg.merge_n, algorithm=cfg.algorithm)
+    learner = SharedLearner(bank, cfg.ppo_config(), cfg.merge, cfg.merge_n, algorithm=cfg.algorithm,
+                            a2c_cfg=cfg.a2c_config(), dqn_cfg=cfg.dqn_config())
     say = progress or (lambda label, frac: None)
     newest: dict[str, int] = bank.versions()
     updates: list[dict] = []
     curve: list[dict] = []
+    rollouts: list[dict] = []
     world: World | None = None
     vset = validation_set(cfg)
 
-    def validate(iteration: int) -> None:
+    def is_shifted(iteration: int) -> bool:
+        return cfg.shift_at > 0 and iteration >= cfg.shift_at
+
+    def validate(iteration: int, shifted: bool | None = None) -> None:
         snapshot = dict(newest)
-        rows = evaluate([Arm("snapshot", "bank", str(bank.root))], vset, cfg.agents, cfg.eval_cap_s,
-                        policies={"snapshot": store_from_bank(bank, versions=snapshot)})
+        shifted = is_shifted(iteration) if shifted is None else shifted
+        wind = cfg.wind_shift_deg if shifted else 0.0
+        rows = evaluate([Arm("snapshot", "bank", str(bank.root))], vset, cfg.agents, cfg.eval_cap_s, grid_cells=cfg.grid_cells,
+                        policies={"snapshot": store_from_bank(bank, versions=snapshot)}, wind_shift_deg=wind)
         growth = mean_ci(r.growth_km2 for r in rows)
         score = -growth.mean
         for key, v in snapshot.items():
+            if shifted != is_shifted(iteration):
+                break  # the pre-change check at the shift scores nothing
             g, a = _parse_key(key)
             bank.record_eval(g, a, v, score, {"iteration": iteration, "metric": "-growth_km2 (validation)",
                                               "scenarios": [f"{s.name}/{s.seed}" for s in vset]})
-            bank.promote_if_better(g, a, v)
-        curve.append({"iteration": iteration, "growth_km2": growth.mean, "growth_lo": growth.lo, "growth_hi": growth.hi,
+            if cfg.promotion == "staged":
+                continue  # served versions change only by their live returns
+            if shifted and iteration == cfg.shift_at:
+                # Scores of the old world do not rank policies for the new one: start over.
+                bank.promote(g, a, v, f"wind shifted by {cfg.wind_shift_deg} deg: re-baselined")
+            else:
+                bank.promote_if_better(g, a, v)
+        curve.append({"iteration": iteration, "shifted": shifted, "growth_km2": growth.mean, "growth_lo": growth.lo, "growth_hi": growth.hi,
                       "containment_s": mean_ci(r.containment_s for r in rows).mean,
-                      "water_l": mean_ci(r.water_l for r in rows).mean, "versions": json.dumps(snapshot),
+                      "water_l": mean_ci(r.water_l for r in rows).mean,
+                      "fleet_return": mean_ci(r.returns.get("all", float("nan")) for r in rows).mean,
+                      "versions": json.dumps(snapshot),
                       "served": json.dumps(bank.served_versions())})
         log.info("validation after %d iterations: growth %.4f km2 [%.4f, %.4f]", iteration, growth.mean, growth.lo, growth.hi)
+
+    def fleet_policies():
+        if cfg.promotion != "staged":
+            return store_from_bank(bank, versions=newest)
+        return StagedPolicies(store_from_bank(bank), store_from_bank(bank, versions=newest), cfg.agents, cfg.rollout_share,
+                              seed=cfg.scenario_seed)
 
     if cfg.eval_every:
         say("validating the seed policies", 0.0)
@@ -186,14 +255,32 @@ def train(cfg: TrainConfig, out: Path, progress=None) -> TrainResult:
         if cfg.mode == "fresh" or world is None:
             size = cfg.train_sizes[it % len(cfg.train_sizes)]
             hot = cfg.train_hotspots[(it // len(cfg.train_sizes)) % len(cfg.train_hotspots)]
-            world = World(training_scenario(seed, size, hot), store_from_bank(bank, versions=newest),
-                          WorldConfig(agents=cfg.agents, seed=seed, greedy=cfg.greedy, distributor=cfg.distributor))
+            sc = training_scenario(seed, size, hot, cfg.grid_cells)
+            if is_shifted(it):
+                sc = dataclasses.replace(sc, wind_to_deg=(sc.wind_to_deg + cfg.wind_shift_deg) % 360.0)
+            world = World(sc, fleet_policies(),
+                          WorldConfig(agents=cfg.agents, seed=seed, greedy=cfg.greedy, distributor=cfg.distributor,
+                                      reward_region=cfg.reward_region))
         else:
-            world.set_policies(store_from_bank(bank, versions=newest))
+            world.set_policies(fleet_policies())
         say(f"iteration {it + 1}/{cfg.iterations}: flying", it / cfg.iterations)
         res = world.run(cfg.episode_s, stop_when_contained=False)
         batches = world.end_episode(it)
         rets = returns_by_policy(batches)
+        if cfg.promotion == "staged":
+            served = bank.served_versions()
+            for key, cand in newest.items():
+                if cand == served[key]:
+                    continue
+                inc_r, cand_r, inc_n, cand_n = compare_rollout(batches, key, served[key], cand)
+                g, a = _parse_key(key)
+                if cand_n and inc_n and cand_r >= inc_r:
+                    bank.promote(g, a, cand, f"staged rollout: live reward/step {cand_r:.3g} >= incumbent {inc_r:.3g}")
+                else:
+                    newest[key] = served[key]  # rejected: the next update starts from the incumbent
+                rollouts.append({"iteration": it, "policy": key, "incumbent": served[key], "candidate": cand,
+                                 "incumbent_reward": inc_r, "candidate_reward": cand_r, "incumbent_steps": inc_n,
+                                 "candidate_steps": cand_n, "promoted": newest[key] == cand})
         if cfg.learning:
             say(f"iteration {it + 1}/{cfg.iterations}: learning", (it + 0.7) / cfg.iterations)
             by_key: dict[str, list[TrajectoryBatch]] = defaultdict(list)
@@ -204,7 +291,8 @@ def train(cfg: TrainConfig, out: Path, progress=None) -> TrainResult:
                 if sum(b.actions.shape[0] for b in bs) < cfg.min_transitions:
                     continue
                 g, a = _parse_key(key)
-                r = learner.update(g, a, bs, it, world.now_s, parent_version=newest[key])
+                parent = bank.served_versions()[key] if cfg.promotion == "staged" else newest[key]
+                r = learner.update(g, a, bs, it, world.now_s, parent_version=parent)
                 if r.manifest is None:
                     log.warning("iteration %d %s: no new version (%s)", it, key, r.reason)
                     continue
@@ -213,17 +301,23 @@ def train(cfg: TrainConfig, out: Path, progress=None) -> TrainResult:
                                 "train_return": rets.get(key, float("nan")),
                                 **{k: v for k, v in r.stats.items() if isinstance(v, float)}})
         log.info("iteration %d: burning %.3f fu, burnt %.3f km2, returns %s", it, res.burning_fu, res.burnt_km2, rets)
-        if cfg.eval_every and (it + 1) % cfg.eval_every == 0:
+        if cfg.eval_every and (it + 1) == cfg.shift_at:
+            say(f"iteration {it + 1}/{cfg.iterations}: validating before and after the wind shift", (it + 0.9) / cfg.iterations)
+            validate(it + 1, shifted=False)
+            validate(it + 1, shifted=True)
+        elif cfg.eval_every and (it + 1) % cfg.eval_every == 0:
             say(f"iteration {it + 1}/{cfg.iterations}: validating", (it + 0.9) / cfg.iterations)
             validate(it + 1)
     if cfg.eval_every and cfg.iterations % cfg.eval_every != 0:
         validate(cfg.iterations)
-    if not cfg.eval_every:  # nothing scored: serve the newest
+    if not cfg.eval_every and cfg.promotion != "staged":  # nothing scored: serve the newest
         for key, v in newest.items():
             g, a = _parse_key(key)
             bank.promote(g, a, v, "newest (no validation)")
     _write_rows(out / "updates.csv", updates)
     _write_rows(out / "curve.csv", curve)
+    if cfg.promotion == "staged":
+        _write_rows(out / "rollouts.csv", rollouts)
     if curve:
         plot_curve(curve, out / "curve.png", f"{cfg.algorithm}, merge {cfg.merge}, {cfg.agents} agents")
     say("done", 1.0)

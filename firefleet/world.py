@@ -35,6 +35,7 @@ from shared.groups import Group, fleet_groups
 from shared.heuristic import heuristic_actions
 from shared.ids import swarm_agent_id
 from shared.messages import Assignment, SensorReport, TrajectoryBatch, header
+from shared.reward import RewardConfig
 from shared.units import REPORT_PERIOD_S, m2_to_fire_units
 from sim.scenario import Scenario, ScenarioConfig, build_scenario
 from sim.sensors import SimulatedEnvironmentSensor, SimulatedFireSensor
@@ -92,6 +93,8 @@ class WorldConfig:
     seed: int = 1
     """Seed of the agents' action sampling (the fire has the scenario's own seed)."""
     id_prefix: str = "ev"
+    reward_region: str = "view"
+    """shared.reward region the agents compute their reward over ("view" or "sprayed")."""
 
 
 @dataclass
@@ -127,7 +130,8 @@ class World:
             self.ids, groups, self.vehicles, SimulatedFireSensor(self.fire), SimulatedEnvironmentSensor(self.fire),
             policies,  # type: ignore[arg-type]  # any store with runner()/version()
             rng=np.random.default_rng([cfg.seed, 100]),
-            config=RuntimeConfig(decision_period_s=cfg.decision_period_s, greedy=cfg.greedy),
+            config=RuntimeConfig(decision_period_s=cfg.decision_period_s, greedy=cfg.greedy,
+                                 reward=RewardConfig(region=cfg.reward_region)),
         )
         extent = self.sc.extent_m
         n_cells = int(round(extent / self.sc.config.cell_m))
@@ -215,7 +219,8 @@ class World:
 
 
 def returns_by_policy(batches: list[TrajectoryBatch]) -> dict[str, float]:
-    """"group/activity" -> mean over agents of the reward an agent collected on it this episode."""
+    """"group/activity" -> mean over agents of the reward an agent collected on it this episode;
+    "all" -> mean over agents that acted of everything they collected."""
     from shared.codec import unpack_array
 
     per_agent: dict[str, dict[str, float]] = defaultdict(lambda: defaultdict(float))
@@ -224,7 +229,62 @@ def returns_by_policy(batches: list[TrajectoryBatch]) -> dict[str, float]:
             continue
         key = f"{b.group.key}/{b.activity_type.key}"
         per_agent[key][b.agent_id] += float(unpack_array(b.rewards, "float32", 1).sum())
-    return {k: float(np.mean(list(v.values()))) for k, v in sorted(per_agent.items())}
+    out = {k: float(np.mean(list(v.values()))) for k, v in sorted(per_agent.items())}
+    totals: dict[str, float] = defaultdict(float)
+    for v in per_agent.values():
+        for agent, r in v.items():
+            totals[agent] += r
+    if totals:
+        out["all"] = float(np.mean(list(totals.values())))
+    return out
 
 
-__all__ = ["World", "WorldConfig", "RunResult", "TeacherPolicies", "PolicySource", "returns_by_policy"]
+
+
+class StagedPolicies:
+    """A staged rollout: a fixed share of the fleet flies a candidate version per (group,
+    activity), the rest the incumbent. Which agents are in the candidate cohort is drawn once
+    (seeded) and kept, so the share holds however agents move between activities.
+
+    `runners_for` is the hook `AgentRuntime.decide` uses to split a batch of agents; each
+    cohort's transitions are recorded under its own version, so the returns of candidate
+    and incumbent can be compared from the trajectory uploads (`compare_rollout`).
+    """
+
+    def __init__(self, incumbent: PolicySource, candidate: PolicySource, n_agents: int, share: float, seed: int = 0) -> None:
+        if not 0.0 <= share <= 1.0:
+            raise ValueError(f"rollout share must be within [0, 1], got {share}")
+        self.incumbent, self.candidate = incumbent, candidate
+        n_cand = int(round(share * n_agents))
+        self.on_candidate = np.zeros(n_agents, dtype=bool)
+        self.on_candidate[np.random.default_rng([seed, 7]).choice(n_agents, n_cand, replace=False)] = True
+        self.share = share
+
+    def runner(self, group: Group, activity: ActivityType):
+        return self.incumbent.runner(group, activity)
+
+    def version(self, group: Group, activity: ActivityType) -> int:
+        return self.incumbent.version(group, activity)
+
+    def runners_for(self, group: Group, activity: ActivityType, idx: np.ndarray) -> list[tuple[np.ndarray, object]]:
+        cand = self.on_candidate[idx]
+        return [(idx[~cand], self.incumbent.runner(group, activity)), (idx[cand], self.candidate.runner(group, activity))]
+
+
+def compare_rollout(batches: list[TrajectoryBatch], key: str, incumbent: int, candidate: int) -> tuple[float, float, int, int]:
+    """(incumbent, candidate) mean reward per step on policy `key`, and their step counts."""
+    from shared.codec import unpack_array
+
+    sums = {incumbent: 0.0, candidate: 0.0}
+    steps = {incumbent: 0, candidate: 0}
+    for b in batches:
+        if f"{b.group.key}/{b.activity_type.key}" != key or b.policy_version not in sums or b.actions.shape[0] == 0:
+            continue
+        r = unpack_array(b.rewards, "float32", 1)
+        sums[b.policy_version] += float(r.sum())
+        steps[b.policy_version] += int(r.size)
+    mean = {v: sums[v] / steps[v] if steps[v] else float("nan") for v in sums}
+    return mean[incumbent], mean[candidate], steps[incumbent], steps[candidate]
+
+
+__all__ = ["World", "WorldConfig", "RunResult", "TeacherPolicies", "PolicySource", "StagedPolicies", "compare_rollout", "returns_by_policy"]

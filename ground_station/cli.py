@@ -49,6 +49,10 @@ def main(argv: list[str] | None = None, prog: str = "firefleet ground") -> int:
                   "and opencv-python-headless", file=sys.stderr)
             return 2
         return cli_main(argv[1:], prog=f"{prog} train-detector")
+    if argv and argv[0] == "bank":
+        from ground_station.bank_cli import main as bank_main
+
+        return bank_main(argv[1:], prog=f"{prog} bank")
     args = build_parser(prog).parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     cfg = load_station_config(args.config, {"bank_dir": args.bank_dir, "merge": args.merge, "map_size_m": args.map_size_m,

@@ -280,7 +280,7 @@ class PolicyBank:
             raise ValueError(f"{bank_key(group, activity)} v{version} has no held-out score; record_eval first")
         inc = self.eval_score(cur) if cur is not None else None
         if cur is None or inc is None or c_score >= inc:
-            self.promote(group, activity, version, f"held-out score {c_score:.4g} >= incumbent {inc}")
+            self.promote(group, activity, version, f"score {c_score:.4g} >= incumbent {inc}")
             return True
         return False
 

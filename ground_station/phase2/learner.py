@@ -11,6 +11,7 @@ of the others.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import threading
 from collections import Counter
@@ -24,7 +25,9 @@ from ground_station.phase2.bank import PolicyBank, PolicyNotFound, bank_key, res
 from ground_station.phase2.export import export_actor_onnx, verify_onnx
 from ground_station.phase2.merge import MergeStrategy, merge
 from ground_station.phase2.ppo import PPOConfig, Segment, ppo_update
-from ground_station.phase2.returns import ValueNorm
+from ground_station.phase2.returns import ValueNorm, scale_rewards
+from ground_station.phase2.a2c import A2CConfig, a2c_update
+from ground_station.phase2.dqn import DQNConfig, dqn_update
 from shared.action import N_ACTIONS
 from shared.activities import ActivityType
 from shared.codec import unpack_array
@@ -137,8 +140,8 @@ def agent_merge_weights(segments: Sequence[Segment], strategy: MergeStrategy, n:
     return weights, stats
 
 
-ALGORITHMS = ("ppo",)
-"""Learners `SharedLearner` can run; A2C and DQN register beside PPO."""
+ALGORITHMS = ("ppo", "a2c", "dqn")
+"""Learners `SharedLearner` can run (ppo.py, a2c.py, dqn.py share one signature)."""
 
 
 class SharedLearner:
@@ -151,12 +154,16 @@ class SharedLearner:
         merge_strategy: MergeStrategy | str = MergeStrategy.WEIGHTED,
         merge_n: int | None = None,
         algorithm: str = ALGORITHM,
+        a2c_cfg: A2CConfig | None = None,
+        dqn_cfg: DQNConfig | None = None,
     ) -> None:
         if algorithm not in ALGORITHMS:
             raise ValueError(f"unknown learning algorithm {algorithm!r}; expected one of {list(ALGORITHMS)}")
         self.bank = bank
         self.algorithm = algorithm
         self.ppo_cfg = ppo_cfg or PPOConfig()
+        self.a2c_cfg = a2c_cfg or A2CConfig()
+        self.dqn_cfg = dqn_cfg or DQNConfig()
         self.merge_strategy = MergeStrategy.parse(merge_strategy) if isinstance(merge_strategy, str) else merge_strategy
         self.merge_n = merge_n
         # One update at a time: two concurrent updates of one policy would both start from
@@ -231,9 +238,24 @@ class SharedLearner:
             critic_fitted = bool(state.get("critic_fitted", False))
 
             # 4. The update; k = updates since the seed version sets the decayed lr.
-            stats = ppo_update(actor, critic, optimizer, segments, weights, self.ppo_cfg,
-                               version_index=entry.manifest.version - 1, value_norm=value_norm,
-                               warmup_critic=not critic_fitted)
+            k = entry.manifest.version - 1
+            extra: dict = {"value_norm": value_norm.state() if value_norm else None, "critic_fitted": True}
+            if self.algorithm == "ppo":
+                stats = ppo_update(actor, critic, optimizer, segments, weights, self.ppo_cfg,
+                                   version_index=k, value_norm=value_norm, warmup_critic=not critic_fitted)
+            else:
+                # A2C and DQN take rewards already scaled: the same scale and clip as PPO's.
+                cfg = self.ppo_cfg
+                scaled = [dataclasses.replace(sg, rewards=scale_rewards(sg.rewards, cfg.reward_scale, cfg.reward_clip).astype(np.float32))
+                          for sg in segments]
+                if self.algorithm == "a2c":
+                    stats = a2c_update(actor, critic, optimizer, scaled, weights, self.a2c_cfg, k)
+                    extra["critic_fitted"] = critic_fitted
+                else:
+                    stats, target = dqn_update(actor, critic, optimizer, scaled, weights, self.dqn_cfg, k,
+                                               target_state=state.get("dqn_target"))
+                    extra["dqn_target"] = target
+                    extra["critic_fitted"] = critic_fitted
             stats.update(merge_stats)
             if not all(torch.isfinite(p).all() for p in [*actor.parameters(), *critic.parameters()]):
                 log.error("shared learning %s: update from v%d produced non-finite weights; not stored", key, entry.manifest.version)
@@ -261,7 +283,7 @@ class SharedLearner:
                 algorithm=self.algorithm,
                 trained_on_episode=episode,
                 created_s=now_s,
-                extra_state={"value_norm": value_norm.state() if value_norm else None, "critic_fitted": True},
+                extra_state=extra,
                 lineage=lineage,
             )
             stats["export/max_abs_diff"] = max_diff

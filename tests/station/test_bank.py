@@ -168,3 +168,38 @@ def test_add_rejects_a_layout_the_manifest_would_misstate(tmp_path: Path) -> Non
     actor, critic = Actor(OBS_DIM + 1, N_ACTIONS), Critic(OBS_DIM + 1)
     with pytest.raises(ValueError):
         PolicyBank(tmp_path).add(G, A, actor, critic, make_optimizer(actor, critic), b"x", 0, "ppo", 0, 0.0)
+
+
+def test_bank_serves_the_best_scored_version_never_a_worse_one(tmp_path: Path) -> None:
+    bank = PolicyBank(tmp_path)
+    for seed in range(4):
+        _add(bank, seed, parent=seed)  # v1..v4
+    assert bank.served(G, A).manifest.version == 4  # nothing scored yet: the newest
+    bank.record_eval(G, A, 2, score=-0.30)
+    assert bank.served(G, A).manifest.version == 2  # scored beats unscored newer ones
+    assert bank.promote_if_better(G, A, 2)
+    bank.record_eval(G, A, 3, score=-0.35)  # worse than the incumbent
+    assert not bank.promote_if_better(G, A, 3)
+    assert bank.served(G, A).manifest.version == 2
+    bank.record_eval(G, A, 4, score=-0.25)
+    assert bank.promote_if_better(G, A, 4) and bank.served(G, A).manifest.version == 4
+    # the choice survives a restart, and the status reports it
+    assert PolicyBank(tmp_path).served(G, A).manifest.version == 4
+    assert PolicyBank(tmp_path).served_versions()[f"{G.key}/{A.key}"] == 4
+    with pytest.raises(ValueError, match="no held-out score"):
+        bank.promote_if_better(G, A, 1)
+
+
+def test_rollback_returns_to_the_previously_served_version(tmp_path: Path) -> None:
+    bank = PolicyBank(tmp_path)
+    for seed in range(3):
+        _add(bank, seed, parent=seed)
+    bank.promote(G, A, 1, "operator")
+    bank.promote(G, A, 3, "operator")
+    assert bank.rollback(G, A) == 1 and bank.served(G, A).manifest.version == 1
+    assert bank.rollback(G, A, to_version=2) == 2
+    with pytest.raises(bank_mod.PolicyNotFound):
+        bank.rollback(G, A, to_version=9)
+    # A served version whose files were damaged is not served: the best or newest good one is.
+    (bank.get(G, A, 2).path / "policy.onnx").write_bytes(b"tampered")
+    assert bank.served(G, A).manifest.version == 3

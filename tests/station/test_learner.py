@@ -157,3 +157,22 @@ def test_config_is_documented_dataclass() -> None:
     cfg = PPOConfig()
     assert (cfg.clip_coef, cfg.gamma, cfg.gae_lambda, cfg.update_epochs, cfg.minibatch_size) == (0.1, 0.99, 0.95, 4, 256)
     assert cfg.lr_at(0) == cfg.learning_rate > cfg.lr_at(1) > cfg.lr_at(10)
+
+
+@pytest.mark.parametrize("algorithm", ["a2c", "dqn"])
+def test_every_algorithm_stores_a_verified_version_with_its_lineage(bank: PolicyBank, algorithm: str) -> None:
+    learner = SharedLearner(bank, PPOConfig(), "weighted", algorithm=algorithm)
+    result = learner.update(G, A, _batches(bank), episode=2, now_s=5.0)
+    m = result.manifest
+    assert m is not None and m.version == 2 and m.algorithm == algorithm
+    assert bank.lineage(bank.get(G, A, 2))["algorithm"] == algorithm
+    state = bank.load_state(bank.get(G, A, 2))
+    assert ("dqn_target" in state) == (algorithm == "dqn")
+    # A DQN version continues from its stored target network.
+    again = learner.update(G, A, _batches(bank, seed=1), episode=3, now_s=6.0, parent_version=2)
+    assert again.manifest is not None and again.manifest.parent_version == 2
+
+
+def test_unknown_algorithm_is_refused(bank: PolicyBank) -> None:
+    with pytest.raises(ValueError, match="unknown learning algorithm"):
+        SharedLearner(bank, algorithm="sarsa")

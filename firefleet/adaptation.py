@@ -1,0 +1,135 @@
+"""The paper's adaptation metrics (appendix A.3.6, Table 1), measured on policy banks.
+
+- **Stability KL**: how much the action distributions move under a *minor* perturbation of
+  what the drones sense (wind within +-10 % and +-10 deg, fire intensities within +-0.02):
+  mean over observations of KL(pi(.|o) || pi(.|o')) for the served policies.
+- **Adaptation KL**: how far the policies moved to re-stabilise after a *major* change (the
+  wind turned by 90 deg): mean KL(pi_before(.|o) || pi_after(.|o)) over observations of the
+  changed world, pi_before the policies served at the change, pi_after those served after
+  re-training on the changed world.
+- **Adaptation iterations**: phase-1 -> phase-2 cycles after the change until the validation
+  score on the changed world is back at the pre-change score (None: not within the budget).
+
+Observations come from flying the held-out scenarios (the same featurizer as the drones);
+the policies are evaluated with ONNX Runtime, as the drones run them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from edge_agent.policy.store import PolicyStore
+from firefleet.evaluate import EvalScenario
+from firefleet.world import PolicySource, World, WorldConfig
+from shared.activities import ActivityType
+from shared.codec import unpack_array
+from shared.groups import Group
+from shared.observation import LAYOUT
+from sim.scenario import ScenarioConfig
+
+S = LAYOUT.slices
+
+
+@dataclass(frozen=True)
+class ObservationSet:
+    """Observations per "group/activity", as the drones recorded them."""
+
+    obs: dict[str, np.ndarray]
+
+    @property
+    def size(self) -> int:
+        return sum(len(v) for v in self.obs.values())
+
+
+def collect_observations(policies: PolicySource, scenarios: Sequence[EvalScenario | ScenarioConfig], agents: int,
+                         duration_s: float = 300.0, max_per_key: int = 4000, seed: int = 0) -> ObservationSet:
+    """Fly each scenario for `duration_s` and keep (up to `max_per_key`) observations per policy key."""
+    parts: dict[str, list[np.ndarray]] = {}
+    for i, sc in enumerate(scenarios):
+        cfg = sc.config() if isinstance(sc, EvalScenario) else sc
+        world = World(cfg, policies, WorldConfig(agents=agents, seed=cfg.seed))
+        world.run(duration_s, stop_when_contained=False)
+        for b in world.end_episode(i):
+            if not b.actions.shape or b.actions.shape[0] == 0:
+                continue
+            parts.setdefault(f"{b.group.key}/{b.activity_type.key}", []).append(unpack_array(b.obs, "float32", 2)[:-1])
+    rng = np.random.default_rng(seed)
+    out = {}
+    for k, v in parts.items():
+        a = np.concatenate(v)
+        if len(a) > max_per_key:
+            a = a[np.sort(rng.choice(len(a), max_per_key, replace=False))]
+        out[k] = a
+    return ObservationSet(out)
+
+
+def perturb_minor(obs: np.ndarray, rng: np.random.Generator, wind_frac: float = 0.1, wind_deg: float = 10.0,
+                  fire_abs: float = 0.02) -> np.ndarray:
+    """Wind speed within +-wind_frac, direction within +-wind_deg, fire intensities within +-fire_abs."""
+    o = obs.copy()
+    w = o[:, S["wind"]].astype(np.float64)
+    ang = np.radians(rng.uniform(-wind_deg, wind_deg, len(o)))
+    scale = 1.0 + rng.uniform(-wind_frac, wind_frac, len(o))
+    c, s = np.cos(ang), np.sin(ang)
+    o[:, S["wind"]] = (np.stack([c * w[:, 0] - s * w[:, 1], s * w[:, 0] + c * w[:, 1]], axis=1) * scale[:, None]).astype(np.float32)
+    patch = o[:, S["fire_patch"]]
+    o[:, S["fire_patch"]] = np.clip(patch + rng.uniform(-fire_abs, fire_abs, patch.shape) * (patch > 0), 0.0, 1.0)
+    return o
+
+
+def _probs(store: PolicyStore, key: str, obs: np.ndarray) -> np.ndarray:
+    g, a = key.split("/")
+    runner = store.runner(Group.parse(g), next(x for x in ActivityType if x.key == a))
+    if runner is None:
+        raise KeyError(f"no policy for {key}")
+    logits = runner.logits(obs).astype(np.float64)
+    logits -= logits.max(axis=1, keepdims=True)
+    p = np.exp(logits)
+    return p / p.sum(axis=1, keepdims=True)
+
+
+def mean_kl(p: np.ndarray, q: np.ndarray) -> float:
+    """Mean over rows of KL(p || q) in nats."""
+    eps = 1e-12
+    return float(np.mean(np.sum(p * (np.log(p + eps) - np.log(q + eps)), axis=1)))
+
+
+def stability_kl(store: PolicyStore, observations: ObservationSet, seed: int = 0) -> dict[str, float]:
+    """Per "group/activity" and "all" (observation-weighted): KL under minor perturbations."""
+    rng = np.random.default_rng(seed)
+    out, total, n = {}, 0.0, 0
+    for key, obs in sorted(observations.obs.items()):
+        kl = mean_kl(_probs(store, key, obs), _probs(store, key, perturb_minor(obs, rng)))
+        out[key] = kl
+        total += kl * len(obs)
+        n += len(obs)
+    out["all"] = total / max(n, 1)
+    return out
+
+
+def policy_kl(before: PolicyStore, after: PolicyStore, observations: ObservationSet) -> dict[str, float]:
+    """Per "group/activity" and "all": KL(pi_before || pi_after) on the same observations."""
+    out, total, n = {}, 0.0, 0
+    for key, obs in sorted(observations.obs.items()):
+        kl = mean_kl(_probs(before, key, obs), _probs(after, key, obs))
+        out[key] = kl
+        total += kl * len(obs)
+        n += len(obs)
+    out["all"] = total / max(n, 1)
+    return out
+
+
+def shifted(cfg: ScenarioConfig, degrees: float = 90.0) -> ScenarioConfig:
+    """The same scenario with the wind turned by `degrees` (the major change)."""
+    return replace(cfg, wind_to_deg=(cfg.wind_to_deg + degrees) % 360.0)
+
+
+def adaptation_iterations(pre_change_growth: float, post_change_curve: Sequence[tuple[int, float]]) -> int | None:
+    """Cycles after the change until validation growth is back at (or below) the pre-change value."""
+    for it, growth in post_change_curve:
+        if growth <= pre_change_growth:
+            return it
+    return None
