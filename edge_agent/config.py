@@ -88,8 +88,9 @@ class ZenohSection(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     """Endpoints this agent listens on (usually none: it connects)."""
     config_file: str = ""
     """A Zenoh JSON5 config (routers, TLS, user/password, ACL); the keys above go on top."""
-    mode: Literal["peer", "client"] = "peer"
-    """peer: talk to the station directly; client: through a router."""
+    mode: Literal["peer", "client"] | None = None
+    """peer: talk to the station directly; client: through a router (needed for its ACL to
+    hold: a peer may reach other peers directly). Unset: config_file's mode, else peer."""
     lease_ms: int | None = None
     """Zenoh session lease: a vanished station is noticed after about this long (default 10 s)."""
 

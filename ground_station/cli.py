@@ -23,9 +23,12 @@ def build_parser(prog: str = "firefleet ground") -> argparse.ArgumentParser:
         "`%(prog)s train-detector --help`: train the onboard fire detector CNN."))
     p.add_argument("--config", type=Path, help="station TOML (see deploy/ground/station.example.toml); unknown keys are errors")
     p.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
-                   help="Zenoh endpoint to listen on (default tcp/127.0.0.1:7447; repeatable)")
+                   help="Zenoh endpoint to listen on (default tcp/127.0.0.1:7447 without --zenoh-config; repeatable)")
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="Zenoh endpoint to connect to (a router)")
-    p.add_argument("--zenoh-config", type=Path, help="Zenoh JSON5 config file (routers, TLS, ACL)")
+    p.add_argument("--zenoh-config", type=Path,
+                   help="Zenoh JSON5 config file: a router client with TLS and user/password, e.g. "
+                        "deploy/zenoh/station-client.json5 (docs/security.md); its mode and endpoints stand "
+                        "unless --listen/--connect are given")
     p.add_argument("--bank", dest="bank_dir", help="policy bank directory (default runs/bank)")
     p.add_argument("--merge", choices=["best", "hybrid", "weighted"], help="trajectory merge strategy (default weighted)")
     p.add_argument("--detector-dir", help="serve the newest verified fire-detector release in this directory "
@@ -53,7 +56,7 @@ def main(argv: list[str] | None = None, prog: str = "firefleet ground") -> int:
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     cfg = load_station_config(args.config, {"bank_dir": args.bank_dir, "merge": args.merge, "map_size_m": args.map_size_m,
                                              "detector_dir": args.detector_dir})
-    listen = args.listen if args.listen is not None else ["tcp/127.0.0.1:7447"]
+    listen = args.listen if args.listen is not None else ([] if args.zenoh_config else ["tcp/127.0.0.1:7447"])
     tcfg = TransportConfig(listen=listen, connect=args.connect,
                            config_file=str(args.zenoh_config) if args.zenoh_config else None)
     stop = threading.Event()

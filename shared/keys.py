@@ -65,6 +65,7 @@ ALL_REPORTS = f"{ROOT}/agent/*/report"
 ALL_STATUS = f"{ROOT}/agent/*/status"
 ALL_TRAJECTORIES = f"{ROOT}/agent/*/trajectory/**"
 ALL_ASSIGNMENTS = f"{ROOT}/agent/*/assignment"
+ALL_COMMANDS = f"{ROOT}/agent/*/command"
 
 
 # --- policy keys -----------------------------------------------------------------------
@@ -111,6 +112,21 @@ def sim_truth(name: str) -> str:
     return f"{ROOT}/sim/{check_id(name, 'sim topic')}"
 
 
+SIM_TREE = f"{ROOT}/sim/**"
+"""Everything the simulator publishes (only simulator credentials may write or read it)."""
+
+
+# --- subtrees, for access control (deploy/zenoh, shared.zenoh_acl) ------------------------
+AGENT_TREE = f"{ROOT}/agent/**"
+POLICY_TREE = f"{ROOT}/policy/**"
+DETECTOR_TREE = f"{ROOT}/detector/**"
+STATION_TREE = f"{ROOT}/station/**"
+
+
+def station_tree(station_id: str) -> str:
+    return f"{ROOT}/station/{check_id(station_id, 'station id')}/**"
+
+
 def chunk(key: str, index: int) -> str:
     """The `index`-th '/'-separated chunk of a key (used to check a sender against its key)."""
     return key.split("/")[index]
@@ -127,6 +143,18 @@ def assignments_with_prefix(id_prefix: str) -> str:
 
 def commands_with_prefix(id_prefix: str) -> str:
     return f"{ROOT}/agent/{check_id(id_prefix, 'agent id prefix')}$*/command"
+
+
+def agent_keys(agent_id: str | None = None, id_prefix: str | None = None) -> dict[str, str]:
+    """The keys of one agent (`agent_id`) or of every agent whose id starts with `id_prefix`
+    (one swarm host), by name: report, status, alive, trajectory (all parts), assignment,
+    command. Access control (`shared.zenoh_acl`) is built on these."""
+    if (agent_id is None) == (id_prefix is None):
+        raise ValueError("give exactly one of agent_id, id_prefix")
+    c = check_id(agent_id, "agent id") if agent_id is not None else f"{check_id(id_prefix, 'agent id prefix')}$*"
+    base = f"{ROOT}/agent/{c}"
+    return {"report": f"{base}/report", "status": f"{base}/status", "alive": f"{base}/alive",
+            "trajectory": f"{base}/trajectory/**", "assignment": f"{base}/assignment", "command": f"{base}/command"}
 
 
 def policy_latest_selector() -> str:

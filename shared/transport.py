@@ -32,18 +32,23 @@ def free_tcp_port() -> int:
 
 @dataclass
 class TransportConfig:
-    mode: str = "peer"
+    mode: str | None = None
+    """peer | client | router; None: the config file's mode, or peer without a file."""
     listen: list[str] = field(default_factory=list)
     """e.g. ["tcp/127.0.0.1:7447"]."""
     connect: list[str] = field(default_factory=list)
     multicast_scouting: bool = False
     lease_ms: int | None = None
     config_file: str | None = None
-    """A Zenoh JSON5 config (routers, TLS, ACL); the fields above are applied on top of it."""
+    """A Zenoh JSON5 config (routers, TLS, user/password, ACL: deploy/zenoh/); the fields
+    above are applied on top of it, except `mode`, which comes from the file unless given."""
+    overrides: dict[str, object] = field(default_factory=dict)
+    """Zenoh config keys ("transport/link/tls/root_ca_certificate") set last, as JSON values."""
 
     def to_zenoh(self) -> zenoh.Config:
         cfg = zenoh.Config.from_file(self.config_file) if self.config_file else zenoh.Config()
-        cfg.insert_json5("mode", json.dumps(self.mode))
+        if self.mode is not None or not self.config_file:
+            cfg.insert_json5("mode", json.dumps(self.mode or "peer"))
         cfg.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
         if self.listen:
             cfg.insert_json5("listen/endpoints", json.dumps(self.listen))
@@ -51,6 +56,8 @@ class TransportConfig:
             cfg.insert_json5("connect/endpoints", json.dumps(self.connect))
         if self.lease_ms is not None:
             cfg.insert_json5("transport/link/tx/lease", json.dumps(self.lease_ms))
+        for key, value in self.overrides.items():
+            cfg.insert_json5(key, json.dumps(value))
         return cfg
 
 

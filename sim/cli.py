@@ -6,6 +6,7 @@ import argparse
 import json
 import logging
 import sys
+from pathlib import Path
 
 from shared.transport import TransportConfig, ZenohTransport
 from sim.scenario import ScenarioConfig, build_scenario
@@ -36,19 +37,29 @@ def swarm_config_from_args(args: argparse.Namespace, prefix: str = "sw1") -> Swa
                        seed=args.seed, id_prefix=prefix)
 
 
+def transport_config_from_args(args: argparse.Namespace) -> TransportConfig:
+    default = [] if args.zenoh_config else ["tcp/127.0.0.1:7447"]
+    return TransportConfig(connect=args.connect or default,
+                           config_file=str(args.zenoh_config) if args.zenoh_config else None)
+
+
 def main(argv: list[str] | None = None, prog: str = "firefleet swarm") -> int:
     p = argparse.ArgumentParser(prog=prog, description=(
         "Run a swarm of virtual drones against a running ground station. Each drone is the real "
         "edge-agent runtime flying a simulated vehicle over a simulated fire, on simulated time."))
     add_scenario_args(p)
     p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
-                   help="Zenoh endpoint of the station (default tcp/127.0.0.1:7447)")
+                   help="Zenoh endpoint of the station or router (default tcp/127.0.0.1:7447 without --zenoh-config)")
+    p.add_argument("--zenoh-config", type=Path,
+                   help="Zenoh JSON5 config file: a router client with TLS and user/password, e.g. "
+                        "deploy/zenoh/swarm-client.json5 (docs/security.md); its mode and endpoints stand "
+                        "unless --connect is given")
     p.add_argument("--prefix", default="sw1", help="agent id prefix of this swarm host (default sw1)")
     p.add_argument("--log-level", default="WARNING", help="logging level (default WARNING)")
     args = p.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     scenario = scenario_from_args(args)
-    tcfg = TransportConfig(connect=args.connect or ["tcp/127.0.0.1:7447"])
+    tcfg = transport_config_from_args(args)
     with ZenohTransport(tcfg) as t:
         res = SwarmHost(scenario, swarm_config_from_args(args, args.prefix), t,
                         progress=lambda label, f: print(f"\r{label}: {100 * f:5.1f} %", end="", file=sys.stderr)).run()
