@@ -165,7 +165,8 @@ class EdgeAgent:
         conn = mavutil.mavlink_connection(cfg.radio.url, source_system=cfg.radio.source_system,
                                           source_component=cfg.radio.source_component)
         return RadioFallback(lambda: self.link.station_present, conn, clock,
-                             RadioConfig(source_system=cfg.radio.source_system, source_component=cfg.radio.source_component))
+                             RadioConfig(source_system=cfg.radio.source_system, source_component=cfg.radio.source_component,
+                                         signing_key=cfg.radio.signing_secret(), signing_link_id=cfg.radio.signing_link_id))
 
     # -- operator and failsafe ---------------------------------------------------------
     def apply_operator_command(self, name: str) -> OperatorCommand:

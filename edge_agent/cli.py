@@ -80,6 +80,8 @@ def main(argv: list[str] | None = None, prog: str = "firefleet agent") -> int:
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
         cfg = load_agent_config(args.config, overrides_from_args(args))
+        if cfg.radio.enabled:
+            cfg.radio.signing_secret()  # an unreadable key file is a config error, said now
     except ConfigError as e:
         print(f"{prog}: {e}", file=sys.stderr)
         return 2

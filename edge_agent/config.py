@@ -21,6 +21,7 @@ from edge_agent.failsafe import Geofence
 from shared.errors import ConfigError, ContractError
 from shared.groups import Group
 from shared.ids import check_id
+from shared.radio_codec import parse_signing_key, read_signing_key_file
 from shared.units import REPORT_PERIOD_S
 
 Backend = Literal["simulated", "mavsdk"]
@@ -156,6 +157,31 @@ class RadioSection(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     """MAVLink system id of this drone (ArduPilot's SYSID_THISMAV)."""
     source_component: int = 191
     """MAVLink component id of the agent (191 = MAV_COMP_ID_ONBOARD_COMPUTER)."""
+    signing_key: str = ""
+    """MAVLink 2 signing secret shared with the station's radio bridge: 64 hex digits
+    (`python -c 'import secrets; print(secrets.token_hex(32))'`). Empty (and no
+    signing_key_file): frames go unsigned, and a bridge with a key refuses them."""
+    signing_key_file: str = ""
+    """A file holding the 64 hex digits instead (mode 0600); not together with signing_key."""
+    signing_link_id: int = 1
+    """MAVLink 2 signing link id of this radio link, 0..255."""
+
+    def __post_init__(self) -> None:
+        if self.signing_key and self.signing_key_file:
+            raise ValueError("give signing_key or signing_key_file, not both")
+        if self.signing_key:
+            parse_signing_key(self.signing_key, "signing_key")
+        if not 0 <= self.signing_link_id <= 255:
+            raise ValueError("signing_link_id must be 0..255")
+
+    def signing_secret(self) -> bytes | None:
+        """The 32-byte key (read from signing_key_file when given), or None: unsigned."""
+        if self.signing_key_file:
+            try:
+                return read_signing_key_file(self.signing_key_file)
+            except (OSError, ValueError) as e:
+                raise ConfigError(f"radio.signing_key_file: {e}") from e
+        return parse_signing_key(self.signing_key) if self.signing_key else None
 
 
 class CameraSection(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):

@@ -11,6 +11,7 @@ from __future__ import annotations
 import enum
 import logging
 import math
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -48,6 +49,13 @@ class RadioConfig:
     """Bucket depth: a whole report (1-2 frames) always fits after a quiet period."""
     max_detections: int = 3
     """The strongest detections kept; 3 keeps a typical report in one 128-byte frame."""
+    signing_key: bytes | None = None
+    """MAVLink 2 signing secret (32 bytes) shared with the station's bridge; None: unsigned
+    (a bridge with a key refuses such frames)."""
+    signing_link_id: int = 1
+    """Signing link id of this radio link (0..255; distinct per link of one system)."""
+    wall_time: Callable[[], float] = time.time
+    """Unix time for signing timestamps (the protocol's, whatever clock drives the agent)."""
 
 
 class SendResult(enum.Enum):
@@ -126,6 +134,8 @@ class RadioFallback:
         self.clock = clock
         self._dialect = dialect
         self._mav = dialect.MAVLink(mav, srcSystem=self.cfg.source_system, srcComponent=self.cfg.source_component)
+        if self.cfg.signing_key is not None:
+            setup_signing(self._mav, self.cfg.signing_key, self.cfg.signing_link_id, self.cfg.wall_time())
         self._budgets: dict[str, ByteBudget] = {}
         self._msg_seq = 0
         self._was_active = False
@@ -166,6 +176,8 @@ class RadioFallback:
             self.stats.over_budget += 1
             return SendResult.OVER_BUDGET
         before = self._mav.total_bytes_sent
+        if self.cfg.signing_key is not None:
+            advance_signing_clock(self._mav, self.cfg.wall_time())
         try:
             for c in chunks:
                 payload = c + bytes(TUNNEL_PAYLOAD_BYTES - len(c))

@@ -37,6 +37,11 @@ def build_parser(prog: str = "firefleet ground") -> argparse.ArgumentParser:
     p.add_argument("--radio", metavar="URL", default=None,
                    help="also run the telemetry-radio bridge on this pymavlink connection, e.g. /dev/ttyUSB0,57600 "
                         "or udpin:127.0.0.1:14600: radio-borne reports are republished on Zenoh (docs/radio-fallback.md)")
+    p.add_argument("--radio-signing-key-file", type=Path, default=None, metavar="PATH",
+                   help="MAVLink 2 signing secret shared with the agents (a file of 64 hex digits, mode 0600): "
+                        "the radio bridge then refuses unsigned or wrongly signed frames and counts them")
+    p.add_argument("--radio-signing-link-id", type=int, default=0, metavar="N",
+                   help="signing link id of the bridge's own stream, 0..255 (default 0)")
     p.add_argument("--log-level", default="INFO", help="logging level (default INFO)")
     return p
 
@@ -56,6 +61,18 @@ def main(argv: list[str] | None = None, prog: str = "firefleet ground") -> int:
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     cfg = load_station_config(args.config, {"bank_dir": args.bank_dir, "merge": args.merge, "map_size_m": args.map_size_m,
                                              "detector_dir": args.detector_dir})
+    radio_key = None
+    if args.radio_signing_key_file is not None:
+        from shared.radio_codec import read_signing_key_file
+
+        try:
+            radio_key = read_signing_key_file(str(args.radio_signing_key_file))
+        except (OSError, ValueError) as e:
+            print(f"{prog}: --radio-signing-key-file: {e}", file=sys.stderr)
+            return 2
+        if not 0 <= args.radio_signing_link_id <= 255:
+            print(f"{prog}: --radio-signing-link-id must be 0..255", file=sys.stderr)
+            return 2
     listen = args.listen if args.listen is not None else ([] if args.zenoh_config else ["tcp/127.0.0.1:7447"])
     tcfg = TransportConfig(listen=listen, connect=args.connect,
                            config_file=str(args.zenoh_config) if args.zenoh_config else None)
@@ -68,7 +85,8 @@ def main(argv: list[str] | None = None, prog: str = "firefleet ground") -> int:
         if args.radio:
             from ground_station.radio_bridge import RadioBridge, RadioBridgeConfig
 
-            bridge = RadioBridge(transport, RadioBridgeConfig(url=args.radio))
+            bridge = RadioBridge(transport, RadioBridgeConfig(url=args.radio, signing_key=radio_key,
+                                                              signing_link_id=args.radio_signing_link_id))
             bridge_thread = threading.Thread(target=bridge.run, args=(stop,), name="radio-bridge", daemon=True)
             bridge_thread.start()
         station.run(stop)

@@ -15,6 +15,10 @@ Anything malformed (bad MAVLink CRC, unknown ids, foreign garbage, bad chunks, b
 fail their CRC or validation, messages that never complete) is counted in `drops` under
 "radio/<reason>" and dropped; `poll_once` never raises for what arrives on the link.
 
+With `signing_key` set (MAVLink 2 signing, `shared.radio_codec.setup_signing`), a Firefleet
+TUNNEL frame must carry a valid signature by that key: unsigned ones are dropped as
+"radio/unsigned", wrong-key or replayed ones as "radio/bad_signature".
+
 Wire format and the ArduPilot setup: docs/radio-fallback.md.
 """
 
@@ -23,6 +27,8 @@ from __future__ import annotations
 import logging
 import select
 import threading
+import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -31,14 +37,17 @@ from shared.radio_codec import (
     BAD_CRC,
     BAD_FRAME,
     BAD_REPORT,
+    BAD_SIGNATURE,
     DEFAULT_BRIDGE_COMPONENT,
     DEFAULT_BRIDGE_SYSTEM,
     FIREFLEET_TUNNEL_PAYLOAD_TYPE,
     PARTIAL,
     TUNNEL_PAYLOAD_BYTES,
     UNKNOWN_MSGID,
+    UNSIGNED,
     CompactReport,
     Reassembler,
+    setup_signing,
 )
 from shared import codec, keys
 from shared.clock import Clock, WallClock
@@ -80,6 +89,14 @@ class RadioBridgeConfig:
     max_pending: int = 64
     read_size: int = 4096
     max_reads_per_poll: int = 256
+    signing_key: bytes | None = None
+    """MAVLink 2 signing secret (32 bytes) shared with the agents' radio links. Set: TUNNEL
+    frames must be signed with it (unsigned ones are dropped as radio/unsigned, wrong key or
+    replayed timestamp as radio/bad_signature) and the bridge's heartbeats are signed."""
+    signing_link_id: int = 0
+    """Signing link id of the bridge's own (heartbeat) stream, 0..255."""
+    wall_time: Callable[[], float] = time.time
+    """Unix time for signing timestamps."""
 
 
 def open_link(url: str, baud: int, source_system: int, source_component: int) -> Any:
@@ -129,6 +146,10 @@ class RadioBridge:
         self._parser.robust_parsing = True
         # the sender (heartbeats): our ids, our sequence, written to the link
         self._tx = dialect.MAVLink(self.link, srcSystem=self.cfg.source_system, srcComponent=self.cfg.source_component)
+        if self.cfg.signing_key is not None:
+            setup_signing(self._parser, self.cfg.signing_key, self.cfg.signing_link_id, self.cfg.wall_time(),
+                          sign_outgoing=False)
+            setup_signing(self._tx, self.cfg.signing_key, self.cfg.signing_link_id, self.cfg.wall_time())
         self.reassembler = Reassembler(self.cfg.reassembly_timeout_s, self.cfg.max_pending)
         self.drops = codec.DropCounter()
         self.stats = BridgeStats()
@@ -188,6 +209,13 @@ class RadioBridge:
         kind = m.get_type()
         if kind == "BAD_DATA":
             reason = str(getattr(m, "reason", ""))
+            if "Invalid signature" in reason:
+                # a TUNNEL frame refused by the signing check: signed (incompat flag 0x01 of a
+                # MAVLink 2 frame) with the wrong key or a replayed timestamp, or not signed
+                raw = bytes(getattr(m, "data", b""))
+                signed = len(raw) > 2 and raw[0] == 0xFD and bool(raw[2] & 0x01)
+                self.drops.drop(DROP_WHERE, BAD_SIGNATURE if signed else UNSIGNED, reason)
+                return 0
             code = BAD_CRC if "CRC" in reason else UNKNOWN_MSGID if "unknown MAVLink message" in reason else BAD_FRAME
             self.drops.drop(DROP_WHERE, code, reason)
             return 0

@@ -94,6 +94,11 @@ BAD_CHUNK = "bad_chunk"
 BAD_BODY = "bad_body"
 PARTIAL = "partial"
 BAD_REPORT = "bad_report"
+UNSIGNED = "unsigned"
+"""A Firefleet TUNNEL frame without a MAVLink 2 signature on a link that requires one."""
+BAD_SIGNATURE = "bad_signature"
+"""A signature that does not verify: wrong key, or a timestamp not newer than the stream's
+last one (a replay) or over a minute older than ours for a new stream."""
 
 _STATES: tuple[str, ...] = tuple(s.value for s in AgentState)
 _NONE = 0xFF
@@ -393,4 +398,88 @@ class Reassembler:
         return dropped
 
 
-__all__ = ['agent_tag', 'short_activity_id', 'CompactReport', 'chunk_body', 'frame_bytes_upper_bound', 'Reassembler', 'FORMAT_VERSION', 'FIREFLEET_TUNNEL_PAYLOAD_TYPE', 'TUNNEL_PAYLOAD_BYTES', 'CHUNK_HEADER', 'CHUNK_BODY_BYTES', 'MAX_CHUNKS', 'MAVLINK2_OVERHEAD', 'TUNNEL_FIXED_FIELDS', 'MAX_ACTIVITY_ID_BYTES', 'DEFAULT_BRIDGE_SYSTEM', 'DEFAULT_BRIDGE_COMPONENT', 'BAD_FRAME', 'BAD_CRC', 'UNKNOWN_MSGID', 'BAD_CHUNK', 'BAD_BODY', 'PARTIAL', 'BAD_REPORT']
+# -- MAVLink 2 signing (pymavlink's `MAVLink.signing`; no pymavlink import needed here) -------
+
+MAVLINK_MSG_ID_TUNNEL = 385
+SIGNING_EPOCH_UNIX_S = 1420070400
+"""MAVLink signing timestamps count 10 microsecond units since 2015-01-01 00:00:00 UTC."""
+
+
+def signing_timestamp(unix_s: float) -> int:
+    """The MAVLink 2 signing timestamp (10 us units since 2015-01-01 UTC) of a wall time."""
+    return max(0, int((unix_s - SIGNING_EPOCH_UNIX_S) * 100_000))
+
+
+def parse_signing_key(text: str, what: str = "signing key") -> bytes:
+    """A 32-byte MAVLink 2 secret key from 64 hex digits (`secrets.token_hex(32)`)."""
+    t = text.strip()
+    try:
+        key = bytes.fromhex(t)
+    except ValueError:
+        key = b""
+    if len(key) != 32:
+        raise ValueError(f"{what} must be 64 hex digits (32 bytes), e.g. python -c 'import secrets; print(secrets.token_hex(32))'")
+    return key
+
+
+def read_signing_key_file(path: str) -> bytes:
+    """The key from a file holding its 64 hex digits (keep it mode 0600)."""
+    with open(path, encoding="ascii") as f:
+        return parse_signing_key(f.read(), f"signing key in {path}")
+
+
+def setup_signing(mav: Any, key: bytes, link_id: int, unix_s: float, sign_outgoing: bool = True) -> None:
+    """Configure a pymavlink `MAVLink` object for MAVLink 2 signing with `key`.
+
+    Outgoing frames are signed (with `sign_outgoing`) on link `link_id`, starting at the
+    current wall time's timestamp. Incoming TUNNEL frames (Firefleet's payloads) must carry a
+    valid signature: the allow_unsigned callback refuses them unsigned or wrongly signed, and
+    pymavlink then reports them as BAD_DATA "Invalid signature". Other message kinds (the
+    vehicle's own telemetry sharing the radio) pass even unsigned: nothing acts on them.
+    """
+    if len(key) != 32:
+        raise ValueError("a MAVLink 2 signing key has 32 bytes")
+    if not 0 <= int(link_id) <= 255:
+        raise ValueError("a MAVLink 2 signing link id is 0..255")
+    mav.signing.secret_key = bytes(key)
+    mav.signing.link_id = int(link_id)
+    mav.signing.timestamp = signing_timestamp(unix_s)
+    mav.signing.sign_outgoing = bool(sign_outgoing)
+    mav.signing.allow_unsigned_callback = lambda _mav, msg_id: msg_id != MAVLINK_MSG_ID_TUNNEL
+    mav.check_signature = lambda msgbuf, src_system, src_component: check_signature(mav, msgbuf, src_system,
+                                                                                    src_component)
+
+
+def check_signature(mav: Any, msgbuf: bytes | bytearray, src_system: int, src_component: int) -> bool:
+    """pymavlink's `MAVLink.check_signature` with the order fixed: the signature is verified
+    *before* the stream's timestamp is recorded. pymavlink 2.4.50 records first, so one frame
+    signed with a wrong key but a far-future timestamp made every genuine frame of that
+    (link id, system, component) stream look replayed (measured; tests/security). Same
+    acceptance rules otherwise: a stream's timestamps must increase, a new stream may be at
+    most one minute behind our own timestamp."""
+    signing = mav.signing
+    h = hashlib.sha256()
+    h.update(signing.secret_key)
+    h.update(bytes(msgbuf[:-6]))
+    if h.digest()[:6] != bytes(msgbuf[-6:]):
+        return False
+    link_id = msgbuf[-13]
+    timestamp = int.from_bytes(bytes(msgbuf[-12:-6]), "little")
+    stream = (link_id, src_system, src_component)
+    last = signing.stream_timestamps.get(stream)
+    if last is not None and timestamp <= last:
+        return False  # a replay, or an older frame
+    if last is None and timestamp + 6000 * 1000 < signing.timestamp:
+        return False  # a new stream over a minute behind
+    signing.stream_timestamps[stream] = timestamp
+    signing.timestamp = max(signing.timestamp, timestamp)
+    return True
+
+
+def advance_signing_clock(mav: Any, unix_s: float) -> None:
+    """Keep the outgoing timestamp at least the wall time's (a receiver that meets our stream
+    anew, e.g. a restarted station, refuses timestamps over a minute behind its own)."""
+    mav.signing.timestamp = max(int(mav.signing.timestamp), signing_timestamp(unix_s))
+
+
+__all__ = ['agent_tag', 'short_activity_id', 'CompactReport', 'chunk_body', 'frame_bytes_upper_bound', 'Reassembler', 'FORMAT_VERSION', 'FIREFLEET_TUNNEL_PAYLOAD_TYPE', 'TUNNEL_PAYLOAD_BYTES', 'CHUNK_HEADER', 'CHUNK_BODY_BYTES', 'MAX_CHUNKS', 'MAVLINK2_OVERHEAD', 'TUNNEL_FIXED_FIELDS', 'MAX_ACTIVITY_ID_BYTES', 'DEFAULT_BRIDGE_SYSTEM', 'DEFAULT_BRIDGE_COMPONENT', 'BAD_FRAME', 'BAD_CRC', 'UNKNOWN_MSGID', 'BAD_CHUNK', 'BAD_BODY', 'PARTIAL', 'BAD_REPORT', 'UNSIGNED', 'BAD_SIGNATURE', 'MAVLINK_MSG_ID_TUNNEL', 'signing_timestamp', 'parse_signing_key', 'read_signing_key_file', 'setup_signing', 'advance_signing_clock', 'check_signature']
