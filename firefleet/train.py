@@ -63,6 +63,8 @@ class TrainConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     """Training fires use seeds scenario_seed * 1000 + iteration (always below the held-out range)."""
     policy_seed: int = 0
     """Seed of the behaviour-cloned initial policies, separate from the scenarios."""
+    seed_steps: int = 1500
+    """Behaviour-cloning steps of the initial policies (ground_station/phase2/seed.py)."""
     learning: bool = True
     """False: fly and evaluate without updating (the frozen arm)."""
     algorithm: str = "ppo"
@@ -113,6 +115,7 @@ class TrainConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
         need(self.iterations >= 1, "`iterations` must be >= 1")
         need(self.agents >= 1, "`agents` must be >= 1")
         need(self.grid_cells >= 20, "`grid_cells` must be >= 20")
+        need(self.seed_steps >= 1, "`seed_steps` must be >= 1")
         need(self.episode_s > 0, "`episode_s` must be > 0")
         need(self.eval_every >= 0, "`eval_every` must be >= 0 (0: never)")
         need(self.eval_seeds >= 1 and self.eval_cap_s > 0, "`eval_seeds` >= 1 and `eval_cap_s` > 0")
@@ -198,7 +201,7 @@ def train(cfg: TrainConfig, out: Path, progress=None) -> TrainResult:
     (out / "config.toml").write_text(to_toml(cfg))
     wall0 = time.monotonic()
     bank = PolicyBank(out / "bank")
-    bank.ensure_seeded(lambda: seed_actor(seed=cfg.policy_seed), created_s=0.0)
+    bank.ensure_seeded(lambda: seed_actor(seed=cfg.policy_seed, steps=cfg.seed_steps), created_s=0.0)
     learner = SharedLearner(bank, cfg.ppo_config(), cfg.merge, cfg.merge_n, algorithm=cfg.algorithm,
                             a2c_cfg=cfg.a2c_config(), dqn_cfg=cfg.dqn_config())
     say = progress or (lambda label, frac: None)
@@ -239,6 +242,7 @@ def train(cfg: TrainConfig, out: Path, progress=None) -> TrainResult:
                       "fleet_return": mean_ci(r.returns.get("all", float("nan")) for r in rows).mean,
                       "versions": json.dumps(snapshot),
                       "served": json.dumps(bank.served_versions())})
+        _write_rows(out / "curve.csv", curve)  # as it goes: an interrupted run keeps its curve
         log.info("validation after %d iterations: growth %.4f km2 [%.4f, %.4f]", iteration, growth.mean, growth.lo, growth.hi)
 
     def fleet_policies():

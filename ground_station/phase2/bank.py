@@ -285,22 +285,50 @@ class PolicyBank:
         return False
 
     def rollback(self, group: Group, activity: ActivityType, to_version: int | None = None) -> int:
-        """Serve an earlier version again: `to_version`, else the one served before; returns it."""
+        """Serve an earlier version's policy again: `to_version`, else the one served before.
+
+        Versions only grow (agents refuse an older version than the one they fly, so a replayed
+        announcement cannot downgrade them), so the old policy is re-published under a new
+        version number whose lineage says `rollback_of`; returns that new version.
+        """
         with self._lock:
             pointer = self._served_pointer(group, activity)
             history = list(pointer.get("history", []))
             if to_version is None:
-                while history and self.get(group, activity, history[-1]) is None:
+                current = pointer.get("version")
+                while history and (self.get(group, activity, history[-1]) is None or history[-1] == current):
                     history.pop()
                 if not history:
                     raise PolicyNotFound(f"{bank_key(group, activity)}: nothing served before to roll back to")
                 to_version = history.pop()
-            if self.get(group, activity, to_version) is None:
+            old = self.get(group, activity, to_version)
+            if old is None:
                 raise PolicyNotFound(f"{bank_key(group, activity)} v{to_version} is not in the bank")
+            manifest = self._republish(old, {"rollback_of": to_version})
+            cur = self.served(group, activity)
+            if cur is not None:
+                history.append(cur.manifest.version)
             atomic_write(self._dir(group, activity) / SERVED_FILE,
-                         json.dumps({"version": to_version, "why": "rollback", "history": history}, indent=1).encode())
-            log.warning("policy bank: rolled %s back to v%d", bank_key(group, activity), to_version)
-            return to_version
+                         json.dumps({"version": manifest.version, "why": f"rollback to v{to_version}",
+                                     "history": history[-50:]}, indent=1).encode())
+            log.warning("policy bank: rolled %s back to v%d's policy as v%d", bank_key(group, activity), to_version, manifest.version)
+            return manifest.version
+
+    def _republish(self, old: BankEntry, lineage: dict) -> PolicyManifest:
+        """A copy of `old` (ONNX, training state) as the next version."""
+        g, a = old.manifest.group, old.manifest.activity_type
+        existing = self._version_dirs(g, a)
+        version = existing[0][0] + 1
+        path = self._dir(g, a) / f"v{version:05d}"
+        path.mkdir()
+        _fsync_dir(path.parent)
+        manifest = msgspec.structs.replace(old.manifest, version=version, parent_version=old.manifest.version, signature="")
+        atomic_write(path / ONNX_FILE, old.onnx)
+        atomic_write(path / STATE_FILE, (old.path / STATE_FILE).read_bytes())
+        atomic_write(path / LINEAGE_FILE, json.dumps({"version": version, "parent_version": old.manifest.version,
+                                                      "algorithm": old.manifest.algorithm, **lineage}, indent=1).encode())
+        atomic_write(path / MANIFEST_FILE, msgspec.json.encode(manifest))
+        return manifest
 
     # -- writing -----------------------------------------------------------------------
 

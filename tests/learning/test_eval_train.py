@@ -19,6 +19,7 @@ from shared.errors import ConfigError
 from shared.groups import Group
 
 SMALL = dict(agents=40, grid_cells=80)
+pytestmark = pytest.mark.timeout(900)  # a few small training runs; seconds on an idle 2-core machine
 CAP_S = 150.0
 
 
@@ -34,7 +35,7 @@ def _eval(arms: list[Arm], seeds: list[int]) -> list:
 def trained(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("train")
     cfg = load_train_config(None, {"iterations": 2, "episode_s": 120.0, "eval_every": 1, "eval_seeds": 1,
-                                   "eval_cap_s": CAP_S, "train_sizes": ["small"], "eval_sizes": ["small"], **SMALL})
+                                   "eval_cap_s": CAP_S, "train_sizes": ["small"], "eval_sizes": ["small"], "seed_steps": 300, **SMALL})
     train(cfg, out)
     return out
 
@@ -114,7 +115,7 @@ def test_a_frozen_arm_never_stores_a_version(trained: Path) -> None:
 
 def test_no_learning_run_keeps_the_seed_policies(tmp_path: Path) -> None:
     cfg = load_train_config(None, {"iterations": 1, "episode_s": 60.0, "eval_every": 0, "learning": False,
-                                   "train_sizes": ["small"], **SMALL})
+                                   "train_sizes": ["small"], "seed_steps": 50, **SMALL})
     res = train(cfg, tmp_path)
     assert res.updates == [] and set(res.served.values()) == {1}
 

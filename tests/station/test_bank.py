@@ -190,16 +190,21 @@ def test_bank_serves_the_best_scored_version_never_a_worse_one(tmp_path: Path) -
         bank.promote_if_better(G, A, 1)
 
 
-def test_rollback_returns_to_the_previously_served_version(tmp_path: Path) -> None:
+def test_rollback_republishes_the_previously_served_policy_as_a_newer_version(tmp_path: Path) -> None:
     bank = PolicyBank(tmp_path)
     for seed in range(3):
         _add(bank, seed, parent=seed)
     bank.promote(G, A, 1, "operator")
     bank.promote(G, A, 3, "operator")
-    assert bank.rollback(G, A) == 1 and bank.served(G, A).manifest.version == 1
-    assert bank.rollback(G, A, to_version=2) == 2
+    v = bank.rollback(G, A)
+    # Versions only grow (agents refuse older ones): v1's policy comes back as v4.
+    assert v == 4 and bank.served(G, A).manifest.version == 4
+    assert bank.get(G, A, 4).onnx == bank.get(G, A, 1).onnx and bank.lineage(bank.get(G, A, 4))["rollback_of"] == 1
+    assert bank.get(G, A, 4).manifest.sha256 == bank.get(G, A, 1).manifest.sha256
+    assert bank.rollback(G, A) == 5 and bank.get(G, A, 5).onnx == bank.get(G, A, 3).onnx  # and back again
+    assert bank.rollback(G, A, to_version=2) == 6 and bank.get(G, A, 6).onnx == bank.get(G, A, 2).onnx
     with pytest.raises(bank_mod.PolicyNotFound):
-        bank.rollback(G, A, to_version=9)
+        bank.rollback(G, A, to_version=99)
     # A served version whose files were damaged is not served: the best or newest good one is.
-    (bank.get(G, A, 2).path / "policy.onnx").write_bytes(b"tampered")
-    assert bank.served(G, A).manifest.version == 3
+    (bank.get(G, A, 6).path / "policy.onnx").write_bytes(b"tampered")
+    assert bank.served(G, A).manifest.version == 5
