@@ -170,14 +170,10 @@ class AgentLink:
     def _addressed(self, where: str, key: str, payload: bytes, kind: type):
         """Decode a message sent to one agent; None (counted) if bad or addressed to another agent."""
         try:
-            msg = codec.decode_ingress(payload, kind)
+            return codec.decode_ingress(payload, kind, agent_in_key=keys.chunk(key, keys.AGENT_ID_CHUNK))
         except BadMessage as e:
             self.drops.drop(where, e.reason, e.detail)
             return None
-        if keys.chunk(key, keys.AGENT_ID_CHUNK) != msg.agent_id:
-            self.drops.drop(where, codec.SENDER_MISMATCH, key)
-            return None
-        return msg
 
     def _on_command(self, key: str, payload: bytes) -> None:
         msg = self._addressed("command", key, payload, AgentCommand)

@@ -36,6 +36,10 @@ class StationConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     episode_timeout_s: float = 30.0
     """Wall seconds to wait for missing trajectory uploads before training with what came."""
     status_period_s: float = 0.5
+    agent_expiry_s: float = 60.0
+    """Wall seconds without a report after which an agent leaves the fleet (it is no longer
+    assigned, planned with or waited for). Independently of it, a round that had to be
+    planned without some agents does not make the next rounds wait for them."""
     min_transitions: int = 32
     """Fewer merged transitions than this for a (group, activity) and no new version is made."""
     seed: int = 0

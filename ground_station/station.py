@@ -10,6 +10,14 @@ One loop, one thread owns all state; Zenoh threads only queue payloads into inbo
   (`detector/{version|latest}`) and each newer valid release is announced; the directory
   is re-checked every status period, and bad releases are skipped with a warning.
 Bad inbound payloads are dropped and counted per key kind and reason; nothing stops.
+Ingress is bounded: `shared.codec.decode_ingress` checks every payload against its key
+(the agent id in the key, in the header and in the payload agree and are valid ids) and
+against the caps of `shared.limits`; the inboxes are bounded (reports drop the oldest,
+trajectories the newest, counted as "<kind>/inbox_full"); an agent contributes at most
+`limits.MAX_TRANSITIONS_PER_AGENT_EPISODE` transitions to an episode. A round or an
+update that raises is logged, counted ("round/failed", "episode/failed") and skipped.
+Rounds wait only for agents that did not miss the previous round (a ghost id delays at
+most one round), and agents that stop reporting leave the fleet after `agent_expiry_s`.
 """
 
 from __future__ import annotations
@@ -21,6 +29,7 @@ from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import msgspec
 import numpy as np
 
 from ground_station.config import StationConfig
@@ -34,7 +43,7 @@ from ground_station.phase2.learner import SharedLearner
 from ground_station.phase2.merge import MergeStrategy
 from ground_station.phase2.ppo import PPOConfig
 from ground_station.phase2.seed import seed_actor
-from shared import codec, keys
+from shared import codec, keys, limits
 from shared.activities import ActivityType
 from shared.clock import Clock
 from shared.errors import BadMessage
@@ -62,10 +71,18 @@ class _Round:
 
 
 @dataclass
+class _AgentSeen:
+    wall_s: float
+    """`time.monotonic()` of the agent's last accepted report."""
+
+
+@dataclass
 class _Episode:
     first_wall_s: float
     batches: list[TrajectoryBatch] = field(default_factory=list)
     finished: set[str] = field(default_factory=set)
+    transitions: dict[str, int] = field(default_factory=lambda: defaultdict(int))
+    """Transitions accepted per agent (capped by limits.MAX_TRANSITIONS_PER_AGENT_EPISODE)."""
 
 
 @dataclass
@@ -76,6 +93,9 @@ class StationStats:
     violations_by_kind: dict[str, int] = field(default_factory=lambda: defaultdict(int))
     episodes_trained: list[int] = field(default_factory=list)
     updates: list[dict] = field(default_factory=list)
+    rounds_failed: int = 0
+    updates_failed: int = 0
+    agents_expired: int = 0
 
 
 class Station:
@@ -102,8 +122,16 @@ class Station:
         self._alive_lock = threading.Lock()
         self._departed: set[str] = set()
         self._blob_cache: dict[tuple[str, int], bytes] = {}
-        self.reports_in = transport.inbox(keys.ALL_REPORTS)
-        self.traj_in = transport.inbox(keys.ALL_TRAJECTORIES)
+        self._seen: dict[str, _AgentSeen] = {}
+        self._lagging: set[str] = set()
+        """Agents that missed the last round planned: later rounds do not wait for them."""
+        self._failures_logged: set[str] = set()
+        self.reports_in = transport.inbox(keys.ALL_REPORTS, Inbox(
+            limits.REPORT_INBOX_MAX_MESSAGES, limits.REPORT_INBOX_MAX_BYTES, "drop_oldest",
+            on_drop=lambda key: self.drops.drop("report", codec.INBOX_FULL, key)))
+        self.traj_in = transport.inbox(keys.ALL_TRAJECTORIES, Inbox(
+            limits.TRAJECTORY_INBOX_MAX_MESSAGES, limits.TRAJECTORY_INBOX_MAX_BYTES, "drop_newest",
+            on_drop=lambda key: self.drops.drop("trajectory", codec.INBOX_FULL, key)))
         transport.watch_alive(keys.ALL_ALIVE, self._on_alive)
         transport.queryable(keys.ALL_POLICY_BLOBS, self._serve_policy)
         self.detectors: DetectorReleases | None = None
@@ -138,8 +166,21 @@ class Station:
         with self._alive_lock:
             gone, self._departed = self._departed, set()
         for aid in gone:
-            self.fleet.pop(aid, None)
-            self.previous.pop(aid, None)
+            self._forget(aid)
+
+    def _forget(self, aid: str) -> None:
+        self.fleet.pop(aid, None)
+        self.previous.pop(aid, None)
+        self._seen.pop(aid, None)
+        self._lagging.discard(aid)
+
+    def _expire_silent(self) -> None:
+        """Agents with no accepted report for `agent_expiry_s` wall seconds leave the fleet."""
+        cutoff = time.monotonic() - self.cfg.agent_expiry_s
+        for aid in [a for a, seen in self._seen.items() if seen.wall_s < cutoff]:
+            self._forget(aid)
+            self.stats.agents_expired += 1
+            log.info("agent %s expired: no report for %.0f s", aid, self.cfg.agent_expiry_s)
 
     def known_agents(self) -> set[str]:
         with self._alive_lock:
@@ -245,8 +286,18 @@ class Station:
             except BadMessage as e:
                 self.drops.drop("report", e.reason, e.detail)
                 continue
-            self.fleet[rep.agent_id] = rep
-            rnd = self._rounds.setdefault(rep.sent_s, _Round(time.monotonic()))
+            except Exception as e:  # fusion must not take the station down for one report
+                self.drops.drop("report", "ingest_error", repr(e))
+                continue
+            # The fleet keeps what planning needs, not the patch (it is fused into the map).
+            self.fleet[rep.agent_id] = msgspec.structs.replace(rep, fire=None, detections=[])
+            self._seen[rep.agent_id] = _AgentSeen(time.monotonic())
+            self._lagging.discard(rep.agent_id)
+            rnd = self._rounds.get(rep.sent_s)
+            if rnd is None:
+                if len(self._rounds) >= limits.MAX_PENDING_ROUNDS:
+                    self._plan_safely(min(self._rounds), complete=False)
+                rnd = self._rounds[rep.sent_s] = _Round(time.monotonic())
             rnd.reporters.add(rep.agent_id)
 
     def _ingest_trajectories(self) -> None:
@@ -254,28 +305,71 @@ class Station:
             sender = keys.chunk(key, keys.AGENT_ID_CHUNK)
             try:
                 batch = codec.decode_ingress(payload, TrajectoryBatch, sender_in_key=sender)
+                if key.split("/")[-2:] != [str(batch.episode), str(batch.part)]:
+                    raise BadMessage(codec.SENDER_MISMATCH, f"episode/part {batch.episode}/{batch.part} on {key}")
             except BadMessage as e:
                 self.drops.drop("trajectory", e.reason, e.detail)
                 continue
             if batch.agent_id not in self.known_agents():
                 self.drops.drop("trajectory", codec.UNKNOWN_AGENT, batch.agent_id)
                 continue
-            ep = self._episodes.setdefault(batch.episode, _Episode(time.monotonic()))
-            if batch.actions.shape and batch.actions.shape[0] > 0:
+            if batch.episode in self.stats.episodes_trained:
+                self.drops.drop("trajectory", codec.STALE, f"episode {batch.episode} already trained")
+                continue
+            ep = self._episodes.get(batch.episode)
+            if ep is None:
+                if len(self._episodes) >= limits.MAX_PENDING_ROUNDS:
+                    self.drops.drop("trajectory", codec.TOO_LARGE, f"episode {batch.episode}: too many open episodes")
+                    continue
+                ep = self._episodes[batch.episode] = _Episode(time.monotonic())
+            n = batch.actions.shape[0] if batch.actions.shape else 0
+            if ep.transitions[batch.agent_id] + n > limits.MAX_TRANSITIONS_PER_AGENT_EPISODE:
+                self.drops.drop("trajectory", codec.TOO_LARGE, f"{batch.agent_id}: over its transitions for episode {batch.episode}")
+                continue
+            ep.transitions[batch.agent_id] += n
+            if n > 0:
                 ep.batches.append(batch)
             if batch.final:
                 ep.finished.add(batch.agent_id)
 
     # -- phase 1 -----------------------------------------------------------------------------
-    def _due_round(self) -> float | None:
+    def waited_for(self) -> set[str]:
+        """The agents a round or an episode waits for: known, and not behind on the last round."""
+        return self.known_agents() - self._lagging
+
+    def _due_round(self) -> tuple[float, bool] | None:
+        """(round, complete) of the oldest open round if it is due, else None."""
         if not self._rounds:
             return None
         r = min(self._rounds)
         rnd = self._rounds[r]
-        complete = self.known_agents() <= rnd.reporters
+        complete = self.waited_for() <= rnd.reporters
         if complete or time.monotonic() - rnd.first_wall_s > self.cfg.round_timeout_s:
-            return r
+            return r, complete
         return None
+
+    def _plan_safely(self, round_s: float, complete: bool = True) -> None:
+        """Plan a round; one that raises is logged (once per exception type), counted and skipped."""
+        rnd = self._rounds.get(round_s)
+        if not complete and rnd is not None:
+            missing = self.waited_for() - rnd.reporters
+            if missing:
+                log.info("round %.1f planned without %d agent(s); later rounds do not wait for them", round_s, len(missing))
+            self._lagging |= missing
+        try:
+            self.plan_round(round_s)
+        except Exception as e:
+            self._rounds.pop(round_s, None)
+            self._round_s = max(self._round_s, round_s)
+            self.stats.rounds_failed += 1
+            self._failed("round", e)
+
+    def _failed(self, what: str, e: Exception) -> None:
+        self.drops.drop(what, "failed", repr(e))
+        name = f"{what}/{type(e).__name__}"
+        if name not in self._failures_logged:
+            self._failures_logged.add(name)
+            log.exception("%s failed and was skipped (further %s failures of this type are only counted)", what, what)
 
     def plan_round(self, round_s: float) -> None:
         self._rounds.pop(round_s, None)
@@ -311,7 +405,7 @@ class Station:
     def _due_episode(self) -> int | None:
         for e in sorted(self._episodes):
             ep = self._episodes[e]
-            if self.known_agents() <= ep.finished or time.monotonic() - ep.first_wall_s > self.cfg.episode_timeout_s:
+            if self.waited_for() <= ep.finished or time.monotonic() - ep.first_wall_s > self.cfg.episode_timeout_s:
                 return e
         return None
 
@@ -375,18 +469,31 @@ class Station:
         self._forget_departed()
         self._ingest_reports()
         self._ingest_trajectories()
-        r = self._due_round()
-        if r is not None:
-            self.plan_round(r)
+        due = self._due_round()
+        if due is not None:
+            self._plan_safely(*due)
         e = self._due_episode()
         if e is not None:
-            self.train_episode(e)
+            try:
+                self.train_episode(e)
+            except Exception as exc:
+                self._episodes.pop(e, None)
+                self.stats.updates_failed += 1
+                self._failed("episode", exc)
+                if e not in self.stats.episodes_trained:
+                    self.stats.episodes_trained.append(e)  # done with, no new version: nobody waits for it
+                self.publish_status()
         if time.monotonic() - self._last_status_wall > self.cfg.status_period_s:
+            self._expire_silent()
             self.check_detectors()  # new releases appear as files: look on the status cadence
             self.publish_status()
 
     def run(self, stop: threading.Event) -> None:
         log.info("station %s serving; bank %s", self.cfg.station_id, self.bank.versions())
         while not stop.is_set():
-            self.step()
+            try:
+                self.step()
+            except Exception as e:  # the loop never dies from a message: log, count, go on
+                self._failed("loop", e)
+                stop.wait(0.05)
             stop.wait(0.002)

@@ -7,14 +7,28 @@ message or raises `BadMessage` with a stable reason code that `DropCounter` coun
 from __future__ import annotations
 
 import logging
+import math
 import threading
 from collections import Counter
 
 import msgspec
 import numpy as np
 
-from shared.errors import BadMessage
-from shared.messages import Array, Message
+from shared import limits
+from shared.errors import BadMessage, ContractError
+from shared.ids import check_id
+from shared.messages import (
+    AgentCommand,
+    AgentStatus,
+    Array,
+    Assignment,
+    DetectorBlob,
+    Message,
+    PolicyBlob,
+    SensorReport,
+    StationStatus,
+    TrajectoryBatch,
+)
 from shared.version import SCHEMA_VERSION, is_compatible
 
 log = logging.getLogger(__name__)
@@ -34,6 +48,14 @@ BAD_ARRAY = "bad_array"
 UNKNOWN_AGENT = "unknown_agent"
 STALE = "stale"
 WRONG_KIND = "wrong_kind"
+BAD_ID = "bad_id"
+"""The id in the key or in the payload is not a valid key chunk (`shared.ids.check_id`)."""
+TOO_LARGE = "too_large"
+"""Over a cap of `shared.limits` (payload bytes, patch cells, transitions, blob bytes...)."""
+BAD_VALUE = "bad_value"
+"""A field out of its domain: a non-finite position, a negative episode, ..."""
+INBOX_FULL = "inbox_full"
+"""Dropped by a bounded inbox before decoding (`shared.transport.Inbox`)."""
 
 
 def encode(msg: msgspec.Struct) -> bytes:
@@ -55,14 +77,117 @@ def decode(data: bytes) -> Message:
     return msg
 
 
-def decode_ingress(data: bytes, expect: type | tuple[type, ...], sender_in_key: str | None = None) -> Message:
-    """Decode and check kind and sender against the key the payload arrived on."""
+def _kind_tag(t: type) -> str:
+    return str(t.__struct_config__.tag)
+
+
+def _payload_cap(expect: type | tuple[type, ...]) -> int:
+    kinds = expect if isinstance(expect, tuple) else (expect,)
+    return max(limits.MAX_PAYLOAD_BYTES.get(_kind_tag(k), limits.MAX_ANY_PAYLOAD_BYTES) for k in kinds)
+
+
+def decode_ingress(data: bytes, expect: type | tuple[type, ...], sender_in_key: str | None = None, *,
+                   agent_in_key: str | None = None) -> Message:
+    """Decode and check a payload against the key it arrived on; BadMessage says why not.
+
+    In order: the payload's size against the kind's cap (before decoding), decoding, the
+    kind, the header `sender` against `sender_in_key` (messages an agent sends on its own
+    `agent/{id}/...` key), the payload's `agent_id` against the key's id (`agent_in_key`,
+    or `sender_in_key` when the message has an `agent_id`: the agent writes about itself),
+    both ids valid key chunks, and finally the content caps and domains (`check_bounds`).
+    """
+    if len(data) > _payload_cap(expect):
+        raise BadMessage(TOO_LARGE, f"{len(data)} bytes")
     msg = decode(data)
     if not isinstance(msg, expect):
         raise BadMessage(WRONG_KIND, f"got {type(msg).__name__}")
+    key_id = agent_in_key if agent_in_key is not None else sender_in_key
+    if key_id is not None:
+        try:
+            check_id(key_id, "id in the key")
+        except ContractError as e:
+            raise BadMessage(BAD_ID, str(e)) from None
     if sender_in_key is not None and msg.sender != sender_in_key:
         raise BadMessage(SENDER_MISMATCH, f"sender {msg.sender!r} on key of {sender_in_key!r}")
+    aid = getattr(msg, "agent_id", None)
+    if key_id is not None and aid is not None and aid != key_id:
+        raise BadMessage(SENDER_MISMATCH, f"agent_id {aid!r} on key of {key_id!r}")
+    check_bounds(msg)
     return msg
+
+
+def _finite(what: str, *values: float) -> None:
+    for v in values:
+        if not math.isfinite(v):
+            raise BadMessage(BAD_VALUE, f"{what} {v!r}")
+
+
+def _text(what: str, value: str | None) -> None:
+    if value is not None and len(value) > limits.MAX_TEXT:
+        raise BadMessage(TOO_LARGE, f"{what}: {len(value)} characters")
+
+
+def _cells(arr: Array) -> int:
+    n = 1
+    for s in arr.shape:
+        if s < 0:
+            raise BadMessage(BAD_ARRAY, f"negative shape {arr.shape}")
+        n *= s
+    return n
+
+
+def check_bounds(msg: Message) -> None:
+    """The caps of `shared.limits` and the value domains of one decoded message."""
+    if isinstance(msg, SensorReport):
+        try:
+            check_id(msg.agent_id, "agent id")
+        except ContractError as e:
+            raise BadMessage(BAD_ID, str(e)) from None
+        _finite("report", msg.east_m, msg.north_m, msg.up_m, msg.vel_east_mps, msg.vel_north_mps, msg.battery_pct,
+                msg.water_l, msg.sent_s)
+        _text("state", msg.state)
+        _text("activity_id", msg.activity_id)
+        if msg.fire is not None:
+            f = msg.fire
+            _finite("fire patch", f.origin_east_m, f.origin_north_m, f.cell_m)
+            if f.cell_m <= 0:
+                raise BadMessage(BAD_VALUE, f"fire patch cell_m {f.cell_m}")
+            if _cells(f.intensity) > limits.MAX_FIRE_PATCH_CELLS:
+                raise BadMessage(TOO_LARGE, f"fire patch {f.intensity.shape}")
+        if len(msg.detections) > limits.MAX_DETECTIONS:
+            raise BadMessage(TOO_LARGE, f"{len(msg.detections)} detections")
+    elif isinstance(msg, TrajectoryBatch):
+        try:
+            check_id(msg.agent_id, "agent id")
+        except ContractError as e:
+            raise BadMessage(BAD_ID, str(e)) from None
+        if msg.episode < 0 or not 0 <= msg.part < limits.MAX_TRAJECTORY_PARTS:
+            raise BadMessage(BAD_VALUE, f"episode {msg.episode} part {msg.part}")
+        n = msg.actions.shape[0] if msg.actions.shape else 1
+        if n > limits.MAX_TRAJECTORY_TRANSITIONS or _cells(msg.obs) > (limits.MAX_TRAJECTORY_TRANSITIONS + 1) * 1024:
+            raise BadMessage(TOO_LARGE, f"{n} transitions")
+        for a in (msg.actions, msg.logp, msg.rewards):
+            if _cells(a) > limits.MAX_TRAJECTORY_TRANSITIONS:
+                raise BadMessage(TOO_LARGE, f"array {a.shape}")
+    elif isinstance(msg, Assignment):
+        if len(msg.activities) > limits.MAX_ACTIVITIES:
+            raise BadMessage(TOO_LARGE, f"{len(msg.activities)} activities")
+        for act in msg.activities:
+            _finite("activity", act.target_east_m, act.target_north_m, act.radius_m)
+            _text("activity id", act.id)
+    elif isinstance(msg, (PolicyBlob, DetectorBlob)):
+        if len(msg.onnx) > limits.MAX_BLOB_BYTES:
+            raise BadMessage(TOO_LARGE, f"blob of {len(msg.onnx)} bytes")
+    elif isinstance(msg, AgentStatus):
+        if len(msg.policy_versions) > limits.MAX_POLICY_VERSIONS_ENTRIES:
+            raise BadMessage(TOO_LARGE, f"{len(msg.policy_versions)} policy versions")
+        _text("state", msg.state)
+        _text("event", msg.event)
+    elif isinstance(msg, StationStatus):
+        if len(msg.policy_versions) > limits.MAX_POLICY_VERSIONS_ENTRIES:
+            raise BadMessage(TOO_LARGE, f"{len(msg.policy_versions)} policy versions")
+    elif isinstance(msg, AgentCommand):
+        _text("reason", msg.reason)
 
 
 def pack_array(a: np.ndarray) -> Array:

@@ -11,8 +11,9 @@ from __future__ import annotations
 
 import json
 import logging
-import queue
 import socket
+import threading
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -62,31 +63,85 @@ def loopback_pair_configs(port: int | None = None) -> tuple[TransportConfig, Tra
 
 
 class Inbox:
-    """Samples (key, payload bytes) queued by Zenoh threads, drained by the owner's loop."""
+    """Samples (key, payload bytes) queued by Zenoh threads, drained by the owner's loop.
 
-    def __init__(self) -> None:
-        self._q: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
+    Bounded by `max_messages` and `max_bytes` (None: unbounded, for the agent side that
+    drains every tick). When a push would exceed a bound, `policy` decides what goes:
+    "drop_oldest" (fresh data matters: reports) evicts queued samples from the front,
+    "drop_newest" (order matters: trajectory parts) refuses the new one. Every sample
+    dropped is counted in `dropped`; `on_drop(key)` is called for each (outside the lock).
+    A single payload larger than `max_bytes` is always refused.
+    """
+
+    POLICIES = ("drop_oldest", "drop_newest")
+
+    def __init__(self, max_messages: int | None = None, max_bytes: int | None = None,
+                 policy: str = "drop_oldest", on_drop: Callable[[str], None] | None = None) -> None:
+        if policy not in self.POLICIES:
+            raise ValueError(f"inbox policy must be one of {self.POLICIES}, got {policy!r}")
+        if (max_messages is not None and max_messages < 1) or (max_bytes is not None and max_bytes < 1):
+            raise ValueError("inbox bounds must be >= 1")
+        self.max_messages = max_messages
+        self.max_bytes = max_bytes
+        self.policy = policy
+        self.on_drop = on_drop
+        self.dropped = 0
+        self._q: deque[tuple[str, bytes]] = deque()
+        self._bytes = 0
+        self._cv = threading.Condition()
+
+    def _full(self, extra_bytes: int) -> bool:
+        return ((self.max_messages is not None and len(self._q) + 1 > self.max_messages)
+                or (self.max_bytes is not None and self._bytes + extra_bytes > self.max_bytes))
 
     def push(self, key: str, payload: bytes) -> None:
-        self._q.put((key, payload))
+        dropped: list[str] = []
+        with self._cv:
+            n = len(payload)
+            if self.max_bytes is not None and n > self.max_bytes:
+                dropped.append(key)
+            elif self.policy == "drop_newest" and self._full(n):
+                dropped.append(key)
+            else:
+                while self._q and self._full(n):
+                    old_key, old = self._q.popleft()
+                    self._bytes -= len(old)
+                    dropped.append(old_key)
+                self._q.append((key, payload))
+                self._bytes += n
+                self._cv.notify()
+            self.dropped += len(dropped)
+        if self.on_drop is not None:
+            for k in dropped:
+                self.on_drop(k)
 
     def get(self, timeout_s: float | None = None) -> tuple[str, bytes] | None:
-        try:
-            return self._q.get(timeout=timeout_s) if timeout_s else self._q.get_nowait()
-        except queue.Empty:
-            return None
+        with self._cv:
+            if not self._q and timeout_s:
+                self._cv.wait_for(lambda: bool(self._q), timeout=timeout_s)
+            if not self._q:
+                return None
+            key, payload = self._q.popleft()
+            self._bytes -= len(payload)
+            return key, payload
 
     def drain(self, limit: int = 1_000_000) -> list[tuple[str, bytes]]:
         out: list[tuple[str, bytes]] = []
-        while len(out) < limit:
-            try:
-                out.append(self._q.get_nowait())
-            except queue.Empty:
-                break
+        with self._cv:
+            while self._q and len(out) < limit:
+                item = self._q.popleft()
+                self._bytes -= len(item[1])
+                out.append(item)
         return out
 
+    @property
+    def queued_bytes(self) -> int:
+        with self._cv:
+            return self._bytes
+
     def __len__(self) -> int:
-        return self._q.qsize()
+        with self._cv:
+            return len(self._q)
 
 
 QueryHandler = Callable[[str, str], list[tuple[str, bytes]]]

@@ -28,3 +28,25 @@ def wait_until(cond: Callable[[], bool], timeout_s: float = 10.0, poll: Callable
             return True
         time.sleep(0.01)
     return False
+
+
+@pytest.fixture(scope="session")
+def _seeded_bank_template(tmp_path_factory: pytest.TempPathFactory):
+    """A policy bank seeded once per test session, with a briefly trained seed actor (the real
+    seed's behaviour cloning takes tens of seconds; tests of the plumbing do not need it)."""
+    from ground_station.phase2.bank import PolicyBank
+    from ground_station.phase2.seed import seed_actor
+
+    root = tmp_path_factory.mktemp("bank-template") / "bank"
+    PolicyBank(root).ensure_seeded(lambda: seed_actor(seed=0, steps=50), created_s=0.0)
+    return root
+
+
+@pytest.fixture
+def seeded_bank(_seeded_bank_template, tmp_path):
+    """A fresh copy of a seeded bank directory for one test (what `Station` would seed itself)."""
+    import shutil
+
+    dst = tmp_path / "bank"
+    shutil.copytree(_seeded_bank_template, dst)
+    return dst

@@ -91,7 +91,7 @@ def test_detector_hotspots_ride_in_the_report() -> None:
 
 
 @pytest.mark.timeout(120)
-def test_agent_started_before_the_station_gets_its_policies(tmp_path) -> None:
+def test_agent_started_before_the_station_gets_its_policies(seeded_bank) -> None:
     """Announcements made while the agent could not hear them are caught up when a station appears."""
     import threading
 
@@ -108,7 +108,7 @@ def test_agent_started_before_the_station_gets_its_policies(tmp_path) -> None:
         link.poll()
         assert link.store.versions() == {}
         with ZenohTransport(st_cfg) as st_t:
-            station = Station(StationConfig(bank_dir=str(tmp_path / "bank")), st_t, ManualClock())
+            station = Station(StationConfig(bank_dir=str(seeded_bank)), st_t, ManualClock())
             stop = threading.Event()
             th = threading.Thread(target=station.run, args=(stop,), daemon=True)
             th.start()

@@ -47,7 +47,7 @@ def frames(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, tuple[float,
 
 
 @pytest.mark.timeout(120)
-def test_detector_is_fetched_verified_and_hot_swapped_over_zenoh(tmp_path: Path, frames, caplog) -> None:
+def test_detector_is_fetched_verified_and_hot_swapped_over_zenoh(tmp_path: Path, seeded_bank: Path, frames, caplog) -> None:
     caplog.set_level(logging.WARNING, logger="ground_station.detector.releases")
     folder, (east, north) = frames
     releases = tmp_path / "releases"
@@ -57,7 +57,7 @@ def test_detector_is_fetched_verified_and_hot_swapped_over_zenoh(tmp_path: Path,
 
     st_cfg, ag_cfg = loopback_pair_configs()
     with ZenohTransport(st_cfg) as st_t, ZenohTransport(ag_cfg) as ag_t:
-        station = Station(StationConfig(bank_dir=str(tmp_path / "bank"), detector_dir=str(releases), status_period_s=0.1,
+        station = Station(StationConfig(bank_dir=str(seeded_bank), detector_dir=str(releases), status_period_s=0.1,
                                         round_timeout_s=0.5), st_t, ManualClock())
         assert station.detectors is not None and station.detectors.latest.manifest.version == 1
         statuses = st_t.inbox(keys.agent_status("cam-1"))
@@ -142,7 +142,7 @@ def test_detector_is_fetched_verified_and_hot_swapped_over_zenoh(tmp_path: Path,
 
 
 @pytest.mark.timeout(120)
-def test_late_station_restarted_agent_and_camera_less_agent(tmp_path: Path, frames) -> None:
+def test_late_station_restarted_agent_and_camera_less_agent(tmp_path: Path, seeded_bank: Path, frames) -> None:
     folder, (east, north) = frames
     releases = tmp_path / "releases"
     write_release(releases, 1, oracle_detector())
@@ -155,7 +155,7 @@ def test_late_station_restarted_agent_and_camera_less_agent(tmp_path: Path, fram
         early = EdgeAgent(decode_agent_config({**base, "agent": {"id": "early-1"}, "camera": {"source": str(folder)}}),
                           ag_t, SteppingClock(), PolicyStore())
         assert not early.link.fetch_detector_latest() and early.detectors.version == 0
-        Station(StationConfig(bank_dir=str(tmp_path / "bank"), detector_dir=str(releases)), st_t, ManualClock())
+        Station(StationConfig(bank_dir=str(seeded_bank), detector_dir=str(releases)), st_t, ManualClock())
         assert wait_until(lambda: early.detectors.version == 1, 10.0, poll=early.link.poll)
         early.close_camera()
         cam = EdgeAgent(decode_agent_config({**base, "agent": {"id": "cam-2"},

@@ -26,9 +26,9 @@ GARBAGE = b"\x93\x01\x02not-a-message"
 
 
 @pytest.fixture
-def station_and_agent(zenoh_pair, tmp_path: Path):
+def station_and_agent(zenoh_pair, seeded_bank: Path):
     st_t, ag_t = zenoh_pair
-    station = Station(StationConfig(bank_dir=str(tmp_path / "bank"), round_timeout_s=0.5), st_t, ManualClock())
+    station = Station(StationConfig(bank_dir=str(seeded_bank), round_timeout_s=0.5), st_t, ManualClock())
     stop = threading.Event()
     th = threading.Thread(target=station.run, args=(stop,), daemon=True)
     th.start()
@@ -115,11 +115,11 @@ def _acts():
 
 
 @pytest.mark.timeout(120)
-def test_policy_bank_survives_a_station_restart(tmp_path: Path) -> None:
+def test_policy_bank_survives_a_station_restart(seeded_bank: Path) -> None:
     from shared.messages import PolicyBlob
     from shared.transport import ZenohTransport, loopback_pair_configs
 
-    cfg = StationConfig(bank_dir=str(tmp_path / "bank"))
+    cfg = StationConfig(bank_dir=str(seeded_bank))
     traj = example_messages()["trajectory"]
     st_cfg, ag_cfg = loopback_pair_configs()
     with ZenohTransport(st_cfg) as t:
@@ -140,13 +140,13 @@ def test_policy_bank_survives_a_station_restart(tmp_path: Path) -> None:
 
 
 @pytest.mark.timeout(120)
-def test_departed_agents_leave_the_fleet(tmp_path: Path) -> None:
+def test_departed_agents_leave_the_fleet(seeded_bank: Path) -> None:
     """An agent whose liveliness token disappears (link closed, process killed) stops holding up rounds."""
     from shared.transport import ZenohTransport, loopback_pair_configs
 
     st_cfg, ag_cfg = loopback_pair_configs()
     with ZenohTransport(st_cfg) as st_t:
-        station = Station(StationConfig(bank_dir=str(tmp_path / "bank")), st_t, ManualClock())
+        station = Station(StationConfig(bank_dir=str(seeded_bank)), st_t, ManualClock())
         with ZenohTransport(ag_cfg) as ag_t:
             rt = AgentRuntime(["dp-00001"], [Group.MEDIUM], SimulatedVehicleArray.from_groups([Group.MEDIUM], np.zeros((1, 2))),
                               NullFireSensor(), NullEnvironmentSensor(), PolicyStore(), np.random.default_rng(0))

@@ -1,0 +1,64 @@
+"""Size caps on everything that enters over the network: the one source of truth.
+
+`shared.codec.decode_ingress` applies the payload caps before decoding and the content
+caps after; the station and the agents import the same numbers, so a sender built from
+this checkout never produces what a receiver refuses. Each cap is far above what the
+software sends (an 11x11 fire patch, ~60 transitions per agent per 300 s episode, ONNX
+policies of ~40 kB and detectors of a few MB) and far below what would hurt a station.
+"""
+
+from __future__ import annotations
+
+MAX_FIRE_PATCH_CELLS = 64 * 64
+"""Cells of one report's fire patch (the swarm and the detector send 11 x 11)."""
+
+MAX_DETECTIONS = 256
+"""Hotspot detections in one report."""
+
+MAX_TRAJECTORY_TRANSITIONS = 4096
+"""Transitions (actions) in one TrajectoryBatch."""
+
+MAX_TRANSITIONS_PER_AGENT_EPISODE = 8192
+"""Transitions one agent may contribute to one episode, all its parts together (the station
+drops the parts beyond it)."""
+
+MAX_TRAJECTORY_PARTS = 256
+"""Parts one agent may upload for one episode."""
+
+MAX_BLOB_BYTES = 64 * 1024 * 1024
+"""ONNX bytes of one policy or detector blob."""
+
+MAX_ACTIVITIES = 16
+"""Activities in one assignment (kappa(a) is 1 in this build)."""
+
+MAX_POLICY_VERSIONS_ENTRIES = 64
+"""Entries of the `policy_versions`/`drops` maps of a status message."""
+
+MAX_TEXT = 256
+"""Characters of free text (states, events, reasons, activity ids)."""
+
+MAX_PAYLOAD_BYTES: dict[str, int] = {
+    "report": 256 * 1024,
+    "trajectory": 4 * 1024 * 1024,
+    "agent_status": 16 * 1024,
+    "assignment": 64 * 1024,
+    "agent_command": 4 * 1024,
+    "station_status": 1024 * 1024,
+    "policy_announcement": 16 * 1024,
+    "detector_announcement": 16 * 1024,
+    "policy_blob": MAX_BLOB_BYTES + 64 * 1024,
+    "detector_blob": MAX_BLOB_BYTES + 64 * 1024,
+}
+"""Encoded bytes per message kind (the `kind` tag), checked before any decoding."""
+
+MAX_ANY_PAYLOAD_BYTES = max(MAX_PAYLOAD_BYTES.values())
+
+# Station inboxes (Zenoh threads queue, the service loop drains): bounded by count and bytes.
+REPORT_INBOX_MAX_MESSAGES = 50_000
+REPORT_INBOX_MAX_BYTES = 128 * 1024 * 1024
+TRAJECTORY_INBOX_MAX_MESSAGES = 50_000
+TRAJECTORY_INBOX_MAX_BYTES = 512 * 1024 * 1024
+
+MAX_PENDING_ROUNDS = 8
+"""Report rounds (distinct report times) the station keeps open at once; the oldest is
+planned with what it has when a newer one would exceed this."""
