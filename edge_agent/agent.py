@@ -38,6 +38,7 @@ from edge_agent.vehicle.base import Vehicle
 from edge_agent.vehicle.simulated import SimulatedVehicleArray
 from edge_agent.vehicle.single import SingleVehicleArray, VehicleLoop
 from shared.clock import Clock
+from shared.signing import StationTrust
 from shared.transport import ZenohTransport
 
 if TYPE_CHECKING:
@@ -78,7 +79,8 @@ def make_vehicle(cfg: AgentConfig, clock: Clock) -> Vehicle:
                          pump_on_pwm=v.pump_on_pwm, pump_off_pwm=v.pump_off_pwm)
 
 
-def build_camera_sensor(cfg: AgentConfig, alt_m: Callable[[], float]) -> tuple[FireSensor, DetectorStore, CameraSource]:
+def build_camera_sensor(cfg: AgentConfig, alt_m: Callable[[], float],
+                        trust: StationTrust | None = None) -> tuple[FireSensor, DetectorStore, CameraSource]:
     """The `[camera]` section as a fire sensor: (DetectorFireSensor, its DetectorStore, the source).
 
     `alt_m()` is the drone's current height above home (the camera's above flat ground).
@@ -103,7 +105,8 @@ def build_camera_sensor(cfg: AgentConfig, alt_m: Callable[[], float]) -> tuple[F
             return CameraPose(float(pos_en_m[0]), float(pos_en_m[1]), alt_m(), c.yaw_deg)
 
         sensor = DetectorFireSensor(None, source, model, pose_fn=pose)
-        store = DetectorStore(Path(c.detector_cache_dir) if c.detector_cache_dir else None, on_swap=sensor.swap)
+        store = DetectorStore(Path(c.detector_cache_dir) if c.detector_cache_dir else None, on_swap=sensor.swap,
+                              trust=trust)
         if c.detector_dir:
             store.load_local(Path(c.detector_dir))
     except BaseException:
@@ -129,11 +132,18 @@ class EdgeAgent:
         self.cfg = cfg
         self.clock = clock
         self.fence = build_fence(cfg)
+        self.trust = cfg.security.trust()
+        if not store.trust.enabled:
+            store.trust = self.trust
+        if not self.trust.enabled:
+            log.warning("no station public key configured (security.station_public_key): policies, detectors, "
+                        "assignments and commands from the network will all be refused")
         self.camera_source: CameraSource | None = None
         self.detectors: DetectorStore | None = None
         if fire_sensor is None and cfg.camera.enabled:
             # First, before any vehicle thread starts: a camera that does not open stops the agent here.
-            fire_sensor, self.detectors, self.camera_source = build_camera_sensor(cfg, lambda: float(self.vehicles.alt[0]))
+            fire_sensor, self.detectors, self.camera_source = build_camera_sensor(
+                cfg, lambda: float(self.vehicles.alt[0]), self.trust)
         self._loop: VehicleLoop | None = None
         self.single: SingleVehicleArray | None = None
         if cfg.vehicle.backend == "mavsdk" or vehicle is not None:
@@ -150,7 +160,7 @@ class EdgeAgent:
                                     env_sensor or NullEnvironmentSensor(), store, np.random.default_rng(cfg.agent.seed),
                                     runtime_config(cfg, self.fence))
         self.link = AgentLink(transport, self.runtime, store, clock=clock, radio=self._radio(cfg, clock),
-                              detectors=self.detectors)
+                              detectors=self.detectors, trust=self.trust)
         self._started_s: float | None = None
         self._last_reason = FailsafeReason.NONE
 

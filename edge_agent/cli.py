@@ -9,7 +9,6 @@ from __future__ import annotations
 import argparse
 import logging
 import signal
-import sys
 import threading
 from pathlib import Path
 from typing import Any
@@ -18,7 +17,8 @@ from edge_agent.agent import EdgeAgent
 from edge_agent.config import AgentConfig, load_agent_config
 from edge_agent.policy.store import PolicyStore
 from shared.clock import WallClock
-from shared.errors import ConfigError, FirefleetError, VehicleError
+from shared.cliutil import LOG_LEVELS, OneLineParser, fail, positive_float
+from shared.errors import ConfigError, FirefleetError, TransportError, VehicleError
 from shared.groups import Group
 from shared.transport import TransportConfig, ZenohTransport
 
@@ -26,7 +26,7 @@ log = logging.getLogger(__name__)
 
 
 def build_parser(prog: str = "firefleet agent") -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=prog, description=(
+    p = OneLineParser(prog=prog, description=(
         "Run one Firefleet edge agent: it reports every 15 s, takes assignments from the ground "
         "station, flies them with the ONNX policy for its (group, activity) and uploads its "
         "trajectories. Failsafes (station link loss, geofence, battery reserve, empty tank) run "
@@ -44,15 +44,18 @@ def build_parser(prog: str = "firefleet agent") -> argparse.ArgumentParser:
     p.add_argument("--zenoh-config", type=Path, help="Zenoh JSON5 config file: routers, TLS, ACL (zenoh.config_file)")
     p.add_argument("--home", nargs=2, type=float, default=None, metavar=("EAST_M", "NORTH_M"),
                    help="home / refill point in metres about the incident origin (home.east_m, home.north_m)")
-    p.add_argument("--episode-s", type=float, default=None, help="seconds between trajectory uploads (agent.episode_s; default 300)")
-    p.add_argument("--duration-s", type=float, default=None, help="stop after this many seconds (default: run until Ctrl-C)")
+    p.add_argument("--episode-s", type=positive_float, default=None, help="seconds between trajectory uploads (agent.episode_s; default 300)")
+    p.add_argument("--duration-s", type=positive_float, default=None, help="stop after this many seconds (default: run until Ctrl-C)")
     p.add_argument("--policy-cache", type=Path, default=None, help="directory to keep verified policies across restarts (agent.policy_cache_dir)")
     p.add_argument("--camera", default=None, metavar="SOURCE",
                    help="camera for the onboard fire detector: device index, /dev/video0, GStreamer pipeline, image "
                         "directory, video or .mcap file (camera.source; default none)")
     p.add_argument("--detector-dir", type=Path, default=None,
                    help="local detector release directory; default: the detector the station serves (camera.detector_dir)")
-    p.add_argument("--log-level", default="INFO", help="logging level (default INFO)")
+    p.add_argument("--station-public-key", default=None, metavar="HEX|PATH",
+                   help="the ground station's Ed25519 public key, 64 hex characters or a station.pub file "
+                        "(security.station_public_key); without it nothing from the network is accepted")
+    p.add_argument("--log-level", default="INFO", type=str.upper, choices=LOG_LEVELS, help="logging level (default INFO)")
     return p
 
 
@@ -66,6 +69,7 @@ def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:
                   "config_file": str(args.zenoh_config) if args.zenoh_config else None},
         "home": {"east_m": args.home[0], "north_m": args.home[1]} if args.home else {},
         "camera": {"source": args.camera, "detector_dir": str(args.detector_dir) if args.detector_dir else None},
+        "security": {"station_public_key": args.station_public_key},
     }
 
 
@@ -80,17 +84,25 @@ def main(argv: list[str] | None = None, prog: str = "firefleet agent") -> int:
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
         cfg = load_agent_config(args.config, overrides_from_args(args))
+        if cfg.zenoh.config_file and not Path(cfg.zenoh.config_file).is_file():
+            raise ConfigError(f"`zenoh.config_file` (--zenoh-config) {cfg.zenoh.config_file}: no such file")
+        store = PolicyStore(Path(cfg.agent.policy_cache_dir) if cfg.agent.policy_cache_dir else None,
+                            trust=cfg.security.trust())
     except ConfigError as e:
-        print(f"{prog}: {e}", file=sys.stderr)
-        return 2
+        return fail(prog, e)
+    except OSError as e:
+        return fail(prog, f"`agent.policy_cache_dir` {cfg.agent.policy_cache_dir}: {e.strerror or e}")
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    cache = Path(cfg.agent.policy_cache_dir) if cfg.agent.policy_cache_dir else None
+    try:
+        transport = ZenohTransport(transport_config(cfg)).open()
+    except TransportError as e:
+        return fail(prog, e)
     log.info("agent %s (%s, %s vehicle)", cfg.agent.id, cfg.agent.group, cfg.vehicle.backend)
     try:
-        with ZenohTransport(transport_config(cfg)) as transport:
-            agent = EdgeAgent(cfg, transport, WallClock(), PolicyStore(cache))
+        with transport:
+            agent = EdgeAgent(cfg, transport, WallClock(), store)
             agent.run(stop)
     except VehicleError as e:
         # Exit non-zero so systemd (Restart=on-failure) tries again.

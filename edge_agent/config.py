@@ -2,7 +2,8 @@
 
 Decoded from TOML (`firefleet agent --config agent.toml`) into msgspec Structs that reject
 unknown keys; the error names the key, e.g. "agent.toml: unknown key `vehicle.ulr`".
-`deploy/rpi/agent.example.toml` is the commented example a test decodes.
+`deploy/rpi/agent.example.toml` is the commented example a test decodes. Sections: agent,
+vehicle, zenoh, home, geofence, failsafe, radio, camera, security.
 Frames: positions are ENU metres about the incident origin every drone and the station share;
 altitudes are metres above the drone's home.
 """
@@ -24,6 +25,10 @@ from shared.ids import check_id
 from shared.units import REPORT_PERIOD_S
 
 Backend = Literal["simulated", "mavsdk"]
+
+
+def _positive(v: float) -> bool:
+    return math.isfinite(v) and v > 0
 
 
 class AgentSection(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
@@ -49,12 +54,17 @@ class AgentSection(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     def __post_init__(self) -> None:
         try:
             check_id(self.id, "agent id")
+        except ContractError as e:
+            raise ValueError(f"id must be one key chunk: {e}") from None
+        try:
             Group.parse(self.group)
-        except (ContractError, ValueError) as e:
-            raise ValueError(str(e)) from None
+        except ValueError as e:
+            raise ValueError(f"group must be small, medium or large: {e}") from None
         for name in ("decision_period_s", "report_period_s", "episode_s", "tick_s"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0")
+            if not _positive(getattr(self, name)):
+                raise ValueError(f"{name} must be a finite number > 0")
+        if self.duration_s is not None and not _positive(self.duration_s):
+            raise ValueError("duration_s must be a finite number > 0 (leave it out to run until stopped)")
 
 
 class VehicleSection(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
@@ -79,6 +89,9 @@ class VehicleSection(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     def __post_init__(self) -> None:
         if not self.takeoff_alt_m > 0:
             raise ValueError("takeoff_alt_m must be > 0")
+        for name in ("connect_timeout_s", "call_timeout_s"):
+            if not _positive(getattr(self, name)):
+                raise ValueError(f"{name} must be a finite number > 0")
 
 
 class ZenohSection(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
@@ -93,6 +106,10 @@ class ZenohSection(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     lease_ms: int | None = None
     """Zenoh session lease: a vanished station is noticed after about this long (default 10 s)."""
 
+    def __post_init__(self) -> None:
+        if self.lease_ms is not None and self.lease_ms <= 0:
+            raise ValueError("lease_ms must be > 0")
+
 
 class HomeSection(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     east_m: float = 0.0
@@ -103,6 +120,12 @@ class HomeSection(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     """Within this distance of home a drone counts as home (refill; RTL lands)."""
     refill_time_s: float = 20.0
     """How long a refill at home takes."""
+
+    def __post_init__(self) -> None:
+        if not _positive(self.radius_m):
+            raise ValueError("radius_m must be a finite number > 0")
+        if not (math.isfinite(self.refill_time_s) and self.refill_time_s >= 0):
+            raise ValueError("refill_time_s must be a finite number >= 0")
 
 
 def _default_polygon() -> list[tuple[float, float]]:
@@ -140,6 +163,10 @@ class FailsafeSection(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     """A battery RTL ends only when the battery reads above this (a fresh pack)."""
 
     def __post_init__(self) -> None:
+        for name in ("link_hold_after_s", "link_rtl_after_s", "battery_margin_pct", "battery_drain_pct_per_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0")
         if self.link_rtl_after_s < self.link_hold_after_s:
             raise ValueError("link_rtl_after_s must be >= link_hold_after_s")
 
@@ -196,6 +223,33 @@ class CameraSection(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
         return bool(self.source.strip())
 
 
+class SecuritySection(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    station_public_key: str | list[str] = ""
+    """The ground station's Ed25519 public key: 64 hex characters, or the path of the
+    `station.pub` that `firefleet ground keygen` (or the station's first start) wrote. A list
+    trusts several (key rotation, docs/security.md). Policies, detectors, assignments,
+    commands, announcements and the station status must be signed by one of them; empty:
+    nothing from the network is accepted (the drone flies only on its failsafes)."""
+    max_version_jump: int = 1000
+    """A policy or detector more than this many versions past the installed one is refused."""
+
+    def __post_init__(self) -> None:
+        if self.max_version_jump < 1:
+            raise ValueError("max_version_jump must be >= 1")
+        from shared.signing import StationTrust
+
+        try:
+            StationTrust.parse(self.station_public_key)
+        except ConfigError as e:
+            raise ValueError(f"station_public_key must be 64 hex characters or a key file: {e}") from None
+
+    def trust(self):
+        """The `shared.signing.StationTrust` of this section."""
+        from shared.signing import StationTrust
+
+        return StationTrust.parse(self.station_public_key, self.max_version_jump)
+
+
 class AgentConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     """Everything `firefleet agent` needs; every section and key is optional."""
 
@@ -207,6 +261,7 @@ class AgentConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     failsafe: FailsafeSection = msgspec.field(default_factory=FailsafeSection)
     radio: RadioSection = msgspec.field(default_factory=RadioSection)
     camera: CameraSection = msgspec.field(default_factory=CameraSection)
+    security: SecuritySection = msgspec.field(default_factory=SecuritySection)
 
     @property
     def group(self) -> Group:
@@ -219,6 +274,7 @@ class AgentConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
 
 _UNKNOWN = re.compile(r"Object contains unknown field `(?P<key>[^`]+)`(?: - at `\$(?P<at>[^`]*)`)?")
 _AT = re.compile(r"^(?P<msg>.*?) - at `\$(?P<at>[^`]*)`$")
+_FIELD_FIRST = re.compile(r"^(?P<field>[a-z][a-z0-9_]*) (?P<rest>must .*)$")
 
 
 def _dotted(at: str) -> str:
@@ -233,7 +289,11 @@ def _explain(e: msgspec.ValidationError, source: str) -> str:
         return f"{source}: unknown key `{at + '.' if at else ''}{m.group('key')}`"
     m = _AT.match(text)
     if m:
-        return f"{source}: `{_dotted(m.group('at'))}`: {m.group('msg')}"
+        at, msg = _dotted(m.group("at")), m.group("msg")
+        f = _FIELD_FIRST.match(msg)  # "tick_s must be > 0" raised by a section's __post_init__
+        if f:
+            return f"{source}: `{at}.{f.group('field')}`: {msg}"
+        return f"{source}: `{at}`: {msg}"
     return f"{source}: {text}"
 
 

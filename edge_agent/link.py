@@ -11,6 +11,14 @@ follows `detector/latest` announcements, and installs a newer blob only after ev
 `FireDetector` applies; a rejected one is counted as "detector_blob/<reason>" and the
 detector in use stays. Without a store (no camera) the link does not even subscribe.
 
+Only the station steers (schema 1.3): assignments, operator commands, policy and
+detector announcements and the station status must carry the station's Ed25519 signature
+(`shared.signing`), verified with the keys of `trust` (default: the policy store's); the
+rest is dropped and counted as "<kind>/<reason>" (no_key, unsigned, bad_signature). An
+assignment for an older round than the agent's last one, or a command whose `seq` is not
+above the last one obeyed, is a replay ("<kind>/replayed"). Policy and detector blobs are
+verified by their stores (signature, version replay and jump).
+
 Station presence: the link watches every station's liveliness token
 (`keys.ALL_STATION_ALIVE`); `station_present` and `station_last_seen_s` (on the injected
 clock, updated by `poll()`) feed the runtime's link-loss failsafe.
@@ -38,6 +46,7 @@ from shared.messages import (
     header,
 )
 from shared.clock import Clock
+from shared.signing import REPLAYED, SignatureRejected, StationTrust
 from shared.transport import Inbox, ZenohTransport
 
 if TYPE_CHECKING:
@@ -50,8 +59,12 @@ log = logging.getLogger(__name__)
 class AgentLink:
     def __init__(self, transport: ZenohTransport, runtime: AgentRuntime, store: PolicyStore,
                  id_prefix: str | None = None, fetch_timeout_s: float = 5.0, clock: Clock | None = None,
-                 radio: "RadioFallback | None" = None, detectors: "DetectorStore | None" = None) -> None:
+                 radio: "RadioFallback | None" = None, detectors: "DetectorStore | None" = None,
+                 trust: StationTrust | None = None) -> None:
         self.t = transport
+        self.trust = trust if trust is not None else store.trust
+        """The station keys control messages must be signed with."""
+        self._last_command_seq: dict[str, int] = {}
         self.clock = clock
         self.rt = runtime
         self.store = store
@@ -132,6 +145,10 @@ class AgentLink:
             msg = self._addressed("assignment", key, payload, Assignment)
             if msg is None:
                 continue
+            i = self.rt.index.get(msg.agent_id)
+            if i is not None and msg.round_s < self.rt.last_round_s[i]:
+                self.drops.drop("assignment", REPLAYED, f"round {msg.round_s} after {self.rt.last_round_s[i]}")
+                continue
             if not self.rt.on_assignment(msg):
                 self.drops.drop("assignment", codec.UNKNOWN_AGENT, msg.agent_id)
                 continue
@@ -139,15 +156,12 @@ class AgentLink:
         for key, payload in self.commands_in.drain():
             self._on_command(key, payload)
         for key, payload in self.station_in.drain():
-            try:
-                self.latest_station = codec.decode_ingress(payload, StationStatus)
-            except BadMessage as e:
-                self.drops.drop("station_status", e.reason, e.detail)
+            st = self._signed_ingress("station_status", payload, StationStatus)
+            if st is not None:
+                self.latest_station = st
         for key, payload in self.policy_in.drain():
-            try:
-                ann = codec.decode_ingress(payload, PolicyAnnouncement)
-            except BadMessage as e:
-                self.drops.drop("policy_announcement", e.reason, e.detail)
+            ann = self._signed_ingress("policy_announcement", payload, PolicyAnnouncement)
+            if ann is None:
                 continue
             m = ann.manifest
             if self.store.version(m.group, m.activity_type) < m.version:
@@ -159,21 +173,29 @@ class AgentLink:
             self._detector_refetch = False
             self.fetch_detector_latest()
         for key, payload in self.detector_in.drain():
-            try:
-                dann = codec.decode_ingress(payload, DetectorAnnouncement)
-            except BadMessage as e:
-                self.drops.drop("detector_announcement", e.reason, e.detail)
+            dann = self._signed_ingress("detector_announcement", payload, DetectorAnnouncement)
+            if dann is None:
                 continue
             if self.detectors is not None and self.detectors.follows_station and self.detectors.version < dann.manifest.version:
                 self.fetch_detector(keys.detector_blob(dann.manifest.version))
 
-    def _addressed(self, where: str, key: str, payload: bytes, kind: type):
-        """Decode a message sent to one agent; None (counted) if bad or addressed to another agent."""
+    def _signed_ingress(self, where: str, payload: bytes, kind: type, agent_in_key: str | None = None):
+        """Decode a station message and verify its signature; None (counted) if either fails."""
         try:
-            return codec.decode_ingress(payload, kind, agent_in_key=keys.chunk(key, keys.AGENT_ID_CHUNK))
+            msg = codec.decode_ingress(payload, kind, agent_in_key=agent_in_key)
+            self.trust.verify(msg)
         except BadMessage as e:
             self.drops.drop(where, e.reason, e.detail)
             return None
+        except SignatureRejected as e:
+            self.drops.drop(where, e.reason, str(e))
+            return None
+        return msg
+
+    def _addressed(self, where: str, key: str, payload: bytes, kind: type):
+        """Decode a signed message sent to one agent; None (counted) if bad, unsigned or addressed
+        to another agent."""
+        return self._signed_ingress(where, payload, kind, agent_in_key=keys.chunk(key, keys.AGENT_ID_CHUNK))
 
     def _on_command(self, key: str, payload: bytes) -> None:
         msg = self._addressed("command", key, payload, AgentCommand)
@@ -183,11 +205,16 @@ class AgentLink:
         if i is None:
             self.drops.drop("command", codec.UNKNOWN_AGENT, msg.agent_id)
             return
+        last = self._last_command_seq.get(msg.agent_id)
+        if last is not None and msg.seq <= last:
+            self.drops.drop("command", REPLAYED, f"seq {msg.seq} after {last}")
+            return
         try:
             self.rt.apply_operator_command(i, msg.command.value)
         except ValueError as e:
             self.drops.drop("command", "bad_command", str(e))
             return
+        self._last_command_seq[msg.agent_id] = msg.seq
         self.commands_received += 1
         log.warning("operator command %s for %s (%s)", msg.command.value, msg.agent_id, msg.reason)
         self.send_status(f"command {msg.command.value}")
@@ -206,7 +233,7 @@ class AgentLink:
                     installed += 1
                     self.send_status(f"policy {blob.manifest.group.key}/{blob.manifest.activity_type.key} v{blob.manifest.version}")
             except PolicyRejected as e:
-                self.drops.drop("policy_blob", "rejected", str(e))
+                self.drops.drop("policy_blob", e.reason, str(e))
         return installed
 
     def fetch_all_latest(self) -> int:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 import threading
 import time
@@ -21,6 +22,9 @@ from ground_station.station import Station
 from shared import codec, keys
 from shared.clock import WallClock
 from shared.messages import StationStatus
+from shared.cliutil import LOG_LEVELS, OneLineParser, fail
+from shared.errors import ConfigError, TransportError
+from shared.signing import StationSigner
 from shared.transport import ZenohTransport, loopback_pair_configs
 from sim.cli import add_scenario_args, scenario_from_args, swarm_config_from_args
 from sim.swarm import SwarmHost
@@ -29,7 +33,7 @@ log = logging.getLogger(__name__)
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=prog, description=(
+    p = OneLineParser(prog=prog, description=(
         "Run the whole two-phase loop at small scale: a ground station and a swarm of virtual "
         "drones over Zenoh on 127.0.0.1. Writes OUT/summary.json, OUT/fire_final.png and the policy bank "
         "OUT/bank; a later run with the same OUT continues learning from that bank."))
@@ -37,7 +41,7 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=Path("runs/demo"), help="output directory (default runs/demo)")
     p.add_argument("--merge", default="weighted", choices=["best", "hybrid", "weighted"], help="trajectory merge strategy (default weighted)")
     p.add_argument("--no-progress", action="store_true", help="do not draw a progress bar")
-    p.add_argument("--log-level", default="WARNING", help="logging level (default WARNING)")
+    p.add_argument("--log-level", default="WARNING", type=str.upper, choices=LOG_LEVELS, help="logging level (default WARNING)")
     return p
 
 
@@ -70,12 +74,16 @@ def run_demo(args: argparse.Namespace) -> dict:
     initial_area = scenario.fire.burning_area_m2() / 1e6
     stop = threading.Event()
     progress = _Progress(not args.no_progress)
+    # An ephemeral signing key: the demo's station signs, its swarm trusts only that key.
+    signer = StationSigner.generate()
+    sw_cfg = swarm_config_from_args(args)
+    sw_cfg.station_public_key = signer.public_hex
     with ZenohTransport(station_cfg) as st_transport, ZenohTransport(swarm_cfg) as sw_transport:
-        station = Station(scfg, st_transport, WallClock())
+        station = Station(scfg, st_transport, WallClock(), signer=signer)
         thread = threading.Thread(target=station.run, args=(stop,), name="station", daemon=True)
         thread.start()
         try:
-            host = SwarmHost(scenario, swarm_config_from_args(args), sw_transport, progress=progress)
+            host = SwarmHost(scenario, sw_cfg, sw_transport, progress=progress)
             res = host.run()
             swarm_positions = host.vehicles.pos_en.copy()
             # the station's view, asked over Zenoh like any client would
@@ -151,8 +159,17 @@ def _query_status(t: ZenohTransport, station_id: str, final_round_s: float | Non
 
 def main(argv: list[str] | None = None, prog: str = "firefleet demo") -> int:
     args = build_parser(prog).parse_args(argv)
-    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    summary = run_demo(args)
+    logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+        if not os.access(args.out, os.W_OK):
+            raise PermissionError(13, "not writable")
+    except OSError as e:
+        return fail(prog, f"--out {args.out}: {e.strerror or e}")
+    try:
+        summary = run_demo(args)
+    except (ConfigError, TransportError) as e:
+        return fail(prog, e)
     keys_shown = ("agents", "iterations", "fire_area", "water_used_l", "policy_versions", "agents_on_latest_policy",
                   "assignments", "assignment_violations", "messages_dropped", "wall_seconds")
     print(json.dumps({k: summary[k] for k in keys_shown}, indent=2))

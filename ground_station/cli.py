@@ -1,4 +1,6 @@
-"""`firefleet ground`: run a ground station until Ctrl-C."""
+"""`firefleet ground`: run a ground station until Ctrl-C.
+
+Every configuration, flag or endpoint error is one line on stderr and exit status 2."""
 
 from __future__ import annotations
 
@@ -10,17 +12,20 @@ import threading
 from pathlib import Path
 
 from ground_station.config import load_station_config
-from ground_station.station import Station
+from ground_station.station import Station, station_signer
 from shared.clock import WallClock
+from shared.cliutil import LOG_LEVELS, OneLineParser, fail, positive_float
+from shared.errors import ConfigError, TransportError
 from shared.transport import TransportConfig, ZenohTransport
 
 
 def build_parser(prog: str = "firefleet ground") -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=prog, description=(
+    p = OneLineParser(prog=prog, description=(
         "Run a Firefleet ground station: fuse the drones' reports into a fire map, decompose it "
         "into edge and hotspot activities and assign drones (phase 1); merge their trajectories, "
         "update the shared policies with PPO, export ONNX and announce new versions (phase 2). "
-        "`%(prog)s train-detector --help`: train the onboard fire detector CNN."))
+        "`%(prog)s train-detector --help`: train the onboard fire detector CNN; "
+        "`%(prog)s keygen --out DIR`: make the station's signing key pair."))
     p.add_argument("--config", type=Path, help="station TOML (see deploy/ground/station.example.toml); unknown keys are errors")
     p.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
                    help="Zenoh endpoint to listen on (default tcp/127.0.0.1:7447; repeatable)")
@@ -30,11 +35,13 @@ def build_parser(prog: str = "firefleet ground") -> argparse.ArgumentParser:
     p.add_argument("--merge", choices=["best", "hybrid", "weighted"], help="trajectory merge strategy (default weighted)")
     p.add_argument("--detector-dir", help="serve the newest verified fire-detector release in this directory "
                                            "(as written by `train-detector --out`) to the drones")
-    p.add_argument("--map-size-m", type=float, help="side of the square incident map in metres (default 4800)")
+    p.add_argument("--signing-key", metavar="PATH", help="the station's Ed25519 private key (station.key from "
+                   "`keygen`); default BANK/keys/station.key, created on first start (signing_key)")
+    p.add_argument("--map-size-m", type=positive_float, help="side of the square incident map in metres (default 4800)")
     p.add_argument("--radio", metavar="URL", default=None,
                    help="also run the telemetry-radio bridge on this pymavlink connection, e.g. /dev/ttyUSB0,57600 "
                         "or udpin:127.0.0.1:14600: radio-borne reports are republished on Zenoh (docs/radio-fallback.md)")
-    p.add_argument("--log-level", default="INFO", help="logging level (default INFO)")
+    p.add_argument("--log-level", default="INFO", type=str.upper, choices=LOG_LEVELS, help="logging level (default INFO)")
     return p
 
 
@@ -49,26 +56,68 @@ def main(argv: list[str] | None = None, prog: str = "firefleet ground") -> int:
                   "and opencv-python-headless", file=sys.stderr)
             return 2
         return cli_main(argv[1:], prog=f"{prog} train-detector")
+    if argv and argv[0] == "keygen":
+        return keygen_main(argv[1:], prog=f"{prog} keygen")
     args = build_parser(prog).parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    cfg = load_station_config(args.config, {"bank_dir": args.bank_dir, "merge": args.merge, "map_size_m": args.map_size_m,
-                                             "detector_dir": args.detector_dir})
+    try:
+        cfg = load_station_config(args.config, {"bank_dir": args.bank_dir, "merge": args.merge, "map_size_m": args.map_size_m,
+                                                 "detector_dir": args.detector_dir, "signing_key": args.signing_key})
+        if args.zenoh_config is not None and not args.zenoh_config.is_file():
+            raise ConfigError(f"--zenoh-config {args.zenoh_config}: no such file")
+        signer = station_signer(cfg)
+    except ConfigError as e:
+        return fail(prog, e)
+    except OSError as e:  # the bank's key directory cannot be created or written
+        return fail(prog, f"cannot create the signing key under {cfg.bank_dir}/keys: {e.strerror or e} (set signing_key or --signing-key)")
     listen = args.listen if args.listen is not None else ["tcp/127.0.0.1:7447"]
     tcfg = TransportConfig(listen=listen, connect=args.connect,
                            config_file=str(args.zenoh_config) if args.zenoh_config else None)
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    with ZenohTransport(tcfg) as transport:
-        station = Station(cfg, transport, WallClock())
+    try:
+        transport = ZenohTransport(tcfg).open()
+    except TransportError as e:
+        return fail(prog, e)
+    with transport:
+        try:
+            station = Station(cfg, transport, WallClock(), signer=signer)
+        except OSError as e:
+            return fail(prog, f"policy bank {cfg.bank_dir}: {e.strerror or e}")
         bridge_thread = None
         if args.radio:
             from ground_station.radio_bridge import RadioBridge, RadioBridgeConfig
 
-            bridge = RadioBridge(transport, RadioBridgeConfig(url=args.radio))
+            try:
+                bridge = RadioBridge(transport, RadioBridgeConfig(url=args.radio))
+            except Exception as e:  # pymavlink raises what the serial/UDP layer raises
+                return fail(prog, f"--radio {args.radio}: {e}")
             bridge_thread = threading.Thread(target=bridge.run, args=(stop,), name="radio-bridge", daemon=True)
             bridge_thread.start()
         station.run(stop)
         if bridge_thread is not None:
             bridge_thread.join(timeout=5)
+    return 0
+
+
+def keygen_main(argv: list[str], prog: str = "firefleet ground keygen") -> int:
+    """Write a new station key pair: DIR/station.key (PEM, mode 0600) and DIR/station.pub (hex)."""
+    from shared.signing import PRIVATE_KEY_FILE, StationSigner
+
+    p = OneLineParser(prog=prog, description=(
+        "Make the ground station's Ed25519 signing key pair: OUT/station.key (the private key, mode 0600; "
+        "give it to the station as signing_key / --signing-key) and OUT/station.pub (64 hex characters; "
+        "give it to every agent as security.station_public_key). An existing key is never overwritten."))
+    p.add_argument("--out", type=Path, required=True, help="directory to write station.key and station.pub into")
+    args = p.parse_args(argv)
+    if (args.out / PRIVATE_KEY_FILE).exists():
+        print(f"{prog}: {args.out / PRIVATE_KEY_FILE} exists; refusing to overwrite a key", file=sys.stderr)
+        return 2
+    try:
+        priv, pub = StationSigner.generate().write(args.out)
+    except OSError as e:
+        print(f"{prog}: cannot write into {args.out}: {e.strerror or e}", file=sys.stderr)
+        return 2
+    print(f"private key {priv} (keep it on the station), public key {pub}: {pub.read_text().strip()}")
     return 0

@@ -4,12 +4,14 @@ Loaded from TOML with unknown keys rejected (the error names the key)."""
 
 from __future__ import annotations
 
+import math
 import tomllib
 from pathlib import Path
 
 import msgspec
 
-from shared.errors import ConfigError
+from shared.errors import ConfigError, ContractError
+from shared.ids import check_id
 
 
 MERGE_STRATEGIES = ("best", "hybrid", "weighted")
@@ -43,6 +45,11 @@ class StationConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     min_transitions: int = 32
     """Fewer merged transitions than this for a (group, activity) and no new version is made."""
     seed: int = 0
+    signing_key: str = ""
+    """The station's Ed25519 private key (PEM, `firefleet ground keygen --out DIR` writes
+    DIR/station.key); it signs policies, detectors, assignments, commands, announcements
+    and the status. Empty: `{bank_dir}/keys/station.key`, created on first start with its
+    public half `station.pub` beside it (what the agents' `security.station_public_key` takes)."""
     detector_dir: str = ""
     """Detector release directory (`firefleet ground train-detector --out`); when set, the
     station serves its newest valid release to the agents and announces every newer one
@@ -65,4 +72,20 @@ def load_station_config(path: Path | None, overrides: dict | None = None) -> Sta
         raise ConfigError(f"station config {path or '(defaults)'}: `merge` must be one of {MERGE_STRATEGIES}, got {cfg.merge!r}")
     if cfg.kappa < 1 or cfg.map_cell_m <= 0 or cfg.map_size_m < cfg.map_cell_m:
         raise ConfigError(f"station config {path or '(defaults)'}: need kappa >= 1 and 0 < map_cell_m <= map_size_m")
+    src = f"station config {path or '(defaults)'}"
+    for name in ("round_timeout_s", "episode_timeout_s", "status_period_s", "agent_expiry_s", "map_size_m", "map_cell_m"):
+        v = getattr(cfg, name)
+        if not (math.isfinite(v) and v > 0):
+            raise ConfigError(f"{src}: `{name}` must be a finite number > 0, got {v}")
+    for name in ("map_origin_east_m", "map_origin_north_m"):
+        if not math.isfinite(getattr(cfg, name)):
+            raise ConfigError(f"{src}: `{name}` must be finite")
+    if cfg.min_transitions < 0:
+        raise ConfigError(f"{src}: `min_transitions` must be >= 0, got {cfg.min_transitions}")
+    if cfg.merge_n is not None and cfg.merge_n < 1:
+        raise ConfigError(f"{src}: `merge_n` must be >= 1, got {cfg.merge_n}")
+    try:
+        check_id(cfg.station_id, "station id")
+    except ContractError as e:
+        raise ConfigError(f"{src}: `station_id`: {e}") from None
     return cfg

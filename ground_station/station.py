@@ -18,6 +18,11 @@ trajectories the newest, counted as "<kind>/inbox_full"); an agent contributes a
 update that raises is logged, counted ("round/failed", "episode/failed") and skipped.
 Rounds wait only for agents that did not miss the previous round (a ghost id delays at
 most one round), and agents that stop reporting leave the fleet after `agent_expiry_s`.
+What steers the fleet is signed with the station's Ed25519 key (`shared.signing`): the
+policy and detector manifests it serves (signed when served, so a key rotation needs no
+bank rewrite), assignments, operator commands (`send_command`, whose `seq` never goes
+back), announcements and the status. The key is `StationConfig.signing_key`, or
+`{bank_dir}/keys/station.key`, created with its `station.pub` on first start.
 """
 
 from __future__ import annotations
@@ -46,10 +51,13 @@ from ground_station.phase2.seed import seed_actor
 from shared import codec, keys, limits
 from shared.activities import ActivityType
 from shared.clock import Clock
+from shared.signing import StationSigner, load_or_create_signer
 from shared.errors import BadMessage
 from shared.groups import Group
 from shared.messages import (
+    AgentCommand,
     Assignment,
+    CommandKind,
     DetectorAnnouncement,
     DetectorBlob,
     PolicyAnnouncement,
@@ -98,9 +106,23 @@ class StationStats:
     agents_expired: int = 0
 
 
+def station_signer(cfg: StationConfig) -> StationSigner:
+    """The signing key of `cfg`: `signing_key`, else `{bank_dir}/keys/station.key` (created if missing)."""
+    if cfg.signing_key:
+        return StationSigner.from_file(cfg.signing_key)
+    return load_or_create_signer(Path(cfg.bank_dir) / "keys")
+
+
 class Station:
-    def __init__(self, cfg: StationConfig, transport: ZenohTransport, clock: Clock) -> None:
+    def __init__(self, cfg: StationConfig, transport: ZenohTransport, clock: Clock,
+                 signer: StationSigner | None = None) -> None:
         self.cfg = cfg
+        self.signer = signer if signer is not None else station_signer(cfg)
+        self._signed_manifests: dict[tuple[str, int], object] = {}
+        self._sign_lock = threading.Lock()
+        self._command_seq = time.time_ns() // 1000
+        """Commands' header seq: microseconds since the epoch at start, then +1 per command, so
+        a restarted station continues above what agents have seen."""
         self.t = transport
         self.clock = clock
         self.drops = codec.DropCounter()
@@ -221,13 +243,24 @@ class Station:
         blob = self._blob_cache.get(cache_key)
         if blob is None:
             blob = codec.encode(PolicyBlob(**header(self.cfg.station_id, 0, self.clock.now()),
-                                           manifest=entry.manifest, onnx=entry.onnx))
+                                           manifest=self._signed(entry.manifest), onnx=entry.onnx))
             self._blob_cache[cache_key] = blob
         return blob
 
+    def _signed(self, manifest):
+        """The manifest with the station's signature (cached per artifact and version)."""
+        k = (f"{type(manifest).__name__}/{getattr(manifest, 'group', '')}/{getattr(manifest, 'activity_type', '')}",
+             manifest.version)
+        with self._sign_lock:
+            signed = self._signed_manifests.get(k)
+            if signed is None or signed.sha256 != manifest.sha256:
+                signed = self._signed_manifests[k] = self.signer.sign(manifest)
+        return signed
+
     def _announce(self, manifest) -> None:
         self._seq += 1
-        msg = PolicyAnnouncement(**header(self.cfg.station_id, self._seq, self.clock.now()), manifest=manifest)
+        msg = self.signer.sign(PolicyAnnouncement(**header(self.cfg.station_id, self._seq, self.clock.now()),
+                                                  manifest=self._signed(manifest)))
         self.t.put(keys.policy_latest(manifest.group, manifest.activity_type), codec.encode(msg), keys.QOS_POLICY)
 
     # -- detector distribution ---------------------------------------------------------------
@@ -242,7 +275,8 @@ class Station:
 
     def _announce_detector(self, rel: DetectorRelease) -> None:
         self._seq += 1
-        msg = DetectorAnnouncement(**header(self.cfg.station_id, self._seq, self.clock.now()), manifest=rel.manifest)
+        msg = self.signer.sign(DetectorAnnouncement(**header(self.cfg.station_id, self._seq, self.clock.now()),
+                                                    manifest=self._signed(rel.manifest)))
         self.t.put(keys.detector_latest(), codec.encode(msg), keys.QOS_DETECTOR)
         log.info("announced detector v%d", rel.manifest.version)
 
@@ -271,7 +305,7 @@ class Station:
             blob = self._detector_blobs.get(v)
             if blob is None:
                 blob = codec.encode(DetectorBlob(**header(self.cfg.station_id, 0, self.clock.now()),
-                                                 manifest=rel.manifest, onnx=rel.onnx))
+                                                 manifest=self.signer.sign(rel.manifest), onnx=rel.onnx))
                 self._detector_blobs[v] = blob
         return blob
 
@@ -385,8 +419,8 @@ class Station:
         for a in agents:
             acts = assignment.get(a.agent_id, [])
             self._seq += 1
-            msg = Assignment(**header(self.cfg.station_id, self._seq, self.clock.now()),
-                             agent_id=a.agent_id, round_s=round_s, activities=acts)
+            msg = self.signer.sign(Assignment(**header(self.cfg.station_id, self._seq, self.clock.now()),
+                                              agent_id=a.agent_id, round_s=round_s, activities=acts))
             self.t.put(keys.agent_assignment(a.agent_id), codec.encode(msg), keys.QOS_ASSIGNMENT)
             self.stats.assignments_sent += len(acts)
         self.stats.rounds_planned += 1
@@ -445,7 +479,7 @@ class Station:
 
     def status(self) -> StationStatus:
         self._seq += 1
-        return StationStatus(
+        return self.signer.sign(StationStatus(
             **header(self.cfg.station_id, self._seq, self.clock.now()),
             station_id=self.cfg.station_id,
             round_s=self._round_s,
@@ -456,7 +490,16 @@ class Station:
             assignments_sent=self.stats.assignments_sent,
             assignment_violations=self.stats.assignment_violations,
             agents_on_latest_policy=self.agents_on_latest(),
-        )
+        ))
+
+    # -- operator commands ---------------------------------------------------------------------
+    def send_command(self, agent_id: str, command: CommandKind | str, reason: str = "") -> AgentCommand:
+        """Send a signed operator command (HOLD/RTL/LAND/RESUME) to one agent; returns it."""
+        self._command_seq += 1
+        msg = self.signer.sign(AgentCommand(**header(self.cfg.station_id, self._command_seq, self.clock.now()),
+                                            agent_id=agent_id, command=CommandKind(command), reason=reason))
+        self.t.put(keys.agent_command(agent_id), codec.encode(msg), keys.QOS_COMMAND)
+        return msg
 
     def publish_status(self) -> None:
         self._last_status = codec.encode(self.status())
@@ -474,6 +517,7 @@ class Station:
             self._plan_safely(*due)
         e = self._due_episode()
         if e is not None:
+            t0 = time.monotonic()
             try:
                 self.train_episode(e)
             except Exception as exc:
@@ -483,6 +527,11 @@ class Station:
                 if e not in self.stats.episodes_trained:
                     self.stats.episodes_trained.append(e)  # done with, no new version: nobody waits for it
                 self.publish_status()
+            finally:
+                # Reports queued while training held the loop are read only after it: that time does not age agents.
+                dt = time.monotonic() - t0
+                for seen in self._seen.values():
+                    seen.wall_s += dt
         if time.monotonic() - self._last_status_wall > self.cfg.status_period_s:
             self._expire_silent()
             self.check_detectors()  # new releases appear as files: look on the status cadence

@@ -40,9 +40,23 @@ class BadMessage(ContractError):
 
 
 class PolicyRejected(FirefleetError):
-    """A policy blob failed its hash, signature or layout checks and was not installed."""
+    """A policy blob failed its hash, signature, version or layout checks and was not installed.
+
+    `reason` is a stable code: sha256, layout, onnx_load, or one of `shared.signing`'s
+    (no_key, unsigned, bad_signature, replayed, implausible_version)."""
 
     default_message = "policy rejected"
+
+    def __init__(self, message: str | None = None, reason: str = "rejected") -> None:
+        self.reason = reason
+        super().__init__(message)
+
+
+class TransportError(FirefleetError):
+    """A Zenoh session cannot be opened: an endpoint in use, malformed or not resolvable, a bad
+    Zenoh config file. The message is one line naming the endpoints."""
+
+    default_message = "cannot open the Zenoh session"
 
 
 class VehicleError(FirefleetError):

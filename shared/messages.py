@@ -85,6 +85,8 @@ class Assignment(_Msg, frozen=True, tag="assignment"):
     round_s: float
     """The report round (station clock of the fused reports) this assignment answers."""
     activities: list[Activity]
+    signature: str = ""
+    """Ed25519 by the station's key over `shared.signing.signing_bytes` (schema 1.3), hex."""
 
 
 class TrajectoryBatch(_Msg, frozen=True, tag="trajectory"):
@@ -126,11 +128,14 @@ class PolicyManifest(msgspec.Struct, frozen=True):
     created_s: float
     trained_on_episode: int = -1
     signature: str = ""
-    """Reserved for the signed-policy issue: Ed25519 over sha256, hex; empty = unsigned."""
+    """Ed25519 by the station's key over `shared.signing.signing_bytes` (the manifest with this
+    field empty, which holds the blob's sha256 and size), hex; empty = unsigned (refused)."""
 
 
 class PolicyAnnouncement(_Msg, frozen=True, tag="policy_announcement"):
     manifest: PolicyManifest
+    signature: str = ""
+    """Ed25519 by the station's key over `shared.signing.signing_bytes` (schema 1.3), hex."""
 
 
 class PolicyBlob(_Msg, frozen=True, tag="policy_blob"):
@@ -169,13 +174,16 @@ class DetectorManifest(msgspec.Struct, frozen=True):
     precision: str = "fp32"
     architecture: str = ""
     signature: str = ""
-    """Reserved for the signed-model issue: Ed25519 over sha256, hex; empty = unsigned."""
+    """Ed25519 by the station's key over `shared.signing.signing_bytes` (the manifest with this
+    field empty, which holds the blob's sha256 and size), hex; empty = unsigned (refused)."""
 
 
 class DetectorAnnouncement(_Msg, frozen=True, tag="detector_announcement"):
     """A new detector release is served (schema 1.2); sent on `detector/latest`."""
 
     manifest: DetectorManifest
+    signature: str = ""
+    """Ed25519 by the station's key over `shared.signing.signing_bytes` (schema 1.3), hex."""
 
 
 class DetectorBlob(_Msg, frozen=True, tag="detector_blob"):
@@ -218,6 +226,11 @@ class AgentCommand(_Msg, frozen=True, tag="agent_command"):
     agent_id: str
     command: CommandKind
     reason: str = ""
+    signature: str = ""
+    """Ed25519 by the station's key over `shared.signing.signing_bytes` (schema 1.3), hex."""
+    """The header `seq` is the station's command sequence number (schema 1.3): it never goes
+    back, across station restarts too, and an agent refuses a command whose seq is not
+    above the last one it obeyed (a replay)."""
 
 
 class StationStatus(_Msg, frozen=True, tag="station_status"):
@@ -231,6 +244,8 @@ class StationStatus(_Msg, frozen=True, tag="station_status"):
     assignments_sent: int
     assignment_violations: int
     agents_on_latest_policy: int
+    signature: str = ""
+    """Ed25519 by the station's key over `shared.signing.signing_bytes` (schema 1.3), hex."""
 
 
 Message = (

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import socket
 import threading
 from collections import deque
@@ -19,6 +20,7 @@ from dataclasses import dataclass, field
 
 import zenoh
 
+from shared.errors import TransportError
 from shared.keys import QoS
 
 log = logging.getLogger(__name__)
@@ -53,6 +55,12 @@ class TransportConfig:
         if self.lease_ms is not None:
             cfg.insert_json5("transport/link/tx/lease", json.dumps(self.lease_ms))
         return cfg
+
+
+def _zenoh_message(e: Exception) -> str:
+    """Zenoh's error text without its Rust source locations, on one line."""
+    text = re.sub(r" at /\S+?\.rs:\d+\.?", "", str(e))
+    return " ".join(text.split())[:400]
 
 
 def loopback_pair_configs(port: int | None = None) -> tuple[TransportConfig, TransportConfig]:
@@ -162,8 +170,16 @@ class ZenohTransport:
 
     # -- lifetime ------------------------------------------------------------------------
     def open(self) -> "ZenohTransport":
+        """Open the session; TransportError (one line, naming the endpoints) if Zenoh refuses."""
         if self._session is None:
-            self._session = zenoh.open(self.config.to_zenoh())
+            try:
+                self._session = zenoh.open(self.config.to_zenoh())
+            except zenoh.ZError as e:
+                c = self.config
+                where = "; ".join(f"{k} {', '.join(v)}" for k, v in (("listen", c.listen), ("connect", c.connect)) if v)
+                if c.config_file:
+                    where = f"{where}; config {c.config_file}" if where else f"config {c.config_file}"
+                raise TransportError(f"cannot open the Zenoh session ({where or 'defaults'}): {_zenoh_message(e)}") from None
         return self
 
     def close(self) -> None:

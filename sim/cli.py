@@ -1,4 +1,7 @@
-"""`firefleet swarm`: run N virtual drones (the real agent runtime) against a station."""
+"""`firefleet swarm`: run N virtual drones (the real agent runtime) against a station.
+
+Flag errors, a bad station key, an endpoint that cannot be opened and a station that never
+answers are each one line on stderr (exit 2; 1 for the station that never answered)."""
 
 from __future__ import annotations
 
@@ -7,51 +10,88 @@ import json
 import logging
 import sys
 
+from shared.cliutil import LOG_LEVELS, OneLineParser, fail, nonnegative_int, positive_float, positive_int
+from shared.errors import ConfigError, ContractError, TransportError
+from shared.ids import check_id
+from shared.signing import StationTrust
 from shared.transport import TransportConfig, ZenohTransport
 from sim.scenario import ScenarioConfig, build_scenario
 from sim.swarm import SwarmConfig, SwarmHost
 
+DEFAULT_STATION_PUB = "runs/bank/keys/station.pub"
+
 
 def add_scenario_args(p: argparse.ArgumentParser, agents_default: int = 300) -> None:
-    p.add_argument("--agents", type=int, default=agents_default, help=f"virtual drones, fleet mix 50:35:15 (default {agents_default})")
-    p.add_argument("--iterations", type=int, default=3, help="two-phase iterations (episodes) to run (default 3)")
-    p.add_argument("--episode-s", type=float, default=300.0, help="simulated seconds per iteration (default 300)")
+    p.add_argument("--agents", type=nonnegative_int, default=agents_default, help=f"virtual drones, fleet mix 50:35:15 (default {agents_default})")
+    p.add_argument("--iterations", type=positive_int, default=3, help="two-phase iterations (episodes) to run (default 3)")
+    p.add_argument("--episode-s", type=positive_float, default=300.0, help="simulated seconds per iteration (default 300)")
     p.add_argument("--seed", type=int, default=1, help="scenario and swarm seed (default 1)")
-    p.add_argument("--hotspots", type=int, default=10, help="hotspots in the initial fire (default 10)")
-    p.add_argument("--fire-units", type=float, default=1.0, help="initial burning area in fire units, 1 unit = 1 km^2 (default 1.0)")
-    p.add_argument("--grid-cells", type=int, default=200, help="fire grid side in cells of 30 m (default 200)")
+    p.add_argument("--hotspots", type=nonnegative_int, default=10, help="hotspots in the initial fire (default 10)")
+    p.add_argument("--fire-units", type=positive_float, default=1.0, help="initial burning area in fire units, 1 unit = 1 km^2 (default 1.0)")
+    p.add_argument("--grid-cells", type=positive_int, default=200, help="fire grid side in cells of 30 m (default 200)")
     p.add_argument("--fire-model", default="grid", choices=["grid", "rothermel"],
                    help="grid: the fast stochastic grid fire; rothermel: Rothermel spread, weather, energy-balance water (default grid)")
 
 
 def scenario_from_args(args: argparse.Namespace):
-    return build_scenario(ScenarioConfig(seed=args.seed, hotspots=args.hotspots, fire_units=args.fire_units,
-                                         grid_cells=args.grid_cells, fire_model=args.fire_model))
+    """The scenario of the flags; ConfigError (one line) if the generator refuses them."""
+    try:
+        return build_scenario(ScenarioConfig(seed=args.seed, hotspots=args.hotspots, fire_units=args.fire_units,
+                                             grid_cells=args.grid_cells, fire_model=args.fire_model))
+    except (ValueError, ContractError) as e:
+        raise ConfigError(f"--fire-units/--hotspots/--grid-cells: {e}") from None
 
 
 def swarm_config_from_args(args: argparse.Namespace, prefix: str = "sw1") -> SwarmConfig:
-    if args.agents < 0 or args.iterations < 1 or args.episode_s <= 0:
-        raise SystemExit("--agents must be >= 0, --iterations >= 1, --episode-s > 0")
     return SwarmConfig(agents=args.agents, iterations=args.iterations, episode_s=args.episode_s,
                        seed=args.seed, id_prefix=prefix)
 
 
 def main(argv: list[str] | None = None, prog: str = "firefleet swarm") -> int:
-    p = argparse.ArgumentParser(prog=prog, description=(
+    p = OneLineParser(prog=prog, description=(
         "Run a swarm of virtual drones against a running ground station. Each drone is the real "
         "edge-agent runtime flying a simulated vehicle over a simulated fire, on simulated time."))
     add_scenario_args(p)
     p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
                    help="Zenoh endpoint of the station (default tcp/127.0.0.1:7447)")
     p.add_argument("--prefix", default="sw1", help="agent id prefix of this swarm host (default sw1)")
-    p.add_argument("--log-level", default="WARNING", help="logging level (default WARNING)")
+    p.add_argument("--station-public-key", default=DEFAULT_STATION_PUB, metavar="HEX|PATH",
+                   help="the station's Ed25519 public key, 64 hex characters or a station.pub file; the agents "
+                        f"accept only what it signed (default {DEFAULT_STATION_PUB}, where `firefleet ground` "
+                        "with the default bank keeps it)")
+    p.add_argument("--station-timeout-s", type=positive_float, default=30.0,
+                   help="give up if no ground station answers within this many seconds (default 30)")
+    p.add_argument("--log-level", default="WARNING", type=str.upper, choices=LOG_LEVELS, help="logging level (default WARNING)")
     args = p.parse_args(argv)
-    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    scenario = scenario_from_args(args)
+    logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        check_id(args.prefix, "--prefix")
+        try:
+            StationTrust.parse(args.station_public_key)
+        except ConfigError as e:
+            if args.station_public_key == DEFAULT_STATION_PUB:
+                raise ConfigError(f"--station-public-key: {DEFAULT_STATION_PUB} not found; give the station's station.pub "
+                                  "(written by `firefleet ground keygen`, or under BANK/keys/ at the station's first start)") from None
+            raise ConfigError(f"--station-public-key: {e}") from None
+        scenario = scenario_from_args(args)
+    except ConfigError as e:
+        return fail(prog, e)
+    except ContractError as e:
+        return fail(prog, e)
+    scfg = swarm_config_from_args(args, args.prefix)
+    scfg.station_public_key = args.station_public_key
+    scfg.station_timeout_s = args.station_timeout_s
     tcfg = TransportConfig(connect=args.connect or ["tcp/127.0.0.1:7447"])
-    with ZenohTransport(tcfg) as t:
-        res = SwarmHost(scenario, swarm_config_from_args(args, args.prefix), t,
-                        progress=lambda label, f: print(f"\r{label}: {100 * f:5.1f} %", end="", file=sys.stderr)).run()
+    try:
+        t = ZenohTransport(tcfg).open()
+    except TransportError as e:
+        return fail(prog, e)
+    with t:
+        try:
+            res = SwarmHost(scenario, scfg, t,
+                            progress=lambda label, f: print(f"\r{label}: {100 * f:5.1f} %", end="", file=sys.stderr)).run()
+        except TimeoutError as e:
+            return fail(prog, f"{e} (connect {', '.join(tcfg.connect)})", code=1)
     print(file=sys.stderr)
     print(json.dumps(res.__dict__, indent=2))
     return 0

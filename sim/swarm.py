@@ -23,6 +23,7 @@ from edge_agent.vehicle.simulated import SimulatedVehicleArray
 from shared.clock import ManualClock
 from shared.groups import Group, fleet_groups
 from shared.ids import swarm_agent_id
+from shared.signing import StationTrust
 from shared.transport import ZenohTransport
 from shared.units import REPORT_PERIOD_S, m2_to_fire_units
 from sim.scenario import Scenario
@@ -46,6 +47,9 @@ class SwarmConfig:
     training_timeout_s: float = 600.0
     station_timeout_s: float = 30.0
     seed: int = 1
+    station_public_key: str = ""
+    """The station's Ed25519 public key (hex or a station.pub path): the swarm's agents accept
+    only what it signed. Empty: they accept nothing (and the run times out)."""
 
 
 @dataclass
@@ -81,7 +85,7 @@ class SwarmHost:
         self.ids = [swarm_agent_id(cfg.id_prefix, i) for i in range(cfg.agents)]
         homes = scenario.staging(groups)
         self.vehicles = SimulatedVehicleArray.from_groups(groups, homes)
-        self.store = PolicyStore()
+        self.store = PolicyStore(trust=StationTrust.parse(cfg.station_public_key))
         self.runtime = AgentRuntime(
             self.ids, groups, self.vehicles, SimulatedFireSensor(scenario.fire),
             SimulatedEnvironmentSensor(scenario.fire), self.store,

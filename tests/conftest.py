@@ -37,9 +37,28 @@ def _seeded_bank_template(tmp_path_factory: pytest.TempPathFactory):
     from ground_station.phase2.bank import PolicyBank
     from ground_station.phase2.seed import seed_actor
 
+    from shared.signing import load_or_create_signer
+
     root = tmp_path_factory.mktemp("bank-template") / "bank"
     PolicyBank(root).ensure_seeded(lambda: seed_actor(seed=0, steps=50), created_s=0.0)
+    load_or_create_signer(root / "keys")  # every copy signs with the same station key
     return root
+
+
+@pytest.fixture(scope="session")
+def station_signer(_seeded_bank_template):
+    """The signing key of every station on a `seeded_bank` copy (for tests that craft messages)."""
+    from shared.signing import StationSigner
+
+    return StationSigner.from_file(_seeded_bank_template / "keys" / "station.key")
+
+
+@pytest.fixture(scope="session")
+def trust(station_signer):
+    """What an agent configured with that station's public key trusts."""
+    from shared.signing import StationTrust
+
+    return StationTrust([station_signer.public_key])
 
 
 @pytest.fixture

@@ -76,6 +76,16 @@ def _atomic(path: Path, data: bytes) -> None:
     os.replace(tmp, path)
 
 
+def signed_release_manifest(blob: bytes, version: int, signer, **overrides) -> dict:
+    """`release_manifest` with the station's signature over its wire manifest (a cache the
+    agent wrote after verifying a station's release)."""
+    from shared.detector import manifest_from_release
+
+    man = release_manifest(blob, version, **overrides)
+    man["signature"] = signer.signature(manifest_from_release(man))
+    return man
+
+
 def write_release(root: Path, version: int, blob: bytes, *, manifest: dict | None = None,
                   graph: bytes | None = None, with_manifest: bool = True) -> Path:
     """root/vNNNNN/{detector.onnx, manifest.json}, the manifest last (the trainer's commit

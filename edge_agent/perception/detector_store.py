@@ -15,6 +15,13 @@ cache at the next start like any release directory. The newest `keep` versions s
 
 `pinned` (a local release directory from the config) turns off following the station: the
 operator chose that file.
+
+A blob from the network (`install_blob`) must carry the station's Ed25519 signature over
+its manifest (`shared.signing`, verified with the keys of `trust`) and a version that may
+follow the one in use (newer, at most `trust.max_version_jump` ahead); without a trusted
+key nothing from the network is installed. Refusals raise `DetectorRejected` with the
+signing reason and are counted in `refused`. With a trust, the cache is used at start
+only if the cached manifest's signature still verifies.
 """
 
 from __future__ import annotations
@@ -23,12 +30,22 @@ import json
 import logging
 import os
 import shutil
+from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
 
 from edge_agent.perception.fire_detector import DetectorRejected, FireDetector, load_detector
-from shared.detector import MANIFEST_FILE, ONNX_FILE, VERSION_DIR, release_from_manifest, version_dir_name
+from shared.detector import (
+    MANIFEST_FILE,
+    ONNX_FILE,
+    VERSION_DIR,
+    ManifestMalformed,
+    manifest_from_release,
+    release_from_manifest,
+    version_dir_name,
+)
 from shared.messages import DetectorBlob, DetectorManifest
+from shared.signing import NO_TRUST, SignatureRejected, StationTrust
 
 log = logging.getLogger(__name__)
 
@@ -44,7 +61,11 @@ class DetectorStore:
     """The detector one drone uses, and where new ones are installed."""
 
     def __init__(self, cache_dir: Path | None = None, threads: int = 1,
-                 on_swap: Callable[[FireDetector], None] | None = None, keep: int = 2) -> None:
+                 on_swap: Callable[[FireDetector], None] | None = None, keep: int = 2,
+                 trust: StationTrust | None = None) -> None:
+        self.trust = trust if trust is not None else NO_TRUST
+        self.refused: Counter[str] = Counter()
+        """Refusals by reason (every rejection, signature and version checks included)."""
         self.cache_dir = Path(cache_dir) if cache_dir is not None else None
         self.threads = int(threads)
         self.on_swap = on_swap
@@ -72,9 +93,13 @@ class DetectorStore:
         if not any(VERSION_DIR.match(p.name) for p in self.cache_dir.iterdir()):
             return
         try:
-            self._use(load_detector(self.cache_dir, threads=self.threads))
+            det = load_detector(self.cache_dir, threads=self.threads)
+            if self.trust.enabled:  # the cache is as untrusted as the network
+                raw = json.loads((self.cache_dir / version_dir_name(det.version) / MANIFEST_FILE).read_text())
+                self.trust.verify(manifest_from_release(raw))
+            self._use(det)
             log.info("fire detector v%d from the cache %s", self.version, self.cache_dir)
-        except DetectorRejected as e:
+        except (DetectorRejected, SignatureRejected, ManifestMalformed, OSError, ValueError) as e:
             log.warning("no usable detector in the cache %s: %s", self.cache_dir, e)
 
     def load_local(self, release_dir: Path) -> FireDetector:
@@ -97,8 +122,9 @@ class DetectorStore:
             return False
         try:
             det = FireDetector(onnx, manifest, self.threads)  # every check, and ORT must load it
-        except DetectorRejected:
+        except DetectorRejected as e:
             self.rejected += 1
+            self.refused[e.reason] += 1
             raise
         if self.cache_dir is not None:
             self._persist(manifest, onnx)
@@ -107,7 +133,22 @@ class DetectorStore:
         return True
 
     def install_blob(self, blob: DetectorBlob) -> bool:
-        return self.install(blob.manifest, blob.onnx)
+        """Install a blob from the network: signature and version checks, then `install`.
+        False if pinned or the very release in use; raises DetectorRejected (counted)."""
+        m = blob.manifest
+        if self.pinned:
+            return False
+        held = self.detector
+        try:
+            self.trust.verify(m)
+            if held is not None and m.version == held.version and m.sha256 == held.info.sha256:
+                return False  # the same release again (a re-fetch of latest)
+            self.trust.check_version(m.version, self.version)
+        except SignatureRejected as e:
+            self.rejected += 1
+            self.refused[e.reason] += 1
+            raise DetectorRejected(f"detector v{m.version}: {e}", e.reason) from None
+        return self.install(m, blob.onnx)
 
     def _persist(self, manifest: DetectorManifest, onnx: bytes) -> None:
         assert self.cache_dir is not None

@@ -24,7 +24,7 @@ class PolicyRunner:
         try:
             self.session = ort.InferenceSession(onnx_bytes, _session_options(threads), providers=["CPUExecutionProvider"])
         except Exception as e:  # onnxruntime raises its own exception types for corrupt models
-            raise PolicyRejected(f"onnxruntime cannot load policy v{manifest.version}: {e}") from None
+            raise PolicyRejected(f"onnxruntime cannot load policy v{manifest.version}: {e}", "onnx_load") from None
         inputs = [i.name for i in self.session.get_inputs()]
         outputs = [o.name for o in self.session.get_outputs()]
         if manifest.input_name not in inputs or manifest.output_name not in outputs:

@@ -3,6 +3,14 @@
 A policy is installed only if its bytes hash to the manifest's sha256, its layout versions
 and sizes match this build's observation/action layout, and ONNX Runtime loads it with the
 manifest's io names. Anything else raises PolicyRejected and the previous version stays.
+
+What arrives over the network (`install_blob`) must also carry the station's Ed25519
+signature over its manifest (`shared.signing`), verified with the keys of `trust`, and a
+version that may follow the installed one: not older or equal (a replay; the very same
+artifact again is a silent no-op), not more than `trust.max_version_jump` ahead. Without
+a trusted key nothing from the network is installed. Every refusal is counted in
+`refused` by reason. `install` is the local, trusted path (tests, benchmarks, tools).
+With a trust, cached policies are used at start only if their signature still verifies.
 """
 
 from __future__ import annotations
@@ -10,6 +18,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
+from collections import Counter
 from pathlib import Path
 
 import msgspec
@@ -21,6 +30,7 @@ from shared.errors import PolicyRejected
 from shared.groups import Group
 from shared.messages import PolicyBlob, PolicyManifest
 from shared.observation import OBS_DIM, OBS_LAYOUT_VERSION
+from shared.signing import NO_TRUST, SignatureRejected, StationTrust
 
 log = logging.getLogger(__name__)
 
@@ -32,11 +42,13 @@ def policy_key(group: Group, activity: ActivityType) -> str:
 def verify_blob(manifest: PolicyManifest, onnx: bytes) -> None:
     digest = hashlib.sha256(onnx).hexdigest()
     if digest != manifest.sha256:
-        raise PolicyRejected(f"policy {policy_key(manifest.group, manifest.activity_type)} v{manifest.version}: sha256 mismatch")
+        raise PolicyRejected(f"policy {policy_key(manifest.group, manifest.activity_type)} v{manifest.version}: sha256 mismatch", "sha256")
+    if len(onnx) != manifest.size_bytes:
+        raise PolicyRejected(f"policy v{manifest.version}: {len(onnx)} bytes, manifest says {manifest.size_bytes}", "size")
     if manifest.obs_layout_version != OBS_LAYOUT_VERSION or manifest.obs_dim != OBS_DIM:
-        raise PolicyRejected(f"policy v{manifest.version}: observation layout {manifest.obs_layout_version}/{manifest.obs_dim} != {OBS_LAYOUT_VERSION}/{OBS_DIM}")
+        raise PolicyRejected(f"policy v{manifest.version}: observation layout {manifest.obs_layout_version}/{manifest.obs_dim} != {OBS_LAYOUT_VERSION}/{OBS_DIM}", "layout")
     if manifest.action_layout_version != ACTION_LAYOUT_VERSION or manifest.n_actions != N_ACTIONS:
-        raise PolicyRejected(f"policy v{manifest.version}: action layout {manifest.action_layout_version}/{manifest.n_actions} != {ACTION_LAYOUT_VERSION}/{N_ACTIONS}")
+        raise PolicyRejected(f"policy v{manifest.version}: action layout {manifest.action_layout_version}/{manifest.n_actions} != {ACTION_LAYOUT_VERSION}/{N_ACTIONS}", "layout")
 
 
 def _atomic_write(path: Path, data: bytes) -> None:
@@ -51,11 +63,15 @@ def _atomic_write(path: Path, data: bytes) -> None:
 class PolicyStore:
     """Installed policies for one process (a drone, or a swarm host shared by all its agents)."""
 
-    def __init__(self, cache_dir: Path | None = None, threads: int = 1) -> None:
+    def __init__(self, cache_dir: Path | None = None, threads: int = 1, trust: StationTrust | None = None) -> None:
         self.cache_dir = cache_dir
         self.threads = threads
+        self.trust = trust if trust is not None else NO_TRUST
+        """The station keys network blobs must be signed with (none: nothing is accepted)."""
         self._runners: dict[str, PolicyRunner] = {}
         self.rejected = 0
+        self.refused: Counter[str] = Counter()
+        """Refusals by reason (every rejection, signature and version checks included)."""
         if cache_dir is not None:
             cache_dir.mkdir(parents=True, exist_ok=True)
             self._load_cache()
@@ -66,8 +82,10 @@ class PolicyStore:
             try:
                 manifest = msgspec.json.decode(man_path.read_bytes(), type=PolicyManifest)
                 onnx = man_path.with_name(man_path.name.replace(".manifest.json", ".onnx")).read_bytes()
+                if self.trust.enabled:
+                    self.trust.verify(manifest)  # the cache is as untrusted as the network
                 self.install(manifest, onnx, persist=False)
-            except (OSError, msgspec.DecodeError, PolicyRejected) as e:
+            except (OSError, msgspec.DecodeError, PolicyRejected, SignatureRejected) as e:
                 log.warning("ignoring cached policy %s: %s", man_path.name, e)
 
     def install(self, manifest: PolicyManifest, onnx: bytes, persist: bool = True) -> bool:
@@ -79,8 +97,9 @@ class PolicyStore:
         try:
             verify_blob(manifest, onnx)
             runner = PolicyRunner(onnx, manifest, self.threads)
-        except PolicyRejected:
+        except PolicyRejected as e:
             self.rejected += 1
+            self.refused[e.reason] += 1
             raise
         if persist and self.cache_dir is not None:
             stem = key.replace("/", "_")
@@ -91,7 +110,22 @@ class PolicyStore:
         return True
 
     def install_blob(self, blob: PolicyBlob) -> bool:
-        return self.install(blob.manifest, blob.onnx)
+        """Install a blob from the network: signature and version checks, then `install`.
+        True if installed, False if it is the very artifact already installed; raises
+        PolicyRejected (counted in `refused`) otherwise."""
+        m = blob.manifest
+        key = policy_key(m.group, m.activity_type)
+        held = self._runners.get(key)
+        try:
+            self.trust.verify(m)
+            if held is not None and m.version == held.manifest.version and m.sha256 == held.manifest.sha256:
+                return False  # the same artifact again (a re-fetch of latest): nothing to do
+            self.trust.check_version(m.version, held.manifest.version if held is not None else 0)
+        except SignatureRejected as e:
+            self.rejected += 1
+            self.refused[e.reason] += 1
+            raise PolicyRejected(f"policy {key} v{m.version}: {e}", e.reason) from None
+        return self.install(m, blob.onnx)
 
     def runner(self, group: Group, activity: ActivityType) -> PolicyRunner | None:
         return self._runners.get(policy_key(group, activity))

@@ -27,21 +27,26 @@ def _runtime(fire=None) -> AgentRuntime:
 
 
 @pytest.mark.timeout(60)
-def test_operator_command_over_zenoh_reaches_the_runtime(zenoh_pair) -> None:
+def test_operator_command_over_zenoh_reaches_the_runtime(zenoh_pair, station_signer, trust) -> None:
     station, agent = zenoh_pair
     rt = _runtime()
-    link = AgentLink(agent, rt, PolicyStore(), clock=ManualClock())
-    cmd = AgentCommand(**header("gs1", 1, 0.0), agent_id="cmd-00001", command=CommandKind.HOLD, reason="test")
+    link = AgentLink(agent, rt, PolicyStore(trust=trust), clock=ManualClock())
+    cmd = station_signer.sign(AgentCommand(**header("gs1", 1, 0.0), agent_id="cmd-00001", command=CommandKind.HOLD,
+                                           reason="test"))
     assert wait_until(lambda: (station.put(keys.agent_command("cmd-00001"), codec.encode(cmd), keys.QOS_COMMAND),
                                link.poll(), link.commands_received > 0)[-1], 10.0)
     rt.decide(0.0)
     assert rt.state_of(0) == "failsafe"
     # a command naming another agent on this agent's key, and garbage, are dropped and counted
-    other = AgentCommand(**header("gs1", 2, 0.0), agent_id="cmd-00002", command=CommandKind.RTL)
+    other = station_signer.sign(AgentCommand(**header("gs1", 2, 0.0), agent_id="cmd-00002", command=CommandKind.RTL))
     station.put(keys.agent_command("cmd-00001"), codec.encode(other), keys.QOS_COMMAND)
     station.put(keys.agent_command("cmd-00001"), b"\x00garbage", keys.QOS_COMMAND)
-    assert wait_until(lambda: link.drops.total >= 2, 10.0, poll=link.poll)
-    assert link.drops.snapshot() == {"command/sender_mismatch": 1, "command/undecodable": 1}
+    assert wait_until(lambda: link.drops.snapshot().get("command/sender_mismatch") == 1
+                      and link.drops.snapshot().get("command/undecodable") == 1, 10.0, poll=link.poll)
+    d = link.drops.snapshot()
+    # the wait above re-sent the same signed command until one got through: the others are replays
+    assert set(d) <= {"command/sender_mismatch", "command/undecodable", "command/replayed"}, d
+    assert link.commands_received == 1
 
 
 class _Buffer:
@@ -91,7 +96,7 @@ def test_detector_hotspots_ride_in_the_report() -> None:
 
 
 @pytest.mark.timeout(120)
-def test_agent_started_before_the_station_gets_its_policies(seeded_bank) -> None:
+def test_agent_started_before_the_station_gets_its_policies(seeded_bank, trust) -> None:
     """Announcements made while the agent could not hear them are caught up when a station appears."""
     import threading
 
@@ -104,7 +109,7 @@ def test_agent_started_before_the_station_gets_its_policies(seeded_bank) -> None
     ag_cfg, st_cfg = type(st_cfg)(listen=st_cfg.listen), type(ag_cfg)(connect=ag_cfg.connect)
     with ZenohTransport(ag_cfg) as ag_t:
         rt = _runtime()
-        link = AgentLink(ag_t, rt, PolicyStore(), clock=ManualClock())
+        link = AgentLink(ag_t, rt, PolicyStore(trust=trust), clock=ManualClock())
         link.poll()
         assert link.store.versions() == {}
         with ZenohTransport(st_cfg) as st_t:

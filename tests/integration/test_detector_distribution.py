@@ -20,7 +20,7 @@ import pytest
 
 from edge_agent.agent import EdgeAgent
 from edge_agent.config import decode_agent_config
-from edge_agent.perception.fire_detector import DetectorFireSensor
+from edge_agent.perception.fire_detector import DetectorFireSensor, DetectorRejected
 from edge_agent.policy.store import PolicyStore
 from ground_station.config import StationConfig
 from ground_station.station import Station
@@ -29,7 +29,13 @@ from shared.clock import ManualClock
 from shared.messages import AgentStatus, DetectorAnnouncement, DetectorBlob, SensorReport, header
 from shared.transport import ZenohTransport, loopback_pair_configs
 from tests.conftest import wait_until
-from tests.detector_fixtures import oracle_detector, release_manifest, rendered_frames, write_release
+from tests.detector_fixtures import (
+    oracle_detector,
+    release_manifest,
+    rendered_frames,
+    signed_release_manifest,
+    write_release,
+)
 
 ALT_M = 120.0
 
@@ -47,7 +53,8 @@ def frames(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, tuple[float,
 
 
 @pytest.mark.timeout(120)
-def test_detector_is_fetched_verified_and_hot_swapped_over_zenoh(tmp_path: Path, seeded_bank: Path, frames, caplog) -> None:
+def test_detector_is_fetched_verified_and_hot_swapped_over_zenoh(tmp_path: Path, seeded_bank: Path, frames, caplog,
+                                                                  station_signer) -> None:
     caplog.set_level(logging.WARNING, logger="ground_station.detector.releases")
     folder, (east, north) = frames
     releases = tmp_path / "releases"
@@ -71,6 +78,7 @@ def test_detector_is_fetched_verified_and_hot_swapped_over_zenoh(tmp_path: Path,
                 "vehicle": {"takeoff_alt_m": ALT_M},
                 "home": {"east_m": east, "north_m": north},
                 "camera": {"source": str(folder), "loop": True, "detector_cache_dir": str(cache)},
+                "security": {"station_public_key": station_signer.public_hex},
             })
             agent = EdgeAgent(cfg, ag_t, SteppingClock(), PolicyStore())
             sensor = agent.runtime.fire_sensor
@@ -98,10 +106,22 @@ def test_detector_is_fetched_verified_and_hot_swapped_over_zenoh(tmp_path: Path,
             ann = DetectorAnnouncement(**header("rogue", 2, 0.0), manifest=bad.manifest)
             st_t.put(keys.detector_latest(), codec.encode(ann), keys.QOS_DETECTOR)
             st_t.put(keys.detector_latest(), b"\x93garbage", keys.QOS_DETECTOR)
-            assert wait_until(lambda: link.drops.snapshot().get("detector_blob/sha256") == 1, 10.0, poll=link.poll)
+            # the unsigned announcement is refused before anything is fetched
+            assert wait_until(lambda: link.drops.snapshot().get("detector_announcement/unsigned") == 1, 10.0,
+                              poll=link.poll)
             assert wait_until(lambda: link.drops.snapshot().get("detector_announcement/undecodable") == 1, 5.0,
                               poll=link.poll)
-            assert agent.detectors.version == sensor.detector_version == 1 and agent.detectors.rejected == 1
+            assert link.drops.snapshot().get("detector_blob/bad_signature") is None
+            # fetched anyway, the blob fails: its manifest is not the one the station signed
+            assert not link.fetch_detector(keys.detector_blob(3))
+            assert link.drops.snapshot().get("detector_blob/bad_signature") == 1
+            # the station's signed manifest with other bytes fails on the hash
+            forged = msgspec.structs.replace(good, onnx=bytes(tampered), manifest=station_signer.sign(
+                msgspec.structs.replace(good.manifest, version=3)))
+            with pytest.raises(DetectorRejected, match="sha256"):
+                agent.detectors.install_blob(forged)
+            assert agent.detectors.version == sensor.detector_version == 1 and agent.detectors.rejected == 2
+            assert agent.detectors.refused == {"bad_signature": 1, "sha256": 1}
             assert not (cache / "v00003").exists()
 
             # -- a new release in the station's directory is announced and hot-swapped in --------
@@ -128,7 +148,7 @@ def test_detector_is_fetched_verified_and_hot_swapped_over_zenoh(tmp_path: Path,
             assert codec.decode(st_t.get(keys.detector_latest(), 5.0)[0][1]).manifest.version == 2
             assert st_t.get(keys.detector_blob(4), 2.0) == []
             assert codec.decode(ag_t.get(keys.detector_blob(1), 5.0)[0][1]).manifest.version == 1
-            assert sensor.detector_version == 2 and link.drops.snapshot().get("detector_blob/sha256") == 1
+            assert sensor.detector_version == 2 and link.drops.snapshot().get("detector_blob/bad_signature") == 1
 
             # -- the agent's own loop (what `firefleet agent` runs) reports the hotspots ----------
             reports.drain()
@@ -142,14 +162,17 @@ def test_detector_is_fetched_verified_and_hot_swapped_over_zenoh(tmp_path: Path,
 
 
 @pytest.mark.timeout(120)
-def test_late_station_restarted_agent_and_camera_less_agent(tmp_path: Path, seeded_bank: Path, frames) -> None:
+def test_late_station_restarted_agent_and_camera_less_agent(tmp_path: Path, seeded_bank: Path, frames,
+                                                              station_signer) -> None:
     folder, (east, north) = frames
     releases = tmp_path / "releases"
     write_release(releases, 1, oracle_detector())
     cache = tmp_path / "cache"
-    write_release(cache, 7, oracle_detector(-3.0))  # what an earlier run installed
+    v7 = oracle_detector(-3.0)
+    write_release(cache, 7, v7, manifest=signed_release_manifest(v7, 7, station_signer))  # what an earlier run installed
     st_cfg, ag_cfg = loopback_pair_configs()
-    base = {"home": {"east_m": east, "north_m": north}, "vehicle": {"takeoff_alt_m": ALT_M}}
+    base = {"home": {"east_m": east, "north_m": north}, "vehicle": {"takeoff_alt_m": ALT_M},
+            "security": {"station_public_key": station_signer.public_hex}}
     with ZenohTransport(st_cfg) as st_t, ZenohTransport(ag_cfg) as ag_t:
         # an agent up before the station: nothing to fetch yet, then it gets v1 once the station is there
         early = EdgeAgent(decode_agent_config({**base, "agent": {"id": "early-1"}, "camera": {"source": str(folder)}}),

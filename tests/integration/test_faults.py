@@ -26,7 +26,7 @@ GARBAGE = b"\x93\x01\x02not-a-message"
 
 
 @pytest.fixture
-def station_and_agent(zenoh_pair, seeded_bank: Path):
+def station_and_agent(zenoh_pair, seeded_bank: Path, trust):
     st_t, ag_t = zenoh_pair
     station = Station(StationConfig(bank_dir=str(seeded_bank), round_timeout_s=0.5), st_t, ManualClock())
     stop = threading.Event()
@@ -35,7 +35,7 @@ def station_and_agent(zenoh_pair, seeded_bank: Path):
     ids = ["ag-00001", "ag-00002"]
     groups = [Group.SMALL, Group.LARGE]
     vehicles = SimulatedVehicleArray.from_groups(groups, np.array([[100.0, 100.0], [200.0, 100.0]]))
-    store = PolicyStore()
+    store = PolicyStore(trust=trust)
     rt = AgentRuntime(ids, groups, vehicles, NullFireSensor(), NullEnvironmentSensor(), store, np.random.default_rng(0))
     link = AgentLink(ag_t, rt, store, id_prefix="ag-")
     yield station, link, st_t, ag_t
@@ -91,7 +91,7 @@ def test_agent_drops_and_counts_malformed_payloads_and_keeps_working(station_and
 
 
 @pytest.mark.timeout(120)
-def test_tampered_policy_blob_is_rejected_and_previous_kept(station_and_agent) -> None:
+def test_tampered_policy_blob_is_rejected_and_previous_kept(station_and_agent, trust) -> None:
     station, link, st_t, ag_t = station_and_agent
     link.fetch_all_latest()
     assert len(link.store.versions()) == 6
@@ -99,12 +99,15 @@ def test_tampered_policy_blob_is_rejected_and_previous_kept(station_and_agent) -
     bad = type(blob)(**{**{f: getattr(blob, f) for f in blob.__struct_fields__},
                         "manifest": type(blob.manifest)(**{**{f: getattr(blob.manifest, f) for f in blob.manifest.__struct_fields__}, "version": 99}),
                         "onnx": blob.onnx[:-8] + b"tampered"})
-    store = PolicyStore()
+    store = PolicyStore(trust=trust)
     from shared.errors import PolicyRejected
 
-    with pytest.raises(PolicyRejected, match="sha256"):
+    with pytest.raises(PolicyRejected, match="bad_signature"):  # the signed manifest said v1
         store.install_blob(bad)
-    assert store.versions() == {}
+    only_bytes = type(blob)(**{**{f: getattr(blob, f) for f in blob.__struct_fields__}, "onnx": blob.onnx[:-8] + b"tampered"})
+    with pytest.raises(PolicyRejected, match="sha256"):  # genuine signed manifest, other bytes
+        store.install_blob(only_bytes)
+    assert store.versions() == {} and store.refused == {"bad_signature": 1, "sha256": 1}
     assert link.store.version(Group.SMALL, next(iter(_acts()))) == 1
 
 

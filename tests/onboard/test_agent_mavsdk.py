@@ -97,7 +97,7 @@ def free_udp_port() -> int:
 
 
 @pytest.mark.timeout(90)
-def test_edge_agent_flies_mavsdk_vehicle_to_an_assignment_inside_the_fence() -> None:
+def test_edge_agent_flies_mavsdk_vehicle_to_an_assignment_inside_the_fence(station_signer) -> None:
     group = Group.MEDIUM
     udp, zport = free_udp_port(), free_tcp_port()
     cfg = decode_agent_config({
@@ -106,6 +106,7 @@ def test_edge_agent_flies_mavsdk_vehicle_to_an_assignment_inside_the_fence() -> 
         "zenoh": {"connect": [f"tcp/127.0.0.1:{zport}"]},
         "geofence": {"polygon_en_m": [list(p) for p in FENCE], "braking_accel_mps2": 2.5},
         "failsafe": {"link_rtl_after_s": 600.0},
+        "security": {"station_public_key": station_signer.public_hex},
     }, "e2e")
     fence = Geofence(FENCE)
     goal = fence.project_inside(np.array([TARGET]))[0]
@@ -136,9 +137,9 @@ def test_edge_agent_flies_mavsdk_vehicle_to_an_assignment_inside_the_fence() -> 
         time.sleep(1.0)
         assert emulator.state.landed and not errors
         station.declare_alive(keys.station_alive("gs-e2e"))
-        assignment = Assignment(**header("gs-e2e", 1, 0.0), agent_id="e2e-1", round_s=0.0, activities=[Activity(
-            id="h-1", type=ActivityType.FIGHT_HOTSPOT, target_east_m=TARGET[0], target_north_m=TARGET[1],
-            radius_m=10.0, complexity=1.0, min_group=group)])
+        assignment = station_signer.sign(Assignment(**header("gs-e2e", 1, 0.0), agent_id="e2e-1", round_s=0.0, activities=[
+            Activity(id="h-1", type=ActivityType.FIGHT_HOTSPOT, target_east_m=TARGET[0], target_north_m=TARGET[1],
+                     radius_m=10.0, complexity=1.0, min_group=group)]))
         deadline = started + 45.0
         closest = math.inf
         next_put = 0.0

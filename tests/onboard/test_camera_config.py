@@ -47,8 +47,8 @@ def test_camera_section_defaults_decode_and_errors_name_the_key(tmp_path: Path) 
             c.yaw_deg, c.enabled) == ("/dev/video0", 66.0, 1280, 960, 0.25, "/opt/det", "/var/lib/x", 90.0, True)
     for text, needle in [
         ("[camera]\nfov = 60.0\n", "agent.toml: unknown key `camera.fov`"),
-        ("[camera]\nfov_deg = 200.0\n", "agent.toml: `camera`: fov_deg must be in (0, 179)"),
-        ("[camera]\nread_timeout_s = 0.0\n", "agent.toml: `camera`: read_timeout_s must be > 0"),
+        ("[camera]\nfov_deg = 200.0\n", "agent.toml: `camera.fov_deg`: fov_deg must be in (0, 179)"),
+        ("[camera]\nread_timeout_s = 0.0\n", "agent.toml: `camera.read_timeout_s`: read_timeout_s must be > 0"),
         ("[camera]\nwidth_px = -1\n", "agent.toml: `camera`: width_px and height_px must be >= 0"),
         ("[camera]\nsource = 0\n", "agent.toml: `camera.source`: Expected `str`"),
     ]:
