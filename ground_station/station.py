@@ -10,6 +10,19 @@ One loop, one thread owns all state; Zenoh threads only queue payloads into inbo
   (`detector/{version|latest}`) and each newer valid release is announced; the directory
   is re-checked every status period, and bad releases are skipped with a warning.
 Bad inbound payloads are dropped and counted per key kind and reason; nothing stops.
+Ingress is bounded: `shared.codec.decode_ingress` checks every payload against its key
+(the agent id in the key, in the header and in the payload agree and are valid ids) and
+against the caps of `shared.limits`; the inboxes are bounded (reports drop the oldest,
+trajectories the newest, counted as "<kind>/inbox_full"); an agent contributes at most
+`limits.MAX_TRANSITIONS_PER_AGENT_EPISODE` transitions to an episode. A round or an
+update that raises is logged, counted ("round/failed", "episode/failed") and skipped.
+Rounds wait only for agents that did not miss the previous round (a ghost id delays at
+most one round), and agents that stop reporting leave the fleet after `agent_expiry_s`.
+What steers the fleet is signed with the station's Ed25519 key (`shared.signing`): the
+policy and detector manifests it serves (signed when served, so a key rotation needs no
+bank rewrite), assignments, operator commands (`send_command`, whose `seq` never goes
+back), announcements and the status. The key is `StationConfig.signing_key`, or
+`{bank_dir}/keys/station.key`, created with its `station.pub` on first start.
 """
 
 from __future__ import annotations
@@ -21,6 +34,8 @@ from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import msgspec
+import numpy as np
 
 from ground_station.config import StationConfig
 from ground_station.detector.releases import DetectorRelease, DetectorReleases
@@ -33,13 +48,16 @@ from ground_station.phase2.learner import SharedLearner
 from ground_station.phase2.merge import MergeStrategy
 from ground_station.phase2.ppo import PPOConfig
 from ground_station.phase2.seed import seed_actor
-from shared import codec, keys
+from shared import codec, keys, limits
 from shared.activities import ActivityType
 from shared.clock import Clock
+from shared.signing import StationSigner, load_or_create_signer
 from shared.errors import BadMessage
 from shared.groups import Group
 from shared.messages import (
+    AgentCommand,
     Assignment,
+    CommandKind,
     DetectorAnnouncement,
     DetectorBlob,
     PolicyAnnouncement,
@@ -61,10 +79,18 @@ class _Round:
 
 
 @dataclass
+class _AgentSeen:
+    wall_s: float
+    """`time.monotonic()` of the agent's last accepted report."""
+
+
+@dataclass
 class _Episode:
     first_wall_s: float
     batches: list[TrajectoryBatch] = field(default_factory=list)
     finished: set[str] = field(default_factory=set)
+    transitions: dict[str, int] = field(default_factory=lambda: defaultdict(int))
+    """Transitions accepted per agent (capped by limits.MAX_TRANSITIONS_PER_AGENT_EPISODE)."""
 
 
 @dataclass
@@ -75,11 +101,28 @@ class StationStats:
     violations_by_kind: dict[str, int] = field(default_factory=lambda: defaultdict(int))
     episodes_trained: list[int] = field(default_factory=list)
     updates: list[dict] = field(default_factory=list)
+    rounds_failed: int = 0
+    updates_failed: int = 0
+    agents_expired: int = 0
+
+
+def station_signer(cfg: StationConfig) -> StationSigner:
+    """The signing key of `cfg`: `signing_key`, else `{bank_dir}/keys/station.key` (created if missing)."""
+    if cfg.signing_key:
+        return StationSigner.from_file(cfg.signing_key)
+    return load_or_create_signer(Path(cfg.bank_dir) / "keys")
 
 
 class Station:
-    def __init__(self, cfg: StationConfig, transport: ZenohTransport, clock: Clock) -> None:
+    def __init__(self, cfg: StationConfig, transport: ZenohTransport, clock: Clock,
+                 signer: StationSigner | None = None) -> None:
         self.cfg = cfg
+        self.signer = signer if signer is not None else station_signer(cfg)
+        self._signed_manifests: dict[tuple[str, int], object] = {}
+        self._sign_lock = threading.Lock()
+        self._command_seq = time.time_ns() // 1000
+        """Commands' header seq: microseconds since the epoch at start, then +1 per command, so
+        a restarted station continues above what agents have seen."""
         self.t = transport
         self.clock = clock
         self.drops = codec.DropCounter()
@@ -101,8 +144,16 @@ class Station:
         self._alive_lock = threading.Lock()
         self._departed: set[str] = set()
         self._blob_cache: dict[tuple[str, int], bytes] = {}
-        self.reports_in = transport.inbox(keys.ALL_REPORTS)
-        self.traj_in = transport.inbox(keys.ALL_TRAJECTORIES)
+        self._seen: dict[str, _AgentSeen] = {}
+        self._lagging: set[str] = set()
+        """Agents that missed the last round planned: later rounds do not wait for them."""
+        self._failures_logged: set[str] = set()
+        self.reports_in = transport.inbox(keys.ALL_REPORTS, Inbox(
+            limits.REPORT_INBOX_MAX_MESSAGES, limits.REPORT_INBOX_MAX_BYTES, "drop_oldest",
+            on_drop=lambda key: self.drops.drop("report", codec.INBOX_FULL, key)))
+        self.traj_in = transport.inbox(keys.ALL_TRAJECTORIES, Inbox(
+            limits.TRAJECTORY_INBOX_MAX_MESSAGES, limits.TRAJECTORY_INBOX_MAX_BYTES, "drop_newest",
+            on_drop=lambda key: self.drops.drop("trajectory", codec.INBOX_FULL, key)))
         transport.watch_alive(keys.ALL_ALIVE, self._on_alive)
         transport.queryable(keys.ALL_POLICY_BLOBS, self._serve_policy)
         self.detectors: DetectorReleases | None = None
@@ -137,8 +188,21 @@ class Station:
         with self._alive_lock:
             gone, self._departed = self._departed, set()
         for aid in gone:
-            self.fleet.pop(aid, None)
-            self.previous.pop(aid, None)
+            self._forget(aid)
+
+    def _forget(self, aid: str) -> None:
+        self.fleet.pop(aid, None)
+        self.previous.pop(aid, None)
+        self._seen.pop(aid, None)
+        self._lagging.discard(aid)
+
+    def _expire_silent(self) -> None:
+        """Agents with no accepted report for `agent_expiry_s` wall seconds leave the fleet."""
+        cutoff = time.monotonic() - self.cfg.agent_expiry_s
+        for aid in [a for a, seen in self._seen.items() if seen.wall_s < cutoff]:
+            self._forget(aid)
+            self.stats.agents_expired += 1
+            log.info("agent %s expired: no report for %.0f s", aid, self.cfg.agent_expiry_s)
 
     def known_agents(self) -> set[str]:
         with self._alive_lock:
@@ -179,13 +243,24 @@ class Station:
         blob = self._blob_cache.get(cache_key)
         if blob is None:
             blob = codec.encode(PolicyBlob(**header(self.cfg.station_id, 0, self.clock.now()),
-                                           manifest=entry.manifest, onnx=entry.onnx))
+                                           manifest=self._signed(entry.manifest), onnx=entry.onnx))
             self._blob_cache[cache_key] = blob
         return blob
 
+    def _signed(self, manifest):
+        """The manifest with the station's signature (cached per artifact and version)."""
+        k = (f"{type(manifest).__name__}/{getattr(manifest, 'group', '')}/{getattr(manifest, 'activity_type', '')}",
+             manifest.version)
+        with self._sign_lock:
+            signed = self._signed_manifests.get(k)
+            if signed is None or signed.sha256 != manifest.sha256:
+                signed = self._signed_manifests[k] = self.signer.sign(manifest)
+        return signed
+
     def _announce(self, manifest) -> None:
         self._seq += 1
-        msg = PolicyAnnouncement(**header(self.cfg.station_id, self._seq, self.clock.now()), manifest=manifest)
+        msg = self.signer.sign(PolicyAnnouncement(**header(self.cfg.station_id, self._seq, self.clock.now()),
+                                                  manifest=self._signed(manifest)))
         self.t.put(keys.policy_latest(manifest.group, manifest.activity_type), codec.encode(msg), keys.QOS_POLICY)
 
     # -- detector distribution ---------------------------------------------------------------
@@ -200,7 +275,8 @@ class Station:
 
     def _announce_detector(self, rel: DetectorRelease) -> None:
         self._seq += 1
-        msg = DetectorAnnouncement(**header(self.cfg.station_id, self._seq, self.clock.now()), manifest=rel.manifest)
+        msg = self.signer.sign(DetectorAnnouncement(**header(self.cfg.station_id, self._seq, self.clock.now()),
+                                                    manifest=self._signed(rel.manifest)))
         self.t.put(keys.detector_latest(), codec.encode(msg), keys.QOS_DETECTOR)
         log.info("announced detector v%d", rel.manifest.version)
 
@@ -229,7 +305,7 @@ class Station:
             blob = self._detector_blobs.get(v)
             if blob is None:
                 blob = codec.encode(DetectorBlob(**header(self.cfg.station_id, 0, self.clock.now()),
-                                                 manifest=rel.manifest, onnx=rel.onnx))
+                                                 manifest=self.signer.sign(rel.manifest), onnx=rel.onnx))
                 self._detector_blobs[v] = blob
         return blob
 
@@ -244,8 +320,18 @@ class Station:
             except BadMessage as e:
                 self.drops.drop("report", e.reason, e.detail)
                 continue
-            self.fleet[rep.agent_id] = rep
-            rnd = self._rounds.setdefault(rep.sent_s, _Round(time.monotonic()))
+            except Exception as e:  # fusion must not take the station down for one report
+                self.drops.drop("report", "ingest_error", repr(e))
+                continue
+            # The fleet keeps what planning needs, not the patch (it is fused into the map).
+            self.fleet[rep.agent_id] = msgspec.structs.replace(rep, fire=None, detections=[])
+            self._seen[rep.agent_id] = _AgentSeen(time.monotonic())
+            self._lagging.discard(rep.agent_id)
+            rnd = self._rounds.get(rep.sent_s)
+            if rnd is None:
+                if len(self._rounds) >= limits.MAX_PENDING_ROUNDS:
+                    self._plan_safely(min(self._rounds), complete=False)
+                rnd = self._rounds[rep.sent_s] = _Round(time.monotonic())
             rnd.reporters.add(rep.agent_id)
 
     def _ingest_trajectories(self) -> None:
@@ -253,28 +339,71 @@ class Station:
             sender = keys.chunk(key, keys.AGENT_ID_CHUNK)
             try:
                 batch = codec.decode_ingress(payload, TrajectoryBatch, sender_in_key=sender)
+                if key.split("/")[-2:] != [str(batch.episode), str(batch.part)]:
+                    raise BadMessage(codec.SENDER_MISMATCH, f"episode/part {batch.episode}/{batch.part} on {key}")
             except BadMessage as e:
                 self.drops.drop("trajectory", e.reason, e.detail)
                 continue
             if batch.agent_id not in self.known_agents():
                 self.drops.drop("trajectory", codec.UNKNOWN_AGENT, batch.agent_id)
                 continue
-            ep = self._episodes.setdefault(batch.episode, _Episode(time.monotonic()))
-            if batch.actions.shape and batch.actions.shape[0] > 0:
+            if batch.episode in self.stats.episodes_trained:
+                self.drops.drop("trajectory", codec.STALE, f"episode {batch.episode} already trained")
+                continue
+            ep = self._episodes.get(batch.episode)
+            if ep is None:
+                if len(self._episodes) >= limits.MAX_PENDING_ROUNDS:
+                    self.drops.drop("trajectory", codec.TOO_LARGE, f"episode {batch.episode}: too many open episodes")
+                    continue
+                ep = self._episodes[batch.episode] = _Episode(time.monotonic())
+            n = batch.actions.shape[0] if batch.actions.shape else 0
+            if ep.transitions[batch.agent_id] + n > limits.MAX_TRANSITIONS_PER_AGENT_EPISODE:
+                self.drops.drop("trajectory", codec.TOO_LARGE, f"{batch.agent_id}: over its transitions for episode {batch.episode}")
+                continue
+            ep.transitions[batch.agent_id] += n
+            if n > 0:
                 ep.batches.append(batch)
             if batch.final:
                 ep.finished.add(batch.agent_id)
 
     # -- phase 1 -----------------------------------------------------------------------------
-    def _due_round(self) -> float | None:
+    def waited_for(self) -> set[str]:
+        """The agents a round or an episode waits for: known, and not behind on the last round."""
+        return self.known_agents() - self._lagging
+
+    def _due_round(self) -> tuple[float, bool] | None:
+        """(round, complete) of the oldest open round if it is due, else None."""
         if not self._rounds:
             return None
         r = min(self._rounds)
         rnd = self._rounds[r]
-        complete = self.known_agents() <= rnd.reporters
+        complete = self.waited_for() <= rnd.reporters
         if complete or time.monotonic() - rnd.first_wall_s > self.cfg.round_timeout_s:
-            return r
+            return r, complete
         return None
+
+    def _plan_safely(self, round_s: float, complete: bool = True) -> None:
+        """Plan a round; one that raises is logged (once per exception type), counted and skipped."""
+        rnd = self._rounds.get(round_s)
+        if not complete and rnd is not None:
+            missing = self.waited_for() - rnd.reporters
+            if missing:
+                log.info("round %.1f planned without %d agent(s); later rounds do not wait for them", round_s, len(missing))
+            self._lagging |= missing
+        try:
+            self.plan_round(round_s)
+        except Exception as e:
+            self._rounds.pop(round_s, None)
+            self._round_s = max(self._round_s, round_s)
+            self.stats.rounds_failed += 1
+            self._failed("round", e)
+
+    def _failed(self, what: str, e: Exception) -> None:
+        self.drops.drop(what, "failed", repr(e))
+        name = f"{what}/{type(e).__name__}"
+        if name not in self._failures_logged:
+            self._failures_logged.add(name)
+            log.exception("%s failed and was skipped (further %s failures of this type are only counted)", what, what)
 
     def plan_round(self, round_s: float) -> None:
         self._rounds.pop(round_s, None)
@@ -287,8 +416,8 @@ class Station:
         for a in plan.agents:
             acts = plan.assignment.get(a.agent_id, [])
             self._seq += 1
-            msg = Assignment(**header(self.cfg.station_id, self._seq, self.clock.now()),
-                             agent_id=a.agent_id, round_s=round_s, activities=acts)
+            msg = self.signer.sign(Assignment(**header(self.cfg.station_id, self._seq, self.clock.now()),
+                                              agent_id=a.agent_id, round_s=round_s, activities=acts))
             self.t.put(keys.agent_assignment(a.agent_id), codec.encode(msg), keys.QOS_ASSIGNMENT)
             self.stats.assignments_sent += len(acts)
         self.stats.rounds_planned += 1
@@ -299,7 +428,7 @@ class Station:
     def _due_episode(self) -> int | None:
         for e in sorted(self._episodes):
             ep = self._episodes[e]
-            if self.known_agents() <= ep.finished or time.monotonic() - ep.first_wall_s > self.cfg.episode_timeout_s:
+            if self.waited_for() <= ep.finished or time.monotonic() - ep.first_wall_s > self.cfg.episode_timeout_s:
                 return e
         return None
 
@@ -345,7 +474,7 @@ class Station:
 
     def status(self) -> StationStatus:
         self._seq += 1
-        return StationStatus(
+        return self.signer.sign(StationStatus(
             **header(self.cfg.station_id, self._seq, self.clock.now()),
             station_id=self.cfg.station_id,
             round_s=self._round_s,
@@ -356,7 +485,16 @@ class Station:
             assignments_sent=self.stats.assignments_sent,
             assignment_violations=self.stats.assignment_violations,
             agents_on_latest_policy=self.agents_on_latest(),
-        )
+        ))
+
+    # -- operator commands ---------------------------------------------------------------------
+    def send_command(self, agent_id: str, command: CommandKind | str, reason: str = "") -> AgentCommand:
+        """Send a signed operator command (HOLD/RTL/LAND/RESUME) to one agent; returns it."""
+        self._command_seq += 1
+        msg = self.signer.sign(AgentCommand(**header(self.cfg.station_id, self._command_seq, self.clock.now()),
+                                            agent_id=agent_id, command=CommandKind(command), reason=reason))
+        self.t.put(keys.agent_command(agent_id), codec.encode(msg), keys.QOS_COMMAND)
+        return msg
 
     def publish_status(self) -> None:
         self._last_status = codec.encode(self.status())
@@ -369,18 +507,37 @@ class Station:
         self._forget_departed()
         self._ingest_reports()
         self._ingest_trajectories()
-        r = self._due_round()
-        if r is not None:
-            self.plan_round(r)
+        due = self._due_round()
+        if due is not None:
+            self._plan_safely(*due)
         e = self._due_episode()
         if e is not None:
-            self.train_episode(e)
+            t0 = time.monotonic()
+            try:
+                self.train_episode(e)
+            except Exception as exc:
+                self._episodes.pop(e, None)
+                self.stats.updates_failed += 1
+                self._failed("episode", exc)
+                if e not in self.stats.episodes_trained:
+                    self.stats.episodes_trained.append(e)  # done with, no new version: nobody waits for it
+                self.publish_status()
+            finally:
+                # Reports queued while training held the loop are read only after it: that time does not age agents.
+                dt = time.monotonic() - t0
+                for seen in self._seen.values():
+                    seen.wall_s += dt
         if time.monotonic() - self._last_status_wall > self.cfg.status_period_s:
+            self._expire_silent()
             self.check_detectors()  # new releases appear as files: look on the status cadence
             self.publish_status()
 
     def run(self, stop: threading.Event) -> None:
         log.info("station %s serving; bank %s", self.cfg.station_id, self.bank.served_versions())
         while not stop.is_set():
-            self.step()
+            try:
+                self.step()
+            except Exception as e:  # the loop never dies from a message: log, count, go on
+                self._failed("loop", e)
+                stop.wait(0.05)
             stop.wait(0.002)
