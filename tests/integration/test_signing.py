@@ -239,6 +239,9 @@ def test_a_rogue_policy_v9999_is_refused_and_the_fleet_keeps_the_stations(fleet)
 def test_spoofed_and_replayed_control_is_refused_and_counted(fleet) -> None:
     station, link, st_t = fleet
     rt = link.rt
+    # the station's signed status has arrived: the agent's subscriptions are routed (a put
+    # before that could be lost, and a lost message proves nothing)
+    assert wait_until(lambda: link.latest_station is not None, 10.0, poll=link.poll)
     rogue = StationSigner.generate()
     land = AgentCommand(**header("gs1", 10**18, 0.0), agent_id="ag-00001", command=CommandKind.LAND, reason="rogue")
     st_t.put(keys.agent_command("ag-00001"), codec.encode(land), keys.QOS_COMMAND)
