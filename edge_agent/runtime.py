@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, replace
+from collections.abc import Callable
 from typing import Protocol
 
 import numpy as np
@@ -61,6 +62,10 @@ class RuntimeConfig:
     replaced by `home_radius_m` above so refill and RTL agree on what "home" is."""
     fence: Geofence | None = None
     """Every commanded velocity and activity target stays inside it; None: no fence (the swarm)."""
+    reward_fn: Callable[["AgentRuntime", SensedFire | None, SensedFire], np.ndarray] | None = None
+    """Replaces the onboard reward (shared.reward over the drone's own patch) with another
+    per-agent reward, e.g. the activity-level team reward the training loop computes from the
+    station's fused map (firefleet.team_reward). None: the onboard reward."""
     greedy: bool = False
     """Act on the most probable action instead of sampling (evaluation); recorded log-probs
     are still those of the chosen action under the policy."""
@@ -162,7 +167,8 @@ class AgentRuntime:
             v.pos_en, v.vel_en, self.max_speed, v.water_l / self.capacity_l, self.target_en,
             np.nan_to_num(env.wind_en_mps), self.activity_type, self.groups, sensed.patch,
         )
-        rewards = self._local_reward(self._prev, sensed)
+        rewards = (self.cfg.reward_fn(self, self._prev, sensed) if self.cfg.reward_fn is not None
+                   else self._local_reward(self._prev, sensed))
         self._prev = sensed
         self._last_sensed = sensed
         return obs, sensed, rewards

@@ -36,6 +36,7 @@ from shared.heuristic import heuristic_actions
 from shared.ids import swarm_agent_id
 from shared.messages import Assignment, SensorReport, TrajectoryBatch, header
 from shared.reward import RewardConfig
+from firefleet.team_reward import TeamReward
 from shared.units import REPORT_PERIOD_S, m2_to_fire_units
 from sim.scenario import Scenario, ScenarioConfig, build_scenario
 from sim.sensors import SimulatedEnvironmentSensor, SimulatedFireSensor
@@ -94,7 +95,8 @@ class WorldConfig:
     """Seed of the agents' action sampling (the fire has the scenario's own seed)."""
     id_prefix: str = "ev"
     reward_region: str = "view"
-    """shared.reward region the agents compute their reward over ("view" or "sprayed")."""
+    """The agents' reward: shared.reward over "view" or "sprayed" cells (onboard), or "team":
+    the activity-level reward from the station's fused map (firefleet.team_reward)."""
 
 
 @dataclass
@@ -126,16 +128,17 @@ class World:
         groups: list[Group] = fleet_groups(cfg.agents)
         self.ids = [swarm_agent_id(cfg.id_prefix, i) for i in range(cfg.agents)]
         self.vehicles = SimulatedVehicleArray.from_groups(groups, self.sc.staging(groups))
+        extent = self.sc.extent_m
+        n_cells = int(round(extent / self.sc.config.cell_m))
+        self.firemap = FireMap(float(self.fire.origin_en_m[0]), float(self.fire.origin_en_m[1]), self.sc.config.cell_m, (n_cells, n_cells))
         self.runtime = AgentRuntime(
             self.ids, groups, self.vehicles, SimulatedFireSensor(self.fire), SimulatedEnvironmentSensor(self.fire),
             policies,  # type: ignore[arg-type]  # any store with runner()/version()
             rng=np.random.default_rng([cfg.seed, 100]),
             config=RuntimeConfig(decision_period_s=cfg.decision_period_s, greedy=cfg.greedy,
-                                 reward=RewardConfig(region=cfg.reward_region)),
+                                 reward=RewardConfig(region="view" if cfg.reward_region == "team" else cfg.reward_region),
+                                 reward_fn=TeamReward(self.firemap) if cfg.reward_region == "team" else None),
         )
-        extent = self.sc.extent_m
-        n_cells = int(round(extent / self.sc.config.cell_m))
-        self.firemap = FireMap(float(self.fire.origin_en_m[0]), float(self.fire.origin_en_m[1]), self.sc.config.cell_m, (n_cells, n_cells))
         self.distributor = distributor or make_distributor(cfg.distributor)
         self.decompose_cfg = decompose_cfg
         self.fleet: dict[str, SensorReport] = {}
