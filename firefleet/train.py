@@ -207,6 +207,12 @@ def train(cfg: TrainConfig, out: Path, progress=None) -> TrainResult:
                             a2c_cfg=cfg.a2c_config(), dqn_cfg=cfg.dqn_config())
     say = progress or (lambda label, frac: None)
     newest: dict[str, int] = bank.versions()
+    # Pin what is served now: without a pointer the bank would serve its newest version, and
+    # a candidate must never become the incumbent just by being stored.
+    for key, v in bank.served_versions().items():
+        g, a = _parse_key(key)
+        if not bank.is_pinned(g, a):
+            bank.promote(g, a, v, "incumbent at the start of training")
     updates: list[dict] = []
     curve: list[dict] = []
     rollouts: list[dict] = []

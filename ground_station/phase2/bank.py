@@ -241,6 +241,10 @@ class PolicyBank:
                     out[bank_key(g, a)] = e.manifest.version
         return out
 
+    def is_pinned(self, group: Group, activity: ActivityType) -> bool:
+        """Whether a version was promoted explicitly (else `served` falls back to score or newest)."""
+        return self._served_pointer(group, activity).get("version") is not None
+
     def _served_pointer(self, group: Group, activity: ActivityType) -> dict:
         try:
             return json.loads((self._dir(group, activity) / SERVED_FILE).read_text())

@@ -155,3 +155,19 @@ def test_staged_rollout_keeps_its_share_and_records_both_versions(trained: Path)
     key = max(newest, key=lambda k: sum(b.actions.shape[0] for b in batches if f"{b.group.key}/{b.activity_type.key}" == k))
     inc_r, cand_r, inc_n, cand_n = compare_rollout(batches, key, 1, newest[key])
     assert inc_n > 0 and cand_n > 0 and inc_n > cand_n
+
+
+def test_staged_promotion_in_the_operations_case_compares_live_returns(tmp_path: Path) -> None:
+    cfg = load_train_config(None, {"iterations": 2, "episode_s": 60.0, "eval_every": 0, "mode": "continue",
+                                   "promotion": "staged", "train_sizes": ["small"], "seed_steps": 50, **SMALL})
+    res = train(cfg, tmp_path)
+    rows = list(csv.DictReader(open(tmp_path / "rollouts.csv")))
+    assert rows and {r["iteration"] for r in rows} == {"1"}  # the first candidates fly in iteration 1
+    bank = PolicyBank(tmp_path / "bank")
+    for r in rows:
+        g, a = r["policy"].split("/")
+        promoted = r["promoted"] == "True"
+        # promoted only when its live reward per step was not worse than the incumbent's
+        assert promoted == (int(r["candidate_steps"]) > 0 and int(r["incumbent_steps"]) > 0
+                            and float(r["candidate_reward"]) >= float(r["incumbent_reward"]))
+        assert res.served[r["policy"]] == (int(r["candidate"]) if promoted else int(r["incumbent"]))
