@@ -28,7 +28,7 @@ from pathlib import Path
 import msgspec
 import torch
 
-from firefleet.evaluate import FIRE_SIZES_FU, HELD_OUT_SEED_BASE, Arm, EvalScenario, evaluate, mean_ci, store_from_bank, training_scenario
+from firefleet.evaluate import FIRE_SIZES_FU, HELD_OUT_SEED_BASE, Arm, EvalScenario, evaluate, mean_ci, paired_change, store_from_bank, training_scenario
 from firefleet.world import StagedPolicies, World, WorldConfig, compare_rollout, returns_by_policy
 from ground_station.phase1.assign import DISTRIBUTORS
 from ground_station.phase2.bank import PolicyBank
@@ -216,6 +216,8 @@ def train(cfg: TrainConfig, out: Path, progress=None) -> TrainResult:
     updates: list[dict] = []
     curve: list[dict] = []
     rollouts: list[dict] = []
+    baseline: dict[bool, dict] = {}
+    """Per-seed validation growth of the first snapshot validated (per world: before/after a shift)."""
     world: World | None = None
     vset = validation_set(cfg)
 
@@ -230,6 +232,9 @@ def train(cfg: TrainConfig, out: Path, progress=None) -> TrainResult:
                         policies={"snapshot": store_from_bank(bank, versions=snapshot)}, wind_shift_deg=wind)
         growth = mean_ci(r.growth_km2 for r in rows)
         score = -growth.mean
+        per_seed = {(r.scenario, r.seed): r.growth_km2 for r in rows}
+        base = baseline.setdefault(shifted, per_seed)  # the first validation in this world
+        change = paired_change(base, per_seed)
         for key, v in snapshot.items():
             if shifted != is_shifted(iteration):
                 break  # the pre-change check at the shift scores nothing
@@ -244,6 +249,7 @@ def train(cfg: TrainConfig, out: Path, progress=None) -> TrainResult:
             else:
                 bank.promote_if_better(g, a, v)
         curve.append({"iteration": iteration, "shifted": shifted, "growth_km2": growth.mean, "growth_lo": growth.lo, "growth_hi": growth.hi,
+                      "change_pct": change.mean, "change_lo": change.lo, "change_hi": change.hi,
                       "containment_s": mean_ci(r.containment_s for r in rows).mean,
                       "water_l": mean_ci(r.water_l for r in rows).mean,
                       "fleet_return": mean_ci(r.returns.get("all", float("nan")) for r in rows).mean,
@@ -330,7 +336,8 @@ def train(cfg: TrainConfig, out: Path, progress=None) -> TrainResult:
     if cfg.promotion == "staged":
         _write_rows(out / "rollouts.csv", rollouts)
     if curve:
-        plot_curve(curve, out / "curve.png", f"{cfg.algorithm}, merge {cfg.merge}, {cfg.agents} agents")
+        plot_curve(curve, out / "curve.png", f"{cfg.algorithm}, {cfg.merge}-N, reward {cfg.reward_region}, {cfg.agents} agents, "
+                   f"{len(vset)} validation fires")
     say("done", 1.0)
     return TrainResult(curve, updates, bank.root, bank.served_versions(), time.monotonic() - wall0)
 
@@ -355,23 +362,40 @@ def _write_rows(path: Path, rows: list[dict]) -> None:
 
 
 def plot_curve(curve: list[dict], path: Path, title: str) -> None:
+    """Left: validation growth (mean, 95 % CI over seeds). Right: the paired change against
+    the first validation, per seed, which is what a comparison of snapshots rests on."""
+    import math
+
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    it = [c["iteration"] for c in curve]
-    m = [c["growth_km2"] for c in curve]
-    lo = [c["growth_lo"] for c in curve]
-    hi = [c["growth_hi"] for c in curve]
-    fig, ax = plt.subplots(figsize=(6, 3.5), dpi=120)
-    ax.plot(it, m, marker="o", label="newest policies")
-    ax.fill_between(it, lo, hi, alpha=0.25, label="95 % CI over validation seeds")
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(10, 3.6), dpi=120)
+    for shifted, style in ((False, "o-"), (True, "s--")):
+        pts = [c for c in curve if bool(c.get("shifted", False)) == shifted]
+        if not pts:
+            continue
+        label = "after the wind shift" if shifted else "newest policies"
+        it = [c["iteration"] for c in pts]
+        ax.plot(it, [c["growth_km2"] for c in pts], style, label=label)
+        ax.fill_between(it, [c["growth_lo"] for c in pts], [c["growth_hi"] for c in pts], alpha=0.2)
+        ch = [(c["iteration"], c["change_pct"], c["change_lo"], c["change_hi"]) for c in pts]
+        bx.plot([x[0] for x in ch], [x[1] for x in ch], style, label=label)
+        ok = [x for x in ch if math.isfinite(x[2])]
+        if ok:
+            bx.fill_between([x[0] for x in ok], [x[2] for x in ok], [x[3] for x in ok], alpha=0.2)
     ax.set_xlabel("training iteration")
     ax.set_ylabel("area burnt beyond the initial fire, km²")
-    ax.set_title(title, fontsize=9)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    ax.set_title("validation growth (95 % CI over seeds)", fontsize=9)
+    bx.axhline(0.0, color="grey", lw=0.8)
+    bx.set_xlabel("training iteration")
+    bx.set_ylabel("change vs the first validation, %")
+    bx.set_title("paired change per seed (95 % CI); below 0 is better", fontsize=9)
+    for a in (ax, bx):
+        a.grid(alpha=0.3)
+        a.legend(fontsize=8)
+    fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
