@@ -24,9 +24,8 @@ import numpy as np
 from edge_agent.policy.store import PolicyStore
 from firefleet.evaluate import EvalScenario
 from firefleet.world import PolicySource, World, WorldConfig
-from shared.activities import ActivityType
+from ground_station.phase2.bank import parse_bank_key
 from shared.codec import unpack_array
-from shared.groups import Group
 from shared.observation import LAYOUT
 from sim.scenario import ScenarioConfig
 
@@ -81,8 +80,7 @@ def perturb_minor(obs: np.ndarray, rng: np.random.Generator, wind_frac: float = 
 
 
 def _probs(store: PolicyStore, key: str, obs: np.ndarray) -> np.ndarray:
-    g, a = key.split("/")
-    runner = store.runner(Group.parse(g), next(x for x in ActivityType if x.key == a))
+    runner = store.runner(*parse_bank_key(key))
     if runner is None:
         raise KeyError(f"no policy for {key}")
     logits = runner.logits(obs).astype(np.float64)

@@ -31,7 +31,7 @@ import torch
 from firefleet.evaluate import FIRE_SIZES_FU, HELD_OUT_SEED_BASE, Arm, EvalScenario, evaluate, mean_ci, paired_change, store_from_bank, training_scenario
 from firefleet.world import StagedPolicies, World, WorldConfig, compare_rollout, returns_by_policy
 from ground_station.phase1.assign import DISTRIBUTORS
-from ground_station.phase2.bank import PolicyBank
+from ground_station.phase2.bank import PolicyBank, parse_bank_key
 from ground_station.phase2.learner import ALGORITHMS, SharedLearner
 from ground_station.phase2.merge import MergeStrategy
 from ground_station.phase2.a2c import A2CConfig
@@ -210,7 +210,7 @@ def train(cfg: TrainConfig, out: Path, progress=None) -> TrainResult:
     # Pin what is served now: without a pointer the bank would serve its newest version, and
     # a candidate must never become the incumbent just by being stored.
     for key, v in bank.served_versions().items():
-        g, a = _parse_key(key)
+        g, a = parse_bank_key(key)
         if not bank.is_pinned(g, a):
             bank.promote(g, a, v, "incumbent at the start of training")
     updates: list[dict] = []
@@ -238,7 +238,7 @@ def train(cfg: TrainConfig, out: Path, progress=None) -> TrainResult:
         for key, v in snapshot.items():
             if shifted != is_shifted(iteration):
                 break  # the pre-change check at the shift scores nothing
-            g, a = _parse_key(key)
+            g, a = parse_bank_key(key)
             bank.record_eval(g, a, v, score, {"iteration": iteration, "metric": "-growth_km2 (validation)",
                                               "scenarios": [f"{s.name}/{s.seed}" for s in vset]})
             if cfg.promotion == "staged":
@@ -290,7 +290,7 @@ def train(cfg: TrainConfig, out: Path, progress=None) -> TrainResult:
                 if cand == served[key]:
                     continue
                 inc_r, cand_r, inc_n, cand_n = compare_rollout(batches, key, served[key], cand)
-                g, a = _parse_key(key)
+                g, a = parse_bank_key(key)
                 if cand_n and inc_n and cand_r >= inc_r:
                     bank.promote(g, a, cand, f"staged rollout: live reward/step {cand_r:.3g} >= incumbent {inc_r:.3g}")
                 else:
@@ -307,7 +307,7 @@ def train(cfg: TrainConfig, out: Path, progress=None) -> TrainResult:
             for key, bs in sorted(by_key.items()):
                 if sum(b.actions.shape[0] for b in bs) < cfg.min_transitions:
                     continue
-                g, a = _parse_key(key)
+                g, a = parse_bank_key(key)
                 parent = bank.served_versions()[key] if cfg.promotion == "staged" else newest[key]
                 r = learner.update(g, a, bs, it, world.now_s, parent_version=parent)
                 if r.manifest is None:
@@ -329,7 +329,7 @@ def train(cfg: TrainConfig, out: Path, progress=None) -> TrainResult:
         validate(cfg.iterations)
     if not cfg.eval_every and cfg.promotion != "staged":  # nothing scored: serve the newest
         for key, v in newest.items():
-            g, a = _parse_key(key)
+            g, a = parse_bank_key(key)
             bank.promote(g, a, v, "newest (no validation)")
     _write_rows(out / "updates.csv", updates)
     _write_rows(out / "curve.csv", curve)
@@ -340,14 +340,6 @@ def train(cfg: TrainConfig, out: Path, progress=None) -> TrainResult:
                    f"{len(vset)} validation fires")
     say("done", 1.0)
     return TrainResult(curve, updates, bank.root, bank.served_versions(), time.monotonic() - wall0)
-
-
-def _parse_key(key: str):
-    from shared.activities import ActivityType
-    from shared.groups import Group
-
-    g, a = key.split("/")
-    return Group.parse(g), next(x for x in ActivityType if x.key == a)
 
 
 def _write_rows(path: Path, rows: list[dict]) -> None:

@@ -15,21 +15,16 @@ import json
 import sys
 from pathlib import Path
 
-from ground_station.phase2.bank import PolicyBank, PolicyNotFound
+from ground_station.phase2.bank import PolicyBank, PolicyNotFound, parse_bank_key
 from shared.activities import ActivityType
 from shared.groups import Group
 
 
 def _key(text: str) -> tuple[Group, ActivityType]:
-    g, _, a = text.partition("/")
-    acts = {x.key: x for x in ActivityType}
     try:
-        group = Group.parse(g)
+        return parse_bank_key(text)
     except ValueError as e:
         raise argparse.ArgumentTypeError(str(e)) from None
-    if a not in acts:
-        raise argparse.ArgumentTypeError(f"unknown activity {a!r} in {text!r}; expected one of {sorted(acts)}")
-    return group, acts[a]
 
 
 def main(argv: list[str] | None = None, prog: str = "firefleet ground bank") -> int:

@@ -25,11 +25,10 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from torch import nn
 
 from ground_station.phase2.nets import Actor, Critic
 from ground_station.phase2.ppo import Segment
-from ground_station.phase2.returns import compute_gae, minibatches
+from ground_station.phase2.returns import actor_critic_step, compute_gae, minibatches
 
 
 @dataclass(frozen=True)
@@ -205,11 +204,7 @@ def a2c_update(
             v_loss = 0.5 * (mb_w * (critic(b_obs[mb]) - b_ret[mb]) ** 2).mean()
 
             loss = pg_loss - cfg.ent_coef * entropy + cfg.vf_coef * v_loss
-            optimizer.zero_grad()
-            loss.backward()
-            nn.utils.clip_grad_norm_(actor.parameters(), cfg.max_grad_norm)
-            nn.utils.clip_grad_norm_(critic.parameters(), cfg.max_grad_norm)
-            optimizer.step()
+            actor_critic_step(optimizer, loss, actor, critic, cfg.max_grad_norm)
 
             sums["pg"] += pg_loss.item()
             sums["v"] += v_loss.item()

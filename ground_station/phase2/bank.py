@@ -86,6 +86,15 @@ def bank_key(group: Group, activity: ActivityType) -> str:
     return f"{group.key}/{activity.key}"
 
 
+def parse_bank_key(text: str) -> tuple[Group, ActivityType]:
+    """The inverse of `bank_key`; ValueError naming the bad part."""
+    g, _, a = text.partition("/")
+    acts = {x.key: x for x in ActivityType}
+    if a not in acts:
+        raise ValueError(f"unknown activity {a!r} in {text!r}; expected one of {sorted(acts)}")
+    return Group.parse(g), acts[a]
+
+
 def _fsync_dir(path: Path) -> None:
     fd = os.open(path, os.O_RDONLY)
     try:

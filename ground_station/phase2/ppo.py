@@ -31,7 +31,7 @@ import torch
 from torch import nn
 
 from ground_station.phase2.nets import Actor, Critic
-from ground_station.phase2.returns import MergedBatch, ValueNorm, build_batch, minibatches, weighted_mean
+from ground_station.phase2.returns import MergedBatch, ValueNorm, actor_critic_step, build_batch, minibatches, weighted_mean
 
 log = logging.getLogger(__name__)
 
@@ -243,13 +243,7 @@ def ppo_update(
                 v_loss = 0.5 * weighted_mean((newvalue - u_ret[mb]) ** 2, w)
 
             loss = pg_loss - cfg.ent_coef * entropy + cfg.vf_coef * v_loss
-            optimizer.zero_grad()
-            loss.backward()
-            # Separate networks, separate clips: a joint clip would let the value gradient
-            # shrink the policy's step.
-            nn.utils.clip_grad_norm_(actor.parameters(), cfg.max_grad_norm)
-            nn.utils.clip_grad_norm_(critic.parameters(), cfg.max_grad_norm)
-            optimizer.step()
+            actor_critic_step(optimizer, loss, actor, critic, cfg.max_grad_norm)
 
             sums["pg"] += pg_loss.item()
             sums["v"] += v_loss.item()

@@ -206,6 +206,17 @@ def build_batch(
                        cat["adv"], cat["ret"], cat["val"], weight.astype(np.float32), len(used))
 
 
+def actor_critic_step(optimizer: torch.optim.Optimizer, loss: torch.Tensor, actor: torch.nn.Module,
+                      critic: torch.nn.Module, max_grad_norm: float) -> None:
+    """One gradient step on the joint loss. Separate networks, separate clips: a joint clip
+    would let the value gradient shrink the policy's step."""
+    optimizer.zero_grad()
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(actor.parameters(), max_grad_norm)
+    torch.nn.utils.clip_grad_norm_(critic.parameters(), max_grad_norm)
+    optimizer.step()
+
+
 def weighted_mean(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     return (x * w).sum() / w.sum().clamp_min(1e-8)
 
