@@ -12,11 +12,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
 from ground_station.phase2.bank import PolicyBank, PolicyNotFound, parse_bank_key
 from shared.activities import ActivityType
+from shared.cliutil import OneLineParser, fail
 from shared.groups import Group
 
 
@@ -28,7 +28,7 @@ def _key(text: str) -> tuple[Group, ActivityType]:
 
 
 def main(argv: list[str] | None = None, prog: str = "firefleet ground bank") -> int:
-    p = argparse.ArgumentParser(prog=prog, description="List, promote and roll back policy versions in a bank.")
+    p = OneLineParser(prog=prog, description="List, promote and roll back policy versions in a bank.")
     p.add_argument("--bank", type=Path, required=True, help="policy bank directory")
     sub = p.add_subparsers(dest="cmd", required=True)
     sub.add_parser("list", help="every version with lineage, score and what is served")
@@ -40,8 +40,7 @@ def main(argv: list[str] | None = None, prog: str = "firefleet ground bank") -> 
     rb.add_argument("--to", type=int, default=None, help="version to serve instead of the previous one")
     args = p.parse_args(argv)
     if not args.bank.is_dir():
-        print(f"{prog}: no policy bank at {args.bank}", file=sys.stderr)
-        return 2
+        return fail(prog, f"no policy bank at {args.bank}")
     bank = PolicyBank(args.bank)
     try:
         if args.cmd == "list":
@@ -64,6 +63,5 @@ def main(argv: list[str] | None = None, prog: str = "firefleet ground bank") -> 
             v = bank.rollback(g, a, args.to)
             print(f"serving {g.key}/{a.key} v{v}")
     except PolicyNotFound as e:
-        print(f"{prog}: {e}", file=sys.stderr)
-        return 2
+        return fail(prog, str(e))
     return 0
