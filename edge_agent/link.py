@@ -19,6 +19,11 @@ assignment for an older round than the agent's last one, or a command whose `seq
 above the last one obeyed, is a replay ("<kind>/replayed"). Policy and detector blobs are
 verified by their stores (signature, version replay and jump).
 
+Staged rollout: an assignment whose `policy_version` names a version newer than the one
+installed puts that agent in the candidate's cohort; the link fetches that exact blob (signed,
+newer than installed, as any policy) into the store's staged slot, and the runtime flies it
+for the agents staged on it, the installed one for the rest.
+
 Station presence: the link watches every station's liveliness token
 (`keys.ALL_STATION_ALIVE`); `station_present` and `station_last_seen_s` (on the injected
 clock, updated by `poll()`) feed the runtime's link-loss failsafe.
@@ -27,7 +32,9 @@ clock, updated by `poll()`) feed the runtime's link-loss failsafe.
 from __future__ import annotations
 
 import logging
+import math
 import queue
+import time
 from typing import TYPE_CHECKING
 
 from edge_agent.policy.store import PolicyStore
@@ -80,6 +87,7 @@ class AgentLink:
         self.detector_in = Inbox()
         self._detector_refetch = False
         self._policy_refetch = False
+        self._staged_tried: dict[tuple, float] = {}
         """Optional telemetry-radio fallback: reports go there while it says the link is down."""
         self.commands_received = 0
         self.latest_station: StationStatus | None = None
@@ -153,6 +161,7 @@ class AgentLink:
                 self.drops.drop("assignment", codec.UNKNOWN_AGENT, msg.agent_id)
                 continue
             self.assignments_received += 1
+        self._fetch_staged()
         for key, payload in self.commands_in.drain():
             self._on_command(key, payload)
         for key, payload in self.station_in.drain():
@@ -235,6 +244,28 @@ class AgentLink:
             except PolicyRejected as e:
                 self.drops.drop("policy_blob", e.reason, str(e))
         return installed
+
+    def _fetch_staged(self) -> None:
+        """Fetch the staged versions assignments put agents on (a staged rollout), each at
+        most once per `fetch_timeout_s` x 10 so a version the station cannot serve is not hammered."""
+        now = time.monotonic()
+        for g, a, v in sorted(self.rt.missing_staged()):
+            if now - self._staged_tried.get((g, a, v), -math.inf) < 10 * self.fetch_timeout_s:
+                continue
+            self._staged_tried[(g, a, v)] = now
+            for _, payload in self.t.get(keys.policy_blob(g, a, v), timeout_s=self.fetch_timeout_s):
+                try:
+                    blob = codec.decode_ingress(payload, PolicyBlob)
+                    if (blob.manifest.group, blob.manifest.activity_type, blob.manifest.version) != (g, a, v):
+                        raise BadMessage(codec.SENDER_MISMATCH, f"asked for {g.key}/{a.key} v{v}")
+                except BadMessage as e:
+                    self.drops.drop("policy_blob", e.reason, e.detail)
+                    continue
+                try:
+                    if self.store.install_staged(blob):
+                        self.send_status(f"staged policy {g.key}/{a.key} v{v}")
+                except PolicyRejected as e:
+                    self.drops.drop("policy_blob", e.reason, str(e))
 
     def fetch_all_latest(self) -> int:
         return self.fetch(keys.policy_latest_selector())

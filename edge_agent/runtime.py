@@ -102,6 +102,8 @@ class AgentRuntime:
         self.target_en = vehicles.pos_en.copy()
         self.activity_radius = np.zeros(n)
         self.activity_id: list[str | None] = [None] * n
+        self.staged_version = np.zeros(n, dtype=np.int64)
+        """Per agent, the staged version of its line the station put it on (0: the installed one)."""
         self.refilling = np.zeros(n, dtype=bool)
         self.refill_done_s = np.full(n, np.inf)
         self.hold = np.zeros(n, dtype=bool)
@@ -134,6 +136,7 @@ class AgentRuntime:
         if i is None:
             return False
         self.last_round_s[i] = msg.round_s
+        self.staged_version[i] = max(0, int(msg.policy_version))
         if not msg.activities:
             self.has_activity[i] = False
             self.activity_id[i] = None
@@ -203,11 +206,7 @@ class AgentRuntime:
                 idx = np.flatnonzero(acting & (self.groups == g) & (self.activity_type == int(a)))
                 if len(idx) == 0:
                     continue
-                # A store may split agents between versions (a staged rollout); a plain store
-                # gives one runner to all of them.
-                split = getattr(self.store, "runners_for", None)
-                parts = split(Group(int(g)), a, idx) if split is not None else [(idx, self.store.runner(Group(int(g)), a))]
-                for sub, runner in parts:
+                for sub, runner in self._runners(Group(int(g)), a, idx):
                     if runner is None or len(sub) == 0:
                         continue  # no policy yet: hover until one is installed
                     actions, logp = runner.sample(obs[sub], self.rng, greedy=self.cfg.greedy)
@@ -221,6 +220,35 @@ class AgentRuntime:
         v.command_spray(spray)
         self._sprayed = np.asarray(spray, dtype=bool).copy()
         self.steps += 1
+
+    def _runners(self, group: Group, activity: ActivityType, idx: np.ndarray) -> list[tuple[np.ndarray, object]]:
+        """Which runner flies which of the agents `idx` (all on one line)."""
+        split = getattr(self.store, "runners_for", None)
+        if split is not None:  # an in-process store that splits agents itself (firefleet.world)
+            return split(group, activity, idx)
+        installed = self.store.runner(group, activity)
+        staged = self.staged_version[idx]
+        if not staged.any():
+            return [(idx, installed)]
+        parts: list[tuple[np.ndarray, object]] = []
+        on_installed = np.ones(len(idx), dtype=bool)
+        for v in np.unique(staged[staged > 0]):
+            runner = self.store.runner_at(group, activity, int(v))
+            if runner is None:
+                continue  # not fetched (yet), or already overtaken: the installed one flies
+            mask = staged == v
+            on_installed &= ~mask
+            parts.append((idx[mask], runner))
+        return [(idx[on_installed], installed), *parts]
+
+    def missing_staged(self) -> set[tuple[Group, ActivityType, int]]:
+        """Staged versions some assigned agent should fly that the store does not hold."""
+        out: set[tuple[Group, ActivityType, int]] = set()
+        for i in np.flatnonzero(self.has_activity & (self.staged_version > 0)):
+            g, a, v = Group(int(self.groups[i])), ActivityType(int(self.activity_type[i])), int(self.staged_version[i])
+            if self.store.runner_at(g, a, v) is None and self.store.version(g, a) < v:
+                out.add((g, a, v))
+        return out
 
     def _local_reward(self, prev: SensedFire | None, cur: SensedFire) -> np.ndarray:
         """R over the cells each agent saw at both steps (shared.reward), vectorised."""

@@ -29,7 +29,8 @@ import msgspec
 import torch
 
 from firefleet.evaluate import FIRE_SIZES_FU, HELD_OUT_SEED_BASE, Arm, EvalScenario, evaluate, mean_ci, paired_change, store_from_bank, training_scenario
-from firefleet.world import StagedPolicies, World, WorldConfig, compare_rollout, returns_by_policy
+from firefleet.world import StagedPolicies, World, WorldConfig, returns_by_policy
+from ground_station.phase2.rollout import compare_rollout
 from ground_station.phase1.assign import DISTRIBUTORS
 from ground_station.phase2.bank import PolicyBank, parse_bank_key
 from ground_station.phase2.learner import ALGORITHMS, SharedLearner

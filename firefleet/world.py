@@ -251,7 +251,7 @@ class StagedPolicies:
 
     `runners_for` is the hook `AgentRuntime.decide` uses to split a batch of agents; each
     cohort's transitions are recorded under its own version, so the returns of candidate
-    and incumbent can be compared from the trajectory uploads (`compare_rollout`).
+    and incumbent can be compared from the trajectory uploads (`ground_station.phase2.rollout.compare_rollout`).
     """
 
     def __init__(self, incumbent: PolicySource, candidate: PolicySource, n_agents: int, share: float, seed: int = 0) -> None:
@@ -274,20 +274,4 @@ class StagedPolicies:
         return [(idx[~cand], self.incumbent.runner(group, activity)), (idx[cand], self.candidate.runner(group, activity))]
 
 
-def compare_rollout(batches: list[TrajectoryBatch], key: str, incumbent: int, candidate: int) -> tuple[float, float, int, int]:
-    """(incumbent, candidate) mean reward per step on policy `key`, and their step counts."""
-    from shared.codec import unpack_array
-
-    sums = {incumbent: 0.0, candidate: 0.0}
-    steps = {incumbent: 0, candidate: 0}
-    for b in batches:
-        if f"{b.group.key}/{b.activity_type.key}" != key or b.policy_version not in sums or b.actions.shape[0] == 0:
-            continue
-        r = unpack_array(b.rewards, "float32", 1)
-        sums[b.policy_version] += float(r.sum())
-        steps[b.policy_version] += int(r.size)
-    mean = {v: sums[v] / steps[v] if steps[v] else float("nan") for v in sums}
-    return mean[incumbent], mean[candidate], steps[incumbent], steps[candidate]
-
-
-__all__ = ["World", "WorldConfig", "RunResult", "TeacherPolicies", "PolicySource", "StagedPolicies", "compare_rollout", "returns_by_policy"]
+__all__ = ["World", "WorldConfig", "RunResult", "TeacherPolicies", "PolicySource", "StagedPolicies", "returns_by_policy"]

@@ -49,7 +49,20 @@ class StationConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     """Which trained version the station serves: "newest" (every update is promoted and
     announced) or "manual" (updates are stored as candidates; an operator promotes one with
     `firefleet ground bank promote`, typically after `firefleet eval` scored it, and can roll
-    back with `firefleet ground bank rollback`)."""
+    back with `firefleet ground bank rollback`), or "staged" (a new version flies on
+    `rollout_share` of the line's agents beside the served one and is promoted only if its
+    live mean reward per step is not worse; `ground_station.phase2.rollout`)."""
+    rollout_share: float = 0.2
+    """With promotion = "staged": the share of a line's agents that fly the candidate."""
+    rollout_min_steps: int = 200
+    """With promotion = "staged": transitions of each cohort in one episode before judging."""
+    rollout_max_episodes: int = 3
+    """With promotion = "staged": episodes without enough data before a candidate is rejected."""
+    adopt_similar: bool = True
+    """A (group, activity) line that has only its default (the BC seed) starts, when first
+    assigned, from the policy of the most similar line that has learned
+    (`ground_station.phase2.similarity`); false keeps the default. Only with promotion =
+    "newest" (adopting promotes)."""
     signing_key: str = ""
     """The station's Ed25519 private key (PEM, `firefleet ground keygen --out DIR` writes
     DIR/station.key); it signs policies, detectors, assignments, commands, announcements
@@ -75,8 +88,11 @@ def load_station_config(path: Path | None, overrides: dict | None = None) -> Sta
         raise ConfigError(f"station config {path or '(defaults)'}: {e}") from None
     if cfg.merge not in MERGE_STRATEGIES:
         raise ConfigError(f"station config {path or '(defaults)'}: `merge` must be one of {MERGE_STRATEGIES}, got {cfg.merge!r}")
-    if cfg.promotion not in ("newest", "manual"):
-        raise ConfigError(f"station config {path or '(defaults)'}: `promotion` must be 'newest' or 'manual', got {cfg.promotion!r}")
+    if cfg.promotion not in ("newest", "manual", "staged"):
+        raise ConfigError(f"station config {path or '(defaults)'}: `promotion` must be 'newest', 'manual' or 'staged', got {cfg.promotion!r}")
+    if not (0.0 < cfg.rollout_share < 1.0) or cfg.rollout_min_steps < 1 or cfg.rollout_max_episodes < 1:
+        raise ConfigError(f"station config {path or '(defaults)'}: need 0 < rollout_share < 1, rollout_min_steps >= 1 "
+                          f"and rollout_max_episodes >= 1")
     if cfg.kappa < 1 or cfg.map_cell_m <= 0 or cfg.map_size_m < cfg.map_cell_m:
         raise ConfigError(f"station config {path or '(defaults)'}: need kappa >= 1 and 0 < map_cell_m <= map_size_m")
     src = f"station config {path or '(defaults)'}"

@@ -6,6 +6,11 @@ One loop, one thread owns all state; Zenoh threads only queue payloads into inbo
 - Every episode's trajectory uploads are merged per (group, activity) and the policy is
   updated with PPO, exported to ONNX, stored in the bank and announced (phase 2).
 - Policy blobs are served by a queryable; status is published periodically.
+- With promotion = "staged" a new version is not announced: it flies on `rollout_share` of
+  its line's agents (their signed assignment names it in `policy_version`) beside the served
+  one, and the next episode's live returns promote it (announced) or reject it
+  (`ground_station.phase2.rollout`). A line that only has its default (the BC seed) starts,
+  when first assigned, from the most similar learned line (`phase2.similarity`).
 - With `detector_dir`, the onboard fire detector's releases are served the same way
   (`detector/{version|latest}`) and each newer valid release is announced; the directory
   is re-checked every status period, and bad releases are skipped with a warning.
@@ -43,11 +48,13 @@ from ground_station.phase1.assign import LsapDistributor
 from ground_station.phase1.decompose import DecomposeConfig
 from ground_station.phase1.fusion import FireMap
 from ground_station.phase1.planner import plan_round
-from ground_station.phase2.bank import PolicyBank
+from ground_station.phase2.bank import PolicyBank, bank_key
 from ground_station.phase2.learner import SharedLearner
 from ground_station.phase2.merge import MergeStrategy
 from ground_station.phase2.ppo import PPOConfig
 from ground_station.phase2.seed import seed_actor
+from ground_station.phase2.rollout import PROMOTE, REJECT, StagedCandidate, cohort, judge
+from ground_station.phase2.similarity import PolicyMatcher
 from shared import codec, keys, limits
 from shared.activities import ActivityType
 from shared.clock import Clock
@@ -104,6 +111,8 @@ class StationStats:
     rounds_failed: int = 0
     updates_failed: int = 0
     agents_expired: int = 0
+    rollouts: list[dict] = field(default_factory=list)
+    """Staged-rollout judgements: episode, policy, candidate, incumbent, verdict, why, steps."""
 
 
 def station_signer(cfg: StationConfig) -> StationSigner:
@@ -129,6 +138,19 @@ class Station:
         self.stats = StationStats()
         self.bank = PolicyBank(Path(cfg.bank_dir))
         self.bank.ensure_seeded(lambda: seed_actor(seed=cfg.seed), created_s=clock.now())
+        # Adopting promotes; with promotion = "manual" only the operator promotes, so no adoption.
+        self.matcher = PolicyMatcher(self.bank) if cfg.adopt_similar and cfg.promotion == "newest" else None
+        if cfg.promotion != "newest":
+            # Unpinned, the bank serves its newest version: pin what is served now, so a stored
+            # candidate is served only once promoted.
+            for g in Group:
+                for a in ActivityType:
+                    cur = self.bank.served(g, a)
+                    if cur is not None and not self.bank.is_pinned(g, a):
+                        self.bank.promote(g, a, cur.manifest.version, f"incumbent at start (promotion = {cfg.promotion})")
+        self._staged: dict[tuple[Group, ActivityType], StagedCandidate] = {}
+        """Lines with a candidate on a share of their agents (promotion = "staged"); not kept
+        across a restart: the candidate stays stored, unserved, and the next update stages anew."""
         self.learner = SharedLearner(self.bank, PPOConfig(seed=cfg.seed), MergeStrategy.parse(cfg.merge), cfg.merge_n)
         n_cells = int(round(cfg.map_size_m / cfg.map_cell_m))
         self.firemap = FireMap(cfg.map_origin_east_m, cfg.map_origin_north_m, cfg.map_cell_m, (n_cells, n_cells))
@@ -413,18 +435,58 @@ class Station:
         for kind in ("capability", "coverage", "kappa", "unknown"):
             self.stats.violations_by_kind[kind] += int(getattr(plan.violations, kind))
         self.previous = plan.previous()
+        staged = self._staged_cohorts(plan)
         for a in plan.agents:
             acts = plan.assignment.get(a.agent_id, [])
             self._seq += 1
             msg = self.signer.sign(Assignment(**header(self.cfg.station_id, self._seq, self.clock.now()),
-                                              agent_id=a.agent_id, round_s=round_s, activities=acts))
+                                              agent_id=a.agent_id, round_s=round_s, activities=acts,
+                                              policy_version=staged.get(a.agent_id, 0)))
             self.t.put(keys.agent_assignment(a.agent_id), codec.encode(msg), keys.QOS_ASSIGNMENT)
             self.stats.assignments_sent += len(acts)
         self.stats.rounds_planned += 1
         self._round_s = round_s
+        if self.matcher is not None:
+            for manifest in self.matcher.after_round(plan.assignment, {a.agent_id: a.group for a in plan.agents}):
+                self._announce(manifest)
         self.publish_status()
 
+    def _staged_cohorts(self, plan) -> dict[str, int]:
+        """agent id -> the staged version it flies this round, for the cohorts of staged lines."""
+        if not self._staged:
+            return {}
+        on_line: dict[tuple[Group, ActivityType], list[str]] = defaultdict(list)
+        for a in plan.agents:
+            acts = plan.assignment.get(a.agent_id, [])
+            if acts:
+                on_line[(a.group, acts[0].type)].append(a.agent_id)
+        out: dict[str, int] = {}
+        for line, st in self._staged.items():
+            for aid in cohort(on_line.get(line, []), st.key, st.candidate, self.cfg.rollout_share):
+                out[aid] = st.candidate
+        return out
+
     # -- phase 2 -----------------------------------------------------------------------------
+    def _judge_staged(self, g: Group, a: ActivityType, batches: list[TrajectoryBatch], episode: int) -> None:
+        """Promote or reject the line's staged candidate from this episode's live returns."""
+        st = self._staged.get((g, a))
+        if st is None:
+            return
+        d = judge(st, batches, self.cfg.rollout_min_steps, self.cfg.rollout_max_episodes)
+        self.stats.rollouts.append({"episode": episode, "policy": st.key, "candidate": st.candidate,
+                                    "incumbent": st.incumbent, "verdict": d.verdict, "why": d.why,
+                                    "candidate_steps": d.candidate_steps, "incumbent_steps": d.incumbent_steps})
+        if d.verdict == PROMOTE:
+            self.bank.promote(g, a, st.candidate, f"staged rollout, episode {episode}: {d.why}")
+            entry = self.bank.get(g, a, st.candidate)
+            if entry is not None:
+                self._announce(entry.manifest)
+        if d.verdict in (PROMOTE, REJECT):
+            log.info("staged rollout %s v%d: %s (%s)", st.key, st.candidate, d.verdict, d.why)
+            del self._staged[(g, a)]
+        else:
+            st.episodes += 1
+
     def _due_episode(self) -> int | None:
         for e in sorted(self._episodes):
             ep = self._episodes[e]
@@ -442,6 +504,7 @@ class Station:
             if steps < self.cfg.min_transitions:
                 log.info("episode %d %s/%s: %d transitions, too few to update", episode, g.key, a.key, steps)
                 continue
+            self._judge_staged(g, a, batches, episode)
             served = self.bank.served(g, a)
             result = self.learner.update(g, a, batches, episode, self.clock.now(),
                                          parent_version=served.manifest.version if served is not None else None)
@@ -457,6 +520,11 @@ class Station:
             if self.cfg.promotion == "newest":
                 self.bank.promote(g, a, result.manifest.version, f"trained on episode {episode}")
                 self._announce(result.manifest)
+            elif self.cfg.promotion == "staged":
+                if (g, a) not in self._staged and served is not None:
+                    self._staged[(g, a)] = StagedCandidate(bank_key(g, a), served.manifest.version, result.manifest.version)
+                    log.info("episode %d %s/%s: v%d staged on %.0f %% of the line's agents", episode, g.key, a.key,
+                             result.manifest.version, 100 * self.cfg.rollout_share)
             else:  # "manual": stored as a candidate; `firefleet ground bank promote` serves it
                 log.info("episode %d %s/%s: v%d stored as a candidate (promotion = manual)", episode, g.key, a.key, result.manifest.version)
             log.info("episode %d %s/%s -> v%d (%d transitions)", episode, g.key, a.key, result.manifest.version, steps)

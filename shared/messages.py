@@ -85,6 +85,10 @@ class Assignment(_Msg, frozen=True, tag="assignment"):
     round_s: float
     """The report round (station clock of the fused reports) this assignment answers."""
     activities: list[Activity]
+    policy_version: int = 0
+    """0: fly the installed policy of the first activity's line. v > 0: a staged rollout puts
+    this agent in the cohort of version v of that line (`ground_station.phase2.rollout`):
+    fetch it and fly it beside the installed one until an assignment says otherwise."""
     signature: str = ""
     """Ed25519 by the station's key over `shared.signing.signing_bytes` (schema 1.3), hex."""
 

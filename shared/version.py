@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-SCHEMA_VERSION: tuple[int, int] = (1, 3)
+SCHEMA_VERSION: tuple[int, int] = (1, 4)
 """1.1 added AgentCommand (operator HOLD/RTL/LAND/RESUME); 1.2 added DetectorAnnouncement and
 DetectorBlob (the onboard fire detector shipped like policies); 1.3 appended `signature` (the
 station's Ed25519 signature) to Assignment, AgentCommand, PolicyAnnouncement,
-DetectorAnnouncement and StationStatus, and made AgentCommand's `seq` a replay guard."""
+DetectorAnnouncement and StationStatus, and made AgentCommand's `seq` a replay guard; 1.4 added Assignment.policy_version (staged
+rollout: the version of the line an agent in a candidate's cohort flies)."""
 """(major, minor) of the wire messages; the major is also the `v1` in every key."""
 
 OBS_LAYOUT_VERSION = 1

@@ -69,6 +69,9 @@ class PolicyStore:
         self.trust = trust if trust is not None else NO_TRUST
         """The station keys network blobs must be signed with (none: nothing is accepted)."""
         self._runners: dict[str, PolicyRunner] = {}
+        self._staged: dict[str, PolicyRunner] = {}
+        """Per line, a newer version the station stages for some agents (never persisted: a
+        restarted agent flies the installed one until an assignment stages it again)."""
         self.rejected = 0
         self.refused: Counter[str] = Counter()
         """Refusals by reason (every rejection, signature and version checks included)."""
@@ -106,6 +109,9 @@ class PolicyStore:
             _atomic_write(self.cache_dir / f"{stem}.onnx", onnx)
             _atomic_write(self.cache_dir / f"{stem}.manifest.json", msgspec.json.encode(manifest))
         self._runners[key] = runner  # the swap: the next decision step uses the new version
+        staged = self._staged.get(key)
+        if staged is not None and staged.manifest.version <= manifest.version:
+            del self._staged[key]  # promoted (or overtaken): the installed one is the same or newer
         log.info("installed policy %s v%d", key, manifest.version)
         return True
 
@@ -126,6 +132,40 @@ class PolicyStore:
             self.refused[e.reason] += 1
             raise PolicyRejected(f"policy {key} v{m.version}: {e}", e.reason) from None
         return self.install(m, blob.onnx)
+
+    def install_staged(self, blob: PolicyBlob) -> bool:
+        """Hold a staged version of a line beside the installed one (signature checked; it must
+        be newer than the installed version). True if held now; raises PolicyRejected."""
+        m = blob.manifest
+        key = policy_key(m.group, m.activity_type)
+        held = self._runners.get(key)
+        staged = self._staged.get(key)
+        if staged is not None and staged.manifest.version == m.version and staged.manifest.sha256 == m.sha256:
+            return False
+        try:
+            self.trust.verify(m)
+            self.trust.check_version(m.version, held.manifest.version if held is not None else 0)
+            verify_blob(m, blob.onnx)
+            runner = PolicyRunner(blob.onnx, m, self.threads)
+        except SignatureRejected as e:
+            self.rejected += 1
+            self.refused[e.reason] += 1
+            raise PolicyRejected(f"staged policy {key} v{m.version}: {e}", e.reason) from None
+        except PolicyRejected as e:
+            self.rejected += 1
+            self.refused[e.reason] += 1
+            raise
+        self._staged[key] = runner
+        log.info("holding staged policy %s v%d", key, m.version)
+        return True
+
+    def runner_at(self, group: Group, activity: ActivityType, version: int) -> PolicyRunner | None:
+        """The installed or staged runner of exactly `version`, else None."""
+        key = policy_key(group, activity)
+        for r in (self._runners.get(key), self._staged.get(key)):
+            if r is not None and r.manifest.version == version:
+                return r
+        return None
 
     def runner(self, group: Group, activity: ActivityType) -> PolicyRunner | None:
         return self._runners.get(policy_key(group, activity))

@@ -327,18 +327,34 @@ class PolicyBank:
             log.warning("policy bank: rolled %s back to v%d's policy as v%d", bank_key(group, activity), to_version, manifest.version)
             return manifest.version
 
-    def _republish(self, old: BankEntry, lineage: dict) -> PolicyManifest:
-        """A copy of `old` (ONNX, training state) as the next version."""
-        g, a = old.manifest.group, old.manifest.activity_type
+    def adopt(self, group: Group, activity: ActivityType, source: BankEntry, why: str, lineage: dict | None = None) -> PolicyManifest:
+        """Start the line (group, activity) from another line's policy: `source`'s actor and
+        training state become the next version here (lineage `adopted_from`), served from now on."""
+        with self._lock:
+            cur = self.served(group, activity)
+            src_key = bank_key(source.manifest.group, source.manifest.activity_type)
+            manifest = self._republish(source, {"adopted_from": src_key, "adopted_version": source.manifest.version,
+                                                **(lineage or {})},
+                                       into=(group, activity), parent_version=cur.manifest.version if cur is not None else 0)
+            self.promote(group, activity, manifest.version, f"adopted {src_key} v{source.manifest.version}: {why}")
+            return manifest
+
+    def _republish(self, old: BankEntry, lineage: dict, into: tuple[Group, ActivityType] | None = None,
+                   parent_version: int | None = None) -> PolicyManifest:
+        """A copy of `old` (ONNX, training state) as the next version of its line, or of `into`."""
+        g, a = into if into is not None else (old.manifest.group, old.manifest.activity_type)
         existing = self._version_dirs(g, a)
-        version = existing[0][0] + 1
+        version = existing[0][0] + 1 if existing else 1
+        self._dir(g, a).mkdir(parents=True, exist_ok=True)
         path = self._dir(g, a) / f"v{version:05d}"
         path.mkdir()
         _fsync_dir(path.parent)
-        manifest = msgspec.structs.replace(old.manifest, version=version, parent_version=old.manifest.version, signature="")
+        parent = old.manifest.version if parent_version is None else parent_version
+        manifest = msgspec.structs.replace(old.manifest, group=g, activity_type=a, version=version,
+                                           parent_version=parent, signature="")
         atomic_write(path / ONNX_FILE, old.onnx)
         atomic_write(path / STATE_FILE, (old.path / STATE_FILE).read_bytes())
-        atomic_write(path / LINEAGE_FILE, json.dumps({"version": version, "parent_version": old.manifest.version,
+        atomic_write(path / LINEAGE_FILE, json.dumps({"version": version, "parent_version": parent,
                                                       "algorithm": old.manifest.algorithm, **lineage}, indent=1).encode())
         atomic_write(path / MANIFEST_FILE, msgspec.json.encode(manifest))
         return manifest

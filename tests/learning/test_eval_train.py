@@ -138,7 +138,8 @@ def test_train_config_rejects_unknown_keys_and_bad_values(tmp_path: Path) -> Non
 
 def test_staged_rollout_keeps_its_share_and_records_both_versions(trained: Path) -> None:
     from firefleet.evaluate import store_from_bank
-    from firefleet.world import StagedPolicies, World, WorldConfig, compare_rollout
+    from firefleet.world import StagedPolicies, World, WorldConfig
+    from ground_station.phase2.rollout import compare_rollout
 
     bank = PolicyBank(trained / "bank")
     staged = StagedPolicies(store_from_bank(bank, version=1), store_from_bank(bank, versions=bank.versions()),

@@ -1,0 +1,213 @@
+"""Policy selection by activity similarity (the paper's section 3.2.2: pi_w = Pi(w) is picked
+"based on the similarity between the assigned activity and previously encountered activities").
+
+The bank holds one policy line per (capability group, activity type). Every line starts as
+the behaviour clone of the teacher (the group's default). A line that has never learned from
+experience of its own is *new*; when the station first assigns activities to a new line, it
+starts that line from the policy of the most similar line that has learned, instead of the
+default: the learned line's actor and training state are republished as the next version of
+the new line (lineage `adopted_from`), promoted and announced like any other version. From
+then on the new line learns from its own trajectories.
+
+Similarity compares what the station knows when it assigns:
+- the activities themselves, as `ActivityProfile` vectors (type, size, complexity, staffing),
+  against the mean profile of the activities each line has flown (`ExperienceBook`, kept in
+  the bank directory so a restarted station remembers it);
+- the drones, as the distance between the groups' capabilities (log speed, log tank), since
+  the same activity is a different task for a drone 4x as fast with a tenth of the water.
+The distance is a weighted Euclidean one over those features; the weights below say how much
+one unit of each difference counts, and are the only tuning.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ground_station.phase2.bank import SEED_ALGORITHM, PolicyBank, atomic_write, bank_key, parse_bank_key
+from shared.activities import Activity, ActivityType
+from shared.messages import PolicyManifest
+from shared.groups import CAPABILITIES, Group
+
+log = logging.getLogger(__name__)
+
+EXPERIENCE_FILE = "experience.json"
+
+TYPE_WEIGHT = 1.0
+"""An activity of another type counts like a radius e-fold (x2.7) different."""
+GROUP_WEIGHT = 1.0
+"""Per unit of log speed and log tank ratio: small vs medium (x2 speed, x5 tank) is about 1.7."""
+
+
+@dataclass(frozen=True)
+class ActivityProfile:
+    """The features of one assigned activity that decide which experience applies to it."""
+
+    activity_type: ActivityType
+    radius_m: float
+    complexity: float
+    required_agents: int
+
+    @classmethod
+    def of(cls, act: Activity) -> "ActivityProfile":
+        return cls(act.type, float(act.radius_m), float(act.complexity), int(act.required_agents))
+
+    def vector(self) -> np.ndarray:
+        onehot = np.zeros(len(ActivityType))
+        onehot[int(self.activity_type)] = TYPE_WEIGHT / math.sqrt(2.0)  # two differing entries -> TYPE_WEIGHT
+        # Sizes and workloads span orders of magnitude: compare them on a log scale.
+        return np.concatenate([onehot, [math.log1p(max(self.radius_m, 0.0) / 10.0),
+                                        math.log1p(max(self.complexity, 0.0)),
+                                        math.log1p(max(self.required_agents, 0))]])
+
+
+def group_vector(group: Group) -> np.ndarray:
+    cap = CAPABILITIES[group]
+    return GROUP_WEIGHT * np.array([math.log(cap.max_speed_mps), math.log(cap.water_capacity_l)])
+
+
+@dataclass
+class LineExperience:
+    activities: int = 0
+    """Activity assignments this line has flown (agent x round)."""
+    mean: list[float] = field(default_factory=list)
+    """Mean `ActivityProfile.vector()` of those assignments."""
+
+    def add(self, vec: np.ndarray, count: int = 1) -> None:
+        if self.activities == 0 or len(self.mean) != len(vec):
+            self.mean, self.activities = [float(x) for x in vec], count
+            return
+        total = self.activities + count
+        self.mean = [float(m + (v - m) * count / total) for m, v in zip(self.mean, vec)]
+        self.activities = total
+
+
+class ExperienceBook:
+    """What each (group, activity) line has flown, persisted as `{bank}/experience.json`."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.lines: dict[str, LineExperience] = {}
+        try:
+            raw = json.loads(path.read_text())
+            for key, v in raw.items():
+                parse_bank_key(key)  # a foreign key is a corrupt file, not a line
+                self.lines[key] = LineExperience(int(v["activities"]), [float(x) for x in v["mean"]])
+        except FileNotFoundError:
+            pass
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            # Experience only guides the choice of a starting policy: start afresh rather than stop.
+            log.warning("experience book %s unreadable (%s); starting empty", path, e)
+            self.lines = {}
+
+    def save(self) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        data = {k: {"activities": v.activities, "mean": v.mean} for k, v in sorted(self.lines.items())}
+        atomic_write(self.path, json.dumps(data, indent=1).encode())
+
+
+@dataclass(frozen=True)
+class Match:
+    source: str
+    """Bank key of the most similar learned line."""
+    distance: float
+
+
+def _with_type(vec: np.ndarray, activity: ActivityType) -> np.ndarray:
+    """`vec` (an `ActivityProfile.vector()`) as if its activities were of type `activity`."""
+    out = vec.copy()
+    out[: len(ActivityType)] = 0.0
+    out[int(activity)] = TYPE_WEIGHT / math.sqrt(2.0)
+    return out
+
+
+def is_new(bank: PolicyBank, group: Group, activity: ActivityType) -> bool:
+    """A line is new while every version of it is the untouched default (the BC seed)."""
+    versions = bank.all_versions(group, activity)
+    return bool(versions) and all(
+        e.manifest.algorithm == SEED_ALGORITHM and not ({"adopted_from", "rollback_of"} & bank.lineage(e).keys())
+        for e in versions)
+
+
+def is_source(bank: PolicyBank, group: Group, activity: ActivityType) -> bool:
+    """Whether the line serves a policy it learned itself (not the seed, not an adopted copy)."""
+    served = bank.served(group, activity)
+    return (served is not None and served.manifest.algorithm != SEED_ALGORITHM
+            and "adopted_from" not in bank.lineage(served))
+
+
+def most_similar(group: Group, profiles: list[ActivityProfile], book: ExperienceBook, bank: PolicyBank,
+                 exclude: str) -> Match | None:
+    """The learned line nearest to `profiles` flown by `group`; None if no line has learned."""
+    if not profiles:
+        return None
+    target = np.concatenate([np.mean([p.vector() for p in profiles], axis=0), group_vector(group)])
+    best: Match | None = None
+    for key, exp in sorted(book.lines.items()):
+        if key == exclude or exp.activities == 0 or len(exp.mean) + 2 != len(target):
+            continue
+        g, a = parse_bank_key(key)
+        if not is_source(bank, g, a):
+            continue
+        d = float(np.linalg.norm(target - np.concatenate([np.asarray(exp.mean), group_vector(g)])))
+        if best is None or d < best.distance:
+            best = Match(key, d)
+    for g in Group:  # learned lines with no recorded experience (trained elsewhere): type and drones only
+        for a in ActivityType:
+            key = bank_key(g, a)
+            if key == exclude or key in book.lines or not is_source(bank, g, a):
+                continue
+            known = np.concatenate([_with_type(target[:-2], a), group_vector(g)])
+            d = float(np.linalg.norm(target - known))
+            if best is None or d < best.distance:
+                best = Match(key, d)
+    return best
+
+
+class PolicyMatcher:
+    """The station's use of the above, once per planned round."""
+
+    def __init__(self, bank: PolicyBank, book: ExperienceBook | None = None) -> None:
+        self.bank = bank
+        self.book = book if book is not None else ExperienceBook(bank.root / EXPERIENCE_FILE)
+        self._settled: set[tuple[Group, ActivityType]] = set()
+        """Lines known not to be new; versions only grow, so a line never becomes new again
+        (this keeps the bank's disk reads out of every round)."""
+
+    def after_round(self, assignment: dict[str, list[Activity]], groups: dict[str, Group]) -> list[PolicyManifest]:
+        """Record what each line flies this round and start every new line that got activities
+        from its most similar learned line; returns the adopted versions (to announce)."""
+        flown: dict[tuple[Group, ActivityType], list[ActivityProfile]] = {}
+        for agent_id, acts in sorted(assignment.items()):
+            g = groups.get(agent_id)
+            if g is None or not acts:
+                continue
+            flown.setdefault((g, acts[0].type), []).append(ActivityProfile.of(acts[0]))  # kappa = 1: the first is flown
+        adopted: list[PolicyManifest] = []
+        for (g, a), profiles in sorted(flown.items()):
+            if (g, a) in self._settled:
+                continue
+            if not is_new(self.bank, g, a):
+                self._settled.add((g, a))
+                continue
+            m = most_similar(g, profiles, self.book, self.bank, exclude=bank_key(g, a))
+            if m is None:
+                continue  # nothing learned yet anywhere: the default it is
+            sg, sa = parse_bank_key(m.source)
+            source = self.bank.served(sg, sa)
+            manifest = self.bank.adopt(g, a, source, f"most similar learned line (distance {m.distance:.3f})",
+                                       {"distance": m.distance})
+            log.info("new activity line %s starts from %s v%d (distance %.3f)", bank_key(g, a), m.source,
+                     source.manifest.version, m.distance)
+            adopted.append(manifest)
+            self._settled.add((g, a))
+        for (g, _), profiles in flown.items():
+            for p in profiles:
+                self.book.lines.setdefault(bank_key(g, p.activity_type), LineExperience()).add(p.vector())
+        self.book.save()
+        return adopted
