@@ -63,7 +63,7 @@ def encode(msg: msgspec.Struct) -> bytes:
 
 
 def decode(data: bytes) -> Message:
-    """Decode any message; raises BadMessage(undecodable | unknown_kind | incompatible_major)."""
+    """Decode any message; raises BadMessage(undecodable | unknown_kind | incompatible_major), nothing else."""
     try:
         msg = _decoder.decode(data)
     except msgspec.ValidationError as e:
@@ -72,6 +72,10 @@ def decode(data: bytes) -> Message:
         raise BadMessage(reason, text) from None
     except msgspec.DecodeError as e:
         raise BadMessage(UNDECODABLE, str(e)) from None
+    except RecursionError:
+        # msgspec skips unknown fields recursively: a deeply nested one (a few kB of 0x91
+        # bytes) exhausts the stack instead of raising DecodeError (found by tests/faults).
+        raise BadMessage(UNDECODABLE, "nested too deeply") from None
     if not is_compatible(tuple(msg.schema)):
         raise BadMessage(INCOMPATIBLE_MAJOR, f"schema {tuple(msg.schema)} vs {SCHEMA_VERSION}")
     return msg
