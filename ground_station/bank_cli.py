@@ -14,7 +14,12 @@ import argparse
 import json
 from pathlib import Path
 
-from ground_station.phase2.bank import PolicyBank, PolicyNotFound, parse_bank_key
+from ground_station.phase2.bank import (
+    BankWriteError,
+    PolicyBank,
+    PolicyNotFound,
+    parse_bank_key,
+)
 from shared.activities import ActivityType
 from shared.cliutil import OneLineParser, fail
 from shared.groups import Group
@@ -62,6 +67,6 @@ def main(argv: list[str] | None = None, prog: str = "firefleet ground bank") -> 
             g, a = args.policy
             v = bank.rollback(g, a, args.to)
             print(f"serving {g.key}/{a.key} v{v}")
-    except PolicyNotFound as e:
+    except (PolicyNotFound, BankWriteError) as e:  # a full disk under promote/rollback: one line
         return fail(prog, str(e))
     return 0

@@ -18,6 +18,7 @@ previous good version is served instead; their numbers are never reused.
 from __future__ import annotations
 
 import copy
+import errno
 import io
 import json
 import logging
@@ -33,7 +34,13 @@ from pathlib import Path
 import msgspec
 import torch
 
-from ground_station.phase2.export import INPUT_NAME, OUTPUT_NAME, export_actor_onnx, sha256_hex, verify_onnx
+from ground_station.phase2.export import (
+    INPUT_NAME,
+    OUTPUT_NAME,
+    export_actor_onnx,
+    sha256_hex,
+    verify_onnx,
+)
 from ground_station.phase2.nets import Actor, Critic
 from ground_station.phase2.ppo import make_optimizer
 from shared.action import N_ACTIONS
@@ -65,6 +72,14 @@ class PolicyNotFound(FirefleetError):
     """The bank holds no good version for a (group, activity); seed it first."""
 
     default_message = "no policy in the bank"
+
+
+class BankWriteError(FirefleetError, OSError):
+    """A file of the bank could not be written (a full disk, a quota, an I/O error). One line:
+    the path and the cause (an OSError too, so callers that handle OS errors still do);
+    nothing half-written is left that loading would serve."""
+
+    default_message = "policy bank write failed"
 
 
 class StateUnreadable(FirefleetError):
@@ -104,7 +119,10 @@ def _fsync_dir(path: Path) -> None:
 
 
 def atomic_write(path: Path, data: bytes) -> None:
-    """Write `data` to `path` so that a crash leaves either the old file or the new one."""
+    """Write `data` to `path` so that a crash leaves either the old file or the new one.
+
+    Raises BankWriteError (one line naming `path`) if the OS refuses: a full disk reads
+    "no space left on device"; the temporary file is removed and `path` is untouched."""
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
     try:
         with open(tmp, "wb") as f:
@@ -112,10 +130,32 @@ def atomic_write(path: Path, data: bytes) -> None:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
+    except BaseException as e:
+        try:
+            tmp.unlink(missing_ok=True)
+        except OSError:
+            pass  # the write's error is the one to report
+        if isinstance(e, OSError):
+            raise BankWriteError(f"policy bank: cannot write {path}: {_os_cause(e)}") from e
         raise
     _fsync_dir(path.parent)
+
+
+def _mkdir_version(path: Path) -> None:
+    """Create a version directory (and make its entry durable); BankWriteError if refused."""
+    try:
+        path.mkdir()
+        _fsync_dir(path.parent)
+    except FileExistsError:
+        raise
+    except OSError as e:
+        raise BankWriteError(f"policy bank: cannot create {path}: {_os_cause(e)}") from e
+
+
+def _os_cause(e: OSError) -> str:
+    if e.errno in (errno.ENOSPC, errno.EDQUOT):
+        return "no space left on device"
+    return (e.strerror or str(e)).lower()
 
 
 class PolicyBank:
@@ -333,8 +373,7 @@ class PolicyBank:
         existing = self._version_dirs(g, a)
         version = existing[0][0] + 1
         path = self._dir(g, a) / f"v{version:05d}"
-        path.mkdir()
-        _fsync_dir(path.parent)
+        _mkdir_version(path)
         manifest = msgspec.structs.replace(old.manifest, version=version, parent_version=old.manifest.version, signature="")
         atomic_write(path / ONNX_FILE, old.onnx)
         atomic_write(path / STATE_FILE, (old.path / STATE_FILE).read_bytes())
@@ -374,8 +413,7 @@ class PolicyBank:
             act_dir = self._dir(group, activity)
             act_dir.mkdir(parents=True, exist_ok=True)
             path = act_dir / f"v{version:05d}"
-            path.mkdir()
-            _fsync_dir(act_dir)
+            _mkdir_version(path)
             manifest = PolicyManifest(
                 group=group,
                 activity_type=activity,

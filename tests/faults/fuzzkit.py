@@ -44,6 +44,7 @@ from shared.radio_codec import (
     chunk_body,
 )
 from shared.testing import example_messages
+from shared.transport import Inbox
 
 AGENT = "sw1-00001"
 """The agent id of every example message that names one."""
@@ -394,6 +395,35 @@ def run_one(target: Target, key: str, payload: bytes, out: Outcome, drops: codec
         out.crashes["wrong_type"] = out.crashes.get("wrong_type", 0) + 1
         return
     out.accepted += 1
+
+
+class FakeTransport:
+    """The parts of ZenohTransport the station, the link and the bridge call; puts are kept
+    and `get` answers with `replies` (the fuzzed blobs)."""
+
+    def __init__(self) -> None:
+        self.puts: list[tuple[str, bytes]] = []
+        self.replies: list[tuple[str, bytes]] = []
+
+    def inbox(self, key_expr: str, into=None):
+
+        return into if into is not None else Inbox()
+
+    def watch_alive(self, key_expr: str, callback: Callable[[str, bool], None]) -> None:
+        pass
+
+    def queryable(self, key_expr: str, handler) -> None:
+        pass
+
+    def declare_alive(self, key: str) -> None:
+        pass
+
+    def put(self, key: str, payload: bytes, qos) -> None:
+        self.puts.append((key, payload))
+
+    def get(self, selector: str, timeout_s: float = 5.0) -> list[tuple[str, bytes]]:
+        out, self.replies = self.replies, []
+        return out
 
 
 def array_dims(msg: object) -> list[int]:

@@ -18,7 +18,6 @@ import os
 import random
 import threading
 from collections import Counter
-from collections.abc import Callable
 from pathlib import Path
 
 import msgspec
@@ -53,6 +52,7 @@ from tests.faults.fuzzkit import (
     AGENT,
     MUTATORS,
     REASONS,
+    FakeTransport,
     Outcome,
     Target,
     all_seeds,
@@ -150,36 +150,6 @@ def test_the_fixup_reaches_the_radio_parser() -> None:
 
 
 # -- the handlers, without a network (fast: many payloads per second) ----------------------
-
-class FakeTransport:
-    """The parts of ZenohTransport the station, the link and the bridge call; puts are kept
-    and `get` answers with `replies` (the fuzzed blobs)."""
-
-    def __init__(self) -> None:
-        self.puts: list[tuple[str, bytes]] = []
-        self.replies: list[tuple[str, bytes]] = []
-
-    def inbox(self, key_expr: str, into=None):
-        from shared.transport import Inbox
-
-        return into if into is not None else Inbox()
-
-    def watch_alive(self, key_expr: str, callback: Callable[[str, bool], None]) -> None:
-        pass
-
-    def queryable(self, key_expr: str, handler) -> None:
-        pass
-
-    def declare_alive(self, key: str) -> None:
-        pass
-
-    def put(self, key: str, payload: bytes, qos) -> None:
-        self.puts.append((key, payload))
-
-    def get(self, selector: str, timeout_s: float = 5.0) -> list[tuple[str, bytes]]:
-        out, self.replies = self.replies, []
-        return out
-
 
 def _decoder_rejects(target: Target, batch: list[tuple[str, bytes]]) -> Counter[str]:
     c: Counter[str] = Counter()
