@@ -112,7 +112,7 @@ def _served_blob(station: Station, traj: TrajectoryBatch) -> PolicyBlob:
 
 
 def test_enospc_while_storing_a_version(seeded_bank: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    station, t, traj = _station_with_an_episode(seeded_bank)
+    station, _, traj = _station_with_an_episode(seeded_bank)
     before = _every_version_intact(seeded_bank)
     served = _served_blob(station, traj)
     assert served.manifest.version == 1
@@ -158,7 +158,7 @@ def tiny_tmpfs(tmp_path: Path, seeded_bank: Path) -> Iterator[Path]:
     used = sum(-(-p.stat().st_size // 4096) * 4096 for p in seeded_bank.rglob("*") if p.is_file())
     size_kb = (2 * used) // 1024 + 512
     r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size_kb}k,mode=0700", "tmpfs", str(mnt)],
-                       capture_output=True, text=True)
+                       capture_output=True, text=True, check=False)
     if r.returncode != 0:
         pytest.skip(f"cannot mount a tmpfs here: {r.stderr.strip() or r.returncode}")
     try:
@@ -170,7 +170,7 @@ def tiny_tmpfs(tmp_path: Path, seeded_bank: Path) -> Iterator[Path]:
 def test_a_real_full_tmpfs_under_the_bank(seeded_bank: Path, tiny_tmpfs: Path) -> None:
     bank_dir = tiny_tmpfs / "bank"
     shutil.copytree(seeded_bank, bank_dir)
-    station, t, traj = _station_with_an_episode(bank_dir)
+    station, _, traj = _station_with_an_episode(bank_dir)
     before = _every_version_intact(bank_dir)
     served = _served_blob(station, traj)
     # fill what is left, so the next version cannot fit
