@@ -249,7 +249,7 @@ class Station:
                     continue
                 if which == "latest":
                     entry = self.bank.served(group, activity)
-                elif which.isdigit():
+                elif which.isascii() and which.isdigit():  # int() also takes non-ASCII digits such as "²"
                     entry = self.bank.get(group, activity, int(which))
                 else:
                     entry = None  # wildcard versions would ship the whole bank: not served
@@ -312,7 +312,7 @@ class Station:
             rel = self.detectors.latest
             # a reply key must intersect the query: "latest" (and wildcard) queries are answered on .../latest
             reply_key = keys.detector_latest()
-        elif which.isdigit():
+        elif which.isascii() and which.isdigit():  # int() also takes non-ASCII digits such as "²"
             rel = self.detectors.get(int(which))
             reply_key = keys.detector_blob(int(which))
         else:

@@ -174,6 +174,9 @@ def check_bounds(msg: Message) -> None:
             if _cells(a) > limits.MAX_TRAJECTORY_TRANSITIONS:
                 raise BadMessage(TOO_LARGE, f"array {a.shape}")
     elif isinstance(msg, Assignment):
+        _finite("assignment round_s", msg.round_s)  # a NaN round would disable the agent's replay check
+        if msg.policy_version < 0:
+            raise BadMessage(BAD_VALUE, f"policy_version {msg.policy_version}")
         if len(msg.activities) > limits.MAX_ACTIVITIES:
             raise BadMessage(TOO_LARGE, f"{len(msg.activities)} activities")
         for act in msg.activities:

@@ -437,3 +437,17 @@ def test_fuzz_profile_is_ci_sized() -> None:
     assert 11 * (FUZZ_EXAMPLES + max(50, FUZZ_EXAMPLES // 3)) <= 20_000 or os.environ.get("FIREFLEET_FUZZ_EXAMPLES")
     assert len(TARGETS) == 11 and REASONS >= {"undecodable", "bad_body", "bad_chunk"}
     assert {AgentCommand, Assignment, TrajectoryBatch, SensorReport} <= {t.kind for t in TARGETS.values()}
+
+
+def test_an_assignment_with_a_nan_round_or_negative_staged_version_is_refused() -> None:
+    import msgspec as _msgspec
+
+    from shared import codec as _codec
+    from shared.errors import BadMessage as _Bad
+    from shared.testing import example_messages as _examples
+
+    a = _examples()["assignment"]
+    for bad in (_msgspec.structs.replace(a, round_s=float("nan")), _msgspec.structs.replace(a, policy_version=-1)):
+        with pytest.raises(_Bad) as e:
+            _codec.decode_ingress(_codec.encode(bad), type(a), agent_in_key=a.agent_id)
+        assert e.value.reason == _codec.BAD_VALUE
