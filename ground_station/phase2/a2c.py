@@ -20,7 +20,7 @@ for batches one or two versions old the bias is small (V-trace targets would cor
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -126,12 +126,15 @@ def a2c_update(
     weights: Sequence[float],
     cfg: A2CConfig,
     version_index: int,
+    should_stop: Callable[[], bool] | None = None,
 ) -> dict[str, float]:
     """One shared-learning update of (actor, critic) on merged segments, in place.
 
     `weights[i]` >= 0 weights every transition of segment i in the losses (0 drops it); only
     relative weights matter. `version_index` k sets the learning rate lr / (1 + lr_decay * k)
-    and the shuffle. Returns CleanRL-style metrics.
+    and the shuffle. `should_stop` (the update's time budget, budget.Deadline.expired) is
+    asked before every minibatch after the first; True ends the epochs (data/deadline_stop).
+    Returns CleanRL-style metrics.
     """
     used = weighted_segments(segments, weights)
     device = next(actor.parameters()).device
@@ -184,10 +187,18 @@ def a2c_update(
     rng = np.random.default_rng([cfg.seed, version_index])
     sums = {"pg": 0.0, "v": 0.0, "ent": 0.0, "kl": 0.0, "rho": 0.0, "rho_clipfrac": 0.0}
     n_mb = 0
+    epochs_run = 0
+    out_of_time = False
     actor.train()
     critic.train()
     for _epoch in range(cfg.update_epochs):
+        if out_of_time:
+            break
+        epochs_run += 1
         for mb_np in minibatches(batch_size, cfg.minibatch_size, rng):
+            if n_mb > 0 and should_stop is not None and should_stop():
+                out_of_time = True
+                break
             mb = torch.as_tensor(mb_np, device=device)
             mb_w = b_w[mb]
             dist = torch.distributions.Categorical(logits=actor(b_obs[mb]))
@@ -235,6 +246,7 @@ def a2c_update(
         "charts/learning_rate": lr,
         "data/transitions": float(batch_size),
         "data/segments": float(len(used)),
-        "data/epochs": float(cfg.update_epochs),
+        "data/epochs": float(epochs_run),
         "data/minibatches": float(n_mb),
+        "data/deadline_stop": float(out_of_time),
     }

@@ -23,7 +23,7 @@ for this round), not a buffer kept across rounds: the bank stores policies, not 
 from __future__ import annotations
 
 import copy
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -132,6 +132,7 @@ def dqn_update(
     cfg: DQNConfig,
     version_index: int,
     target_state: dict | None = None,
+    should_stop: Callable[[], bool] | None = None,
 ) -> tuple[dict[str, float], dict]:
     """One shared-learning DQN update of the actor (the Q network) on merged segments, in place.
 
@@ -139,6 +140,8 @@ def dqn_update(
     probability proportional to it (0 drops it; only relative weights matter).
     `target_state` is the target network's state dict from the previous update (None: start
     from a copy of the actor). `critic` is accepted for the common signature and not used.
+    `should_stop` (the update's time budget, budget.Deadline.expired) is asked before every
+    gradient step after the first; True ends the replay there (data/deadline_stop).
     Returns (CleanRL-style metrics, the new target state dict).
     """
     del critic  # unused by DQN, see the module docstring
@@ -192,8 +195,14 @@ def dqn_update(
     rng = np.random.default_rng([cfg.seed, version_index])
     sums = {"td": 0.0, "q": 0.0}
     target_updates = 0
+    steps_run = 0
+    out_of_time = False
     actor.train()
     for step in range(cfg.gradient_steps):
+        if steps_run > 0 and should_stop is not None and should_stop():
+            out_of_time = True
+            break
+        steps_run += 1
         idx = t(rng.choice(n, size=cfg.batch_size, replace=True, p=p), torch.int64)
         y = td_target(idx)
         q = (tau * actor(b_obs[idx])).gather(1, b_actions[idx][:, None]).squeeze(1)
@@ -223,16 +232,17 @@ def dqn_update(
         approx_kl = float((pw * ((logratio.exp() - 1) - logratio)).sum())
         entropy = float((pw * dist.entropy()).sum())
     stats = {
-        "losses/td_loss": sums["td"] / cfg.gradient_steps,
-        "losses/q_values": sums["q"] / cfg.gradient_steps,
+        "losses/td_loss": sums["td"] / steps_run,
+        "losses/q_values": sums["q"] / steps_run,
         "losses/explained_variance": explained_var,
         "losses/entropy": entropy,
         "losses/approx_kl": approx_kl,
         "charts/learning_rate": lr,
         "data/transitions": float(n),
         "data/segments": float(data.segments),
-        "data/gradient_steps": float(cfg.gradient_steps),
+        "data/gradient_steps": float(steps_run),
         "data/target_updates": float(target_updates),
+        "data/deadline_stop": float(out_of_time),
     }
     new_target_state = {k: v.detach().clone() for k, v in target.state_dict().items()}
     return stats, new_target_state

@@ -1,8 +1,9 @@
 """updateSharedLearning (the paper's Alg. 2/4 with PPO): merge a group's trajectories and
 refine the shared policy for one (group, activity type).
 
-    validate batches -> segments -> merge (Best/Hybrid/Weighted-N) -> load latest version
-    -> PPO update -> export ONNX + verify against torch -> store as the next version
+    validate batches -> segments -> budget (newest `max_transitions`) -> merge
+    (Best/Hybrid/Weighted-N) -> load latest version -> PPO update (within `max_seconds`)
+    -> export ONNX + verify against torch -> store as the next version
 
 A bad batch (wrong dtype or shape, action out of range, non-finite numbers, another
 group's data) is skipped and counted by a stable reason code; it never aborts the update
@@ -22,6 +23,7 @@ import numpy as np
 import torch
 
 from ground_station.phase2.bank import PolicyBank, PolicyNotFound, bank_key, restore
+from ground_station.phase2.budget import Deadline, ShouldStop, UpdateBudget, trim_oldest
 from ground_station.phase2.export import export_actor_onnx, verify_onnx
 from ground_station.phase2.merge import MergeStrategy, merge
 from ground_station.phase2.ppo import PPOConfig, Segment, ppo_update
@@ -68,6 +70,8 @@ class UpdateResult:
     used_batches: int = 0
     skipped: dict[str, int] = field(default_factory=dict)
     """reason code -> batches skipped for it."""
+    dropped_transitions: int = 0
+    """Valid transitions left out to keep within the budget's `max_transitions` (the oldest)."""
     reason: str = ""
 
     @property
@@ -156,6 +160,7 @@ class SharedLearner:
         algorithm: str = ALGORITHM,
         a2c_cfg: A2CConfig | None = None,
         dqn_cfg: DQNConfig | None = None,
+        budget: UpdateBudget | None = None,
     ) -> None:
         if algorithm not in ALGORITHMS:
             raise ValueError(f"unknown learning algorithm {algorithm!r}; expected one of {list(ALGORITHMS)}")
@@ -166,14 +171,17 @@ class SharedLearner:
         self.dqn_cfg = dqn_cfg or DQNConfig()
         self.merge_strategy = MergeStrategy.parse(merge_strategy) if isinstance(merge_strategy, str) else merge_strategy
         self.merge_n = merge_n
+        self.budget = budget or UpdateBudget()
         # One update at a time: two concurrent updates of one policy would both start from
         # the same version and the second would silently discard the first.
         self._lock = threading.Lock()
 
     def _validate(self, group: Group, activity: ActivityType, batches: Sequence[TrajectoryBatch], key: str
-                  ) -> tuple[list[Segment], list[int], Counter[str]]:
+                  ) -> tuple[list[Segment], list[int], list[tuple[float, int]], Counter[str]]:
         segments: list[Segment] = []
         ran_versions: list[int] = []
+        order: list[tuple[float, int]] = []
+        """(sent_s, part) of each segment's batch: its recording order, for the budget."""
         skipped: Counter[str] = Counter()
         for b in batches:
             try:
@@ -183,11 +191,12 @@ class SharedLearner:
                     raise _Skip(WRONG_ACTIVITY, f"{b.activity_type!r}")
                 segments.append(segment_from_batch(b))
                 ran_versions.append(int(b.policy_version))
+                order.append((float(b.sent_s), int(b.part)))
             except _Skip as e:
                 if skipped[e.reason] == 0:
                     log.warning("shared learning %s: skipping batch from %s (part %d): %s", key, b.agent_id, b.part, e)
                 skipped[e.reason] += 1
-        return segments, ran_versions, skipped
+        return segments, ran_versions, order, skipped
 
     def _start_entry(self, group: Group, activity: ActivityType, parent_version: int | None, ran_versions: list[int]):
         """The version to refine: the one asked for, else the newest the drones ran, else the latest."""
@@ -208,18 +217,31 @@ class SharedLearner:
         episode: int,
         now_s: float,
         parent_version: int | None = None,
+        should_stop: ShouldStop | None = None,
     ) -> UpdateResult:
         """Refine the (group, activity) policy from `batches`; stores and returns the next version.
 
         Starts from `parent_version` if given (the version the station serves), else from
         the newest version the batches were recorded under. Raises PolicyNotFound if the
         bank has no version to start from (seed it first).
+
+        `self.budget` bounds the update: at most `max_transitions` (the newest are kept,
+        `budget/dropped_transitions` counts the rest) and `max_seconds` of gradient steps,
+        counted from here; `should_stop` (the caller's shutdown) also ends the steps early.
+        Either way the steps done are stored as a valid version (`data/deadline_stop`).
         """
         key = bank_key(group, activity)
         with self._lock:
-            # 1. Validate and unpack.
-            segments, ran_versions, skipped = self._validate(group, activity, batches, key)
-            result = UpdateResult(group, activity, None, used_batches=len(segments), skipped=dict(skipped))
+            deadline = Deadline(self.budget.max_seconds, also=should_stop)
+            # 1. Validate and unpack; keep the newest transitions within the budget.
+            segments, ran_versions, order, skipped = self._validate(group, activity, batches, key)
+            segments, kept, dropped = trim_oldest(segments, order, self.budget.max_transitions)
+            ran_versions = [ran_versions[i] for i in kept]
+            result = UpdateResult(group, activity, None, used_batches=len(segments), skipped=dict(skipped),
+                                  dropped_transitions=dropped)
+            if dropped:
+                log.info("shared learning %s: %d oldest transitions over the budget of %d left out",
+                         key, dropped, self.budget.max_transitions)
             if not segments:
                 result.reason = NO_VALID_BATCHES
                 return result
@@ -227,6 +249,7 @@ class SharedLearner:
             # 2. Merge: rank agents, weight their segments (loss weights, no duplication).
             weights, merge_stats = agent_merge_weights(segments, self.merge_strategy, self.merge_n)
             merge_stats["merge/skipped_batches"] = float(result.skipped_total)
+            merge_stats["budget/dropped_transitions"] = float(dropped)
 
             # 3. Start from the version the drones flew. Batches recorded under an older
             # version are still usable: PPO's importance ratio pi_new(a|o) / pi_behaviour(a|o)
@@ -242,18 +265,20 @@ class SharedLearner:
             extra: dict = {"value_norm": value_norm.state() if value_norm else None, "critic_fitted": True}
             if self.algorithm == "ppo":
                 stats = ppo_update(actor, critic, optimizer, segments, weights, self.ppo_cfg,
-                                   version_index=k, value_norm=value_norm, warmup_critic=not critic_fitted)
+                                   version_index=k, value_norm=value_norm, warmup_critic=not critic_fitted,
+                                   should_stop=deadline.expired)
             else:
                 # A2C and DQN take rewards already scaled: the same scale and clip as PPO's.
                 cfg = self.ppo_cfg
                 scaled = [dataclasses.replace(sg, rewards=scale_rewards(sg.rewards, cfg.reward_scale, cfg.reward_clip).astype(np.float32))
                           for sg in segments]
                 if self.algorithm == "a2c":
-                    stats = a2c_update(actor, critic, optimizer, scaled, weights, self.a2c_cfg, k)
+                    stats = a2c_update(actor, critic, optimizer, scaled, weights, self.a2c_cfg, k,
+                                       should_stop=deadline.expired)
                     extra["critic_fitted"] = critic_fitted
                 else:
                     stats, target = dqn_update(actor, critic, optimizer, scaled, weights, self.dqn_cfg, k,
-                                               target_state=state.get("dqn_target"))
+                                               target_state=state.get("dqn_target"), should_stop=deadline.expired)
                     extra["dqn_target"] = target
                     extra["critic_fitted"] = critic_fitted
             stats.update(merge_stats)

@@ -23,7 +23,7 @@ What differs from the first build, and why (each measured in docs/results.md):
 from __future__ import annotations
 
 import logging
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -115,14 +115,20 @@ def make_optimizer(actor: Actor, critic: Critic, lr: float = PPOConfig.learning_
 
 
 def fit_critic(critic: Critic, optimizer: torch.optim.Optimizer, segments: Sequence[Segment], weights: Sequence[float],
-               cfg: PPOConfig, value_norm: ValueNorm | None, epochs: int, rng: np.random.Generator) -> float:
+               cfg: PPOConfig, value_norm: ValueNorm | None, epochs: int, rng: np.random.Generator,
+               should_stop: Callable[[], bool] | None = None) -> float:
     """Regress the critic alone on the segments' TD(lambda) returns, re-estimating them each
     pass (fitted value iteration). Returns the explained variance after the last pass.
 
-    Only the critic's parameters get gradients; Adam's state for the actor is untouched."""
+    Only the critic's parameters get gradients; Adam's state for the actor is untouched.
+    `should_stop` (the update's time budget, budget.Deadline) ends the passes early, after
+    at least one minibatch."""
     device = next(critic.parameters()).device
     ev = float("nan")
+    steps = 0
     for _ in range(epochs):
+        if steps > 0 and should_stop is not None and should_stop():
+            break
         b = build_batch(critic, segments, weights, cfg.gamma, cfg.gae_lambda, cfg.reward_scale, cfg.reward_clip, value_norm)
         if value_norm is not None and value_norm.count == 0:
             value_norm.update(b.ret)
@@ -132,6 +138,9 @@ def fit_critic(critic: Critic, optimizer: torch.optim.Optimizer, segments: Seque
         t_w = torch.as_tensor(b.weight, device=device)
         critic.train()
         for mb_np in minibatches(b.size, cfg.minibatch_size, rng):
+            if steps > 0 and should_stop is not None and should_stop():
+                break
+            steps += 1
             mb = torch.as_tensor(mb_np, device=device)
             v_loss = 0.5 * weighted_mean((critic(t_obs[mb]) - t_ret[mb]) ** 2, t_w[mb])
             optimizer.zero_grad()
@@ -158,6 +167,7 @@ def ppo_update(
     version_index: int,
     value_norm: ValueNorm | None = None,
     warmup_critic: bool = False,
+    should_stop: Callable[[], bool] | None = None,
 ) -> dict[str, float]:
     """One shared-learning update of (actor, critic) on merged segments, in place.
 
@@ -165,6 +175,8 @@ def ppo_update(
     `version_index` k sets the learning rate lr / (1 + lr_decay * k) and the shuffle.
     `value_norm` (updated in place) maps the critic's outputs to reward units; with
     `warmup_critic` the critic is first fitted alone for `cfg.critic_warmup_epochs`.
+    `should_stop` (the update's time budget, budget.Deadline.expired) is asked before every
+    minibatch after the first policy step; True ends the epochs there (data/deadline_stop).
     Returns CleanRL-style metrics (see docs/metrics.md).
     """
     device = next(actor.parameters()).device
@@ -178,7 +190,7 @@ def ppo_update(
     # 2. A critic never fitted gets fitted first: every advantage rests on it.
     warm_ev = float("nan")
     if warmup_critic and cfg.critic_warmup_epochs > 0:
-        warm_ev = fit_critic(critic, optimizer, segments, weights, cfg, value_norm, cfg.critic_warmup_epochs, rng)
+        warm_ev = fit_critic(critic, optimizer, segments, weights, cfg, value_norm, cfg.critic_warmup_epochs, rng, should_stop)
 
     # 3. Values, GAE per segment, the merged batch (merge weights as per-row loss weights).
     b: MergedBatch = build_batch(critic, segments, weights, cfg.gamma, cfg.gae_lambda, cfg.reward_scale, cfg.reward_clip, value_norm)
@@ -205,12 +217,17 @@ def ppo_update(
     n_mb = 0
     epochs_run = 0
     stopped = False
+    out_of_time = False
     actor.train()
     critic.train()
     for _epoch in range(cfg.update_epochs):
         epochs_run += 1
         epoch_steps = 0
         for mb_np in minibatches(b.size, cfg.minibatch_size, rng):
+            if n_mb > 0 and should_stop is not None and should_stop():
+                out_of_time = True
+                epochs_run -= int(epoch_steps == 0)
+                break
             mb = torch.as_tensor(mb_np, device=device)
             w = u_w[mb]
             logits = actor(u_obs[mb])
@@ -253,6 +270,9 @@ def ppo_update(
             sums["clipfrac"] += clipfrac.item()
             n_mb += 1
             epoch_steps += 1
+        if out_of_time:
+            log.debug("ppo: time budget spent in epoch %d after %d minibatches", epochs_run, n_mb)
+            break
         if stopped:
             log.debug("ppo: early stop in epoch %d, approx_kl > %.4f", epochs_run, 1.5 * (cfg.target_kl or 0.0))
             break
@@ -277,6 +297,7 @@ def ppo_update(
         "data/epochs": float(epochs_run),
         "data/minibatches": float(n_mb),
         "data/early_stop": float(stopped),
+        "data/deadline_stop": float(out_of_time),
     }
     if warmup_critic and cfg.critic_warmup_epochs > 0:
         stats["losses/warmup_explained_variance"] = warm_ev
