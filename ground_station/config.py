@@ -55,6 +55,18 @@ class StationConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     DIR/station.key); it signs policies, detectors, assignments, commands, announcements
     and the status. Empty: `{bank_dir}/keys/station.key`, created on first start with its
     public half `station.pub` beside it (what the agents' `security.station_public_key` takes)."""
+    update_max_transitions: int = 50_000
+    """Most transitions one policy update learns from; above it the oldest are left out
+    (counted as `trajectory/over_budget`). 300 drones over a 300 s episode record ~18 000."""
+    update_max_seconds: float = 20.0
+    """Most wall seconds of gradient steps in one policy update: PPO/A2C/DQN stop their
+    epochs there and the steps done are stored as the new version (`data/deadline_stop`)."""
+    train_queue_max: int = 4
+    """Finished episodes waiting for the training worker; a full queue keeps the next one
+    open (its trajectories are not lost) until the worker takes it."""
+    train_threads: int = 1
+    """torch intra-op threads of the training worker. 1 leaves the other core of a 2-core
+    station to the loop that ingests reports and plans rounds."""
     detector_dir: str = ""
     """Detector release directory (`firefleet ground train-detector --out`); when set, the
     station serves its newest valid release to the agents and announces every newer one
@@ -89,6 +101,12 @@ def load_station_config(path: Path | None, overrides: dict | None = None) -> Sta
             raise ConfigError(f"{src}: `{name}` must be finite")
     if cfg.min_transitions < 0:
         raise ConfigError(f"{src}: `min_transitions` must be >= 0, got {cfg.min_transitions}")
+    for name, lo, hi in (("update_max_transitions", 1, 10_000_000), ("train_queue_max", 1, 1000), ("train_threads", 1, 256)):
+        v = getattr(cfg, name)
+        if not lo <= v <= hi:
+            raise ConfigError(f"{src}: `{name}` must be in [{lo}, {hi}], got {v}")
+    if not (math.isfinite(cfg.update_max_seconds) and 0 < cfg.update_max_seconds <= 3600):
+        raise ConfigError(f"{src}: `update_max_seconds` must be in (0, 3600], got {cfg.update_max_seconds}")
     if cfg.merge_n is not None and cfg.merge_n < 1:
         raise ConfigError(f"{src}: `merge_n` must be >= 1, got {cfg.merge_n}")
     try:
