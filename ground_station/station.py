@@ -4,7 +4,12 @@ One loop, one thread owns all state; Zenoh threads only queue payloads into inbo
 - Every report round (the agents' 15 s reports) is fused into the fire map, decomposed
   into activities and assigned (phase 1); assignments go to every known agent.
 - Every episode's trajectory uploads are merged per (group, activity) and the policy is
-  updated with PPO, exported to ONNX, stored in the bank and announced (phase 2).
+  updated with PPO, exported to ONNX, stored in the bank and announced (phase 2). The
+  updates run on the training worker's thread (`phase2.worker`), never on this loop, so
+  ingest and planning keep their period while a policy trains; the loop hands the worker
+  a finished episode and, when the outcome comes back, announces the new versions and
+  adds the episode to `episodes_trained`. Each update is bounded by
+  `update_max_transitions` and `update_max_seconds` (`phase2.budget`).
 - Policy blobs are served by a queryable; status is published periodically.
 - With `detector_dir`, the onboard fire detector's releases are served the same way
   (`detector/{version|latest}`) and each newer valid release is announced; the directory
@@ -35,7 +40,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import msgspec
-import numpy as np
 
 from ground_station.config import StationConfig
 from ground_station.detector.releases import DetectorRelease, DetectorReleases
@@ -44,10 +48,12 @@ from ground_station.phase1.decompose import DecomposeConfig
 from ground_station.phase1.fusion import FireMap
 from ground_station.phase1.planner import plan_round
 from ground_station.phase2.bank import PolicyBank
+from ground_station.phase2.budget import UpdateBudget
 from ground_station.phase2.learner import SharedLearner
 from ground_station.phase2.merge import MergeStrategy
 from ground_station.phase2.ppo import PPOConfig
 from ground_station.phase2.seed import seed_actor
+from ground_station.phase2.worker import EpisodeOutcome, TrainingJob, TrainingWorker
 from shared import codec, keys, limits
 from shared.activities import ActivityType
 from shared.clock import Clock
@@ -129,7 +135,11 @@ class Station:
         self.stats = StationStats()
         self.bank = PolicyBank(Path(cfg.bank_dir))
         self.bank.ensure_seeded(lambda: seed_actor(seed=cfg.seed), created_s=clock.now())
-        self.learner = SharedLearner(self.bank, PPOConfig(seed=cfg.seed), MergeStrategy.parse(cfg.merge), cfg.merge_n)
+        self.learner = SharedLearner(self.bank, PPOConfig(seed=cfg.seed), MergeStrategy.parse(cfg.merge), cfg.merge_n,
+                                     budget=UpdateBudget(cfg.update_max_transitions, cfg.update_max_seconds))
+        # The worker's thread owns the learner from its first episode on (started lazily, so a
+        # station that never trains never starts it); see phase2.worker for who owns what.
+        self.trainer = TrainingWorker(self.learner, self.bank, cfg.promotion, cfg.train_queue_max, cfg.train_threads)
         n_cells = int(round(cfg.map_size_m / cfg.map_cell_m))
         self.firemap = FireMap(cfg.map_origin_east_m, cfg.map_origin_north_m, cfg.map_cell_m, (n_cells, n_cells))
         self.distributor = LsapDistributor()
@@ -347,7 +357,8 @@ class Station:
             if batch.agent_id not in self.known_agents():
                 self.drops.drop("trajectory", codec.UNKNOWN_AGENT, batch.agent_id)
                 continue
-            if batch.episode in self.stats.episodes_trained:
+            if batch.episode in self.stats.episodes_trained or batch.episode in self.trainer.in_flight:
+                # a late part of an episode handed to the worker would open it again and train it twice
                 self.drops.drop("trajectory", codec.STALE, f"episode {batch.episode} already trained")
                 continue
             ep = self._episodes.get(batch.episode)
@@ -432,34 +443,58 @@ class Station:
                 return e
         return None
 
-    def train_episode(self, episode: int) -> None:
-        ep = self._episodes.pop(episode)
+    def _job(self, episode: int) -> TrainingJob:
+        """The episode's batches per (group, activity) with enough transitions to update."""
+        ep = self._episodes[episode]
         by_key: dict[tuple[Group, ActivityType], list[TrajectoryBatch]] = defaultdict(list)
         for b in ep.batches:
             by_key[(b.group, b.activity_type)].append(b)
+        groups = []
         for (g, a), batches in sorted(by_key.items()):
             steps = sum(b.actions.shape[0] for b in batches)
             if steps < self.cfg.min_transitions:
                 log.info("episode %d %s/%s: %d transitions, too few to update", episode, g.key, a.key, steps)
                 continue
-            served = self.bank.served(g, a)
-            result = self.learner.update(g, a, batches, episode, self.clock.now(),
-                                         parent_version=served.manifest.version if served is not None else None)
+            groups.append((g, a, batches))
+        return TrainingJob(episode, groups, self.clock.now())
+
+    def _submit_episode(self, episode: int) -> bool:
+        """Hand a due episode to the training worker; False (it stays open) while its queue is full."""
+        if not self.trainer.has_room() or not self.trainer.submit(self._job(episode)):
+            return False
+        del self._episodes[episode]
+        return True
+
+    def _collect_training(self) -> None:
+        """Announce what the worker finished and mark those episodes trained (loop thread)."""
+        for outcome in self.trainer.collect():
+            self._finish_episode(outcome)
+
+    def _finish_episode(self, outcome: EpisodeOutcome) -> None:
+        episode = outcome.episode
+        for u in outcome.updates:
+            g, a, result = u.group, u.activity, u.result
             if result.skipped_total:
                 for reason, n in result.skipped.items():
                     for _ in range(n):
                         self.drops.drop("trajectory", reason, f"{g.key}/{a.key}")
+            if result.dropped_transitions:
+                self.drops.drop("trajectory", "over_budget", f"{g.key}/{a.key}: {result.dropped_transitions} transitions")
             if result.manifest is None:
                 log.warning("episode %d %s/%s: no new version (%s)", episode, g.key, a.key, result.reason)
                 continue
             self.stats.updates.append({"episode": episode, "policy": f"{g.key}/{a.key}",
                                        "version": result.manifest.version, **result.stats})
-            if self.cfg.promotion == "newest":
-                self.bank.promote(g, a, result.manifest.version, f"trained on episode {episode}")
+            if u.promoted:  # promoted by the worker (promotion = newest): tell the fleet
                 self._announce(result.manifest)
             else:  # "manual": stored as a candidate; `firefleet ground bank promote` serves it
                 log.info("episode %d %s/%s: v%d stored as a candidate (promotion = manual)", episode, g.key, a.key, result.manifest.version)
-            log.info("episode %d %s/%s -> v%d (%d transitions)", episode, g.key, a.key, result.manifest.version, steps)
+            log.info("episode %d %s/%s -> v%d (%d transitions, %.2f s)", episode, g.key, a.key,
+                     result.manifest.version, u.transitions, u.seconds)
+        if outcome.error is not None:
+            self.stats.updates_failed += 1
+            self._failed("episode", outcome.error)
+        # done with, new versions or not (a failed one too): nobody waits for it any longer
         self.stats.episodes_trained.append(episode)
         self.publish_status()
 
@@ -503,41 +538,37 @@ class Station:
 
     # -- the loop ----------------------------------------------------------------------------
     def step(self) -> None:
-        """One pass: ingest, plan a due round, train a due episode, publish status if due."""
+        """One pass: ingest, plan a due round, announce what the worker trained, hand it a due
+        episode, publish status if due. Never waits for training."""
         self._forget_departed()
         self._ingest_reports()
         self._ingest_trajectories()
         due = self._due_round()
         if due is not None:
             self._plan_safely(*due)
+        self._collect_training()
         e = self._due_episode()
         if e is not None:
-            t0 = time.monotonic()
-            try:
-                self.train_episode(e)
-            except Exception as exc:
-                self._episodes.pop(e, None)
-                self.stats.updates_failed += 1
-                self._failed("episode", exc)
-                if e not in self.stats.episodes_trained:
-                    self.stats.episodes_trained.append(e)  # done with, no new version: nobody waits for it
-                self.publish_status()
-            finally:
-                # Reports queued while training held the loop are read only after it: that time does not age agents.
-                dt = time.monotonic() - t0
-                for seen in self._seen.values():
-                    seen.wall_s += dt
+            self._submit_episode(e)  # returns at once: the worker trains, this loop goes on
         if time.monotonic() - self._last_status_wall > self.cfg.status_period_s:
             self._expire_silent()
             self.check_detectors()  # new releases appear as files: look on the status cadence
             self.publish_status()
 
+    def close(self, timeout_s: float = 10.0) -> bool:
+        """Stop the training worker (an update in progress ends at its next minibatch and is
+        stored); returns whether it ended within `timeout_s`. The transport is the caller's."""
+        return self.trainer.stop(timeout_s)
+
     def run(self, stop: threading.Event) -> None:
         log.info("station %s serving; bank %s", self.cfg.station_id, self.bank.served_versions())
-        while not stop.is_set():
-            try:
-                self.step()
-            except Exception as e:  # the loop never dies from a message: log, count, go on
-                self._failed("loop", e)
-                stop.wait(0.05)
-            stop.wait(0.002)
+        try:
+            while not stop.is_set():
+                try:
+                    self.step()
+                except Exception as e:  # the loop never dies from a message: log, count, go on
+                    self._failed("loop", e)
+                    stop.wait(0.05)
+                stop.wait(0.002)
+        finally:
+            self.close()
