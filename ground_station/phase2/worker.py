@@ -21,16 +21,19 @@ Who owns what, and why:
   the signer's sequence numbers, `StationStats`, the open and in-training episodes.
 - The two share only the two queues and the bank.
 
-Thread, not process (measured, docs/benchmarks.md "Training beside the loop"): on the
-2-core station a thread with torch at 1 intra-op thread kept the round-planning period and
-added a bounded latency to each round (torch releases the GIL inside its kernels, and the
-per-minibatch Python between them is short), with no extra start-up, pickling or
-cross-process bank locking. A process would shield planning from the GIL entirely, but it
-needs the bank's in-process lock replaced by file locks (promotion on the loop thread
-and `firefleet ground bank` racing a second writer), a spawned interpreter that imports
-torch (seconds at every station start, no fork: the Zenoh session's Rust threads do not
-survive a fork), and the episodes pickled across. The seam is `TrainingWorker`: a process
-behind the same submit/collect/stop would change nothing in the station.
+Thread, not process (measured with benchmarks/bench_training_loop.py, docs/benchmarks.md
+"Training beside the loop"): on the loaded 2-core VM, 300 agents' report rounds while the
+worker thread ran update after update were planned 141 ms (median; 198 ms max) after their
+last report, against 129 ms (172 ms) with no training and 108 ms (221 ms) with the same
+updates in a separate process; run to run these move by as much as they differ. torch
+releases the GIL inside its kernels and the Python between minibatches is short, so the
+loop is slowed by tens of milliseconds, not blocked. A process would shield the loop from
+the GIL entirely, but it costs 2.5-3.6 s of interpreter and torch start-up (spawned: the
+Zenoh session's Rust threads do not survive a fork), the episodes pickled across, and the
+bank's in-process lock would have to become a file lock (promotion on one side, new
+versions on the other, `firefleet ground bank` as a third writer). The seam is
+`TrainingWorker`: a process behind the same submit/collect/stop changes nothing in the
+station, should a heavier learner ever need it.
 
 torch's intra-op thread count is process-wide: `train_threads` sets it when the worker
 starts (1 leaves the second core to the loop, which plans with numpy/scipy).

@@ -19,3 +19,14 @@ def test_agent_benchmark_quick_mode(tmp_path: Path) -> None:
     res = json.loads(out.read_text())
     assert res["agents"] == 300 and res["reports"] == 300
     assert res["decide_ms_per_step"] > 0 and res["onnx_batched_ms"] > 0
+
+
+@pytest.mark.timeout(300)
+def test_training_loop_benchmark_quick_mode(tmp_path: Path) -> None:
+    out = tmp_path / "training_loop.json"
+    subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_training_loop.py"), "--quick", "--out", str(out)],
+                   check=True, cwd=ROOT, timeout=280, capture_output=True)
+    res = json.loads(out.read_text())
+    assert res["agents"] == 60 and res["thread"]["updates"] > 0
+    for phase in ("idle", "thread", "process"):
+        assert res[phase]["rounds"] == 4 and res[phase]["latency_ms_max"] < 30_000  # every round was planned
