@@ -47,6 +47,9 @@ SENDER_MISMATCH = "sender_mismatch"
 BAD_ARRAY = "bad_array"
 UNKNOWN_AGENT = "unknown_agent"
 STALE = "stale"
+DUPLICATE = "duplicate"
+"""A trajectory part the station already holds (same agent, episode, part): a re-send after
+a station restart or a link drop-out (docs/reliability.md)."""
 WRONG_KIND = "wrong_kind"
 BAD_ID = "bad_id"
 """The id in the key or in the payload is not a valid key chunk (`shared.ids.check_id`)."""
@@ -186,6 +189,9 @@ def check_bounds(msg: Message) -> None:
     elif isinstance(msg, StationStatus):
         if len(msg.policy_versions) > limits.MAX_POLICY_VERSIONS_ENTRIES:
             raise BadMessage(TOO_LARGE, f"{len(msg.policy_versions)} policy versions")
+        if max(len(msg.episodes_trained), len(msg.episodes_lost)) > limits.MAX_STATUS_EPISODES:
+            raise BadMessage(TOO_LARGE, f"{len(msg.episodes_trained)}/{len(msg.episodes_lost)} episodes")
+        _text("boot_id", msg.boot_id)
     elif isinstance(msg, AgentCommand):
         _text("reason", msg.reason)
 

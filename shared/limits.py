@@ -34,6 +34,10 @@ MAX_ACTIVITIES = 16
 MAX_POLICY_VERSIONS_ENTRIES = 64
 """Entries of the `policy_versions`/`drops` maps of a status message."""
 
+MAX_STATUS_EPISODES = 1024
+"""Entries of a station status's `episodes_trained` and `episodes_lost` lists (the station
+publishes the newest of each; at one 300 s episode at a time that is 3.5 days)."""
+
 MAX_TEXT = 256
 """Characters of free text (states, events, reasons, activity ids)."""
 

@@ -234,6 +234,11 @@ class AgentCommand(_Msg, frozen=True, tag="agent_command"):
 
 
 class StationStatus(_Msg, frozen=True, tag="station_status"):
+    """The station's state, published every `status_period_s` and after each round and episode.
+
+    `episodes_trained` and `episodes_lost` are the newest `limits.MAX_STATUS_EPISODES` of each;
+    an agent keeps an episode's trajectories until one of them lists it."""
+
     station_id: str
     round_s: float
     known_agents: int
@@ -246,6 +251,16 @@ class StationStatus(_Msg, frozen=True, tag="station_status"):
     agents_on_latest_policy: int
     signature: str = ""
     """Ed25519 by the station's key over `shared.signing.signing_bytes` (schema 1.3), hex."""
+    boot_id: str = ""
+    """This station process's incarnation (schema 1.4): random at every start, so agents and
+    the swarm tell a restarted station from the same one (they then re-send what it has not
+    acknowledged)."""
+    episodes_lost: list[int] = []
+    """Episodes given up (schema 1.4): open when the station stopped and not re-sent within
+    `episode_timeout_s`. Like `episodes_trained`, an acknowledgement: nobody waits for them."""
+    next_episode: int = 0
+    """One above every episode number this station (and its bank) has ever seen (schema 1.4):
+    a (re)started swarm numbers its episodes from here, so it never reuses one."""
 
 
 Message = (

@@ -266,6 +266,10 @@ class ZenohTransport:
     def declare_alive(self, key: str) -> None:
         self._handles.append(self.session.liveliness().declare_token(key))
 
+    def alive_now(self, key_expr: str, timeout_s: float = 1.0) -> list[str]:
+        """The liveliness tokens matching `key_expr` alive now (a blocking query, bounded)."""
+        return [str(r.ok.key_expr) for r in self.session.liveliness().get(key_expr, timeout=timeout_s) if r.ok is not None]
+
     def watch_alive(self, key_expr: str, callback: Callable[[str, bool], None]) -> None:
         def _cb(sample: zenoh.Sample) -> None:
             try:

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
-SCHEMA_VERSION: tuple[int, int] = (1, 3)
+SCHEMA_VERSION: tuple[int, int] = (1, 4)
 """1.1 added AgentCommand (operator HOLD/RTL/LAND/RESUME); 1.2 added DetectorAnnouncement and
 DetectorBlob (the onboard fire detector shipped like policies); 1.3 appended `signature` (the
 station's Ed25519 signature) to Assignment, AgentCommand, PolicyAnnouncement,
-DetectorAnnouncement and StationStatus, and made AgentCommand's `seq` a replay guard."""
+DetectorAnnouncement and StationStatus, and made AgentCommand's `seq` a replay guard; 1.4
+appended `boot_id`, `episodes_lost` and `next_episode` to StationStatus (crash and restart,
+docs/reliability.md)."""
 """(major, minor) of the wire messages; the major is also the `v1` in every key."""
 
 OBS_LAYOUT_VERSION = 1
