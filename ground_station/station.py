@@ -23,6 +23,12 @@ policy and detector manifests it serves (signed when served, so a key rotation n
 bank rewrite), assignments, operator commands (`send_command`, whose `seq` never goes
 back), announcements and the status. The key is `StationConfig.signing_key`, or
 `{bank_dir}/keys/station.key`, created with its `station.pub` on first start.
+Crash and restart (docs/reliability.md): every status carries a random `boot_id` per start;
+which episodes were opened, trained and lost is kept in `{bank_dir}/episodes.json`
+(`episode_ledger`), saved before any status acknowledging them leaves; a re-sent part the
+station already holds (same agent, episode, part) is dropped as "trajectory/duplicate";
+episodes open when the previous process died wait `episode_timeout_s` for their re-send,
+then are marked lost (`StationStatus.episodes_lost`).
 """
 
 from __future__ import annotations
@@ -30,6 +36,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+import uuid
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,6 +46,7 @@ import numpy as np
 
 from ground_station.config import StationConfig
 from ground_station.detector.releases import DetectorRelease, DetectorReleases
+from ground_station.episode_ledger import EpisodeLedger
 from ground_station.phase1.assign import LsapDistributor
 from ground_station.phase1.decompose import DecomposeConfig
 from ground_station.phase1.fusion import FireMap
@@ -91,6 +99,8 @@ class _Episode:
     finished: set[str] = field(default_factory=set)
     transitions: dict[str, int] = field(default_factory=lambda: defaultdict(int))
     """Transitions accepted per agent (capped by limits.MAX_TRANSITIONS_PER_AGENT_EPISODE)."""
+    parts: set[tuple[str, int]] = field(default_factory=set)
+    """(agent, part) accepted: a re-sent part is a duplicate, never trained twice."""
 
 
 @dataclass
@@ -100,6 +110,7 @@ class StationStats:
     assignment_violations: int = 0
     violations_by_kind: dict[str, int] = field(default_factory=lambda: defaultdict(int))
     episodes_trained: list[int] = field(default_factory=list)
+    episodes_lost: list[int] = field(default_factory=list)
     updates: list[dict] = field(default_factory=list)
     rounds_failed: int = 0
     updates_failed: int = 0
@@ -127,9 +138,22 @@ class Station:
         self.clock = clock
         self.drops = codec.DropCounter()
         self.stats = StationStats()
+        self.boot_id = uuid.uuid4().hex[:16]
+        """This process's incarnation, in every status: agents re-send what a new one lacks."""
         self.bank = PolicyBank(Path(cfg.bank_dir))
+        self.bank.recover()
         self.bank.ensure_seeded(lambda: seed_actor(seed=cfg.seed), created_s=clock.now())
-        self.learner = SharedLearner(self.bank, PPOConfig(seed=cfg.seed), MergeStrategy.parse(cfg.merge), cfg.merge_n)
+        self.learner = SharedLearner(self.bank, PPOConfig(seed=cfg.seed), MergeStrategy.parse(cfg.merge), cfg.merge_n,
+                                     once_per_episode=True)
+        self.ledger = EpisodeLedger.load(Path(cfg.bank_dir), floor=self.bank.highest_trained_episode() + 1)
+        self.stats.episodes_trained = list(self.ledger.trained)
+        self.stats.episodes_lost = list(self.ledger.lost)
+        self._recovered: dict[int, float] = {
+            e: time.monotonic() + cfg.episode_timeout_s for e in sorted(self.ledger.opened_not_closed())}
+        """Episodes open when the previous process stopped -> wall deadline for their re-send."""
+        if self._recovered:
+            log.warning("episode(s) %s were open when the station last stopped: waiting %.0f s for the agents to "
+                        "re-send them, then they are marked lost", sorted(self._recovered), cfg.episode_timeout_s)
         n_cells = int(round(cfg.map_size_m / cfg.map_cell_m))
         self.firemap = FireMap(cfg.map_origin_east_m, cfg.map_origin_north_m, cfg.map_cell_m, (n_cells, n_cells))
         self.distributor = LsapDistributor()
@@ -155,6 +179,10 @@ class Station:
             limits.TRAJECTORY_INBOX_MAX_MESSAGES, limits.TRAJECTORY_INBOX_MAX_BYTES, "drop_newest",
             on_drop=lambda key: self.drops.drop("trajectory", codec.INBOX_FULL, key)))
         transport.watch_alive(keys.ALL_ALIVE, self._on_alive)
+        for key in transport.alive_now(keys.ALL_ALIVE):
+            # Known before the first status goes out: agents re-send to a restarted station on
+            # that status, and trajectories from agents not yet known would be refused.
+            self._on_alive(key, True)
         transport.queryable(keys.ALL_POLICY_BLOBS, self._serve_policy)
         self.detectors: DetectorReleases | None = None
         self._detector_blobs: dict[int, bytes] = {}
@@ -347,8 +375,8 @@ class Station:
             if batch.agent_id not in self.known_agents():
                 self.drops.drop("trajectory", codec.UNKNOWN_AGENT, batch.agent_id)
                 continue
-            if batch.episode in self.stats.episodes_trained:
-                self.drops.drop("trajectory", codec.STALE, f"episode {batch.episode} already trained")
+            if batch.episode in self.stats.episodes_trained or batch.episode in self.stats.episodes_lost:
+                self.drops.drop("trajectory", codec.STALE, f"episode {batch.episode} already trained or lost")
                 continue
             ep = self._episodes.get(batch.episode)
             if ep is None:
@@ -356,6 +384,12 @@ class Station:
                     self.drops.drop("trajectory", codec.TOO_LARGE, f"episode {batch.episode}: too many open episodes")
                     continue
                 ep = self._episodes[batch.episode] = _Episode(time.monotonic())
+                self._recovered.pop(batch.episode, None)  # re-sent: it is trained the usual way
+                self.ledger.opened(batch.episode)
+            if (batch.agent_id, batch.part) in ep.parts:
+                self.drops.drop("trajectory", codec.DUPLICATE, f"{batch.agent_id} episode {batch.episode} part {batch.part}")
+                continue
+            ep.parts.add((batch.agent_id, batch.part))
             n = batch.actions.shape[0] if batch.actions.shape else 0
             if ep.transitions[batch.agent_id] + n > limits.MAX_TRANSITIONS_PER_AGENT_EPISODE:
                 self.drops.drop("trajectory", codec.TOO_LARGE, f"{batch.agent_id}: over its transitions for episode {batch.episode}")
@@ -479,12 +513,15 @@ class Station:
             station_id=self.cfg.station_id,
             round_s=self._round_s,
             known_agents=len(self.known_agents()),
-            episodes_trained=list(self.stats.episodes_trained),
+            episodes_trained=self.stats.episodes_trained[-limits.MAX_STATUS_EPISODES:],
             policy_versions=self.bank.served_versions(),
             drops=self.drops.snapshot(),
             assignments_sent=self.stats.assignments_sent,
             assignment_violations=self.stats.assignment_violations,
             agents_on_latest_policy=self.agents_on_latest(),
+            boot_id=self.boot_id,
+            episodes_lost=self.stats.episodes_lost[-limits.MAX_STATUS_EPISODES:],
+            next_episode=self.ledger.next_episode,
         ))
 
     # -- operator commands ---------------------------------------------------------------------
@@ -496,7 +533,20 @@ class Station:
         self.t.put(keys.agent_command(agent_id), codec.encode(msg), keys.QOS_COMMAND)
         return msg
 
+    def _expire_recovered(self) -> None:
+        """Episodes open at the last stop whose re-send did not come in time are marked lost."""
+        now = time.monotonic()
+        for e in [e for e, deadline in self._recovered.items() if deadline < now]:
+            del self._recovered[e]
+            if e not in self._episodes and e not in self.stats.episodes_trained and e not in self.stats.episodes_lost:
+                self.stats.episodes_lost.append(e)
+                log.warning("episode %d marked lost: open when the station last stopped and not re-sent within %.0f s",
+                            e, self.cfg.episode_timeout_s)
+
     def publish_status(self) -> None:
+        # On disk before any status acknowledging it leaves: an acknowledged episode is never
+        # asked for again, so a restarted station must know it too.
+        self.ledger.update(self.stats.episodes_trained, self.stats.episodes_lost)
         self._last_status = codec.encode(self.status())
         self.t.put(keys.station_status(self.cfg.station_id), self._last_status, keys.QOS_STATUS)
         self._last_status_wall = time.monotonic()
@@ -529,6 +579,7 @@ class Station:
                     seen.wall_s += dt
         if time.monotonic() - self._last_status_wall > self.cfg.status_period_s:
             self._expire_silent()
+            self._expire_recovered()
             self.check_detectors()  # new releases appear as files: look on the status cadence
             self.publish_status()
 

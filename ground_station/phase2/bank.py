@@ -25,9 +25,10 @@ import os
 import pickle
 import re
 import threading
+import time
 import uuid
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import msgspec
@@ -59,6 +60,16 @@ SEED_ALGORITHM = "bc"
 """`algorithm` of the version-1 policies cloned from the heuristic."""
 
 _VERSION_DIR = re.compile(r"^v(\d{5,})$")
+_TMP_FILE = re.compile(r"^\..+\.[0-9a-f]{32}\.tmp$")
+"""The temporary files of `atomic_write` (`.{name}.{uuid hex}.tmp`)."""
+
+
+@dataclass
+class BankRecovery:
+    """What `PolicyBank.recover` found after a crash."""
+
+    removed_tmp: list[Path] = field(default_factory=list)
+    incomplete: list[Path] = field(default_factory=list)
 
 
 class PolicyNotFound(FirefleetError):
@@ -342,6 +353,40 @@ class PolicyBank:
                                                       "algorithm": old.manifest.algorithm, **lineage}, indent=1).encode())
         atomic_write(path / MANIFEST_FILE, msgspec.json.encode(manifest))
         return manifest
+
+    def highest_trained_episode(self) -> int:
+        """The highest `trained_on_episode` of any good version (-1: only seeds); the episode
+        ledger's floor when its own file is gone."""
+        with self._lock:
+            return max((e.manifest.trained_on_episode for g in Group for a in ActivityType
+                        for e in self.all_versions(g, a)), default=-1)
+
+    def recover(self, min_age_s: float = 5.0) -> "BankRecovery":
+        """After a crash: remove `atomic_write` temporary files older than `min_age_s` (a live
+        write holds one for milliseconds; younger ones may belong to a bank command running
+        now) and list the version directories without a manifest. Those are never served or
+        renumbered (`add` counts them) and are left on disk for inspection. Logs one line each."""
+        rec = BankRecovery()
+        now = time.time()
+        with self._lock:
+            for tmp in self.root.rglob(".*.tmp"):
+                if _TMP_FILE.match(tmp.name) and tmp.is_file():
+                    try:
+                        if now - tmp.stat().st_mtime >= min_age_s:
+                            tmp.unlink()
+                            rec.removed_tmp.append(tmp)
+                    except OSError:
+                        pass  # gone meanwhile, or not ours to remove: readers ignore it either way
+            for g in Group:
+                for a in ActivityType:
+                    rec.incomplete.extend(p for _, p in self._version_dirs(g, a) if not (p / MANIFEST_FILE).is_file())
+        if rec.removed_tmp:
+            log.warning("policy bank: removed %d temporary file(s) of an interrupted write: %s",
+                        len(rec.removed_tmp), ", ".join(str(p.relative_to(self.root)) for p in rec.removed_tmp[:5]))
+        if rec.incomplete:
+            log.warning("policy bank: %d version dir(s) without a manifest (interrupted write) ignored, never served: %s",
+                        len(rec.incomplete), ", ".join(str(p.relative_to(self.root)) for p in rec.incomplete[:5]))
+        return rec
 
     # -- writing -----------------------------------------------------------------------
 

@@ -55,6 +55,10 @@ BAD_LOGP = "bad_logp"
 # Why an update produced no new version (UpdateResult.reason).
 NO_VALID_BATCHES = "no_valid_batches"
 NON_FINITE_UPDATE = "non_finite_update"
+ALREADY_TRAINED = "already_trained"
+"""`update` found the bank's newest version already trained on this episode (a station killed
+after storing it and before acknowledging the episode, then fed the re-sent trajectories):
+that version is returned, no second update is made on the same data."""
 
 
 @dataclass
@@ -156,6 +160,7 @@ class SharedLearner:
         algorithm: str = ALGORITHM,
         a2c_cfg: A2CConfig | None = None,
         dqn_cfg: DQNConfig | None = None,
+        once_per_episode: bool = False,
     ) -> None:
         if algorithm not in ALGORITHMS:
             raise ValueError(f"unknown learning algorithm {algorithm!r}; expected one of {list(ALGORITHMS)}")
@@ -166,6 +171,9 @@ class SharedLearner:
         self.dqn_cfg = dqn_cfg or DQNConfig()
         self.merge_strategy = MergeStrategy.parse(merge_strategy) if isinstance(merge_strategy, str) else merge_strategy
         self.merge_n = merge_n
+        self.once_per_episode = once_per_episode
+        """The station's rule: an episode updates a policy at most once (see ALREADY_TRAINED);
+        off for offline loops, which may refine one episode twice or restart their numbering."""
         # One update at a time: two concurrent updates of one policy would both start from
         # the same version and the second would silently discard the first.
         self._lock = threading.Lock()
@@ -217,6 +225,10 @@ class SharedLearner:
         """
         key = bank_key(group, activity)
         with self._lock:
+            # 0. At most once per (pair, episode), also across a station crash and restart.
+            newest = self.bank.latest(group, activity) if self.once_per_episode else None
+            if self.once_per_episode and newest is not None and newest.manifest.trained_on_episode == episode >= 0:
+                return UpdateResult(group, activity, newest.manifest, reason=ALREADY_TRAINED)
             # 1. Validate and unpack.
             segments, ran_versions, skipped = self._validate(group, activity, batches, key)
             result = UpdateResult(group, activity, None, used_batches=len(segments), skipped=dict(skipped))
