@@ -289,6 +289,7 @@ class EdgeAgent:
                 self._report_failsafe()
                 next_decide += cfg.decision_period_s
             if now >= next_episode:
+                episode = self.link.usable_episode(episode)  # a restarted agent counts from 0 again
                 self.link.send_trajectories(episode, now)
                 episode += 1
                 next_episode += cfg.episode_s

@@ -22,6 +22,12 @@ verified by their stores (signature, version replay and jump).
 Station presence: the link watches every station's liveliness token
 (`keys.ALL_STATION_ALIVE`); `station_present` and `station_last_seen_s` (on the injected
 clock, updated by `poll()`) feed the runtime's link-loss failsafe.
+
+Crash and restart (schema 1.4, docs/reliability.md): the encoded trajectory uploads of each
+episode are kept (`edge_agent.retention`, bounded) until a station status lists the episode
+as trained or lost. On the first status after the station's liveliness returns, or from a
+new station incarnation (`StationStatus.boot_id`), what is still unacknowledged is re-sent;
+the station drops parts it already has.
 """
 
 from __future__ import annotations
@@ -31,6 +37,7 @@ import queue
 from typing import TYPE_CHECKING
 
 from edge_agent.policy.store import PolicyStore
+from edge_agent.retention import RetentionConfig, TrajectoryRetention
 from edge_agent.runtime import AgentRuntime
 from shared import codec, keys
 from shared.errors import BadMessage, PolicyRejected
@@ -60,7 +67,7 @@ class AgentLink:
     def __init__(self, transport: ZenohTransport, runtime: AgentRuntime, store: PolicyStore,
                  id_prefix: str | None = None, fetch_timeout_s: float = 5.0, clock: Clock | None = None,
                  radio: "RadioFallback | None" = None, detectors: "DetectorStore | None" = None,
-                 trust: StationTrust | None = None) -> None:
+                 trust: StationTrust | None = None, retention: RetentionConfig | None = None) -> None:
         self.t = transport
         self.trust = trust if trust is not None else store.trust
         """The station keys control messages must be signed with."""
@@ -83,6 +90,13 @@ class AgentLink:
         """Optional telemetry-radio fallback: reports go there while it says the link is down."""
         self.commands_received = 0
         self.latest_station: StationStatus | None = None
+        self.retained = TrajectoryRetention(retention)
+        """Sent trajectory uploads not yet acknowledged by the station (re-sent after its restart)."""
+        self.station_boots: dict[str, str] = {}
+        """station id -> the `boot_id` of its latest accepted status."""
+        self.station_restarts = 0
+        """New incarnations of a known station seen (its boot_id changed)."""
+        self._resend_on_status = False
         self.assignments_received = 0
         self._status_seq = 0
         # Presence changes arrive on Zenoh threads; poll() applies them on the owner's thread.
@@ -137,6 +151,9 @@ class AgentLink:
                 # for policies announced while this agent could not hear them.
                 self._detector_refetch = True
                 self._policy_refetch = True
+                # Uploads sent while it was away went nowhere; re-send once its status says
+                # what it already has (a status also proves its subscribers are up).
+                self._resend_on_status = True
 
     # -- inbound -----------------------------------------------------------------------------
     def poll(self) -> None:
@@ -159,6 +176,7 @@ class AgentLink:
             st = self._signed_ingress("station_status", payload, StationStatus)
             if st is not None:
                 self.latest_station = st
+                self._on_station_status(st)
         for key, payload in self.policy_in.drain():
             ann = self._signed_ingress("policy_announcement", payload, PolicyAnnouncement)
             if ann is None:
@@ -178,6 +196,39 @@ class AgentLink:
                 continue
             if self.detectors is not None and self.detectors.follows_station and self.detectors.version < dann.manifest.version:
                 self.fetch_detector(keys.detector_blob(dann.manifest.version))
+
+    def _on_station_status(self, st: StationStatus) -> None:
+        """Release acknowledged uploads; re-send the rest to a new or returning station."""
+        self.retained.acknowledge([*st.episodes_trained, *st.episodes_lost])
+        prev = self.station_boots.get(st.station_id)
+        self.station_boots[st.station_id] = st.boot_id
+        restarted = prev is not None and prev != st.boot_id
+        if restarted:
+            self.station_restarts += 1
+            log.warning("station %s restarted (boot %s -> %s)", st.station_id, prev, st.boot_id)
+        if restarted or self._resend_on_status:
+            self._resend_on_status = False
+            self.resend_unacknowledged()
+
+    def usable_episode(self, episode: int) -> int:
+        """`episode`, or the station's `next_episode` if the station already trained or gave up
+        `episode` (a restarted agent or swarm counting from 0 again): never reuse a number."""
+        st = self.latest_station
+        if st is not None and (episode in st.episodes_trained or episode in st.episodes_lost
+                               or episode < min(st.episodes_trained + st.episodes_lost, default=0)):
+            return max(episode, st.next_episode)
+        return episode
+
+    def resend_unacknowledged(self) -> int:
+        """Put every kept, unacknowledged upload again; returns how many."""
+        uploads = self.retained.unacknowledged()
+        for key, payload in uploads:
+            self.t.put(key, payload, keys.QOS_TRAJECTORY)
+        if uploads:
+            self.retained.stats.resends += 1
+            self.retained.stats.resent_batches += len(uploads)
+            log.warning("re-sent %d trajectory uploads of episode(s) %s", len(uploads), self.retained.episodes)
+        return len(uploads)
 
     def _signed_ingress(self, where: str, payload: bytes, kind: type, agent_in_key: str | None = None):
         """Decode a station message and verify its signature; None (counted) if either fails."""
@@ -278,8 +329,10 @@ class AgentLink:
 
     def send_trajectories(self, episode: int, now_s: float) -> int:
         batches = self.rt.end_episode(episode, now_s)
-        for b in batches:
-            self.t.put(keys.agent_trajectory(b.agent_id, b.episode, b.part), codec.encode(b), keys.QOS_TRAJECTORY)
+        uploads = [(keys.agent_trajectory(b.agent_id, b.episode, b.part), codec.encode(b)) for b in batches]
+        for key, payload in uploads:
+            self.t.put(key, payload, keys.QOS_TRAJECTORY)
+        self.retained.keep(episode, uploads)  # until a station status acknowledges the episode
         return len(batches)
 
     def send_status(self, event: str) -> None:
