@@ -5,6 +5,12 @@ agents inside it are the unmodified `edge_agent` runtime. The station is only re
 over Zenoh. Simulated time is paced by the station where the protocol needs an answer:
 after each 15 s report round the host waits (bounded, in wall time) for that round's
 assignments, and after each episode for the station to finish training on it.
+
+Crash and restart (docs/reliability.md): episodes are numbered from the station's
+`next_episode` at connect, so a restarted swarm never reuses one the station trained. While
+waiting for training, a new station incarnation (`boot_id`) gets the agents' unacknowledged
+uploads re-sent by the link and a fresh `training_timeout_s`; an episode the station marks
+lost counts as done.
 """
 
 from __future__ import annotations
@@ -67,6 +73,10 @@ class SwarmResult:
     sim_seconds: float = 0.0
     wall_seconds: float = 0.0
     transitions: int = 0
+    station_restarts: int = 0
+    """New station incarnations seen while waiting for training."""
+    episodes_lost: int = 0
+    """Episodes the station marked lost (it restarted and the re-send did not reach it)."""
 
 
 Progress = Callable[[str, float], None]
@@ -93,6 +103,10 @@ class SwarmHost:
             config=RuntimeConfig(decision_period_s=cfg.decision_period_s),
         )
         self.link: AgentLink | None = None
+        self.next_episode = 0
+        """The number the next episode gets (from the station's status at connect)."""
+        self.episodes: list[int] = []
+        """The episode numbers this run used."""
         if cfg.agents > 0:
             self.link = AgentLink(transport, self.runtime, self.store, id_prefix=cfg.id_prefix)
 
@@ -114,6 +128,7 @@ class SwarmHost:
         if not self._wait(lambda: link.latest_station is not None, self.cfg.station_timeout_s):
             raise TimeoutError(f"no ground station status within {self.cfg.station_timeout_s} s; is `firefleet ground` running?")
         want = len(link.latest_station.policy_versions) if link.latest_station else 0
+        self.next_episode = link.latest_station.next_episode if link.latest_station else 0
         deadline = time.monotonic() + self.cfg.station_timeout_s
         while len(self.store.versions()) < want and time.monotonic() < deadline:
             link.fetch_all_latest()
@@ -128,22 +143,38 @@ class SwarmHost:
             log.warning("round %.0f s: %d agents got no assignment in time", now_s,
                         int(np.sum(rt.last_round_s < now_s - 1e-6)))
 
-    def _train_round(self, episode: int, now_s: float, result: SwarmResult) -> None:
+    def _train_round(self, now_s: float, result: SwarmResult) -> None:
         assert self.link is not None
         link = self.link
+        episode = link.usable_episode(self.next_episode)
+        self.next_episode = episode + 1
+        self.episodes.append(episode)
         result.transitions += link.rt.recorder.transitions
         link.send_trajectories(episode, now_s)
+        restarts = link.station_restarts
+        deadline = time.monotonic() + self.cfg.training_timeout_s
 
-        def trained() -> bool:
+        def done() -> bool:
+            nonlocal restarts, deadline
             st = link.latest_station
-            return st is not None and episode in st.episodes_trained
+            if link.station_restarts != restarts:
+                # A new station: the link re-sent our uploads to it; give it the full time.
+                restarts = link.station_restarts
+                deadline = time.monotonic() + self.cfg.training_timeout_s
+                result.station_restarts += 1
+                log.warning("episode %d: the station restarted while training; waiting for the new one", episode)
+            return st is not None and (episode in st.episodes_trained or episode in st.episodes_lost)
 
-        if not self._wait(trained, self.cfg.training_timeout_s):
-            result.late_trainings += 1
-            log.warning("episode %d: the station did not finish training in time", episode)
-            return
+        while not self._wait(done, deadline - time.monotonic()):
+            if time.monotonic() >= deadline:  # not moved on by a restart meanwhile
+                result.late_trainings += 1
+                log.warning("episode %d: the station did not finish training in time", episode)
+                return
         st = link.latest_station
         assert st is not None
+        if episode in st.episodes_lost:
+            result.episodes_lost += 1
+            log.warning("episode %d: the station marked it lost (it restarted and did not get it again)", episode)
         # announcements trigger fetches in poll(); wait until we hold what the station serves
         target = st.policy_versions
 
@@ -185,7 +216,7 @@ class SwarmHost:
             result.fire_intensity.append(fire.total_intensity())
             if self.link is not None:
                 self.progress(f"iteration {it + 1}/{cfg.iterations}: station training", (it + 1) / cfg.iterations)
-                self._train_round(it, self.clock.now(), result)
+                self._train_round(self.clock.now(), result)
         if self.link is not None:
             # a last report round so the station sees which policy version every agent runs
             self._report_round(self.clock.now(), result)
