@@ -48,7 +48,7 @@ class EpisodeLedger:
     _saved: tuple = ()
 
     @classmethod
-    def load(cls, bank_dir: Path, floor: int = 0) -> "EpisodeLedger":
+    def load(cls, bank_dir: Path, floor: int = 0) -> EpisodeLedger:
         """The ledger in `bank_dir` (empty if none); `next_episode` is at least `floor`."""
         path = Path(bank_dir) / LEDGER_FILE
         led = cls(path)

@@ -361,7 +361,7 @@ class PolicyBank:
             return max((e.manifest.trained_on_episode for g in Group for a in ActivityType
                         for e in self.all_versions(g, a)), default=-1)
 
-    def recover(self, min_age_s: float = 5.0) -> "BankRecovery":
+    def recover(self, min_age_s: float = 5.0) -> BankRecovery:
         """After a crash: remove `atomic_write` temporary files older than `min_age_s` (a live
         write holds one for milliseconds; younger ones may belong to a bank command running
         now) and list the version directories without a manifest. Those are never served or

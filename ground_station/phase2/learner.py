@@ -227,7 +227,7 @@ class SharedLearner:
         with self._lock:
             # 0. At most once per (pair, episode), also across a station crash and restart.
             newest = self.bank.latest(group, activity) if self.once_per_episode else None
-            if self.once_per_episode and newest is not None and newest.manifest.trained_on_episode == episode >= 0:
+            if newest is not None and newest.manifest.trained_on_episode == episode >= 0:
                 return UpdateResult(group, activity, newest.manifest, reason=ALREADY_TRAINED)
             # 1. Validate and unpack.
             segments, ran_versions, skipped = self._validate(group, activity, batches, key)
