@@ -419,7 +419,7 @@ class Station:
                     continue
                 ep = self._episodes[batch.episode] = _Episode(time.monotonic())
                 self._recovered.pop(batch.episode, None)  # re-sent: it is trained the usual way
-                self.ledger.opened(batch.episode)
+                self._keep_ledger(lambda: self.ledger.opened(batch.episode))
             if (batch.agent_id, batch.part) in ep.parts:
                 self.drops.drop("trajectory", codec.DUPLICATE, f"{batch.agent_id} episode {batch.episode} part {batch.part}")
                 continue
@@ -648,10 +648,21 @@ class Station:
                 log.warning("episode %d marked lost: open when the station last stopped and not re-sent within %.0f s",
                             e, self.cfg.episode_timeout_s)
 
+    def _keep_ledger(self, write) -> None:
+        """Write the episode ledger; a refused write (a full disk) is logged, counted as
+        "ledger/failed" and the station goes on. Holding the status back instead would stall
+        the whole fleet on a disk problem; what it costs is that a crash before the disk is
+        fixed makes the restarted station wait for, then mark lost, episodes it had trained
+        (the bank's versions still say which, so their numbers are never reused)."""
+        try:
+            write()
+        except OSError as e:
+            self._failed("ledger", e)
+
     def publish_status(self) -> None:
         # On disk before any status acknowledging it leaves: an acknowledged episode is never
         # asked for again, so a restarted station must know it too.
-        self.ledger.update(self.stats.episodes_trained, self.stats.episodes_lost)
+        self._keep_ledger(lambda: self.ledger.update(self.stats.episodes_trained, self.stats.episodes_lost))
         self._last_status = codec.encode(self.status())
         self.t.put(keys.station_status(self.cfg.station_id), self._last_status, keys.QOS_STATUS)
         self._last_status_wall = time.monotonic()

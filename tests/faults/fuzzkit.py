@@ -406,11 +406,13 @@ class FakeTransport:
         self.replies: list[tuple[str, bytes]] = []
 
     def inbox(self, key_expr: str, into=None):
-
         return into if into is not None else Inbox()
 
     def watch_alive(self, key_expr: str, callback: Callable[[str, bool], None]) -> None:
         pass
+
+    def alive_now(self, key_expr: str, timeout_s: float = 1.0) -> list[str]:
+        return []
 
     def queryable(self, key_expr: str, handler) -> None:
         pass

@@ -31,6 +31,7 @@ from shared import codec, keys
 from shared.clock import ManualClock
 from shared.messages import PolicyBlob, PolicyManifest, TrajectoryBatch
 from shared.testing import example_messages
+from tests.conftest import wait_until
 from tests.faults.fuzzkit import FakeTransport
 
 pytestmark = pytest.mark.timeout(300)
@@ -97,6 +98,12 @@ def _station_with_an_episode(bank_dir: Path) -> tuple[Station, FakeTransport, Tr
     return station, t, traj
 
 
+def _trained(station: Station, episode: int) -> None:
+    """Step the station until the training worker has finished `episode` (bounded)."""
+    assert wait_until(lambda: episode in station.stats.episodes_trained, 60.0, poll=station.step), \
+        "the episode is done with, not retried for ever"
+
+
 def _upload(station: Station, traj: TrajectoryBatch, episode: int) -> None:
     b = msgspec.structs.replace(traj, episode=episode)
     for part in range(3):
@@ -120,9 +127,10 @@ def test_enospc_while_storing_a_version(seeded_bank: Path, monkeypatch: pytest.M
     # The disk fills after a few kB: the ONNX goes, the training state does not.
     monkeypatch.setattr(bank_mod, "open", _enospc_open(4096), raising=False)
     _upload(station, traj, 0)
-    station.step()
+    _trained(station, 0)
     assert 0 in station.stats.episodes_trained, "the episode is done with, not retried for ever"
     assert station.stats.updates_failed == 1 and station.drops.snapshot().get("episode/failed") == 1
+    assert station.drops.snapshot().get("ledger/failed", 0) >= 1, "the episode ledger's refused write is counted"
     # the station goes on serving the previous version, byte for byte
     again = _served_blob(station, traj)
     assert again.manifest.version == 1 and again.onnx == served.onnx
@@ -143,7 +151,7 @@ def test_enospc_while_storing_a_version(seeded_bank: Path, monkeypatch: pytest.M
     half = [p for p in (seeded_bank / traj.group.key / traj.activity_type.key).iterdir() if p.name == "v00002"]
     assert half and not (half[0] / MANIFEST_FILE).exists(), "the interrupted version stays, without a manifest"
     _upload(station, traj, 1)
-    station.step()
+    _trained(station, 1)
     assert station.bank.served(traj.group, traj.activity_type).manifest.version == 3
     assert _served_blob(station, traj).manifest.version == 3
 
@@ -183,7 +191,7 @@ def test_a_real_full_tmpfs_under_the_bank(seeded_bank: Path, tiny_tmpfs: Path) -
         except OSError as e:
             assert e.errno == errno.ENOSPC
     _upload(station, traj, 0)
-    station.step()
+    _trained(station, 0)
     assert station.stats.updates_failed == 1 and station.drops.snapshot().get("episode/failed") == 1
     assert _served_blob(station, traj).onnx == served.onnx
     assert _every_version_intact(bank_dir) == before
@@ -192,5 +200,5 @@ def test_a_real_full_tmpfs_under_the_bank(seeded_bank: Path, tiny_tmpfs: Path) -
         PolicyBank(bank_dir).record_eval(traj.group, traj.activity_type, 1, 0.5)
     filler.unlink()
     _upload(station, traj, 1)
-    station.step()
+    _trained(station, 1)
     assert _served_blob(station, traj).manifest.version > 1
