@@ -75,7 +75,8 @@ class TrainConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     reward_region: str = "view"
     """The agents' reward: "view" (every cell seen at both steps), "sprayed" (the cells the
     drone's water reached), both onboard (shared/reward.py), or "team" (the activity's fire on
-    the station's fused map, firefleet/team_reward.py)."""
+    the station's fused map, firefleet/team_reward.py), or "threat" (the fire threat the drone's own
+    water removed, firefleet/threat_reward.py; simulator only)."""
     greedy: bool = False
     """Train-time action selection; keep False (on-policy learning needs sampled actions)."""
     eval_every: int = 5
@@ -135,7 +136,8 @@ class TrainConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
         need(self.merge_n is None or self.merge_n >= 1, "`merge_n` must be >= 1")
         need(self.promotion in ("validation", "staged"), f"`promotion` must be 'validation' or 'staged', got {self.promotion!r}")
         need(0.0 < self.rollout_share < 1.0, "`rollout_share` must be within (0, 1)")
-        need(self.reward_region in (*REGIONS, "team"), f"`reward_region` must be one of {(*REGIONS, 'team')}, got {self.reward_region!r}")
+        need(self.reward_region in (*REGIONS, "team", "threat"),
+             f"`reward_region` must be one of {(*REGIONS, 'team', 'threat')}, got {self.reward_region!r}")
         need(0 <= self.shift_at <= self.iterations, "`shift_at` must be within 0..iterations")
         self.ppo_config()
         self.a2c_config()

@@ -37,6 +37,7 @@ from shared.ids import swarm_agent_id
 from shared.messages import Assignment, SensorReport, TrajectoryBatch, header
 from shared.reward import RewardConfig
 from firefleet.team_reward import TeamReward
+from firefleet.threat_reward import ThreatReward
 from shared.units import REPORT_PERIOD_S, m2_to_fire_units
 from sim.scenario import Scenario, ScenarioConfig, build_scenario
 from sim.sensors import SimulatedEnvironmentSensor, SimulatedFireSensor
@@ -95,8 +96,9 @@ class WorldConfig:
     """Seed of the agents' action sampling (the fire has the scenario's own seed)."""
     id_prefix: str = "ev"
     reward_region: str = "view"
-    """The agents' reward: shared.reward over "view" or "sprayed" cells (onboard), or "team":
-    the activity-level reward from the station's fused map (firefleet.team_reward)."""
+    """The agents' reward: shared.reward over "view" or "sprayed" cells (onboard), "team": the
+    activity-level reward from the station's fused map (firefleet.team_reward), or "threat":
+    the fire threat each drone's own water removed (firefleet.threat_reward, simulator only)."""
 
 
 @dataclass
@@ -131,13 +133,16 @@ class World:
         extent = self.sc.extent_m
         n_cells = int(round(extent / self.sc.config.cell_m))
         self.firemap = FireMap(float(self.fire.origin_en_m[0]), float(self.fire.origin_en_m[1]), self.sc.config.cell_m, (n_cells, n_cells))
+        # "team" and "threat" replace the onboard reward with one computed beside the agents.
+        self.credit = ThreatReward(self.fire, cfg.agents) if cfg.reward_region == "threat" else None
+        reward_fn = TeamReward(self.firemap) if cfg.reward_region == "team" else self.credit
         self.runtime = AgentRuntime(
             self.ids, groups, self.vehicles, SimulatedFireSensor(self.fire), SimulatedEnvironmentSensor(self.fire),
             policies,  # type: ignore[arg-type]  # any store with runner()/version()
             rng=np.random.default_rng([cfg.seed, 100]),
             config=RuntimeConfig(decision_period_s=cfg.decision_period_s, greedy=cfg.greedy,
-                                 reward=RewardConfig(region="view" if cfg.reward_region == "team" else cfg.reward_region),
-                                 reward_fn=TeamReward(self.firemap) if cfg.reward_region == "team" else None),
+                                 reward=RewardConfig(region="view" if reward_fn is not None else cfg.reward_region),
+                                 reward_fn=reward_fn),
         )
         self.distributor = distributor or make_distributor(cfg.distributor)
         self.decompose_cfg = decompose_cfg
@@ -190,7 +195,11 @@ class World:
                 if self._tick % decide_every == 0:
                     self.runtime.decide(self.now_s)
                 sprayed = self.vehicles.step(cfg.fire_dt_s)
+                if self.credit is not None:
+                    self.credit.before_water(self.vehicles.pos_en, sprayed)
                 fire.apply_water(self.vehicles.pos_en, sprayed)
+                if self.credit is not None:
+                    self.credit.after_water()
             elif self._tick % report_every == 0:
                 curve.append((self.now_s, m2_to_fire_units(fire.burning_area_m2())))
             fire.step(cfg.fire_dt_s)

@@ -37,11 +37,12 @@ from tests.conftest import wait_until
 G, A = Group.SMALL, ActivityType.FIGHT_EDGE
 
 
-def _batch(aid: str, episode: int, steps: int, seed: int, part: int = 0, sent_s: float = 300.0) -> TrajectoryBatch:
+def _batch(aid: str, episode: int, steps: int, seed: int, part: int = 0, sent_s: float = 300.0,
+           final: bool = True) -> TrajectoryBatch:
     rng = np.random.default_rng(seed)
     return TrajectoryBatch(
         **header(aid, 1 + part, sent_s), agent_id=aid, group=G, activity_type=A, policy_version=1,
-        episode=episode, part=part, final=True,
+        episode=episode, part=part, final=final,
         obs=codec.pack_array(rng.uniform(-1, 1, (steps + 1, OBS_DIM)).astype(np.float32)),
         actions=codec.pack_array(rng.integers(0, N_ACTIONS, steps).astype(np.int64)),
         logp=codec.pack_array(np.full(steps, -np.log(N_ACTIONS), np.float32)),
@@ -132,7 +133,7 @@ def test_station_budget_keys_are_range_checked(tmp_path: Path) -> None:
 # -- the station over real Zenoh -------------------------------------------------------------
 AGENTS = [f"ag-{i:05d}" for i in range(8)]
 TRAIN_S = 3.0
-"""The update's time budget: an episode of 8 x 4000 transitions takes longer than this."""
+"""The update's time budget: an episode of 8 x 2 x 4000 transitions takes longer than this."""
 
 
 def _station(seeded_bank: Path, st_t: ZenohTransport, **over) -> Station:
@@ -145,9 +146,11 @@ def _send_round(ag_t: ZenohTransport, sent_s: float) -> None:
         ag_t.put(keys.agent_report(aid), codec.encode(_report(aid, sent_s)), keys.QOS_REPORT)
 
 
-def _send_episode(ag_t: ZenohTransport, episode: int, steps: int = 4000) -> None:
+def _send_episode(ag_t: ZenohTransport, episode: int, steps: int = 4000, parts: int = 1) -> None:
     for i, aid in enumerate(AGENTS):
-        ag_t.put(keys.agent_trajectory(aid, episode, 0), codec.encode(_batch(aid, episode, steps, seed=i)), keys.QOS_TRAJECTORY)
+        for part in range(parts):
+            b = _batch(aid, episode, steps, seed=100 * i + part, part=part, final=part == parts - 1)
+            ag_t.put(keys.agent_trajectory(aid, episode, part), codec.encode(b), keys.QOS_TRAJECTORY)
 
 
 @pytest.mark.timeout(180)
@@ -161,7 +164,9 @@ def test_rounds_are_planned_while_an_episode_trains_and_the_version_is_announced
     try:
         _send_round(ag_t, 15.0)
         assert wait_until(lambda: st.stats.rounds_planned == 1 and set(st.fleet) == set(AGENTS), 15.0)
-        _send_episode(ag_t, 0)
+        # 8 agents x 2 parts x 4000: over the default 50 000-transition budget, so the update
+        # always outlasts TRAIN_S (one part each finished under 3 s on an idle machine).
+        _send_episode(ag_t, 0, parts=2)
         assert wait_until(lambda: st.trainer.busy_since is not None, 30.0), "the episode never started training"
         planned_at_start = st.stats.rounds_planned
         sent_s, planned_while_training = 30.0, []
