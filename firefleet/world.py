@@ -37,7 +37,7 @@ from shared.ids import swarm_agent_id
 from shared.messages import Assignment, SensorReport, TrajectoryBatch, header
 from shared.reward import RewardConfig
 from firefleet.team_reward import TeamReward
-from firefleet.threat_reward import ThreatReward
+from sim.threat_reward import ThreatReward
 from shared.units import REPORT_PERIOD_S, m2_to_fire_units
 from sim.scenario import Scenario, ScenarioConfig, build_scenario
 from sim.sensors import SimulatedEnvironmentSensor, SimulatedFireSensor
@@ -98,7 +98,7 @@ class WorldConfig:
     reward_region: str = "view"
     """The agents' reward: shared.reward over "view" or "sprayed" cells (onboard), "team": the
     activity-level reward from the station's fused map (firefleet.team_reward), or "threat":
-    the fire threat each drone's own water removed (firefleet.threat_reward, simulator only)."""
+    the fire threat each drone's own water removed (sim.threat_reward, simulator only)."""
 
 
 @dataclass

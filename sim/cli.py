@@ -30,6 +30,9 @@ def add_scenario_args(p: argparse.ArgumentParser, agents_default: int = 300) -> 
     p.add_argument("--hotspots", type=nonnegative_int, default=10, help="hotspots in the initial fire (default 10)")
     p.add_argument("--fire-units", type=positive_float, default=1.0, help="initial burning area in fire units, 1 unit = 1 km^2 (default 1.0)")
     p.add_argument("--grid-cells", type=positive_int, default=200, help="fire grid side in cells of 30 m (default 200)")
+    p.add_argument("--reward", default="onboard", choices=["onboard", "threat"],
+                   help="the drones' training reward: onboard (the paper's, from each drone's own sensing) or threat "
+                        "(the fire threat each drone's own water removed, from the simulator; grid fire only) (default onboard)")
     p.add_argument("--fire-model", default="grid", choices=["grid", "rothermel"],
                    help="grid: the fast stochastic grid fire; rothermel: Rothermel spread, weather, energy-balance water (default grid)")
 
@@ -44,8 +47,10 @@ def scenario_from_args(args: argparse.Namespace):
 
 
 def swarm_config_from_args(args: argparse.Namespace, prefix: str = "sw1") -> SwarmConfig:
+    if args.reward == "threat" and args.fire_model != "grid":
+        raise ConfigError("--reward threat needs --fire-model grid (it reads the grid fire's spread kernel)")
     return SwarmConfig(agents=args.agents, iterations=args.iterations, episode_s=args.episode_s,
-                       seed=args.seed, id_prefix=prefix)
+                       seed=args.seed, id_prefix=prefix, reward=args.reward)
 
 
 def transport_config_from_args(args: argparse.Namespace) -> TransportConfig:

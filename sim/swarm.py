@@ -34,6 +34,7 @@ from shared.transport import ZenohTransport
 from shared.units import REPORT_PERIOD_S, m2_to_fire_units
 from sim.scenario import Scenario
 from sim.sensors import SimulatedEnvironmentSensor, SimulatedFireSensor
+from sim.threat_reward import ThreatReward
 
 log = logging.getLogger(__name__)
 
@@ -53,6 +54,10 @@ class SwarmConfig:
     training_timeout_s: float = 600.0
     station_timeout_s: float = 30.0
     seed: int = 1
+    reward: str = "onboard"
+    """The drones' training reward: "onboard" (the paper's, from each drone's sensing) or
+    "threat" (`sim.threat_reward`: the fire threat each drone's own water removed; the swarm
+    host is the simulator, so it can credit it, and the station learns from it unchanged)."""
     station_public_key: str = ""
     """The station's Ed25519 public key (hex or a station.pub path): the swarm's agents accept
     only what it signed. Empty: they accept nothing (and the run times out)."""
@@ -96,11 +101,14 @@ class SwarmHost:
         homes = scenario.staging(groups)
         self.vehicles = SimulatedVehicleArray.from_groups(groups, homes)
         self.store = PolicyStore(trust=StationTrust.parse(cfg.station_public_key))
+        if cfg.reward not in ("onboard", "threat"):
+            raise ValueError(f"swarm reward must be 'onboard' or 'threat', got {cfg.reward!r}")
+        self.credit = ThreatReward(scenario.fire, cfg.agents) if cfg.reward == "threat" else None
         self.runtime = AgentRuntime(
             self.ids, groups, self.vehicles, SimulatedFireSensor(scenario.fire),
             SimulatedEnvironmentSensor(scenario.fire), self.store,
             rng=np.random.default_rng(cfg.seed + 100),
-            config=RuntimeConfig(decision_period_s=cfg.decision_period_s),
+            config=RuntimeConfig(decision_period_s=cfg.decision_period_s, reward_fn=self.credit),
         )
         self.link: AgentLink | None = None
         self.next_episode = 0
@@ -206,7 +214,11 @@ class SwarmHost:
                         self.runtime.decide(now)
                     sprayed = self.vehicles.step(cfg.fire_dt_s)
                     result.water_used_l += float(sprayed.sum())
+                    if self.credit is not None:
+                        self.credit.before_water(self.vehicles.pos_en, sprayed)
                     fire.apply_water(self.vehicles.pos_en, sprayed)
+                    if self.credit is not None:
+                        self.credit.after_water()
                 fire.step(cfg.fire_dt_s)
                 self.clock.advance(cfg.fire_dt_s)
                 done = it * steps_per_episode + k + 1

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from firefleet.threat_reward import ThreatReward
+from sim.threat_reward import ThreatReward
 from sim.fire.model import FireModel, FireState
 
 CELL = 10.0
@@ -63,3 +63,31 @@ def test_drones_on_one_cell_share_its_credit_by_their_litres() -> None:
     _spray(pair, c2, np.vstack([_pos(2, 4), _pos(2, 4)]), np.array([1.0, 2.0]))
     one, two = float(c1(None, None, None)[0]), c2(None, None, None)  # type: ignore[arg-type]
     assert np.isclose(two.sum(), one) and np.isclose(two[1], 2 * two[0])
+
+
+def test_the_swarm_flags_choose_the_reward_and_refuse_it_on_a_fire_it_cannot_read() -> None:
+    import argparse
+
+    import pytest
+
+    from shared.errors import ConfigError
+    from sim.cli import add_scenario_args, swarm_config_from_args
+
+    p = argparse.ArgumentParser()
+    add_scenario_args(p)
+    assert swarm_config_from_args(p.parse_args([])).reward == "onboard"
+    assert swarm_config_from_args(p.parse_args(["--reward", "threat"])).reward == "threat"
+    with pytest.raises(ConfigError, match="--fire-model grid"):
+        swarm_config_from_args(p.parse_args(["--reward", "threat", "--fire-model", "rothermel"]))
+
+
+def test_a_world_trained_on_threat_credits_the_drones_that_spray_fire() -> None:
+    from firefleet.evaluate import training_scenario
+    from firefleet.world import TeacherPolicies, World, WorldConfig
+    from shared.codec import unpack_array
+
+    w = World(training_scenario(7, "medium", 10, grid_cells=100), TeacherPolicies(), WorldConfig(agents=40, reward_region="threat"))
+    w.run(240.0, stop_when_contained=False)
+    rewards = [unpack_array(b.rewards, "float32", 1) for b in w.end_episode(0) if b.actions.shape[0]]
+    flat = np.concatenate(rewards)
+    assert flat.min() >= 0.0 and (flat > 0).any()
