@@ -12,6 +12,7 @@ trajectories of the episode reach the station's trajectory ingress and pass its 
 
 from __future__ import annotations
 
+import os
 import socket
 import threading
 import time
@@ -32,10 +33,14 @@ from shared.messages import Assignment, TrajectoryBatch, header
 from shared.signing import public_key_hex
 from shared.transport import TransportConfig, ZenohTransport, free_tcp_port
 
-pytestmark = pytest.mark.timeout(180)
-
 N_AGENTS, N_CUT = 10, 3
-EPISODE_S, CUT_AT_S, CUT_FOR_S, RTL_AFTER_S = 14.0, 2.0, 4.0, 1.5
+CUT_FOR_S = float(os.environ.get("FIREFLEET_LINK_CUT_S", "4"))
+"""How long the link is down: 4 s in CI; the issue's 60 s with FIREFLEET_LINK_CUT_S=60."""
+CUT_AT_S, RTL_AFTER_S = 2.0, 1.5
+EPISODE_S = CUT_AT_S + CUT_FOR_S + 8.0
+"""The episode ends after the link is back (an episode ending during the cut is item 6's re-send)."""
+
+pytestmark = pytest.mark.timeout(180 + 2 * CUT_FOR_S)
 
 
 class Relay:
@@ -184,4 +189,4 @@ def test_thirty_percent_of_agents_lose_the_link_hold_then_rtl_and_deliver_after_
         assert all(n > 0 for n in delivered.values()), delivered
         for _, t, _ in agents:
             t.close()
-        assert time.monotonic() - t0 < 120
+        assert time.monotonic() - t0 < 120 + 2 * CUT_FOR_S
