@@ -71,6 +71,10 @@ class PPOConfig:
     """Critic learns normalised returns (returns.ValueNorm, stored with the policy)."""
     critic_warmup_epochs: int = 10
     """Value-only passes before the first policy update of a critic never fitted (the seed's)."""
+    critic_refit_epochs: int = 0
+    """Value-only passes after the policy epochs of every update (as PPG's auxiliary value
+    phase, Cobbe et al. 2021): the policy epochs stop early on KL, which also stops the
+    critic's learning; these let it fit the batch without moving the policy."""
     clip_vloss: bool = False
     """CleanRL's clipped value loss; off (the clip band is in normalised units anyway)."""
     adam_eps: float = 1e-5
@@ -278,6 +282,9 @@ def ppo_update(
             break
     actor.eval()
     critic.eval()
+    refit_ev = float("nan")
+    if cfg.critic_refit_epochs > 0 and not out_of_time:
+        refit_ev = fit_critic(critic, optimizer, segments, weights, cfg, value_norm, cfg.critic_refit_epochs, rng, should_stop)
 
     # 5. Metrics (means over the minibatches that stepped). Explained variance of the values
     # the advantages were computed with, against the returns they produced.
@@ -301,4 +308,6 @@ def ppo_update(
     }
     if warmup_critic and cfg.critic_warmup_epochs > 0:
         stats["losses/warmup_explained_variance"] = warm_ev
+    if cfg.critic_refit_epochs > 0:
+        stats["losses/refit_explained_variance"] = refit_ev
     return stats

@@ -170,3 +170,31 @@ def test_every_metric_key_is_documented() -> None:
         assert key in stats
     documented = set(re.findall(r"`([a-z_]+/[a-z_]+)`", METRICS_DOC.read_text()))
     assert set(stats) <= documented, set(stats) - documented
+
+
+def test_critic_refit_fits_the_values_without_moving_the_policy() -> None:
+    # A return the critic can learn from the observation alone: 1 with more than half a tank.
+    segs = [Segment(s.obs, s.actions, s.logp, (s.obs[:1, S["water"].start] > 0.5).astype(np.float32), True)
+            for s in collect(Actor(OBS_DIM, N_ACTIONS), np.random.default_rng(3), 512)]
+    probe = torch.as_tensor(np.stack([s.obs[0] for s in segs]))
+    target = np.array([s.rewards[0] for s in segs])
+
+    def run(refit: int) -> tuple[Actor, Critic, ValueNorm, dict]:
+        torch.manual_seed(0)
+        actor, critic = Actor(OBS_DIM, N_ACTIONS), Critic(OBS_DIM)
+        vn = ValueNorm()
+        stats = ppo_update(actor, critic, make_optimizer(actor, critic), segs, [1] * len(segs),
+                           PPOConfig(critic_refit_epochs=refit), 0, value_norm=vn)
+        return actor, critic, vn, stats
+
+    def value_error(critic: Critic, vn: ValueNorm) -> float:
+        with torch.no_grad():
+            v = vn.denormalize(critic(probe).numpy()) / PPOConfig().reward_scale
+        return float(np.mean((v - target) ** 2))
+
+    a0, c0, vn0, s0 = run(0)
+    a1, c1, vn1, s1 = run(20)
+    assert "losses/refit_explained_variance" in s1 and "losses/refit_explained_variance" not in s0
+    assert value_error(c1, vn1) < 0.8 * value_error(c0, vn0)
+    with torch.no_grad():  # the policy is the same: the refit touches only the critic
+        assert torch.equal(a0(probe), a1(probe))
