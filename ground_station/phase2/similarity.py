@@ -24,6 +24,8 @@ from __future__ import annotations
 import json
 import logging
 import math
+import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -141,12 +143,11 @@ def is_source(bank: PolicyBank, group: Group, activity: ActivityType) -> bool:
             and "adopted_from" not in bank.lineage(served))
 
 
-def most_similar(group: Group, profiles: list[ActivityProfile], book: ExperienceBook, bank: PolicyBank,
+def most_similar(group: Group, profile: np.ndarray, book: ExperienceBook, bank: PolicyBank,
                  exclude: str) -> Match | None:
-    """The learned line nearest to `profiles` flown by `group`; None if no line has learned."""
-    if not profiles:
-        return None
-    target = np.concatenate([np.mean([p.vector() for p in profiles], axis=0), group_vector(group)])
+    """The learned line nearest to activities of mean `profile` (`ActivityProfile.vector()`s)
+    flown by `group`; None if no line has learned."""
+    target = np.concatenate([profile, group_vector(group)])
     best: Match | None = None
     for key, exp in sorted(book.lines.items()):
         if key == exclude or exp.activities == 0 or len(exp.mean) + 2 != len(target):
@@ -172,9 +173,15 @@ def most_similar(group: Group, profiles: list[ActivityProfile], book: Experience
 class PolicyMatcher:
     """The station's use of the above, once per planned round."""
 
-    def __init__(self, bank: PolicyBank, book: ExperienceBook | None = None) -> None:
+    def __init__(self, bank: PolicyBank, book: ExperienceBook | None = None, save_period_s: float = 60.0,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         self.bank = bank
         self.book = book if book is not None else ExperienceBook(bank.root / EXPERIENCE_FILE)
+        self.save_period_s = save_period_s
+        """The book is written (fsync'd) at most this often, and whenever a line adopts: what a
+        crash loses is a minute of counts, which only guide the choice of a starting policy."""
+        self.clock = clock
+        self._saved_at = -math.inf
         self._settled: set[tuple[Group, ActivityType]] = set()
         """Lines known not to be new; versions only grow, so a line never becomes new again
         (this keeps the bank's disk reads out of every round)."""
@@ -182,20 +189,31 @@ class PolicyMatcher:
     def after_round(self, assignment: dict[str, list[Activity]], groups: dict[str, Group]) -> list[PolicyManifest]:
         """Record what each line flies this round and start every new line that got activities
         from its most similar learned line; returns the adopted versions (to announce)."""
-        flown: dict[tuple[Group, ActivityType], list[ActivityProfile]] = {}
-        for agent_id, acts in sorted(assignment.items()):
+        # Per line, each activity once with the number of its agents: the cost grows with the
+        # activities of a round, not with the fleet.
+        staffed: dict[tuple[Group, ActivityType], dict[str, list]] = {}
+        for agent_id, acts in assignment.items():
             g = groups.get(agent_id)
             if g is None or not acts:
                 continue
-            flown.setdefault((g, acts[0].type), []).append(ActivityProfile.of(acts[0]))  # kappa = 1: the first is flown
+            act = acts[0]  # kappa = 1: the first is flown
+            entry = staffed.setdefault((g, act.type), {}).setdefault(act.id, [act, 0])
+            entry[1] += 1
+        flown: dict[tuple[Group, ActivityType], list[tuple[ActivityProfile, int]]] = {
+            line: [(ActivityProfile.of(a), n) for _, (a, n) in sorted(acts.items())] for line, acts in staffed.items()}
         adopted: list[PolicyManifest] = []
-        for (g, a), profiles in sorted(flown.items()):
+        means: dict[tuple[Group, ActivityType], tuple[np.ndarray, int]] = {}
+        for line, weighted in flown.items():
+            vecs = np.array([p.vector() for p, _ in weighted])
+            counts = np.array([n for _, n in weighted], dtype=np.float64)
+            means[line] = ((vecs * counts[:, None]).sum(axis=0) / counts.sum(), int(counts.sum()))
+        for (g, a), (profile, _) in sorted(means.items()):
             if (g, a) in self._settled:
                 continue
             if not is_new(self.bank, g, a):
                 self._settled.add((g, a))
                 continue
-            m = most_similar(g, profiles, self.book, self.bank, exclude=bank_key(g, a))
+            m = most_similar(g, profile, self.book, self.bank, exclude=bank_key(g, a))
             if m is None:
                 continue  # nothing learned yet anywhere: the default it is
             sg, sa = parse_bank_key(m.source)
@@ -206,8 +224,10 @@ class PolicyMatcher:
                      source.manifest.version, m.distance)
             adopted.append(manifest)
             self._settled.add((g, a))
-        for (g, _), profiles in flown.items():
-            for p in profiles:
-                self.book.lines.setdefault(bank_key(g, p.activity_type), LineExperience()).add(p.vector())
-        self.book.save()
+        for (g, a), (profile, n) in means.items():
+            self.book.lines.setdefault(bank_key(g, a), LineExperience()).add(profile, n)
+        now = self.clock()
+        if adopted or now - self._saved_at >= self.save_period_s:
+            self.book.save()
+            self._saved_at = now
         return adopted
