@@ -30,3 +30,12 @@ def test_training_loop_benchmark_quick_mode(tmp_path: Path) -> None:
     assert res["agents"] == 60 and res["thread"]["updates"] > 0
     for phase in ("idle", "thread", "process"):
         assert res[phase]["rounds"] == 4 and res[phase]["latency_ms_max"] < 30_000  # every round was planned
+
+
+@pytest.mark.timeout(300)
+def test_matcher_benchmark_small_run(tmp_path: Path) -> None:
+    out = tmp_path / "matcher.json"
+    subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_matcher.py"), "--agents", "200", "--activities", "20",
+                    "--rounds", "3", "--out", str(out)], check=True, cwd=ROOT, timeout=280, capture_output=True)
+    res = json.loads(out.read_text())
+    assert res["agents"] == 200 and res["rounds"] == 3 and 0 < res["median_ms"] <= res["max_ms"]
