@@ -159,8 +159,10 @@ class EdgeAgent:
         self.runtime = AgentRuntime([cfg.agent.id], [cfg.group], self.vehicles, fire_sensor or NullFireSensor(),
                                     env_sensor or NullEnvironmentSensor(), store, np.random.default_rng(cfg.agent.seed),
                                     runtime_config(cfg, self.fence))
+        # Beside the cached policies: a restarted drone still refuses a replayed old command.
+        seq_path = store.cache_dir / "command_seq.json" if store.cache_dir is not None else None
         self.link = AgentLink(transport, self.runtime, store, clock=clock, radio=self._radio(cfg, clock),
-                              detectors=self.detectors, trust=self.trust)
+                              detectors=self.detectors, trust=self.trust, command_seq_path=seq_path)
         self._started_s: float | None = None
         self._last_reason = FailsafeReason.NONE
 

@@ -37,13 +37,15 @@ the station drops parts it already has.
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import queue
 import time
+from pathlib import Path
 from typing import TYPE_CHECKING
 
-from edge_agent.policy.store import PolicyStore
+from edge_agent.policy.store import PolicyStore, atomic_write
 from edge_agent.retention import RetentionConfig, TrajectoryRetention
 from edge_agent.runtime import AgentRuntime
 from shared import codec, keys
@@ -74,11 +76,15 @@ class AgentLink:
     def __init__(self, transport: ZenohTransport, runtime: AgentRuntime, store: PolicyStore,
                  id_prefix: str | None = None, fetch_timeout_s: float = 5.0, clock: Clock | None = None,
                  radio: "RadioFallback | None" = None, detectors: "DetectorStore | None" = None,
-                 trust: StationTrust | None = None, retention: RetentionConfig | None = None) -> None:
+                 trust: StationTrust | None = None, retention: RetentionConfig | None = None,
+                 command_seq_path: Path | None = None) -> None:
         self.t = transport
         self.trust = trust if trust is not None else store.trust
         """The station keys control messages must be signed with."""
-        self._last_command_seq: dict[str, int] = {}
+        self.command_seq_path = command_seq_path
+        """Where the last obeyed command seq per agent is kept, so that a restarted agent still
+        refuses a replayed old command (None: memory only)."""
+        self._last_command_seq: dict[str, int] = self._load_command_seq()
         self.clock = clock
         self.rt = runtime
         self.store = store
@@ -257,6 +263,28 @@ class AgentLink:
         to another agent."""
         return self._signed_ingress(where, payload, kind, agent_in_key=keys.chunk(key, keys.AGENT_ID_CHUNK))
 
+    def _load_command_seq(self) -> dict[str, int]:
+        if self.command_seq_path is None:
+            return {}
+        try:
+            raw = json.loads(self.command_seq_path.read_text())
+            return {str(k): int(v) for k, v in raw.items()}
+        except FileNotFoundError:
+            return {}
+        except (OSError, ValueError, TypeError, AttributeError) as e:
+            log.warning("command seq file %s unreadable (%s): a replayed old command could be obeyed once",
+                        self.command_seq_path, e)
+            return {}
+
+    def _save_command_seq(self) -> None:
+        if self.command_seq_path is None:
+            return
+        try:
+            self.command_seq_path.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write(self.command_seq_path, json.dumps(self._last_command_seq).encode())
+        except OSError as e:  # the command is obeyed either way; only the replay guard across a restart is lost
+            log.warning("cannot keep the command seq in %s: %s", self.command_seq_path, e)
+
     def _on_command(self, key: str, payload: bytes) -> None:
         msg = self._addressed("command", key, payload, AgentCommand)
         if msg is None:
@@ -275,6 +303,7 @@ class AgentLink:
             self.drops.drop("command", "bad_command", str(e))
             return
         self._last_command_seq[msg.agent_id] = msg.seq
+        self._save_command_seq()
         self.commands_received += 1
         log.warning("operator command %s for %s (%s)", msg.command.value, msg.agent_id, msg.reason)
         self.send_status(f"command {msg.command.value}")

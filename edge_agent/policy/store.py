@@ -51,7 +51,8 @@ def verify_blob(manifest: PolicyManifest, onnx: bytes) -> None:
         raise PolicyRejected(f"policy v{manifest.version}: action layout {manifest.action_layout_version}/{manifest.n_actions} != {ACTION_LAYOUT_VERSION}/{N_ACTIONS}", "layout")
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
+def atomic_write(path: Path, data: bytes) -> None:
+    """Write `data` so that a crash leaves the old file or the new one, never a mix."""
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "wb") as f:
         f.write(data)
@@ -106,8 +107,8 @@ class PolicyStore:
             raise
         if persist and self.cache_dir is not None:
             stem = key.replace("/", "_")
-            _atomic_write(self.cache_dir / f"{stem}.onnx", onnx)
-            _atomic_write(self.cache_dir / f"{stem}.manifest.json", msgspec.json.encode(manifest))
+            atomic_write(self.cache_dir / f"{stem}.onnx", onnx)
+            atomic_write(self.cache_dir / f"{stem}.manifest.json", msgspec.json.encode(manifest))
         self._runners[key] = runner  # the swap: the next decision step uses the new version
         staged = self._staged.get(key)
         if staged is not None and staged.manifest.version <= manifest.version:

@@ -384,3 +384,31 @@ def test_kill_9_mid_bank_write_leaves_only_verified_versions_and_leftovers_are_i
     # no ledger yet: episode numbers still start above what the bank's versions were trained on
     assert not (seeded_bank / LEDGER_FILE).exists()
     assert station.status().next_episode == station.bank.highest_trained_episode() + 1 >= stored
+
+
+def test_a_restarted_agent_still_refuses_a_replayed_command(tmp_path: Path, station_signer, trust) -> None:
+    from shared.messages import AgentCommand, CommandKind, header
+    from tests.faults.fuzzkit import FakeTransport
+
+    seq_file = tmp_path / "policies" / "command_seq.json"
+
+    def boot() -> AgentLink:
+        groups = [Group.MEDIUM]
+        rt = AgentRuntime(["ag-00001"], groups, SimulatedVehicleArray.from_groups(groups, np.zeros((1, 2))),
+                          NullFireSensor(), NullEnvironmentSensor(), PolicyStore(trust=trust), np.random.default_rng(0))
+        return AgentLink(FakeTransport(), rt, rt.store, command_seq_path=seq_file)  # type: ignore[arg-type]
+
+    cmd = station_signer.sign(AgentCommand(**header("gs1", 5_000, 0.0), agent_id="ag-00001", command=CommandKind.HOLD,
+                                           reason="smoke"))
+    key = keys.agent_command("ag-00001")
+    first = boot()
+    first._on_command(key, codec.encode(cmd))
+    assert first.commands_received == 1 and seq_file.exists()
+    again = boot()  # the drone reboots; the same signed bytes come again
+    again._on_command(key, codec.encode(cmd))
+    assert again.commands_received == 0 and again.drops.snapshot() == {"command/replayed": 1}
+    newer = station_signer.sign(msgspec.structs.replace(cmd, seq=5_001, signature=""))
+    again._on_command(key, codec.encode(newer))
+    assert again.commands_received == 1
+    seq_file.write_text("not json")  # unreadable: memory only, with a warning, never a crash
+    assert boot().commands_received == 0
