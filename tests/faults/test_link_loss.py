@@ -169,7 +169,10 @@ def test_thirty_percent_of_agents_lose_the_link_hold_then_rtl_and_deliver_after_
                 hold = next(ts for ts, e in events if e == "failsafe link_hold")
                 rtl = next(ts for ts, e in events if e == "failsafe link_rtl")
                 assert cut_at - 0.5 <= hold < rtl, names
-                assert rtl - hold >= RTL_AFTER_S - 0.3, "RTL per the config, not before"  # decision steps of 0.5 s
+                # Both rules count from when the station was last seen, just before the cut (one
+                # 0.5 s decision step of slack); the hold is only noticed at some step after it,
+                # so the gap hold -> RTL may be shorter than the config on a loaded machine.
+                assert rtl - cut_at >= RTL_AFTER_S - 0.6, "RTL per the config, not before"
                 cleared = next(ts for ts, e in events if e == "failsafe cleared")
                 assert cleared > restored_at, "the link-loss actions end once the station is back"
                 assert agent.failsafe_action.name == "NONE"
