@@ -73,10 +73,10 @@ class TrainConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     merge_n: int | None = None
     distributor: str = "lsap"
     reward_region: str = "view"
-    """The agents' reward: "view" (every cell seen at both steps), "sprayed" (the cells the
-    drone's water reached), both onboard (shared/reward.py), or "team" (the activity's fire on
-    the station's fused map, firefleet/team_reward.py), or "threat" (the fire threat the drone's own
-    water removed, sim/threat_reward.py; simulator only)."""
+    """The agents' reward: "view" (every cell seen at both steps) or "sprayed" (the cells the
+    drone's water reached), both onboard (shared/reward.py); "team" (the activity's fire on the
+    station's fused map, firefleet/team_reward.py); or "threat" (the fire threat the drone's own
+    water removed, sim/threat_reward.py; simulator only, the one that learns: docs/results.md)."""
     greedy: bool = False
     """Train-time action selection; keep False (on-policy learning needs sampled actions)."""
     eval_every: int = 5
