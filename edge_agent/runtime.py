@@ -243,9 +243,14 @@ class AgentRuntime:
 
     def missing_staged(self) -> set[tuple[Group, ActivityType, int]]:
         """Staged versions some assigned agent should fly that the store does not hold."""
+        staged = self.has_activity & (self.staged_version > 0)
+        if not staged.any():
+            return set()
+        # A few distinct (line, version) triples however many agents a host stages: check those.
+        triples = np.unique(np.stack([self.groups[staged], self.activity_type[staged], self.staged_version[staged]], 1), axis=0)
         out: set[tuple[Group, ActivityType, int]] = set()
-        for i in np.flatnonzero(self.has_activity & (self.staged_version > 0)):
-            g, a, v = Group(int(self.groups[i])), ActivityType(int(self.activity_type[i])), int(self.staged_version[i])
+        for g_, a_, v_ in triples:
+            g, a, v = Group(int(g_)), ActivityType(int(a_)), int(v_)
             if self.store.runner_at(g, a, v) is None and self.store.version(g, a) < v:
                 out.add((g, a, v))
         return out

@@ -143,30 +143,29 @@ def is_source(bank: PolicyBank, group: Group, activity: ActivityType) -> bool:
             and "adopted_from" not in bank.lineage(served))
 
 
+def learned_lines(bank: PolicyBank) -> list[str]:
+    """Bank keys of the lines that serve a policy they learned themselves (the possible sources)."""
+    return [bank_key(g, a) for g in Group for a in ActivityType if is_source(bank, g, a)]
+
+
 def most_similar(group: Group, profile: np.ndarray, book: ExperienceBook, bank: PolicyBank,
-                 exclude: str) -> Match | None:
+                 exclude: str, sources: list[str] | None = None) -> Match | None:
     """The learned line nearest to activities of mean `profile` (`ActivityProfile.vector()`s)
-    flown by `group`; None if no line has learned."""
+    flown by `group`; None if no line has learned. `sources`: `learned_lines(bank)`, if known."""
     target = np.concatenate([profile, group_vector(group)])
     best: Match | None = None
-    for key, exp in sorted(book.lines.items()):
-        if key == exclude or exp.activities == 0 or len(exp.mean) + 2 != len(target):
+    for key in sources if sources is not None else learned_lines(bank):
+        if key == exclude:
             continue
         g, a = parse_bank_key(key)
-        if not is_source(bank, g, a):
-            continue
-        d = float(np.linalg.norm(target - np.concatenate([np.asarray(exp.mean), group_vector(g)])))
+        exp = book.lines.get(key)
+        if exp is not None and exp.activities > 0 and len(exp.mean) + 2 == len(target):
+            seen = np.asarray(exp.mean)
+        else:  # a line trained elsewhere, with no recorded experience: type and drones only
+            seen = _with_type(target[:-2], a)
+        d = float(np.linalg.norm(target - np.concatenate([seen, group_vector(g)])))
         if best is None or d < best.distance:
             best = Match(key, d)
-    for g in Group:  # learned lines with no recorded experience (trained elsewhere): type and drones only
-        for a in ActivityType:
-            key = bank_key(g, a)
-            if key == exclude or key in book.lines or not is_source(bank, g, a):
-                continue
-            known = np.concatenate([_with_type(target[:-2], a), group_vector(g)])
-            d = float(np.linalg.norm(target - known))
-            if best is None or d < best.distance:
-                best = Match(key, d)
     return best
 
 
@@ -207,13 +206,16 @@ class PolicyMatcher:
             vecs = np.array([p.vector() for p, _ in weighted])
             counts = np.array([n for _, n in weighted], dtype=np.float64)
             means[line] = ((vecs * counts[:, None]).sum(axis=0) / counts.sum(), int(counts.sum()))
+        sources: list[str] | None = None
         for (g, a), (profile, _) in sorted(means.items()):
             if (g, a) in self._settled:
                 continue
             if not is_new(self.bank, g, a):
                 self._settled.add((g, a))
                 continue
-            m = most_similar(g, profile, self.book, self.bank, exclude=bank_key(g, a))
+            if sources is None:
+                sources = learned_lines(self.bank)  # once per round, and only when a line is new
+            m = most_similar(g, profile, self.book, self.bank, exclude=bank_key(g, a), sources=sources)
             if m is None:
                 continue  # nothing learned yet anywhere: the default it is
             sg, sa = parse_bank_key(m.source)

@@ -172,6 +172,17 @@ def fake_station(seeded_bank: Path) -> tuple[Station, FakeTransport]:
     return Station(StationConfig(bank_dir=str(seeded_bank), round_timeout_s=0.0), t, ManualClock()), t  # type: ignore[arg-type]
 
 
+def _push_fuzzed(station: Station, target, inbox, kind: str, rng: random.Random, n: int) -> tuple[list, Counter]:
+    """n mutated payloads (30 % under a fuzzed key) into one station inbox, one step; (payloads, drops by reason)."""
+    payloads = [(fuzz_key(rng, target) if rng.random() < 0.3 else target.key_for(AGENT), mutate(rng, target, POOL))
+                for _ in range(n)]
+    before = station.drops.snapshot()
+    for key, p in payloads:
+        inbox.push(key, p)
+    station.step()
+    return payloads, _delta(station.drops.snapshot(), before, kind)
+
+
 def test_station_ingress_counts_every_fuzzed_report_and_keeps_planning(fake_station) -> None:
     station, t = fake_station
     target = TARGETS["station/report"]
@@ -179,13 +190,7 @@ def test_station_ingress_counts_every_fuzzed_report_and_keeps_planning(fake_stat
     @handler
     @given(rng=st.randoms(use_true_random=False), n=st.integers(1, 20))
     def batch(rng: random.Random, n: int) -> None:
-        payloads = [(fuzz_key(rng, target) if rng.random() < 0.3 else target.key_for(AGENT), mutate(rng, target, POOL))
-                    for _ in range(n)]
-        before = station.drops.snapshot()
-        for key, p in payloads:
-            station.reports_in.push(key, p)
-        station.step()
-        got = _delta(station.drops.snapshot(), before, "report")
+        payloads, got = _push_fuzzed(station, target, station.reports_in, "report", rng, n)
         assert got == _decoder_rejects(target, payloads), "each reject counted once, by the decoder's reason"
 
     batch()
@@ -205,13 +210,7 @@ def test_station_ingress_counts_every_fuzzed_trajectory(fake_station) -> None:
     @handler
     @given(rng=st.randoms(use_true_random=False), n=st.integers(1, 20))
     def batch(rng: random.Random, n: int) -> None:
-        payloads = [(fuzz_key(rng, target) if rng.random() < 0.3 else target.key_for(AGENT), mutate(rng, target, POOL))
-                    for _ in range(n)]
-        before = station.drops.snapshot()
-        for key, p in payloads:
-            station.traj_in.push(key, p)
-        station.step()
-        got = _delta(station.drops.snapshot(), before, "trajectory")
+        payloads, got = _push_fuzzed(station, target, station.traj_in, "trajectory", rng, n)
         want = _decoder_rejects(target, payloads)
         # no agent is known, so what decodes is refused too: 100 % of the payloads counted
         assert got - Counter({codec.UNKNOWN_AGENT: got[codec.UNKNOWN_AGENT]}) == want
