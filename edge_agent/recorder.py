@@ -22,6 +22,7 @@ class Segment:
     actions: np.ndarray  # (T,)
     logp: np.ndarray  # (T,)
     rewards: np.ndarray  # (T,)
+    state: np.ndarray | None = None  # (T+1, S): the critic's state beside each obs row, if recorded
 
 
 @dataclass
@@ -34,16 +35,21 @@ class _Step:
     key: np.ndarray  # activity_type * 1_000_000 + policy_version
     rewards: np.ndarray  # filled at the next step
     next_obs: np.ndarray  # the observation after the action, filled at the next step
+    state: np.ndarray | None = None
+    next_state: np.ndarray | None = None
     closed: bool = False
 
 
 class TrajectoryRecorder:
-    def __init__(self, n_agents: int, obs_dim: int) -> None:
-        self.n, self.d = n_agents, obs_dim
+    """`state_dim` > 0 also records a critic state row beside every observation row
+    (`shared.critic_state`; only a simulator host has one)."""
+
+    def __init__(self, n_agents: int, obs_dim: int, state_dim: int = 0) -> None:
+        self.n, self.d, self.sd = n_agents, obs_dim, state_dim
         self._steps: list[_Step] = []
         self._step = 0
 
-    def close_step(self, obs_all: np.ndarray, rewards_all: np.ndarray) -> None:
+    def close_step(self, obs_all: np.ndarray, rewards_all: np.ndarray, state_all: np.ndarray | None = None) -> None:
         """Attach reward and next observation to the rows of the previous decision step,
         then open the next one."""
         for last in reversed(self._steps):
@@ -51,11 +57,16 @@ class TrajectoryRecorder:
                 break
             last.rewards[:] = rewards_all[last.agents]
             last.next_obs[:] = obs_all[last.agents]
+            if last.next_state is not None and state_all is not None:
+                last.next_state[:] = state_all[last.agents]
             last.closed = True
         self._step += 1
 
-    def record(self, agents: np.ndarray, obs: np.ndarray, actions: np.ndarray, logp: np.ndarray, key: np.ndarray) -> None:
+    def record(self, agents: np.ndarray, obs: np.ndarray, actions: np.ndarray, logp: np.ndarray, key: np.ndarray,
+               state: np.ndarray | None = None) -> None:
         m = len(agents)
+        if self.sd and (state is None or state.shape != (m, self.sd)):
+            raise ValueError(f"recorder keeps a critic state of {self.sd} columns; got {None if state is None else state.shape}")
         self._steps.append(
             _Step(
                 step=self._step,
@@ -66,6 +77,8 @@ class TrajectoryRecorder:
                 key=key.astype(np.int64, copy=True),
                 rewards=np.zeros(m, np.float32),
                 next_obs=np.zeros((m, self.d), np.float32),
+                state=state.astype(np.float32, copy=True) if self.sd else None,
+                next_state=np.zeros((m, self.sd), np.float32) if self.sd else None,
             )
         )
 
@@ -85,6 +98,8 @@ class TrajectoryRecorder:
         logp = np.concatenate([s.logp for s in self._steps])
         rewards = np.concatenate([s.rewards for s in self._steps])
         key = np.concatenate([s.key for s in self._steps])
+        st = np.concatenate([s.state for s in self._steps]) if self.sd else None
+        nst = np.concatenate([s.next_state for s in self._steps]) if self.sd else None
         self._steps.clear()
         order = np.lexsort((step_idx, agents))
         agents, step_idx, key = agents[order], step_idx[order], key[order]
@@ -105,6 +120,7 @@ class TrajectoryRecorder:
                     actions=actions[rows],
                     logp=logp[rows],
                     rewards=rewards[rows],
+                    state=np.concatenate([st[rows], nst[rows[-1:]]]) if st is not None and nst is not None else None,
                 )
             )
         return out

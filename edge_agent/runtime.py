@@ -25,6 +25,7 @@ from shared.activities import ActivityType
 from shared.codec import pack_array
 from shared.groups import CAPABILITIES, Group
 from shared.messages import AgentState, Assignment, FirePatch, SensorReport, TrajectoryBatch, header
+from shared.critic_state import STATE_DIM
 from shared.observation import OBS_DIM, featurize
 from shared.reward import DEFAULT_REWARD, RewardConfig, reward
 
@@ -66,6 +67,10 @@ class RuntimeConfig:
     """Replaces the onboard reward (shared.reward over the drone's own patch) with another
     per-agent reward, e.g. the activity-level team reward the training loop computes from the
     station's fused map (firefleet.team_reward). None: the onboard reward."""
+    state_fn: Callable[["AgentRuntime"], np.ndarray] | None = None
+    """A simulator host's centralised-critic state, float32[N, shared.critic_state.STATE_DIM]
+    (sim.critic_state.CriticState), recorded beside each observation and uploaded with the
+    trajectories for the critic only. None (a real drone): no state."""
     greedy: bool = False
     """Act on the most probable action instead of sampling (evaluation); recorded log-probs
     are still those of the chosen action under the policy."""
@@ -121,7 +126,9 @@ class AgentRuntime:
         """Whether each agent sprayed during the step that is closing (the "sprayed" reward region)."""
         self._last_sensed: SensedFire | None = None
         self._last_env = None
-        self.recorder = TrajectoryRecorder(n, OBS_DIM)
+        self.recorder = TrajectoryRecorder(n, OBS_DIM, STATE_DIM if self.cfg.state_fn is not None else 0)
+        self._state: np.ndarray | None = None
+        """The critic state of the last observe() (state_fn's), or None."""
         self._seq = np.zeros(n, dtype=np.int64)
         self.steps = 0
 
@@ -174,12 +181,13 @@ class AgentRuntime:
                    else self._local_reward(self._prev, sensed))
         self._prev = sensed
         self._last_sensed = sensed
+        self._state = self.cfg.state_fn(self) if self.cfg.state_fn is not None else None
         return obs, sensed, rewards
 
     def decide(self, now_s: float) -> None:
         v = self.vehicles
         obs, _, rewards = self.observe()
-        self.recorder.close_step(obs, rewards)
+        self.recorder.close_step(obs, rewards, self._state)
         at_home = np.linalg.norm(v.pos_en - v.home_en, axis=1) < self.cfg.home_radius_m
         # refill cycle: an empty tank sends the drone home, it refills, then resumes
         empty = (v.water_l <= 1e-6) & ~self.refilling
@@ -212,7 +220,7 @@ class AgentRuntime:
                     actions, logp = runner.sample(obs[sub], self.rng, greedy=self.cfg.greedy)
                     vel[sub], spray[sub] = decode_actions(actions, self.max_speed[sub])
                     key = np.full(len(sub), int(a) * 1_000_000 + runner.manifest.version)
-                    self.recorder.record(sub, obs[sub], actions, logp, key)
+                    self.recorder.record(sub, obs[sub], actions, logp, key, None if self._state is None else self._state[sub])
         # Refill and RTL flights home, holds, and the fence on every velocity: edge_agent.failsafe.
         vel, spray, _ = command(decision, vel, spray, v.pos_en, v.home_en, self.max_speed,
                                 self.cfg.decision_period_s, self.cfg.home_radius_m, self.failsafe.fence)
@@ -360,7 +368,7 @@ class AgentRuntime:
         acted), so the station knows who has finished contributing.
         """
         obs, _, rewards = self.observe()
-        self.recorder.close_step(obs, rewards)
+        self.recorder.close_step(obs, rewards, self._state)
         segments = self.recorder.cut()
         by_agent: dict[int, list[Segment]] = {}
         for s in segments:
@@ -376,11 +384,12 @@ class AgentRuntime:
                 continue
             for part, s in enumerate(segs):
                 out.append(self._batch(aid, g, s.activity_type, s.policy_version, episode, part, part == len(segs) - 1,
-                                       s.obs, s.actions, s.logp, s.rewards, now_s))
+                                       s.obs, s.actions, s.logp, s.rewards, now_s, s.state))
         return out
 
     def _batch(self, aid: str, g: Group, atype: int, version: int, episode: int, part: int, final: bool,
-               obs: np.ndarray, actions: np.ndarray, logp: np.ndarray, rewards: np.ndarray, now_s: float) -> TrajectoryBatch:
+               obs: np.ndarray, actions: np.ndarray, logp: np.ndarray, rewards: np.ndarray, now_s: float,
+               state: np.ndarray | None = None) -> TrajectoryBatch:
         i = self.index[aid]
         return TrajectoryBatch(
             **header(aid, self.next_seq(i), now_s),
@@ -389,4 +398,5 @@ class AgentRuntime:
             obs=pack_array(obs.astype(np.float32)), actions=pack_array(actions.astype(np.int64)),
             logp=pack_array(logp.astype(np.float32)), rewards=pack_array(rewards.astype(np.float32)),
             terminated=False,
+            state=None if state is None else pack_array(state.astype(np.float32)),
         )

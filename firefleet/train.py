@@ -139,7 +139,7 @@ class TrainConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
         need(self.reward_region in (*REGIONS, "team", "threat"),
              f"`reward_region` must be one of {(*REGIONS, 'team', 'threat')}, got {self.reward_region!r}")
         need(0 <= self.shift_at <= self.iterations, "`shift_at` must be within 0..iterations")
-        self.ppo_config()
+        need(not self.ppo_config().critic_state or self.algorithm == "ppo", "`ppo.critic_state` (centralised critic) is PPO's only")
         self.a2c_config()
         self.dqn_config()
 
@@ -206,7 +206,8 @@ def train(cfg: TrainConfig, out: Path, progress=None) -> TrainResult:
     wall0 = time.monotonic()
     bank = PolicyBank(out / "bank")
     bank.ensure_seeded(lambda: seed_actor(seed=cfg.policy_seed, steps=cfg.seed_steps), created_s=0.0)
-    learner = SharedLearner(bank, cfg.ppo_config(), cfg.merge, cfg.merge_n, algorithm=cfg.algorithm,
+    ppo_cfg = cfg.ppo_config()
+    learner = SharedLearner(bank, ppo_cfg, cfg.merge, cfg.merge_n, algorithm=cfg.algorithm,
                             a2c_cfg=cfg.a2c_config(), dqn_cfg=cfg.dqn_config())
     say = progress or (lambda label, frac: None)
     newest: dict[str, int] = bank.versions()
@@ -280,7 +281,7 @@ def train(cfg: TrainConfig, out: Path, progress=None) -> TrainResult:
                 sc = dataclasses.replace(sc, wind_to_deg=(sc.wind_to_deg + cfg.wind_shift_deg) % 360.0)
             world = World(sc, fleet_policies(),
                           WorldConfig(agents=cfg.agents, seed=seed, greedy=cfg.greedy, distributor=cfg.distributor,
-                                      reward_region=cfg.reward_region))
+                                      reward_region=cfg.reward_region, critic_state=ppo_cfg.critic_state))
         else:
             world.set_policies(fleet_policies())
         say(f"iteration {it + 1}/{cfg.iterations}: flying", it / cfg.iterations)

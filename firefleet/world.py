@@ -37,6 +37,7 @@ from shared.ids import swarm_agent_id
 from shared.messages import Assignment, SensorReport, TrajectoryBatch, header
 from shared.reward import RewardConfig
 from firefleet.team_reward import TeamReward
+from sim.critic_state import CriticState
 from sim.threat_reward import ThreatReward
 from shared.units import REPORT_PERIOD_S, m2_to_fire_units
 from sim.scenario import Scenario, ScenarioConfig, build_scenario
@@ -99,6 +100,9 @@ class WorldConfig:
     """The agents' reward: shared.reward over "view" or "sprayed" cells (onboard), "team": the
     activity-level reward from the station's fused map (firefleet.team_reward), or "threat":
     the fire threat each drone's own water removed (sim.threat_reward, simulator only)."""
+    critic_state: bool = False
+    """Record the centralised critic's state beside each observation (sim.critic_state) and
+    upload it with the trajectories (PPOConfig.critic_state)."""
 
 
 @dataclass
@@ -142,7 +146,7 @@ class World:
             rng=np.random.default_rng([cfg.seed, 100]),
             config=RuntimeConfig(decision_period_s=cfg.decision_period_s, greedy=cfg.greedy,
                                  reward=RewardConfig(region="view" if reward_fn is not None else cfg.reward_region),
-                                 reward_fn=reward_fn),
+                                 reward_fn=reward_fn, state_fn=CriticState(self.fire) if cfg.critic_state else None),
         )
         self.distributor = distributor or make_distributor(cfg.distributor)
         self.decompose_cfg = decompose_cfg

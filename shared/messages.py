@@ -113,6 +113,9 @@ class TrajectoryBatch(_Msg, frozen=True, tag="trajectory"):
     logp: Array
     rewards: Array
     terminated: bool
+    state: Array | None = None
+    """float32[T+1, shared.critic_state.STATE_DIM] beside `obs`, from a simulator host only: the
+    centralised critic's input in training (schema 1.5); a real drone sends None."""
 
 
 class PolicyManifest(msgspec.Struct, frozen=True):

@@ -41,6 +41,33 @@ SCALE = 100.0
 """Reward units per unit of threat-weighted intensity removed."""
 
 
+def spread_rate(fire: FireModel, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """S_c: ignitions per second per unit intensity that cells (rows, cols) exert on their receptive neighbours."""
+    f, s, p = fire, fire.s, fire.p
+    h, w = f.shape
+    dry = np.clip(1.0 - s.moisture / p.moisture_of_extinction, 0.0, 1.0)
+    receptive = s.burnable & ~s.burnt & (s.intensity <= BURNING_THRESHOLD) & (s.fuel > 0.05) & (dry > 0)
+    wind = f.wind_en_mps
+    out = np.zeros(len(rows))
+    for dr, dc in _OFFSETS:
+        r, c = rows + dr, cols + dc
+        ok = (r >= 0) & (r < h) & (c >= 0) & (c < w)
+        rr, cc = np.clip(r, 0, h - 1), np.clip(c, 0, w - 1)
+        dist = np.hypot(dr, dc)
+        gain = np.exp(p.wind_coupling_s_per_m * float(np.array([dc, dr]) / dist @ wind)) / dist
+        out += np.where(ok & receptive[rr, cc], gain * p.spread_rate_per_s * s.fuel[rr, cc] * dry[rr, cc], 0.0)
+    return out
+
+
+def threat_grid(fire: FireModel, horizon_s: float = HORIZON_S) -> np.ndarray:
+    """The threat of every cell: intensity * (1 + H * S_c) where it burns, 0 elsewhere."""
+    out = np.zeros(fire.shape, np.float64)
+    r, c = np.nonzero(fire.burning())
+    if len(r):
+        out[r, c] = fire.s.intensity[r, c] * (1.0 + horizon_s * spread_rate(fire, r, c))
+    return out
+
+
 class ThreatReward:
     """Accumulates each drone's credit over the fire steps of one decision step."""
 
@@ -52,21 +79,8 @@ class ThreatReward:
         self._pending: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def spread_rate(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
-        """S_c: ignitions per second per unit intensity that cells (rows, cols) exert on their receptive neighbours."""
-        f, s, p = self.fire, self.fire.s, self.fire.p
-        h, w = f.shape
-        dry = np.clip(1.0 - s.moisture / p.moisture_of_extinction, 0.0, 1.0)
-        receptive = s.burnable & ~s.burnt & (s.intensity <= BURNING_THRESHOLD) & (s.fuel > 0.05) & (dry > 0)
-        wind = f.wind_en_mps
-        out = np.zeros(len(rows))
-        for dr, dc in _OFFSETS:
-            r, c = rows + dr, cols + dc
-            ok = (r >= 0) & (r < h) & (c >= 0) & (c < w)
-            rr, cc = np.clip(r, 0, h - 1), np.clip(c, 0, w - 1)
-            dist = np.hypot(dr, dc)
-            gain = np.exp(p.wind_coupling_s_per_m * float(np.array([dc, dr]) / dist @ wind)) / dist
-            out += np.where(ok & receptive[rr, cc], gain * p.spread_rate_per_s * s.fuel[rr, cc] * dry[rr, cc], 0.0)
-        return out
+        """S_c of cells (rows, cols) in this reward's fire (see `spread_rate`)."""
+        return spread_rate(self.fire, rows, cols)
 
     def before_water(self, pos_en_m: np.ndarray, liters: np.ndarray) -> None:
         liters = np.asarray(liters, dtype=np.float64)

@@ -499,6 +499,7 @@ class PolicyBank:
                 "obs_dim": actor.obs_dim,
                 "n_actions": actor.n_actions,
                 "hidden": actor.hidden,
+                "critic_dim": critic.obs_dim,
                 **(extra_state or {}),
             }
             buf = io.BytesIO()
@@ -542,7 +543,8 @@ class PolicyBank:
 def restore(state: dict) -> tuple[Actor, Critic, torch.optim.Optimizer]:
     """Rebuild (actor, critic, optimizer) from `PolicyBank.load_state`."""
     actor = Actor(state["obs_dim"], state["n_actions"], state["hidden"])
-    critic = Critic(state["obs_dim"], state["hidden"])
+    # A centralised critic's input is wider than the actor's (shared.critic_state).
+    critic = Critic(state.get("critic_dim", state["obs_dim"]), state["hidden"])
     actor.load_state_dict(state["actor"])
     critic.load_state_dict(state["critic"])
     optimizer = make_optimizer(actor, critic)

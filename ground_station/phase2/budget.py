@@ -83,7 +83,8 @@ def trim_oldest(segments: Sequence[Segment], order: Sequence[float], max_transit
         else:
             t = left
             keep[i] = dataclasses.replace(seg, obs=seg.obs[-(t + 1):], actions=seg.actions[-t:],
-                                          logp=seg.logp[-t:], rewards=seg.rewards[-t:])
+                                          logp=seg.logp[-t:], rewards=seg.rewards[-t:],
+                                          state=None if seg.state is None else seg.state[-(t + 1):])
         left -= keep[i].steps
     idx = sorted(keep)
     dropped = sum(s.steps for s in segments) - sum(keep[i].steps for i in idx)

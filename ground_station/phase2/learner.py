@@ -26,7 +26,8 @@ from ground_station.phase2.bank import PolicyBank, PolicyNotFound, bank_key, res
 from ground_station.phase2.budget import Deadline, ShouldStop, UpdateBudget, trim_oldest
 from ground_station.phase2.export import export_actor_onnx, verify_onnx
 from ground_station.phase2.merge import MergeStrategy, merge
-from ground_station.phase2.ppo import PPOConfig, Segment, ppo_update
+from ground_station.phase2.nets import Actor, Critic
+from ground_station.phase2.ppo import PPOConfig, Segment, make_optimizer, ppo_update
 from ground_station.phase2.returns import ValueNorm, scale_rewards
 from ground_station.phase2.a2c import A2CConfig, a2c_update
 from ground_station.phase2.dqn import DQNConfig, dqn_update
@@ -36,6 +37,7 @@ from shared.codec import unpack_array
 from shared.errors import BadMessage
 from shared.groups import Group
 from shared.messages import PolicyManifest, TrajectoryBatch
+from shared.critic_state import STATE_DIM
 from shared.observation import LAYOUT, OBS_DIM
 
 WATER = LAYOUT.slices["water"].start
@@ -52,6 +54,8 @@ EMPTY = "empty"
 ACTION_RANGE = "action_range"
 NON_FINITE = "non_finite"
 BAD_LOGP = "bad_logp"
+NO_STATE = "no_state"
+"""The line has a centralised critic (PPOConfig.critic_state) and the batch carries no critic state."""
 # bad_array comes from shared.codec (wrong dtype, ndim or byte count).
 
 # Why an update produced no new version (UpdateResult.reason).
@@ -109,13 +113,24 @@ def segment_from_batch(batch: TrajectoryBatch) -> Segment:
         raise _Skip(NON_FINITE)
     if logp.max() > 1e-4:  # a log-probability is <= 0 (small slack for float error)
         raise _Skip(BAD_LOGP, f"max {logp.max()}")
+    state = None
+    if batch.state is not None:
+        try:
+            state = unpack_array(batch.state, "float32", 2)
+        except BadMessage as e:
+            raise _Skip(e.reason, e.detail) from None
+        if state.shape != (t + 1, STATE_DIM):
+            raise _Skip(BAD_SHAPE, f"state {state.shape} for obs {obs.shape}")
+        if not np.isfinite(state).all():
+            raise _Skip(NON_FINITE, "state")
+        state = state.copy()
     # A segment that ends with an empty tank ends that tank's work: the drone stops acting,
     # flies home and refills, and nothing it records later follows from this state. Treat
     # it as terminal instead of bootstrapping from a value of a state no segment starts in.
     empty_tank = bool(obs[-1, WATER] <= 0.0)
     # frombuffer arrays are read-only views of the message; copy so the segment owns its data.
     return Segment(obs.copy(), actions.copy(), logp.copy(), rewards.copy(), bool(batch.terminated) or empty_tank,
-                   agent_id=batch.agent_id)
+                   agent_id=batch.agent_id, state=state)
 
 
 def agent_merge_weights(segments: Sequence[Segment], strategy: MergeStrategy, n: int | None) -> tuple[list[float], dict[str, float]]:
@@ -146,6 +161,24 @@ def agent_merge_weights(segments: Sequence[Segment], strategy: MergeStrategy, n:
         "merge/selected_mean_score": float(np.mean(chosen)) if chosen else 0.0,
     }
     return weights, stats
+
+
+def match_critic(actor: Actor, critic: Critic, optimizer: torch.optim.Optimizer, centralised: bool
+                 ) -> tuple[Critic, torch.optim.Optimizer, bool]:
+    """The critic the configuration asks for: reads obs (+ critic state when `centralised`).
+
+    A stored critic with the other input is replaced by a fresh one (and a new Adam whose
+    actor half keeps its moments), so switching a line to or from a centralised critic never
+    loses the actor. Returns (critic, optimizer, whether it was rebuilt)."""
+    want = OBS_DIM + (STATE_DIM if centralised else 0)
+    if critic.obs_dim == want:
+        return critic, optimizer, False
+    fresh = Critic(want, critic.hidden)
+    new_opt = make_optimizer(actor, fresh)
+    for p in actor.parameters():
+        if p in optimizer.state:
+            new_opt.state[p] = optimizer.state[p]
+    return fresh, new_opt, True
 
 
 ALGORITHMS = ("ppo", "a2c", "dqn")
@@ -197,7 +230,10 @@ class SharedLearner:
                     raise _Skip(WRONG_GROUP, f"{b.group!r}")
                 if b.activity_type != activity:
                     raise _Skip(WRONG_ACTIVITY, f"{b.activity_type!r}")
-                segments.append(segment_from_batch(b))
+                seg = segment_from_batch(b)
+                if self.algorithm == "ppo" and self.ppo_cfg.critic_state and seg.state is None:
+                    raise _Skip(NO_STATE, "the centralised critic needs the simulator's critic state")
+                segments.append(seg)
                 ran_versions.append(int(b.policy_version))
                 order.append((float(b.sent_s), int(b.part)))
             except _Skip as e:
@@ -271,6 +307,13 @@ class SharedLearner:
             actor, critic, optimizer = restore(state)
             value_norm = ValueNorm.from_state(state.get("value_norm")) if self.ppo_cfg.value_norm else None
             critic_fitted = bool(state.get("critic_fitted", False))
+            if self.algorithm == "ppo":
+                critic, optimizer, rebuilt = match_critic(actor, critic, optimizer, self.ppo_cfg.critic_state)
+                if rebuilt:
+                    log.info("shared learning %s: new %s critic for v%d (warmed up on this batch)", key,
+                             "centralised" if self.ppo_cfg.critic_state else "local", entry.manifest.version)
+                    value_norm = ValueNorm() if self.ppo_cfg.value_norm else None
+                    critic_fitted = False
 
             # 4. The update; k = updates since the seed version sets the decayed lr.
             k = entry.manifest.version - 1

@@ -75,6 +75,11 @@ class PPOConfig:
     """Value-only passes after the policy epochs of every update (as PPG's auxiliary value
     phase, Cobbe et al. 2021): the policy epochs stop early on KL, which also stops the
     critic's learning; these let it fit the batch without moving the policy."""
+    critic_state: bool = False
+    """Centralised critic (MAPPO's agent-specific global state, Yu et al. 2022): the critic reads
+    the observation with the simulator's critic state appended (shared.critic_state); segments
+    without one are skipped (`no_state`). The actor still reads the observation alone. A line
+    whose stored critic has the other input gets a fresh critic, warmed up on the batch."""
     clip_vloss: bool = False
     """CleanRL's clipped value loss; off (the clip band is in normalised units anyway)."""
     adam_eps: float = 1e-5
@@ -102,6 +107,8 @@ class Segment:
     terminated: bool
     agent_id: str = ""
     """Who recorded it: merge strategies rank agents, not segments."""
+    state: np.ndarray | None = None
+    """float32[T+1, STATE_DIM]: the critic state beside each obs row (simulator hosts only)."""
 
     @property
     def steps(self) -> int:
@@ -133,11 +140,12 @@ def fit_critic(critic: Critic, optimizer: torch.optim.Optimizer, segments: Seque
     for _ in range(epochs):
         if steps > 0 and should_stop is not None and should_stop():
             break
-        b = build_batch(critic, segments, weights, cfg.gamma, cfg.gae_lambda, cfg.reward_scale, cfg.reward_clip, value_norm)
+        b = build_batch(critic, segments, weights, cfg.gamma, cfg.gae_lambda, cfg.reward_scale, cfg.reward_clip, value_norm,
+                        cfg.critic_state)
         if value_norm is not None and value_norm.count == 0:
             value_norm.update(b.ret)
         target = value_norm.normalize(b.ret) if value_norm is not None else b.ret
-        t_obs = torch.as_tensor(b.obs, device=device)
+        t_obs = torch.as_tensor(b.critic_obs, device=device)
         t_ret = torch.as_tensor(target, dtype=torch.float32, device=device)
         t_w = torch.as_tensor(b.weight, device=device)
         critic.train()
@@ -197,7 +205,8 @@ def ppo_update(
         warm_ev = fit_critic(critic, optimizer, segments, weights, cfg, value_norm, cfg.critic_warmup_epochs, rng, should_stop)
 
     # 3. Values, GAE per segment, the merged batch (merge weights as per-row loss weights).
-    b: MergedBatch = build_batch(critic, segments, weights, cfg.gamma, cfg.gae_lambda, cfg.reward_scale, cfg.reward_clip, value_norm)
+    b: MergedBatch = build_batch(critic, segments, weights, cfg.gamma, cfg.gae_lambda, cfg.reward_scale, cfg.reward_clip, value_norm,
+                                 cfg.critic_state)
     if value_norm is not None:
         value_norm.update(b.ret)
     adv = b.adv
@@ -206,6 +215,7 @@ def ppo_update(
         adv = adv / (adv_std + 1e-8)
     target = value_norm.normalize(b.ret) if value_norm is not None else b.ret
     u_obs = torch.as_tensor(b.obs, device=device)
+    u_cobs = u_obs if b.cobs is None else torch.as_tensor(b.cobs, device=device)
     u_actions = torch.as_tensor(b.actions, device=device)
     # The behaviour log-probabilities come from the drones. A segment recorded under an
     # older version than the one being trained is still valid: the importance ratio
@@ -255,7 +265,7 @@ def ppo_update(
             pg_loss2 = -mb_adv * torch.clamp(ratio, 1 - cfg.clip_coef, 1 + cfg.clip_coef)
             pg_loss = weighted_mean(torch.max(pg_loss1, pg_loss2), w)
 
-            newvalue = critic(u_obs[mb])
+            newvalue = critic(u_cobs[mb])
             if cfg.clip_vloss:
                 v_unclipped = (newvalue - u_ret[mb]) ** 2
                 v_clipped = u_val[mb] + torch.clamp(newvalue - u_val[mb], -cfg.clip_coef, cfg.clip_coef)

@@ -145,6 +145,13 @@ class MergedBatch:
     val: np.ndarray
     weight: np.ndarray
     segments: int
+    cobs: np.ndarray | None = None
+    """The critic's input rows: `obs` with the critic state appended (centralised critic), or
+    None when the critic reads `obs` itself."""
+
+    @property
+    def critic_obs(self) -> np.ndarray:
+        return self.obs if self.cobs is None else self.cobs
 
     @property
     def size(self) -> int:
@@ -167,11 +174,13 @@ def build_batch(
     reward_scale: float = 1.0,
     reward_clip: float | None = None,
     value_norm: ValueNorm | None = None,
+    with_state: bool = False,
 ) -> MergedBatch:
     """Values (one critic call for everything), GAE per segment, flattened rows, row weights.
 
     Segments with weight 0 are left out. Each segment bootstraps from the value of its own
-    last observation unless it `terminated`.
+    last observation unless it `terminated`. `with_state`: the critic reads each row's
+    observation with the segment's critic `state` appended (every used segment must have one).
     """
     if len(segments) != len(weights):
         raise ValueError(f"{len(segments)} segments but {len(weights)} weights")
@@ -181,19 +190,21 @@ def build_batch(
     for s, _ in used:
         if s.obs.shape[0] != s.steps + 1 or s.logp.shape != s.actions.shape or s.rewards.shape != s.actions.shape:
             raise ValueError(f"segment shapes obs {s.obs.shape} actions {s.actions.shape} logp {s.logp.shape} rewards {s.rewards.shape}")
+    inputs = [critic_input(s, with_state) for s, _ in used]
     device = next(critic.parameters()).device
     with torch.no_grad():
-        all_obs = torch.as_tensor(np.concatenate([s.obs for s, _ in used]), dtype=torch.float32, device=device)
+        all_obs = torch.as_tensor(np.concatenate(inputs), dtype=torch.float32, device=device)
         all_v = critic(all_obs).cpu().numpy().astype(np.float64)
     if value_norm is not None:
         all_v = value_norm.denormalize(all_v)
-    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("obs", "actions", "logp", "adv", "ret", "val", "weight")}
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("obs", "cobs", "actions", "logp", "adv", "ret", "val", "weight")}
     start = 0
-    for s, w in used:
+    for (s, w), cin in zip(used, inputs):
         v = all_v[start : start + s.steps + 1]
         start += s.steps + 1
         adv, ret = compute_gae(scale_rewards(s.rewards, reward_scale, reward_clip), v[:-1], v[-1], s.terminated, gamma, lam)
         parts["obs"].append(s.obs[:-1])
+        parts["cobs"].append(cin[:-1])
         parts["actions"].append(s.actions)
         parts["logp"].append(s.logp)
         parts["adv"].append(adv)
@@ -203,7 +214,19 @@ def build_batch(
     cat = {k: np.concatenate(v) for k, v in parts.items()}
     weight = cat["weight"] / cat["weight"].mean()
     return MergedBatch(cat["obs"].astype(np.float32), cat["actions"].astype(np.int64), cat["logp"].astype(np.float32),
-                       cat["adv"], cat["ret"], cat["val"], weight.astype(np.float32), len(used))
+                       cat["adv"], cat["ret"], cat["val"], weight.astype(np.float32), len(used),
+                       cat["cobs"].astype(np.float32) if with_state else None)
+
+
+def critic_input(segment: "SegmentLike", with_state: bool) -> np.ndarray:
+    """The critic's input rows of one segment: obs, or obs with its critic state appended."""
+    if not with_state:
+        return segment.obs
+    state = getattr(segment, "state", None)
+    if state is None or state.shape[0] != segment.obs.shape[0]:
+        raise ValueError(f"a centralised critic needs a critic state row per observation; segment has "
+                         f"{None if state is None else state.shape} for obs {segment.obs.shape}")
+    return np.concatenate([segment.obs, state], axis=1)
 
 
 def actor_critic_step(optimizer: torch.optim.Optimizer, loss: torch.Tensor, actor: torch.nn.Module,
