@@ -317,7 +317,7 @@ class SharedLearner:
 
             # 4. The update; k = updates since the seed version sets the decayed lr.
             k = entry.manifest.version - 1
-            extra: dict = {"value_norm": value_norm.state() if value_norm else None, "critic_fitted": True}
+            extra: dict = {"critic_fitted": True}
             if self.algorithm == "ppo":
                 stats = ppo_update(actor, critic, optimizer, segments, weights, self.ppo_cfg,
                                    version_index=k, value_norm=value_norm, warmup_critic=not critic_fitted,
@@ -336,6 +336,11 @@ class SharedLearner:
                                                target_state=state.get("dqn_target"), should_stop=deadline.expired)
                     extra["dqn_target"] = target
                     extra["critic_fitted"] = critic_fitted
+            # After the update: ppo_update moves the statistics in place, and the critic was
+            # fitted to targets normalised by the moved ones. (Read before the update, every
+            # version stored the seed's zero statistics, and the next update denormalised the
+            # critic's outputs with them: values off by the return's mean and scale.)
+            extra["value_norm"] = value_norm.state() if value_norm else None
             stats.update(merge_stats)
             if not all(torch.isfinite(p).all() for p in [*actor.parameters(), *critic.parameters()]):
                 log.error("shared learning %s: update from v%d produced non-finite weights; not stored", key, entry.manifest.version)

@@ -201,13 +201,15 @@ def ppo_update(
 
     # 2. A critic never fitted gets fitted first: every advantage rests on it.
     warm_ev = float("nan")
+    # The warm-up initialises empty statistics with this batch's returns; counted once.
+    counted = value_norm is not None and value_norm.count == 0 and warmup_critic and cfg.critic_warmup_epochs > 0
     if warmup_critic and cfg.critic_warmup_epochs > 0:
         warm_ev = fit_critic(critic, optimizer, segments, weights, cfg, value_norm, cfg.critic_warmup_epochs, rng, should_stop)
 
     # 3. Values, GAE per segment, the merged batch (merge weights as per-row loss weights).
     b: MergedBatch = build_batch(critic, segments, weights, cfg.gamma, cfg.gae_lambda, cfg.reward_scale, cfg.reward_clip, value_norm,
                                  cfg.critic_state)
-    if value_norm is not None:
+    if value_norm is not None and not counted:
         value_norm.update(b.ret)
     adv = b.adv
     if cfg.norm_adv and b.size > 1:

@@ -176,3 +176,44 @@ def test_every_algorithm_stores_a_verified_version_with_its_lineage(bank: Policy
 def test_unknown_algorithm_is_refused(bank: PolicyBank) -> None:
     with pytest.raises(ValueError, match="unknown learning algorithm"):
         SharedLearner(bank, algorithm="sarsa")
+
+
+def test_the_stored_critic_predicts_returns_in_reward_units_at_the_next_update(bank: PolicyBank) -> None:
+    """The value normalisation's statistics are stored as the update left them: the next
+    update denormalises the critic's outputs with the statistics its targets were made with."""
+    from ground_station.phase2.bank import restore
+    from ground_station.phase2.returns import ValueNorm
+    from shared.observation import LAYOUT
+
+    water = LAYOUT.slices["water"].start
+    rng = np.random.default_rng(4)
+    batches = []
+    for i in range(512):  # one-step, terminated: the return is the reward, 300 + 200 * water
+        obs = sample_observations(2, rng)
+        rewards = (300.0 + 200.0 * obs[:1, water]).astype(np.float32)
+        batches.append(TrajectoryBatch(
+            **header(f"d-{i}", 1, 1.0), agent_id=f"d-{i}", group=G, activity_type=A, policy_version=1, episode=0,
+            part=0, final=True, obs=pack_array(obs), actions=pack_array(np.zeros(1, np.int64)),
+            logp=pack_array(np.full(1, -np.log(N_ACTIONS), np.float32)), rewards=pack_array(rewards), terminated=True))
+    learner = SharedLearner(bank, PPOConfig(critic_warmup_epochs=30), MergeStrategy.WEIGHTED, merge_n=128)
+    r = learner.update(G, A, batches, episode=0, now_s=1.0)
+    assert r.manifest is not None
+    state = bank.load_state(bank.latest(G, A))
+    norm = ValueNorm.from_state(state["value_norm"])
+    assert norm.count == r.stats["data/transitions"]
+    _, critic, _ = restore(state)
+    obs = np.stack([unpack(b.obs)[0] for b in batches])
+    with torch.no_grad():
+        values = norm.denormalize(critic(torch.as_tensor(obs)).numpy().astype(np.float64))
+    returns = 0.01 * (300.0 + 200.0 * obs[:, water])  # PPOConfig.reward_scale
+    assert abs(values.mean() - returns.mean()) < 0.2 * returns.std()
+    assert np.corrcoef(values, returns)[0, 1] > 0.8
+    # ... and the next update scores that critic on fresh data from the same task.
+    r2 = learner.update(G, A, batches, episode=1, now_s=2.0)
+    assert r2.stats["losses/explained_variance"] > 0.5
+
+
+def unpack(a: Array) -> np.ndarray:
+    from shared.codec import unpack_array
+
+    return unpack_array(a, "float32", 2)
