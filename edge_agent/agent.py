@@ -7,8 +7,13 @@ clock.
 
 With `vehicle.backend = "mavsdk"` it first connects the autopilot, waits on the ground for
 a ground station (if configured), arms and takes off to the configured altitude, then flies
-the runtime's commands through `SingleVehicleArray.apply` after every decision; on the way
-out it stops the pump and, if still flying the policy, holds.
+the runtime's commands through `SingleVehicleArray.apply` after every decision. The serial
+device and the autopilot are waited for (`edge_agent.startup`), not failed on. On the way
+out (stop, SIGTERM, an error) it stops the pump and, if the vehicle is flying, commands
+`failsafe.on_stop` (RTL or LAND): nothing would fly it after the agent has gone.
+
+Under systemd (`Type=notify`, `WatchdogSec=`) every loop, including the waits, pings the
+watchdog through `shared.sd_notify`, so a wedged agent is killed and restarted.
 
 With a `[camera]` source the fire sensor is the onboard detector (`DetectorFireSensor`):
 frames from the configured source, the camera pose from the vehicle (its position and
@@ -21,6 +26,7 @@ Its hotspots go into the reports. Without a camera the fire sensor sees nothing.
 from __future__ import annotations
 
 import logging
+import os
 import threading
 from collections.abc import Callable
 from pathlib import Path
@@ -34,10 +40,12 @@ from edge_agent.link import AgentLink
 from edge_agent.policy.store import PolicyStore
 from edge_agent.runtime import AgentRuntime, RuntimeConfig
 from edge_agent.sensors import EnvironmentSensor, FireSensor, NullEnvironmentSensor, NullFireSensor
-from edge_agent.vehicle.base import Vehicle
+from edge_agent.startup import StartupWait, serial_device_of
+from edge_agent.vehicle.base import Vehicle, VehicleNotConnected
 from edge_agent.vehicle.simulated import SimulatedVehicleArray
 from edge_agent.vehicle.single import SingleVehicleArray, VehicleLoop
 from shared.clock import Clock
+from shared.sd_notify import NULL_NOTIFIER, SystemdNotifier
 from shared.signing import StationTrust
 from shared.transport import ZenohTransport
 
@@ -47,6 +55,14 @@ if TYPE_CHECKING:
     from edge_agent.radio import RadioFallback
 
 log = logging.getLogger(__name__)
+
+SAFE_STOP_TIMEOUT_S = 15.0
+"""How long the agent waits on the way out for the vehicle to confirm RTL/LAND; inside the
+unit's TimeoutStopSec (30 s) with room for closing the link."""
+
+
+class DeviceMissing(VehicleNotConnected):
+    """The serial device of `vehicle.url` does not exist (yet)."""
 
 
 def build_fence(cfg: AgentConfig) -> Geofence | None:
@@ -128,9 +144,10 @@ class EdgeAgent:
 
     def __init__(self, cfg: AgentConfig, transport: ZenohTransport, clock: Clock, store: PolicyStore, *,
                  vehicle: Vehicle | None = None, fire_sensor: FireSensor | None = None,
-                 env_sensor: EnvironmentSensor | None = None) -> None:
+                 env_sensor: EnvironmentSensor | None = None, notifier: SystemdNotifier = NULL_NOTIFIER) -> None:
         self.cfg = cfg
         self.clock = clock
+        self.notifier = notifier
         self.fence = build_fence(cfg)
         self.trust = cfg.security.trust()
         if not store.trust.enabled:
@@ -208,35 +225,59 @@ class EdgeAgent:
     # -- vehicle start-up (real vehicles) ------------------------------------------------
     def _start_vehicle(self, stop: threading.Event) -> bool:
         """Connect, wait for a station, take off. False if stopped before flying."""
-        assert self.single is not None
+        single = self.single
+        assert single is not None
         v = self.cfg.vehicle
-        self.single.connect(v.connect_timeout_s)
-        log.info("vehicle connected: %s", self.single.telemetry)
+        device = serial_device_of(v.url)
+
+        def connect() -> None:
+            if device is not None and not os.path.exists(device):
+                raise DeviceMissing(f"{device} does not exist")
+            single.connect(v.connect_timeout_s, on_wait=self.notifier.watchdog)
+
+        wait = StartupWait(self.cfg.agent.startup_wait_s, stop, self.notifier)
+        if wait.retry(f"the flight controller ({v.url})", connect, (VehicleNotConnected,)) is None and stop.is_set():
+            return False
+        log.info("vehicle connected: %s", single.telemetry)
         if v.wait_for_station:
             next_note = self.clock.now()
+            self.notifier.status("on the ground, waiting for a ground station")
             while not self.link.station_present:
                 if stop.is_set():
                     return False
                 if self.clock.now() >= next_note:
                     log.info("on the ground, waiting for a ground station")
                     next_note += 10.0
+                self.notifier.watchdog()
                 self.link.poll()
                 self.clock.sleep(self.cfg.agent.tick_s)
-        if self.single.telemetry is not None and not self.single.telemetry.in_air:
-            self.single.takeoff()
-        log.info("airborne at %.1f m", self.single.alt[0])
+        if stop.is_set():
+            return False
+        if single.telemetry is not None and not single.telemetry.in_air:
+            self.notifier.status("taking off")
+            single.takeoff(on_wait=self.notifier.watchdog)
+        log.info("airborne at %.1f m", single.alt[0])
+        self.notifier.status(f"flying ({self.cfg.agent.id})")
         return True
 
     def _stop_vehicle(self) -> None:
+        """The way out: a flying vehicle is left in `failsafe.on_stop` (RTL or LAND), pump off."""
         s = self.single
         if s is None:
             return
         try:
-            if not s.busy and s.telemetry is not None and s.telemetry.in_air and self.failsafe_action == FailsafeAction.NONE:
-                # Leave the vehicle hovering, pump off, not flying a stale velocity.
-                s.command_velocity(np.zeros((1, 2)))
-                s.command_spray(np.zeros(1, dtype=bool))
-                s.apply(FailsafeAction.HOLD)
+            try:
+                s.refresh()
+            except Exception as e:  # not connected, or the link is gone: nothing to command
+                log.info("stop: no vehicle telemetry (%s)", e)
+                return
+            if s.telemetry is not None and s.telemetry.in_air:
+                action = FailsafeAction.RTL if self.cfg.failsafe.on_stop == "rtl" else FailsafeAction.LAND
+                log.warning("stopping while flying: commanding %s (failsafe.on_stop)", action.name)
+                self.notifier.stopping(f"stopping: commanding {action.name}")
+                s.safe_stop(action, SAFE_STOP_TIMEOUT_S, on_wait=self.notifier.watchdog)
+            else:
+                s.pump_off()
         finally:
             s.close()
 
@@ -274,6 +315,7 @@ class EdgeAgent:
             now = self.clock.now()
             if duration_s is not None and now - t0 >= duration_s:
                 break
+            self.notifier.watchdog()
             self.link.poll()
             self._feed_presence()
             if self.single is not None:

@@ -2,6 +2,12 @@
 
 Configuration comes from `--config agent.toml` (see deploy/rpi/agent.example.toml) on top
 of the embedded defaults; the flags below override single keys of it.
+`firefleet agent check --config FILE` checks the config and the hardware it names instead
+(`edge_agent.preflight`).
+
+Exit status: 0 stopped as asked; 1 a vehicle/link/camera failure (systemd restarts);
+2 a bad config or flag; 78 a config that must not fly a real vehicle (the example, no id,
+no home, the example's fence). 2 and 78 are not restarted by the unit.
 """
 
 from __future__ import annotations
@@ -14,11 +20,13 @@ from pathlib import Path
 from typing import Any
 
 from edge_agent.agent import EdgeAgent
-from edge_agent.config import AgentConfig, load_agent_config
+from edge_agent.config import AgentConfig, flight_refusals, load_agent_config
 from edge_agent.policy.store import PolicyStore
+from edge_agent.startup import StartupWait
 from shared.clock import WallClock
-from shared.cliutil import LOG_LEVELS, OneLineParser, fail, positive_float
-from shared.errors import ConfigError, FirefleetError, TransportError, VehicleError
+from shared.cliutil import EXIT_NOT_CONFIGURED, LOG_LEVELS, OneLineParser, fail, positive_float
+from shared.sd_notify import SystemdNotifier
+from shared.errors import ConfigError, FirefleetError, TransportError, TransportUnreachable, VehicleError
 from shared.groups import Group
 from shared.transport import TransportConfig, ZenohTransport
 
@@ -80,6 +88,10 @@ def transport_config(cfg: AgentConfig) -> TransportConfig:
 
 
 def main(argv: list[str] | None = None, prog: str = "firefleet agent") -> int:
+    if argv and argv[0] == "check":
+        from edge_agent.preflight import main as check_main
+
+        return check_main(argv[1:], prog=f"{prog} check")
     args = build_parser(prog).parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
@@ -94,17 +106,33 @@ def main(argv: list[str] | None = None, prog: str = "firefleet agent") -> int:
         return fail(prog, e)
     except OSError as e:
         return fail(prog, f"`agent.policy_cache_dir` {cfg.agent.policy_cache_dir}: {e.strerror or e}")
+    refusals = flight_refusals(cfg)
+    if refusals:
+        where = args.config or "the embedded defaults"
+        return fail(prog, f"refusing to fly: {where} is not configured for this drone: {'; '.join(refusals)} "
+                          "(see deploy/README.md)", EXIT_NOT_CONFIGURED)
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    notifier = SystemdNotifier()
+    # READY before the waits below: systemd's start timeout must not kill an agent that is
+    # rightly waiting for its router or flight controller; the watchdog covers the waits.
+    notifier.ready(f"agent {cfg.agent.id} starting")
+    wait = StartupWait(cfg.agent.startup_wait_s, stop, notifier)
+    tc = transport_config(cfg)
     try:
-        transport = ZenohTransport(transport_config(cfg)).open()
+        transport = wait.retry("the Zenoh router", lambda: ZenohTransport(tc).open(), (TransportUnreachable,))
+    except TransportUnreachable as e:
+        log.error("%s", e)
+        return 1  # restartable: the router may come up later
     except TransportError as e:
-        return fail(prog, e)
+        return fail(prog, e)  # a malformed endpoint or one in use: retrying will not help
+    if transport is None:
+        return 0  # stopped while waiting
     log.info("agent %s (%s, %s vehicle)", cfg.agent.id, cfg.agent.group, cfg.vehicle.backend)
     try:
         with transport:
-            agent = EdgeAgent(cfg, transport, WallClock(), store)
+            agent = EdgeAgent(cfg, transport, WallClock(), store, notifier=notifier)
             agent.run(stop)
     except VehicleError as e:
         # Exit non-zero so systemd (Restart=on-failure) tries again.
@@ -115,4 +143,7 @@ def main(argv: list[str] | None = None, prog: str = "firefleet agent") -> int:
         # DetectorRejected): stop, non-zero, rather than fly believing it can see fire.
         log.error("camera/detector: %s", e)
         return 1
+    finally:
+        notifier.stopping()
+        notifier.close()
     return 0

@@ -13,12 +13,14 @@ from __future__ import annotations
 import math
 import re
 import tomllib
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Literal
 
 import msgspec
 
 from edge_agent.failsafe import Geofence
+from edge_agent.hardware_id import AUTO_ID, SERIAL_SOURCES, auto_agent_id
 from shared.errors import ConfigError, ContractError
 from shared.groups import Group
 from shared.ids import check_id
@@ -26,6 +28,13 @@ from shared.radio_codec import parse_signing_key, read_signing_key_file
 from shared.units import REPORT_PERIOD_S
 
 Backend = Literal["simulated", "mavsdk"]
+StopAction = Literal["rtl", "land"]
+
+LEGACY_EXAMPLE_ID = "drone-1"
+"""The id the example config shipped with before `id = "auto"`: every drone installed from it
+had this one, so a real vehicle refuses it."""
+SIMULATED_DEFAULT_ID = "sim-1"
+"""The id of a simulated bench agent whose config names none (a real vehicle must name one)."""
 
 
 def _positive(v: float) -> bool:
@@ -33,8 +42,10 @@ def _positive(v: float) -> bool:
 
 
 class AgentSection(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
-    id: str = "drone-1"
-    """Agent id, one Zenoh key chunk ([a-z0-9_-]{1,32}): firefleet/v1/agent/{id}/..."""
+    id: str = ""
+    """Agent id, one Zenoh key chunk ([a-z0-9_-]{1,32}): firefleet/v1/agent/{id}/...; "auto":
+    `rpi-<serial>` from the board's serial number. Required for a real vehicle; a simulated
+    agent without one is `sim-1`."""
     group: str = "medium"
     """Capability group: small | medium | large (speed 4x/2x/1x, water 10/50/100 L)."""
     seed: int = 0
@@ -51,12 +62,17 @@ class AgentSection(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     """Directory keeping verified policies across restarts; empty: memory only."""
     duration_s: float | None = None
     """Stop after this many seconds; unset: run until SIGINT/SIGTERM."""
+    startup_wait_s: float = 300.0
+    """At start, keep retrying (logged) for the serial device, the autopilot's heartbeat and
+    the Zenoh router this long before exiting 1 (systemd then restarts the agent): a flight
+    controller powered after the Pi, or a router not up yet, is waited for, not a failure."""
 
     def __post_init__(self) -> None:
-        try:
-            check_id(self.id, "agent id")
-        except ContractError as e:
-            raise ValueError(f"id must be one key chunk: {e}") from None
+        if self.id not in ("", AUTO_ID):  # resolved in decode_agent_config
+            try:
+                check_id(self.id, "agent id")
+            except ContractError as e:
+                raise ValueError(f"id must be one key chunk: {e}") from None
         try:
             Group.parse(self.group)
         except ValueError as e:
@@ -64,6 +80,8 @@ class AgentSection(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
         for name in ("decision_period_s", "report_period_s", "episode_s", "tick_s"):
             if not _positive(getattr(self, name)):
                 raise ValueError(f"{name} must be a finite number > 0")
+        if not (math.isfinite(self.startup_wait_s) and self.startup_wait_s >= 0):
+            raise ValueError("startup_wait_s must be a finite number >= 0")
         if self.duration_s is not None and not _positive(self.duration_s):
             raise ValueError("duration_s must be a finite number > 0 (leave it out to run until stopped)")
 
@@ -114,10 +132,15 @@ class ZenohSection(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
 
 
 class HomeSection(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
-    east_m: float = 0.0
-    """Home, refill and launch point, metres east of the incident origin."""
-    north_m: float = 0.0
-    """Home, refill and launch point, metres north of the incident origin."""
+    east_m: float | None = None
+    """Home, refill and launch point, metres east of the incident origin. Required for a
+    real vehicle; unset: 0 (the origin) for a simulated one."""
+    north_m: float | None = None
+    """Home, refill and launch point, metres north of the incident origin (as east_m)."""
+
+    @property
+    def is_set(self) -> bool:
+        return self.east_m is not None and self.north_m is not None
     radius_m: float = 30.0
     """Within this distance of home a drone counts as home (refill; RTL lands)."""
     refill_time_s: float = 20.0
@@ -163,6 +186,10 @@ class FailsafeSection(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     """Battery use while flying, percent per second (measure it for your airframe)."""
     battery_resume_pct: float = 90.0
     """A battery RTL ends only when the battery reads above this (a fresh pack)."""
+    on_stop: StopAction = "rtl"
+    """What the agent commands when it is stopped while flying (SIGTERM: `systemctl stop`,
+    shutdown, a crash it can still handle): "rtl" flies home and lands, "land" lands where it
+    is. Either way the vehicle is not left hovering in BRAKE with nobody commanding it."""
 
     def __post_init__(self) -> None:
         for name in ("link_hold_after_s", "link_rtl_after_s", "battery_margin_pct", "battery_drain_pct_per_s"):
@@ -280,6 +307,9 @@ class SecuritySection(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
 class AgentConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     """Everything `firefleet agent` needs; every section and key is optional."""
 
+    example: bool = False
+    """True in deploy/rpi/agent.example.toml: the operator deletes it once the file describes
+    this drone. A real vehicle refuses to fly while it is set (`flight_refusals`)."""
     agent: AgentSection = msgspec.field(default_factory=AgentSection)
     vehicle: VehicleSection = msgspec.field(default_factory=VehicleSection)
     zenoh: ZenohSection = msgspec.field(default_factory=ZenohSection)
@@ -296,7 +326,7 @@ class AgentConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
 
     @property
     def home_en_m(self) -> tuple[float, float]:
-        return (self.home.east_m, self.home.north_m)
+        return (self.home.east_m or 0.0, self.home.north_m or 0.0)
 
 
 _UNKNOWN = re.compile(r"Object contains unknown field `(?P<key>[^`]+)`(?: - at `\$(?P<at>[^`]*)`)?")
@@ -345,7 +375,8 @@ def _check(cfg: AgentConfig, source: str) -> None:
     except ValueError as e:
         raise ConfigError(f"{source}: `geofence`: {e}") from None
     if not fence.contains([cfg.home_en_m])[0]:
-        raise ConfigError(f"{source}: `home` ({cfg.home.east_m}, {cfg.home.north_m}) is outside the geofence polygon")
+        e, n = cfg.home_en_m
+        raise ConfigError(f"{source}: `home` ({e}, {n}) is outside the geofence polygon")
     if not g.min_alt_m <= cfg.vehicle.takeoff_alt_m <= g.max_alt_m:
         raise ConfigError(f"{source}: `vehicle.takeoff_alt_m` {cfg.vehicle.takeoff_alt_m} is outside the geofence "
                           f"altitudes [{g.min_alt_m}, {g.max_alt_m}]")
@@ -353,17 +384,60 @@ def _check(cfg: AgentConfig, source: str) -> None:
         raise ConfigError(f"{source}: `geofence.braking_accel_mps2` must be finite for a real vehicle")
 
 
-def decode_agent_config(raw: dict[str, Any], source: str = "(defaults)") -> AgentConfig:
-    """A validated AgentConfig from a TOML-shaped dict; ConfigError names the bad key."""
+def _resolve_id(cfg: AgentConfig, source: str, serial_sources: Sequence[Path]) -> None:
+    if cfg.agent.id == AUTO_ID:
+        try:
+            cfg.agent.id = auto_agent_id(serial_sources)
+        except ConfigError as e:
+            raise ConfigError(f"{source}: {e}") from None
+    elif not cfg.agent.id and cfg.vehicle.backend == "simulated":
+        cfg.agent.id = SIMULATED_DEFAULT_ID
+    # A real vehicle with no id stays "": flight_refusals says so with the other problems.
+
+
+def decode_agent_config(raw: dict[str, Any], source: str = "(defaults)", *,
+                        serial_sources: Sequence[Path] = SERIAL_SOURCES) -> AgentConfig:
+    """A validated AgentConfig from a TOML-shaped dict; ConfigError names the bad key.
+
+    `agent.id = "auto"` becomes `rpi-<serial>` read from `serial_sources`."""
     try:
         cfg = msgspec.convert(raw, AgentConfig)
     except msgspec.ValidationError as e:
         raise ConfigError(_explain(e, source)) from None
     _check(cfg, source)
+    _resolve_id(cfg, source, serial_sources)
     return cfg
 
 
-def load_agent_config(path: Path | str | None = None, overrides: dict[str, Any] | None = None) -> AgentConfig:
+# The example's fence: a real drone flying it has had no fence drawn for its site.
+EXAMPLE_POLYGON_EN_M: list[tuple[float, float]] = _default_polygon()
+
+
+def flight_refusals(cfg: AgentConfig) -> list[str]:
+    """Why this config must not fly a real vehicle (empty: it may). Only the mavsdk backend
+    is checked: a simulated vehicle cannot hurt anyone.
+
+    Catches a config still the example (its marker), one that names no drone or the id every
+    old example install shared, no home, or the example's fence left in place."""
+    if cfg.vehicle.backend != "mavsdk":
+        return []
+    out: list[str] = []
+    if cfg.example:
+        out.append("`example = true` is still set (delete it once this file describes this drone)")
+    if not cfg.agent.id:
+        out.append('`agent.id` is not set (a unique id, or "auto" for one from the board\'s serial number)')
+    elif cfg.agent.id == LEGACY_EXAMPLE_ID:
+        out.append(f'`agent.id` is the example\'s "{LEGACY_EXAMPLE_ID}" that every such install shares '
+                   '(a unique id, or "auto")')
+    if not cfg.home.is_set:
+        out.append("`home.east_m`/`home.north_m` are not set (where this drone launches, about the incident origin)")
+    if cfg.geofence.enabled and [tuple(map(float, p)) for p in cfg.geofence.polygon_en_m] == EXAMPLE_POLYGON_EN_M:
+        out.append("`geofence.polygon_en_m` is the example's 6 km square (draw this site's fence)")
+    return out
+
+
+def load_agent_config(path: Path | str | None = None, overrides: dict[str, Any] | None = None, *,
+                      serial_sources: Sequence[Path] = SERIAL_SOURCES) -> AgentConfig:
     """Read `path` (TOML; None: the embedded defaults), apply `overrides` (the same nested
     shape; None values ignored), validate. Raises ConfigError naming the file and key."""
     raw: dict[str, Any] = {}
@@ -379,4 +453,4 @@ def load_agent_config(path: Path | str | None = None, overrides: dict[str, Any] 
             raise ConfigError(f"{source}: not valid TOML: {e}") from None
     if overrides:
         raw = _merge(raw, overrides)
-    return decode_agent_config(raw, source)
+    return decode_agent_config(raw, source, serial_sources=serial_sources)

@@ -12,6 +12,10 @@ import sys
 from typing import NoReturn
 
 EXIT_USAGE = 2
+EXIT_NOT_CONFIGURED = 78
+"""sysexits' EX_CONFIG: the configuration is valid but not fit to run (an example file, a
+drone with no id). Like 2, the systemd units list it in RestartPreventExitStatus=: retrying
+cannot fix it, the operator must."""
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
 """`--log-level` choices (use `type=str.upper` so `info` works too)."""
 

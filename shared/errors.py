@@ -63,3 +63,8 @@ class VehicleError(FirefleetError):
     """A vehicle backend call failed; subclasses say how (timeout, rejected, not connected)."""
 
     default_message = "vehicle error"
+
+
+class TransportUnreachable(TransportError):
+    """A client-mode session found none of its connect endpoints listening (a router not up
+    yet): worth retrying, unlike a malformed endpoint or one already in use."""

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import zenoh
 
-from shared.errors import TransportError
+from shared.errors import TransportError, TransportUnreachable
 from shared.keys import QoS
 
 log = logging.getLogger(__name__)
@@ -186,7 +186,11 @@ class ZenohTransport:
                 where = "; ".join(f"{k} {', '.join(v)}" for k, v in (("listen", c.listen), ("connect", c.connect)) if v)
                 if c.config_file:
                     where = f"{where}; config {c.config_file}" if where else f"config {c.config_file}"
-                raise TransportError(f"cannot open the Zenoh session ({where or 'defaults'}): {_zenoh_message(e)}") from None
+                text = _zenoh_message(e)
+                # Zenoh 1.10's words when no connect endpoint answers (client mode); the rest
+                # (bad endpoint, address in use, bad config) will not change by retrying.
+                kind = TransportUnreachable if "Unable to connect to any of" in text else TransportError
+                raise kind(f"cannot open the Zenoh session ({where or 'defaults'}): {text}") from None
         return self
 
     def close(self) -> None:

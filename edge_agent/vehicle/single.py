@@ -22,7 +22,8 @@ import asyncio
 import concurrent.futures
 import logging
 import threading
-from collections.abc import Coroutine
+import time
+from collections.abc import Callable, Coroutine
 from typing import Any, TypeVar
 
 import numpy as np
@@ -60,11 +61,23 @@ class VehicleLoop:
         """Start `coro` on the loop; the caller checks the future later."""
         return asyncio.run_coroutine_threadsafe(coro, self._loop)
 
-    def call(self, coro: Coroutine[Any, Any, T], timeout_s: float) -> T:
-        """Run `coro` on the loop and wait for it, at most `timeout_s` (then cancel it)."""
+    def call(self, coro: Coroutine[Any, Any, T], timeout_s: float,
+             on_wait: Callable[[], object] | None = None) -> T:
+        """Run `coro` on the loop and wait for it, at most `timeout_s` (then cancel it).
+
+        `on_wait` is called about every half second while waiting: a long call (connect,
+        takeoff) still feeds the systemd watchdog."""
         fut = self.submit(coro)
+        deadline = time.monotonic() + timeout_s
         try:
-            return fut.result(timeout_s)
+            while True:
+                left = deadline - time.monotonic()
+                try:
+                    return fut.result(max(0.0, min(left, 0.5)) if on_wait is not None else timeout_s)
+                except concurrent.futures.TimeoutError:
+                    if on_wait is None or left <= 0.5:
+                        raise
+                    on_wait()
         except concurrent.futures.TimeoutError:
             fut.cancel()
             raise VehicleTimeout(f"vehicle call did not finish within {timeout_s:.1f} s") from None
@@ -136,14 +149,70 @@ class SingleVehicleArray:
         return 1
 
     # -- lifecycle ---------------------------------------------------------------------
-    def connect(self, timeout_s: float = 30.0) -> None:
-        self.loop.call(self.vehicle.connect(timeout_s=timeout_s), timeout_s + 5.0)
+    def connect(self, timeout_s: float = 30.0, on_wait: Callable[[], object] | None = None) -> None:
+        self.loop.call(self.vehicle.connect(timeout_s=timeout_s), timeout_s + 5.0, on_wait)
         self.refresh()
 
-    def takeoff(self, timeout_s: float = 60.0) -> None:
+    def takeoff(self, timeout_s: float = 60.0, on_wait: Callable[[], object] | None = None) -> None:
         """Arm and climb to the takeoff altitude; blocks until there (or raises VehicleError)."""
-        self.loop.call(self.vehicle.takeoff(self.takeoff_alt_m, timeout_s=timeout_s), timeout_s + 5.0)
+        self.loop.call(self.vehicle.takeoff(self.takeoff_alt_m, timeout_s=timeout_s), timeout_s + 5.0, on_wait)
         self.refresh()
+
+    def safe_stop(self, action: FailsafeAction, timeout_s: float = 10.0,
+                  on_wait: Callable[[], object] | None = None) -> bool:
+        """Leave a flying vehicle in RTL or LAND (`action`), pump off, before the agent exits.
+
+        Nothing flies the vehicle after this: in GUIDED it would hover (BRAKE) until its
+        battery ran out. Returns True once telemetry shows the mode, or the vehicle is on the
+        ground; False if it could not be confirmed within `timeout_s` (logged: the operator
+        must take over). Any manoeuvre in flight (a takeoff) is cancelled first."""
+        action = FailsafeAction(int(action))
+        if action not in (FailsafeAction.RTL, FailsafeAction.LAND):
+            raise ValueError(f"safe_stop takes RTL or LAND, not {action.name}")
+        want = FlightMode.RTL if action == FailsafeAction.RTL else FlightMode.LAND
+        if self._busy is not None and not self._busy.done():
+            self._busy.cancel()
+        self._busy = None
+        try:
+            self._pump(False)
+        except Exception:  # the pump must not keep the vehicle from its RTL
+            log.exception("pump off on stop")
+        deadline = time.monotonic() + timeout_s
+        fut: concurrent.futures.Future[None] | None = None
+        while True:
+            try:
+                t = self.refresh()
+            except VehicleError as e:
+                log.warning("safe stop: telemetry: %s", e)
+                t = self.telemetry
+            if t is not None and (t.mode in (want, FlightMode.LAND) or not t.in_air):
+                if fut is not None and not fut.done():
+                    fut.cancel()  # land() would wait for touchdown; the mode is what matters
+                log.info("safe stop: vehicle in %s (%s)", t.mode.name, "in the air" if t.in_air else "on the ground")
+                return True
+            if fut is None or fut.done():
+                if fut is not None:
+                    try:
+                        fut.result()
+                    except (VehicleError, concurrent.futures.CancelledError) as e:
+                        self.errors += 1
+                        log.warning("safe stop: %s failed: %s; retrying", want.name, e)
+                if time.monotonic() >= deadline:
+                    break
+                log.info("safe stop: commanding %s", want.name)
+                left = max(1.0, deadline - time.monotonic())
+                fut = self.loop.submit(self.vehicle.return_to_launch(timeout_s=left) if want == FlightMode.RTL
+                                       else self.vehicle.land(timeout_s=left))
+            if time.monotonic() >= deadline:
+                break
+            if on_wait is not None:
+                on_wait()
+            time.sleep(0.1)
+        if fut is not None and not fut.done():
+            fut.cancel()
+        log.error("safe stop: the vehicle did not confirm %s within %.0f s: take over with the RC or a GCS",
+                  want.name, timeout_s)
+        return False
 
     def close(self) -> None:
         if self._busy is not None and not self._busy.done():
@@ -263,6 +332,10 @@ class SingleVehicleArray:
     def _fly(self, vel: np.ndarray) -> None:
         if self._send(self.vehicle.set_velocity(float(vel[0]), float(vel[1]), 0.0), "set_velocity"):
             self.setpoints_sent += 1
+
+    def pump_off(self) -> None:
+        """Switch the pump off if it may be on (the way out of a vehicle on the ground)."""
+        self._pump(False)
 
     def _pump(self, on: bool) -> None:
         if self._pump_on == on:

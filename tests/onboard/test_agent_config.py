@@ -66,15 +66,21 @@ def test_missing_file_is_a_config_error(tmp_path: Path) -> None:
         load_agent_config(tmp_path / "nope.toml")
 
 
-def test_deploy_example_decodes_and_sets_every_key() -> None:
-    cfg = load_agent_config(EXAMPLE)
-    assert cfg.vehicle.backend == "mavsdk" and cfg.vehicle.url.startswith("serial:///dev/ttyAMA0")
+def test_deploy_example_decodes_and_sets_every_key(tmp_path: Path) -> None:
+    serial = write(tmp_path, "100000004a3b2c1d\x00", "serial-number")
+    cfg = load_agent_config(EXAMPLE, serial_sources=[serial])
+    assert cfg.agent.id == "rpi-100000004a3b2c1d"  # id = "auto"
+    assert cfg.vehicle.backend == "mavsdk" and cfg.vehicle.url == "serial:///dev/serial0:921600"
+    assert cfg.example
     assert cfg.agent.policy_cache_dir == "/var/lib/firefleet/policies"
     assert cfg.zenoh.connect == ["tcp/192.168.10.1:7447"] and cfg.zenoh.lease_ms == 4000
     assert len(cfg.geofence.polygon_en_m) == 4
     # Fully commented: every key the schema has appears in the example (set or commented out).
     text = EXAMPLE.read_text()
+    assert "\nexample = true\n" in text
     for section in AgentConfig.__struct_fields__:
+        if section == "example":
+            continue
         assert f"[{section}]" in text, section
         for key in getattr(cfg, section).__struct_fields__:
             assert f"\n{key} = " in text or f"\n# {key} = " in text, f"{section}.{key} is not in the example"
