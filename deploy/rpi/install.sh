@@ -2,12 +2,17 @@
 # Install (or update) the Firefleet edge agent on a Raspberry Pi (64-bit Raspberry Pi OS).
 # Idempotent: run it again after `git pull` to update. Run from a checkout, as root:
 #
-#   sudo deploy/rpi/install.sh [--no-start]
+#   sudo deploy/rpi/install.sh
 #
-# What it does: a system user `firefleet` (in `dialout` for the flight controller's UART),
-# /opt/firefleet/venv with `pip install '.[edge]'` (no torch), /etc/firefleet/agent.toml
-# from the example if there is none (never overwritten), /var/lib/firefleet for the policy
-# cache, and the systemd unit firefleet-agent.service, enabled and (re)started.
+# What it does: a system user `firefleet` (in `dialout` for the flight controller's UART,
+# `video` for the camera, `i2c` and `gpio` where they exist), /opt/firefleet/venv with
+# `pip install '.[edge]'` (no torch), the example config as /etc/firefleet/agent.example.toml
+# (refreshed on every run; an operator's /etc/firefleet/agent.toml is never written), and
+# the systemd unit firefleet-agent.service, enabled.
+#
+# It never starts the agent, and never restarts a running one: the unit starts nothing
+# until /etc/firefleet/agent.toml exists (ConditionPathExists=), and the agent refuses to
+# fly a config that is still the example. Next steps are printed at the end.
 set -euo pipefail
 
 SRC="$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)"
@@ -16,8 +21,10 @@ VENV="$PREFIX/venv"
 ETC=/etc/firefleet
 STATE=/var/lib/firefleet
 UNIT=/etc/systemd/system/firefleet-agent.service
-START=1
-[[ "${1:-}" == "--no-start" ]] && START=0
+if [[ $# -gt 0 && "$1" != "--no-start" ]]; then
+  echo "install.sh: unknown argument $1 (it takes none; --no-start is accepted and is what it always does)" >&2
+  exit 2
+fi
 
 if [[ $EUID -ne 0 ]]; then
   echo "install.sh: run as root (sudo)" >&2
@@ -29,16 +36,21 @@ if [[ "$arch" != "aarch64" && "$arch" != "x86_64" ]]; then
   echo "install.sh: $arch is not supported; install the 64-bit Raspberry Pi OS" >&2
   exit 1
 fi
-python3 -c 'import sys; sys.exit(0 if sys.version_info[:2] == (3, 11) else 1)' || {
-  echo "install.sh: python3 must be 3.11 (pyproject: requires-python >=3.11,<3.12)" >&2
+# bookworm ships 3.11, trixie 3.13.
+python3 -c 'import sys; sys.exit(0 if (3, 11) <= sys.version_info[:2] <= (3, 13) else 1)' || {
+  echo "install.sh: python3 must be 3.11, 3.12 or 3.13, found $(python3 -V 2>&1)" >&2
   exit 1
 }
 
-# 1. user and directories
+# 1. user and directories; i2c and gpio exist only where raspi-config/the Pi packages made them
+groups=dialout,video
+for g in i2c gpio; do
+  getent group "$g" >/dev/null && groups="$groups,$g"
+done
 if ! id -u firefleet >/dev/null 2>&1; then
-  useradd --system --home-dir "$STATE" --shell /usr/sbin/nologin --groups dialout,video firefleet
+  useradd --system --home-dir "$STATE" --shell /usr/sbin/nologin --groups "$groups" firefleet
 else
-  usermod -a -G dialout,video firefleet
+  usermod -a -G "$groups" firefleet
 fi
 install -d -m 0755 "$PREFIX" "$ETC"
 install -d -m 0750 -o firefleet -g firefleet "$STATE" "$STATE/policies" "$STATE/detector"
@@ -55,21 +67,29 @@ install -d -m 0750 -o firefleet -g firefleet "$STATE" "$STATE/policies" "$STATE/
 install -d -m 0755 "$PREFIX/src/deploy"
 install -m 0644 "$SRC/deploy/README.md" "$PREFIX/src/deploy/README.md"
 
-# 3. configuration: never overwrite an operator's file
-if [[ ! -e "$ETC/agent.toml" ]]; then
-  install -m 0640 -g firefleet "$SRC/deploy/rpi/agent.example.toml" "$ETC/agent.toml"
-  echo "install.sh: wrote $ETC/agent.toml from the example; set agent.id, zenoh.connect, home and geofence"
-fi
+# 3. configuration: the example beside (never as) the operator's file
+install -m 0640 -g firefleet "$SRC/deploy/rpi/agent.example.toml" "$ETC/agent.example.toml"
 [[ -e "$ETC/agent.env" ]] || install -m 0640 -g firefleet /dev/null "$ETC/agent.env"
-# a config with an unknown key or a bad value fails here, not in flight
-"$VENV/bin/python" -c 'import sys; from edge_agent.config import load_agent_config; load_agent_config(sys.argv[1])' "$ETC/agent.toml"
 
-# 4. systemd unit
+# 4. systemd unit: enabled, so it starts at boot once agent.toml exists; not started here
 install -m 0644 "$SRC/deploy/rpi/firefleet-agent.service" "$UNIT"
 systemctl daemon-reload
 systemctl enable firefleet-agent.service >/dev/null
-if [[ $START -eq 1 ]]; then
-  systemctl restart firefleet-agent.service
-  systemctl --no-pager --lines=5 status firefleet-agent.service || true
+
+version="$("$VENV/bin/python" -c 'import importlib.metadata as m; print("firefleet", m.version("firefleet"))')"
+echo "install.sh: done ($version); the agent was not started."
+if [[ -e "$ETC/agent.toml" ]]; then
+  # an update: check the operator's config against the new code, say how to apply it
+  "$VENV/bin/firefleet" agent check --config "$ETC/agent.toml" || echo "install.sh: fix the FAIL lines above before restarting" >&2
+  if systemctl is-active --quiet firefleet-agent.service; then
+    echo "install.sh: the running agent still runs the old code: restart it on the ground (sudo systemctl restart firefleet-agent)"
+  fi
+else
+  cat <<NEXT
+Next:
+  sudo cp $ETC/agent.example.toml $ETC/agent.toml
+  sudo -e $ETC/agent.toml          # agent.id, zenoh.connect, home, geofence; then delete 'example = true'
+  sudo -u firefleet $VENV/bin/firefleet agent check --config $ETC/agent.toml
+  sudo systemctl start firefleet-agent   # and at every boot from then on
+NEXT
 fi
-echo "install.sh: done ($("$VENV/bin/python" -c 'import importlib.metadata as m; print("firefleet", m.version("firefleet"))'))"
