@@ -89,8 +89,8 @@ class AgentSection(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
 class VehicleSection(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     backend: Backend = "simulated"
     """simulated (a kinematic point mass, nothing to connect) | mavsdk (ArduPilot over MAVLink)."""
-    url: str = "serial:///dev/ttyAMA0:921600"
-    """MAVSDK connection URL (mavsdk backend): serial:///dev/ttyAMA0:921600 on a Pi's UART,
+    url: str = "serial:///dev/serial0:921600"
+    """MAVSDK connection URL (mavsdk backend): serial:///dev/serial0:921600 on a Pi's GPIO UART,
     udpin://0.0.0.0:14550 for SITL or the emulator."""
     connect_timeout_s: float = 30.0
     """Wait this long for the autopilot, a GPS fix and a home position."""
