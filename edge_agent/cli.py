@@ -45,7 +45,7 @@ def build_parser(prog: str = "firefleet agent") -> argparse.ArgumentParser:
     p.add_argument("--group", default=None, choices=[g.key for g in Group], help="capability group (agent.group; default medium)")
     p.add_argument("--vehicle", default=None, choices=["simulated", "mavsdk"], help="vehicle backend (vehicle.backend; default simulated)")
     p.add_argument("--vehicle-url", default=None, metavar="URL",
-                   help="MAVSDK connection URL, e.g. serial:///dev/ttyAMA0:921600 or udpin://0.0.0.0:14550 (vehicle.url)")
+                   help="MAVSDK connection URL, e.g. serial:///dev/serial0:921600 or udpin://0.0.0.0:14550 (vehicle.url)")
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                    help="Zenoh endpoint of the station, e.g. tcp/127.0.0.1:7447 (repeatable; zenoh.connect)")
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="Zenoh endpoint to listen on (zenoh.listen)")
