@@ -58,12 +58,14 @@ def test_camera_section_defaults_decode_and_errors_name_the_key(tmp_path: Path) 
         assert needle in str(e.value), str(e.value)
 
 
-def test_the_deploy_example_documents_the_camera_and_flags_override_it() -> None:
-    cfg = load_agent_config(EXAMPLE)
+def test_the_deploy_example_documents_the_camera_and_flags_override_it(tmp_path: Path) -> None:
+    serial = tmp_path / "serial-number"  # the example's id = "auto" needs a board serial
+    serial.write_bytes(b"100000004a3b2c1d\x00")
+    cfg = load_agent_config(EXAMPLE, serial_sources=[serial])
     assert cfg.camera.source == "" and cfg.camera.detector_cache_dir == "/var/lib/firefleet/detector"
     assert "libcamerasrc" in EXAMPLE.read_text()  # the Pi camera pipeline is shown
     args = build_parser().parse_args(["--camera", "/dev/video2", "--detector-dir", "/opt/det"])
-    c = load_agent_config(EXAMPLE, overrides_from_args(args)).camera
+    c = load_agent_config(EXAMPLE, overrides_from_args(args), serial_sources=[serial]).camera
     assert (c.source, c.detector_dir, c.detector_cache_dir) == ("/dev/video2", "/opt/det", "/var/lib/firefleet/detector")
 
 
