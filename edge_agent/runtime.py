@@ -16,7 +16,8 @@ from typing import Protocol
 
 import numpy as np
 
-from edge_agent.failsafe import Failsafe, FailsafeAction, FailsafeConfig, FailsafeInputs, Geofence, OperatorCommand, command
+from edge_agent.failsafe import (Failsafe, FailsafeAction, FailsafeConfig, FailsafeDecision, FailsafeInputs, Geofence,
+                                 OperatorCommand, command)
 from edge_agent.policy.store import PolicyStore
 from edge_agent.recorder import Segment, TrajectoryRecorder
 from edge_agent.sensors import EnvironmentSensor, FireSensor, SensedFire
@@ -74,6 +75,21 @@ class RuntimeConfig:
     greedy: bool = False
     """Act on the most probable action instead of sampling (evaluation); recorded log-probs
     are still those of the chosen action under the policy."""
+
+
+@dataclass(frozen=True)
+class DecisionStep:
+    """What `AgentRuntime.prepare` found at one decision step, for `act` to fly."""
+
+    obs: np.ndarray
+    """float32[N, OBS_DIM], every hosted agent's observation."""
+    rewards: np.ndarray
+    """float32[N], the reward of the step that just closed."""
+    state: np.ndarray | None
+    """float32[N, STATE_DIM], the centralised critic's state (RuntimeConfig.state_fn), or None."""
+    acting: np.ndarray
+    """bool[N], agents that fly their policy this step: assigned, not refilling, no failsafe hold."""
+    decision: FailsafeDecision
 
 
 class AgentRuntime:
@@ -185,6 +201,13 @@ class AgentRuntime:
         return obs, sensed, rewards
 
     def decide(self, now_s: float) -> None:
+        self.act(self.prepare(now_s))
+
+    def prepare(self, now_s: float) -> DecisionStep:
+        """The first half of a decision step: sense, reward the step that closes, run the refill
+        cycle and the failsafe, and say who flies a policy now. `act` is the second half;
+        `decide` runs both. Split so that an outside learner (sim.env) can see the
+        observations and choose the actions in between, on exactly the drones' step."""
         v = self.vehicles
         obs, _, rewards = self.observe()
         self.recorder.close_step(obs, rewards, self._state)
@@ -207,6 +230,12 @@ class AgentRuntime:
         self.failsafe_actions = decision.actions
         self.hold = decision.actions >= FailsafeAction.HOLD
         acting = self.has_activity & ~self.refilling & ~self.hold
+        return DecisionStep(obs, rewards, self._state, acting, decision)
+
+    def act(self, step: DecisionStep) -> None:
+        """The second half of a decision step: one policy call per (group, activity) over the
+        acting agents, decode, failsafe overrides, command the vehicles, record."""
+        v, obs, acting, decision = self.vehicles, step.obs, step.acting, step.decision
         vel = np.zeros((self.n, 2))
         spray = np.zeros(self.n, dtype=bool)
         for g in np.unique(self.groups[acting]):
@@ -220,7 +249,7 @@ class AgentRuntime:
                     actions, logp = runner.sample(obs[sub], self.rng, greedy=self.cfg.greedy)
                     vel[sub], spray[sub] = decode_actions(actions, self.max_speed[sub])
                     key = np.full(len(sub), int(a) * 1_000_000 + runner.manifest.version)
-                    self.recorder.record(sub, obs[sub], actions, logp, key, None if self._state is None else self._state[sub])
+                    self.recorder.record(sub, obs[sub], actions, logp, key, None if step.state is None else step.state[sub])
         # Refill and RTL flights home, holds, and the fence on every velocity: edge_agent.failsafe.
         vel, spray, _ = command(decision, vel, spray, v.pos_en, v.home_en, self.max_speed,
                                 self.cfg.decision_period_s, self.cfg.home_radius_m, self.failsafe.fence)

@@ -24,7 +24,7 @@ from typing import Protocol
 
 import numpy as np
 
-from edge_agent.runtime import AgentRuntime, RuntimeConfig
+from edge_agent.runtime import AgentRuntime, DecisionStep, RuntimeConfig
 from edge_agent.vehicle.simulated import SimulatedVehicleArray
 from ground_station.phase1.assign import Distributor, make_distributor
 from ground_station.phase1.decompose import DecomposeConfig
@@ -159,6 +159,8 @@ class World:
         self.rounds = 0
         self._seq = 0
         self._tick = 0
+        self._open_decision = False
+        """next_decision stopped in the middle of a deciding tick; the next call finishes it."""
 
     def set_policies(self, policies: PolicySource) -> None:
         """Swap the policy source (a new bank version) without touching the world."""
@@ -180,39 +182,71 @@ class World:
         self.rounds += 1
 
     # -- the simulation ----------------------------------------------------------------------
+    # One fire tick is: the report round if one is due, the agents' decision if one is due,
+    # then the vehicles fly and spray and the fire steps. `run` drives whole ticks with the
+    # agents' own policies; `next_decision` / `act` stop in the middle of a deciding tick so
+    # that an outside learner (sim.env) chooses the actions, on the very same sequence.
+    def _tick_start(self, curve: list[tuple[float, float]] | None = None) -> bool:
+        """The report round, if due; True if the agents decide on this tick."""
+        cfg = self.cfg
+        report_due = self._tick % int(round(cfg.report_period_s / cfg.fire_dt_s)) == 0
+        if report_due:
+            if cfg.agents > 0:
+                self._report_round()
+            if curve is not None:
+                curve.append((self.now_s, m2_to_fire_units(self.fire.burning_area_m2())))
+        return cfg.agents > 0 and self._tick % int(round(cfg.decision_period_s / cfg.fire_dt_s)) == 0
+
+    def _tick_end(self) -> None:
+        """Vehicles fly and spray for one tick, the fire steps, ground truth is kept."""
+        cfg, fire = self.cfg, self.fire
+        if cfg.agents > 0:
+            sprayed = self.vehicles.step(cfg.fire_dt_s)
+            if self.credit is not None:
+                self.credit.before_water(self.vehicles.pos_en, sprayed)
+            fire.apply_water(self.vehicles.pos_en, sprayed)
+            if self.credit is not None:
+                self.credit.after_water()
+        fire.step(cfg.fire_dt_s)
+        self._tick += 1
+        self.now_s += cfg.fire_dt_s
+        burning = fire.burning()
+        self.ever_burning |= burning
+        if self.contained_s is None and not burning.any():
+            self.contained_s = self.now_s
+
+    def next_decision(self) -> DecisionStep:
+        """Advance tick by tick, as `run` does, to the next tick on which the agents decide and
+        return the first half of that decision (`AgentRuntime.prepare`: observations, the
+        reward of the step that closed, who acts). Fly it with `act`, then call again."""
+        if self.cfg.agents == 0:
+            raise ValueError("a world without agents has no decisions")
+        if self._open_decision:
+            self._tick_end()  # the rest of the previous deciding tick
+        while not self._tick_start():
+            self._tick_end()
+        self._open_decision = True
+        return self.runtime.prepare(self.now_s)
+
+    def act(self, step: DecisionStep) -> None:
+        """Fly the decision `next_decision` returned (the store's runners choose the actions)."""
+        self.runtime.act(step)
+
     def run(self, duration_s: float, stop_when_contained: bool = True,
             progress: Callable[[float], None] | None = None) -> RunResult:
         """Advance `duration_s` simulated seconds (or until no cell burns, if asked)."""
+        if self._open_decision:
+            raise RuntimeError("World.run after next_decision: a world is stepped one way or the other")
         cfg, fire = self.cfg, self.fire
         wall0 = time.monotonic()
         water0 = float(fire.water_applied_l)
         steps = int(round(duration_s / cfg.fire_dt_s))
-        report_every = int(round(cfg.report_period_s / cfg.fire_dt_s))
-        decide_every = int(round(cfg.decision_period_s / cfg.fire_dt_s))
         start_s = self.now_s
         curve: list[tuple[float, float]] = []
         for k in range(steps):
-            if cfg.agents > 0:
-                if self._tick % report_every == 0:
-                    self._report_round()
-                    curve.append((self.now_s, m2_to_fire_units(fire.burning_area_m2())))
-                if self._tick % decide_every == 0:
-                    self.runtime.decide(self.now_s)
-                sprayed = self.vehicles.step(cfg.fire_dt_s)
-                if self.credit is not None:
-                    self.credit.before_water(self.vehicles.pos_en, sprayed)
-                fire.apply_water(self.vehicles.pos_en, sprayed)
-                if self.credit is not None:
-                    self.credit.after_water()
-            elif self._tick % report_every == 0:
-                curve.append((self.now_s, m2_to_fire_units(fire.burning_area_m2())))
-            fire.step(cfg.fire_dt_s)
-            self._tick += 1
-            self.now_s += cfg.fire_dt_s
-            burning = fire.burning()
-            self.ever_burning |= burning
-            if self.contained_s is None and not burning.any():
-                self.contained_s = self.now_s
+            if self._tick_start(curve):
+                self.runtime.decide(self.now_s)
+            self._tick_end()
             if progress is not None and k % 60 == 0:
                 progress((k + 1) / steps)
             if stop_when_contained and self.contained_s is not None:
