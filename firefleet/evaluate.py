@@ -30,15 +30,13 @@ from firefleet.world import PolicySource, TeacherPolicies, World, WorldConfig, r
 from ground_station.phase2.bank import PolicyBank
 from shared.activities import ActivityType
 from shared.groups import Group
-from sim.scenario import ScenarioConfig
+# The size classes, the held-out seed range and the training fire live beside the scenario
+# generator (no torch), so the MARL environment (sim.env) builds the same training fires.
+from sim.scenario import FIRE_SIZES_FU, HELD_OUT_SEED_BASE, ScenarioConfig, training_scenario
 
 log = logging.getLogger(__name__)
 
 EVAL_SET_VERSION = 1
-HELD_OUT_SEED_BASE = 10_000
-"""Evaluation seeds are HELD_OUT_SEED_BASE + i; training scenarios use seeds below it."""
-FIRE_SIZES_FU = {"small": 0.3, "medium": 1.0, "large": 2.0}
-"""Initial burning area per size class, fire units (the grid fire's catalogue)."""
 HOTSPOT_COUNTS = (10, 30)
 
 
@@ -63,13 +61,6 @@ def held_out_set(sizes: Sequence[str] = tuple(FIRE_SIZES_FU), hotspots: Sequence
         if s not in FIRE_SIZES_FU:
             raise ValueError(f"unknown fire size {s!r}; expected one of {list(FIRE_SIZES_FU)}")
     return [EvalScenario(s, h, HELD_OUT_SEED_BASE + i) for s in sizes for h in hotspots for i in range(seeds)]
-
-
-def training_scenario(seed: int, size: str = "medium", hotspots: int = 10, grid_cells: int = 200) -> ScenarioConfig:
-    """A training fire; refuses held-out seeds so no evaluation scenario is ever trained on."""
-    if seed >= HELD_OUT_SEED_BASE:
-        raise ValueError(f"training seed {seed} is in the held-out range (>= {HELD_OUT_SEED_BASE})")
-    return ScenarioConfig(seed=seed, fire_units=FIRE_SIZES_FU[size], hotspots=hotspots, grid_cells=grid_cells)
 
 
 # -- arms -------------------------------------------------------------------------------------

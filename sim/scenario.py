@@ -40,6 +40,21 @@ class ScenarioConfig:
             raise ValueError(f"scenario base_moisture must be in [0, 1), got {self.base_moisture}")
 
 
+HELD_OUT_SEED_BASE = 10_000
+"""Evaluation seeds are HELD_OUT_SEED_BASE + i (firefleet.evaluate); training scenarios use seeds below it."""
+FIRE_SIZES_FU = {"small": 0.3, "medium": 1.0, "large": 2.0}
+"""Initial burning area per size class, fire units (the grid fire's catalogue)."""
+
+
+def training_scenario(seed: int, size: str = "medium", hotspots: int = 10, grid_cells: int = 200) -> ScenarioConfig:
+    """A training fire; refuses held-out seeds so no evaluation scenario is ever trained on."""
+    if seed >= HELD_OUT_SEED_BASE:
+        raise ValueError(f"training seed {seed} is in the held-out range (>= {HELD_OUT_SEED_BASE})")
+    if size not in FIRE_SIZES_FU:
+        raise ValueError(f"unknown fire size {size!r}; expected one of {list(FIRE_SIZES_FU)}")
+    return ScenarioConfig(seed=seed, fire_units=FIRE_SIZES_FU[size], hotspots=hotspots, grid_cells=grid_cells)
+
+
 @dataclass
 class Scenario:
     config: ScenarioConfig
