@@ -64,8 +64,9 @@ class CriticState:
         d = np.arange(NEAR_CELLS) - NEAR_CELLS // 2
         near = padded[r[:, None, None] + d[None, :, None], c[:, None, None] + d[None, None, :]]
         out[:, sl["threat_near"]] = np.log1p(near.reshape(n, -1))
-        out[:, sl["threat_wide"]] = np.log1p(_block_sums(integral, r, c, WIDE_BLOCKS, WIDE_BLOCK_CELLS))
-        out[:, sl["threat_target"]] = np.log1p(_block_sums(integral, tr, tc, TARGET_BLOCKS, TARGET_BLOCK_CELLS))
+        # An integral image's differences can round to -1e-15 on empty blocks: a threat is never negative.
+        out[:, sl["threat_wide"]] = np.log1p(np.maximum(_block_sums(integral, r, c, WIDE_BLOCKS, WIDE_BLOCK_CELLS), 0.0))
+        out[:, sl["threat_target"]] = np.log1p(np.maximum(_block_sums(integral, tr, tc, TARGET_BLOCKS, TARGET_BLOCK_CELLS), 0.0))
         out[:, sl["home_dist"]] = (np.linalg.norm(pos_en_m - home_en_m, axis=1) / 1000.0)[:, None]
         # Drones per cell, then per 3 x 3 window, both without the drone itself.
         counts = np.zeros(padded.shape)
