@@ -15,7 +15,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import threading
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -216,6 +216,8 @@ class SharedLearner:
         # One update at a time: two concurrent updates of one policy would both start from
         # the same version and the second would silently discard the first.
         self._lock = threading.Lock()
+        self._critic_replay: dict[str, deque[tuple[list[Segment], list[float]]]] = {}
+        """Per line, the segments and weights of its last `critic_replay_updates` updates."""
 
     def _validate(self, group: Group, activity: ActivityType, batches: Sequence[TrajectoryBatch], key: str
                   ) -> tuple[list[Segment], list[int], list[tuple[float, int]], Counter[str]]:
@@ -307,6 +309,7 @@ class SharedLearner:
             actor, critic, optimizer = restore(state)
             value_norm = ValueNorm.from_state(state.get("value_norm")) if self.ppo_cfg.value_norm else None
             critic_fitted = bool(state.get("critic_fitted", False))
+            rebuilt = False
             if self.algorithm == "ppo":
                 critic, optimizer, rebuilt = match_critic(actor, critic, optimizer, self.ppo_cfg.critic_state)
                 if rebuilt:
@@ -319,9 +322,15 @@ class SharedLearner:
             k = entry.manifest.version - 1
             extra: dict = {"critic_fitted": True}
             if self.algorithm == "ppo":
+                replay = self._critic_replay.setdefault(key, deque(maxlen=max(1, self.ppo_cfg.critic_replay_updates)))
+                if rebuilt:
+                    replay.clear()  # recorded for the other critic input
                 stats = ppo_update(actor, critic, optimizer, segments, weights, self.ppo_cfg,
                                    version_index=k, value_norm=value_norm, warmup_critic=not critic_fitted,
-                                   should_stop=deadline.expired)
+                                   should_stop=deadline.expired,
+                                   replay=list(replay) if self.ppo_cfg.critic_replay_updates else [])
+                if self.ppo_cfg.critic_replay_updates:
+                    replay.append((list(segments), list(weights)))
             else:
                 # A2C and DQN take rewards already scaled: the same scale and clip as PPO's.
                 cfg = self.ppo_cfg

@@ -75,6 +75,11 @@ class PPOConfig:
     """Value-only passes after the policy epochs of every update (as PPG's auxiliary value
     phase, Cobbe et al. 2021): the policy epochs stop early on KL, which also stops the
     critic's learning; these let it fit the batch without moving the policy."""
+    critic_replay_updates: int = 0
+    """The refit passes also fit the segments of up to this many earlier updates of the line
+    (held in the learner's memory, not in the bank), as PPG fits its value function on a
+    buffer of recent rollouts: each fire differs, and a critic fitted to one fire alone
+    carries poorly to the next. Needs `critic_refit_epochs` > 0."""
     critic_state: bool = False
     """Centralised critic (MAPPO's agent-specific global state, Yu et al. 2022): the critic reads
     the observation with the simulator's critic state appended (shared.critic_state); segments
@@ -86,6 +91,12 @@ class PPOConfig:
     """Adam epsilon (CleanRL's value)."""
     seed: int = 0
     """Seed of the minibatch shuffling; combined with the version index, so an update is reproducible."""
+
+    def __post_init__(self) -> None:
+        if self.critic_replay_updates < 0 or self.critic_refit_epochs < 0 or self.critic_warmup_epochs < 0:
+            raise ValueError("critic_replay_updates, critic_refit_epochs and critic_warmup_epochs must be >= 0")
+        if self.critic_replay_updates and not self.critic_refit_epochs:
+            raise ValueError("critic_replay_updates needs critic_refit_epochs > 0 (the replay is fitted in the refit passes)")
 
     def lr_at(self, version_index: int) -> float:
         return self.learning_rate / (1.0 + self.lr_decay * max(0, version_index))
@@ -180,6 +191,7 @@ def ppo_update(
     value_norm: ValueNorm | None = None,
     warmup_critic: bool = False,
     should_stop: Callable[[], bool] | None = None,
+    replay: Sequence[tuple[Sequence[Segment], Sequence[float]]] = (),
 ) -> dict[str, float]:
     """One shared-learning update of (actor, critic) on merged segments, in place.
 
@@ -296,7 +308,11 @@ def ppo_update(
     critic.eval()
     refit_ev = float("nan")
     if cfg.critic_refit_epochs > 0 and not out_of_time:
-        refit_ev = fit_critic(critic, optimizer, segments, weights, cfg, value_norm, cfg.critic_refit_epochs, rng, should_stop)
+        # Earlier updates' segments join the value fit only: their actions came from older
+        # policies, their returns are re-estimated with the current critic each pass.
+        fit_segs = [*segments, *(sg for segs, _ in replay for sg in segs)]
+        fit_w = [*weights, *(w for _, ws in replay for w in ws)]
+        refit_ev = fit_critic(critic, optimizer, fit_segs, fit_w, cfg, value_norm, cfg.critic_refit_epochs, rng, should_stop)
 
     # 5. Metrics (means over the minibatches that stepped). Explained variance of the values
     # the advantages were computed with, against the returns they produced.

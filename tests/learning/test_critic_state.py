@@ -110,15 +110,19 @@ def _seed_fn() -> Actor:
     return Actor(OBS_DIM, N_ACTIONS)
 
 
-def _batches(n_agents: int, steps: int, with_state: bool, seed: int = 0) -> list[TrajectoryBatch]:
+def _batches(n_agents: int, steps: int, with_state: bool, seed: int = 0, task: float | None = None) -> list[TrajectoryBatch]:
     """Terminated trajectories whose reward is a function of the critic state alone (column
-    0 of the row it was earned in): only a critic that reads it can predict the return."""
+    0 of the row it was earned in): only a critic that reads it can predict the return. With
+    `task`, column 2 holds it and the reward is task * 100 * column 0 (one feature, opposite
+    meanings on two fires that a fire-level feature tells apart)."""
     rng = np.random.default_rng(seed)
     out = []
     for i in range(n_agents):
         obs = sample_observations(steps + 1, rng)
         state = rng.normal(0.0, 1.0, (steps + 1, STATE_DIM)).astype(np.float32)
-        rewards = (100.0 * state[:-1, 0]).astype(np.float32)
+        if task is not None:
+            state[:, 2] = task
+        rewards = ((1.0 if task is None else task) * 100.0 * state[:-1, 0]).astype(np.float32)
         actions = rng.integers(0, N_ACTIONS, steps).astype(np.int64)
         logp = np.full(steps, -np.log(N_ACTIONS), np.float32)
         out.append(TrajectoryBatch(
@@ -171,3 +175,41 @@ def test_a_critic_that_reads_the_state_explains_returns_the_observation_cannot()
     local, central = explained(False), explained(True)
     print("explained variance: local", local, "centralised", central)
     assert central > 0.5 and local < 0.2, (local, central)
+
+
+def test_the_critic_replay_keeps_what_earlier_fires_taught() -> None:
+    """Two fires on which one state feature means opposite things, one after the other: with
+    the replay the critic fitted on the second still explains the first; without, it forgets."""
+    from ground_station.phase2.bank import bank_key
+    from ground_station.phase2.returns import ValueNorm
+
+    first = _batches(1024, 1, True, seed=20, task=1.0)
+
+    def explained_on_first(replay: int, root: Path) -> float:
+        bank = PolicyBank(root)
+        bank.ensure_seeded(_seed_fn, created_s=0.0)
+        cfg = PPOConfig(critic_state=True, critic_refit_epochs=40, critic_replay_updates=replay, learning_rate=1e-3, lr_decay=0.0)
+        learner = SharedLearner(bank, cfg, MergeStrategy.WEIGHTED, merge_n=256)
+        learner.update(G, A, first, episode=0, now_s=1.0)
+        # From v2 (the batches say they flew v1, which would restart from v1's local critic).
+        learner.update(G, A, _batches(1024, 1, True, seed=21, task=-1.0), episode=1, now_s=2.0, parent_version=2)
+        if replay:
+            assert len(learner._critic_replay[bank_key(G, A)]) == min(replay, 2)
+        state = bank.load_state(bank.latest(G, A))
+        _, critic, _ = restore(state)
+        norm = ValueNorm.from_state(state["value_norm"])
+        x = np.stack([np.concatenate([unpack_array(b.obs, "float32", 2)[0], unpack_array(b.state, "float32", 2)[0]])
+                      for b in first])
+        ret = np.array([0.01 * unpack_array(b.rewards, "float32", 1)[0] for b in first])
+        with torch.no_grad():
+            v = norm.denormalize(critic(torch.as_tensor(x)).numpy().astype(np.float64))
+        return 1.0 - float(np.var(ret - v) / np.var(ret))
+
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as a, tempfile.TemporaryDirectory() as b:
+        without, with_replay = explained_on_first(0, Path(a)), explained_on_first(4, Path(b))
+    print("explained variance on the first task: without replay", without, "with", with_replay)
+    assert with_replay > 0.3 and with_replay > without + 0.5, (without, with_replay)
+    with pytest.raises(ValueError, match="critic_refit_epochs"):
+        PPOConfig(critic_replay_updates=2)
