@@ -31,26 +31,37 @@ def wait_until(cond: Callable[[], bool], timeout_s: float = 10.0, poll: Callable
 
 
 @pytest.fixture(scope="session")
-def _seeded_bank_template(tmp_path_factory: pytest.TempPathFactory):
+def _station_key_dir(tmp_path_factory: pytest.TempPathFactory):
+    """The station key pair every test station signs with (no torch: edge tests craft signed
+    messages with it too)."""
+    from shared.signing import load_or_create_signer
+
+    key_dir = tmp_path_factory.mktemp("station-keys") / "keys"
+    load_or_create_signer(key_dir)
+    return key_dir
+
+
+@pytest.fixture(scope="session")
+def _seeded_bank_template(tmp_path_factory: pytest.TempPathFactory, _station_key_dir):
     """A policy bank seeded once per test session, with a briefly trained seed actor (the real
     seed's behaviour cloning takes tens of seconds; tests of the plumbing do not need it)."""
+    import shutil
+
     from ground_station.phase2.bank import PolicyBank
     from ground_station.phase2.seed import seed_actor
 
-    from shared.signing import load_or_create_signer
-
     root = tmp_path_factory.mktemp("bank-template") / "bank"
     PolicyBank(root).ensure_seeded(lambda: seed_actor(seed=0, steps=50), created_s=0.0)
-    load_or_create_signer(root / "keys")  # every copy signs with the same station key
+    shutil.copytree(_station_key_dir, root / "keys")  # every copy signs with the same station key
     return root
 
 
 @pytest.fixture(scope="session")
-def station_signer(_seeded_bank_template):
+def station_signer(_station_key_dir):
     """The signing key of every station on a `seeded_bank` copy (for tests that craft messages)."""
     from shared.signing import StationSigner
 
-    return StationSigner.from_file(_seeded_bank_template / "keys" / "station.key")
+    return StationSigner.from_file(_station_key_dir / "station.key")
 
 
 @pytest.fixture(scope="session")

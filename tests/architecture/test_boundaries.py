@@ -77,3 +77,19 @@ def test_edge_extra_alone_runs_the_agent(tmp_path: Path) -> None:
                        text=True, env=env, cwd=tmp_path, timeout=120)
     assert r.returncode == 0, r.stderr
     assert sys.prefix != str(env_dir)
+
+
+def test_edge_suite_list_is_complete_and_real() -> None:
+    """Every onboard test file is either in the edge-only suite (run on Python 3.13 by CI) or
+    listed as needing the ground extra; every entry names a test file that exists."""
+    from tests.edge_suite import EDGE_TESTS, NEEDS_GROUND
+
+    for entry in (*EDGE_TESTS, *NEEDS_GROUND):
+        path = ROOT / entry.split("::")[0]
+        assert path.exists(), f"tests/edge_suite.py names {entry}, which does not exist"
+        if "::" in entry:
+            assert f"def {entry.split('::')[1]}(" in path.read_text(), f"no test {entry}"
+    listed = {e.split("::")[0] for e in EDGE_TESTS} | set(NEEDS_GROUND)
+    onboard = {str(p.relative_to(ROOT)) for p in (ROOT / "tests" / "onboard").glob("test_*.py")}
+    assert not onboard - listed, f"add these to tests/edge_suite.py (EDGE_TESTS or NEEDS_GROUND): {sorted(onboard - listed)}"
+    assert not {e.split("::")[0] for e in EDGE_TESTS} & set(NEEDS_GROUND)

@@ -80,7 +80,8 @@ def test_the_source_string_picks_the_camera_source(tmp_path: Path) -> None:
     v = open_camera_source(str(video))
     assert isinstance(v, VideoFileSource) and v.read().rgb.shape == (48, 64, 3)
     v.close()
-    from mcap.writer import Writer
+    # mcap is not in the edge extra (the source imports it lazily): the edge-only suite stops here.
+    Writer = pytest.importorskip("mcap.writer").Writer
 
     rec = tmp_path / "flight.mcap"
     with open(rec, "wb") as fh:

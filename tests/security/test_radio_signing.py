@@ -3,6 +3,7 @@ station's bridge refuses unsigned, wrongly signed and replayed ones and counts t
 
 from __future__ import annotations
 
+import importlib.util
 import socket
 import subprocess
 import sys
@@ -170,6 +171,7 @@ def test_agent_config_radio_signing_key(tmp_path: Path) -> None:
         parse_signing_key("zz" * 32)
 
 
+@pytest.mark.skipif(importlib.util.find_spec("torch") is None, reason="`firefleet ground` needs the [ground] extra")
 def test_ground_refuses_a_bad_radio_key_file_in_one_line(tmp_path: Path) -> None:
     f = tmp_path / "radio.key"
     f.write_text("not a key")
