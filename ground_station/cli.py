@@ -104,7 +104,9 @@ def main(argv: list[str] | None = None, prog: str = "firefleet ground") -> int:
         return fail(prog, e)
     with transport:
         try:
-            station = Station(cfg, transport, WallClock(), signer=signer)
+            # Serving at once: agents that boot meanwhile see the station (no failsafe RTL) and
+            # hover on lines whose seed policy is not announced yet.
+            station = Station(cfg, transport, WallClock(), signer=signer, background_seeding=True)
         except OSError as e:
             return fail(prog, f"policy bank {cfg.bank_dir}: {e.strerror or e}")
         bridge_thread = None

@@ -80,6 +80,16 @@ class StationConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     train_threads: int = 1
     """torch intra-op threads of the training worker. 1 leaves the other core of a 2-core
     station to the loop that ingests reports and plans rounds."""
+    seed_steps: int = 1500
+    """Gradient steps of behaviour cloning for a fresh bank's seed policies
+    (`phase2.seed.SeedConfig.steps`)."""
+    seed_cache: bool = True
+    """Keep the trained seed actor in `seed_cache_dir` and seed later fresh banks from it
+    (verified before use: sha256 and the ONNX check of every export; a bad entry is
+    rejected, logged and trained afresh). `phase2.seed_cache`."""
+    seed_cache_dir: str = ""
+    """Where the seed cache lives. Empty: $XDG_CACHE_HOME/firefleet/seeds, else
+    ~/.cache/firefleet/seeds."""
     detector_dir: str = ""
     """Detector release directory (`firefleet ground train-detector --out`); when set, the
     station serves its newest valid release to the agents and announces every newer one
@@ -117,7 +127,8 @@ def load_station_config(path: Path | None, overrides: dict | None = None) -> Sta
             raise ConfigError(f"{src}: `{name}` must be finite")
     if cfg.min_transitions < 0:
         raise ConfigError(f"{src}: `min_transitions` must be >= 0, got {cfg.min_transitions}")
-    for name, lo, hi in (("update_max_transitions", 1, 10_000_000), ("train_queue_max", 1, 1000), ("train_threads", 1, 256)):
+    for name, lo, hi in (("update_max_transitions", 1, 10_000_000), ("train_queue_max", 1, 1000), ("train_threads", 1, 256),
+                         ("seed_steps", 1, 10_000_000)):
         v = getattr(cfg, name)
         if not lo <= v <= hi:
             raise ConfigError(f"{src}: `{name}` must be in [{lo}, {hi}], got {v}")

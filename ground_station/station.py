@@ -66,6 +66,8 @@ from ground_station.phase2.learner import SharedLearner
 from ground_station.phase2.merge import MergeStrategy
 from ground_station.phase2.ppo import PPOConfig
 from ground_station.phase2.seed import seed_actor
+from ground_station.phase2.seed_cache import SeedCache, SeedSpec, default_cache_dir
+from ground_station.phase2.seeder import BankSeeder, SeedingResult
 from ground_station.phase2.rollout import PROMOTE, REJECT, StagedCandidate, cohort, judge
 from ground_station.phase2.similarity import PolicyMatcher
 from ground_station.phase2.worker import EpisodeOutcome, TrainingJob, TrainingWorker
@@ -141,7 +143,10 @@ def station_signer(cfg: StationConfig) -> StationSigner:
 
 class Station:
     def __init__(self, cfg: StationConfig, transport: ZenohTransport, clock: Clock,
-                 signer: StationSigner | None = None) -> None:
+                 signer: StationSigner | None = None, background_seeding: bool = False) -> None:
+        """`background_seeding`: a bank that lacks seed policies is seeded on a thread while the
+        station already serves (`phase2.seeder`; what `firefleet ground` does); else here,
+        before the constructor returns (in-process hosts that need the policies from the start)."""
         self.cfg = cfg
         self.signer = signer if signer is not None else station_signer(cfg)
         self._signed_manifests: dict[tuple[str, int], object] = {}
@@ -157,17 +162,21 @@ class Station:
         """This process's incarnation, in every status: agents re-send what a new one lacks."""
         self.bank = PolicyBank(Path(cfg.bank_dir))
         self.bank.recover()
-        self.bank.ensure_seeded(lambda: seed_actor(seed=cfg.seed), created_s=clock.now())
+        self.seeder = BankSeeder(self.bank, self._seed_policy, created_s=clock.now(),
+                                 torch_threads=cfg.train_threads if background_seeding else None)
+        if self.bank.missing_seed():
+            if background_seeding:
+                log.info("policy bank %s: %d line(s) without a policy; seeding them in the background while serving",
+                         cfg.bank_dir, len(self.bank.missing_seed()))
+                self.seeder.start()
+            else:
+                done = self.seeder.run_now()
+                self.seeder.collect()
+                if done.error is not None:
+                    raise done.error
         # Adopting promotes; with promotion = "manual" only the operator promotes, so no adoption.
         self.matcher = PolicyMatcher(self.bank) if cfg.adopt_similar and cfg.promotion == "newest" else None
-        if cfg.promotion != "newest":
-            # Unpinned, the bank serves its newest version: pin what is served now, so a stored
-            # candidate is served only once promoted.
-            for g in Group:
-                for a in ActivityType:
-                    cur = self.bank.served(g, a)
-                    if cur is not None and not self.bank.is_pinned(g, a):
-                        self.bank.promote(g, a, cur.manifest.version, f"incumbent at start (promotion = {cfg.promotion})")
+        self._pin_incumbents()
         self._staged: dict[tuple[Group, ActivityType], StagedCandidate] = {}
         """Lines with a candidate on a share of their agents (promotion = "staged"); not kept
         across a restart: the candidate stays stored, unserved, and the next update stages anew."""
@@ -231,6 +240,50 @@ class Station:
         """The latest published status; the status queryable (a Zenoh thread) serves these bytes."""
         if self.detectors is not None and self.detectors.latest is not None:
             self._announce_detector(self.detectors.latest)  # agents already up learn of it now
+
+    # -- seeding -----------------------------------------------------------------------------
+    def _seed_policy(self, should_stop):
+        """The seed actor: from the seed cache when it holds a verified one, else trained (and cached)."""
+        spec = SeedSpec(seed=self.cfg.seed, steps=self.cfg.seed_steps)
+
+        def train():
+            return seed_actor(seed=spec.seed, steps=spec.steps, should_stop=should_stop)
+
+        if not self.cfg.seed_cache:
+            return train()
+        cache = SeedCache(Path(self.cfg.seed_cache_dir) if self.cfg.seed_cache_dir else default_cache_dir())
+        return cache.get_or_train(spec, train).export
+
+    def _pin_incumbents(self) -> None:
+        if self.cfg.promotion == "newest":
+            return
+        # Unpinned, the bank serves its newest version: pin what is served now, so a stored
+        # candidate is served only once promoted.
+        for g in Group:
+            for a in ActivityType:
+                cur = self.bank.served(g, a)
+                if cur is not None and not self.bank.is_pinned(g, a):
+                    self.bank.promote(g, a, cur.manifest.version, f"incumbent at start (promotion = {self.cfg.promotion})")
+
+    def _collect_seeding(self) -> None:
+        """Announce the seed policies once the background seeding has stored them (loop thread)."""
+        res = self.seeder.collect()
+        if res is None:
+            return
+        self._log_seeding(res)
+        for manifest in res.manifests.values():
+            self._announce(manifest)
+        self._pin_incumbents()
+        self.publish_status()
+
+    def _log_seeding(self, res: SeedingResult) -> None:
+        if res.error is not None:
+            self._failed("seeding", res.error)
+        elif res.stopped:
+            log.warning("seeding stopped after %.1f s with %d line(s) stored whole; the rest are seeded on the next start",
+                        res.seconds, len(res.manifests))
+        else:
+            log.info("policy bank seeded in %.1f s: %s", res.seconds, sorted(res.manifests))
 
     # -- presence ----------------------------------------------------------------------------
     def _on_alive(self, key: str, alive: bool) -> None:
@@ -492,7 +545,7 @@ class Station:
             self.stats.assignments_sent += len(acts)
         self.stats.rounds_planned += 1
         self._round_s = round_s
-        if self.matcher is not None:
+        if self.matcher is not None and not self.seeder.running:
             for manifest in self.matcher.after_round(plan.assignment, {a.agent_id: a.group for a in plan.agents}):
                 self._announce(manifest)
         self.publish_status()
@@ -534,6 +587,8 @@ class Station:
             st.episodes += 1
 
     def _due_episode(self) -> int | None:
+        if self.seeder.running:
+            return None  # trained once every line has its seed; the episode's trajectories wait
         for e in sorted(self._episodes):
             ep = self._episodes[e]
             if self.waited_for() <= ep.finished or time.monotonic() - ep.first_wall_s > self.cfg.episode_timeout_s:
@@ -671,6 +726,7 @@ class Station:
     def step(self) -> None:
         """One pass: ingest, plan a due round, announce what the worker trained, hand it a due
         episode, publish status if due. Never waits for training."""
+        self._collect_seeding()
         self._forget_departed()
         self._ingest_reports()
         self._ingest_trajectories()
@@ -688,12 +744,18 @@ class Station:
             self.publish_status()
 
     def close(self, timeout_s: float = 10.0) -> bool:
-        """Stop the training worker (an update in progress ends at its next minibatch and is
-        stored); returns whether it ended within `timeout_s`. The transport is the caller's."""
-        return self.trainer.stop(timeout_s)
+        """Stop the seeding (at its next gradient step; only whole versions are in the bank)
+        and the training worker (an update in progress ends at its next minibatch and is
+        stored); returns whether both ended within `timeout_s`. The transport is the caller's."""
+        seeding_ended = self.seeder.stop(timeout_s)
+        res = self.seeder.collect()  # ended by this stop: not announced, only said
+        if res is not None:
+            self._log_seeding(res)
+        return self.trainer.stop(timeout_s) and seeding_ended
 
     def run(self, stop: threading.Event) -> None:
-        log.info("station %s serving; bank %s", self.cfg.station_id, self.bank.served_versions())
+        log.info("station %s serving; bank %s%s", self.cfg.station_id, self.bank.served_versions(),
+                 " (seeding the rest in the background)" if self.seeder.running else "")
         try:
             while not stop.is_set():
                 try:

@@ -26,6 +26,7 @@ from edge_agent.link import AgentLink
 from edge_agent.policy.store import PolicyStore
 from edge_agent.runtime import AgentRuntime, RuntimeConfig
 from edge_agent.vehicle.simulated import SimulatedVehicleArray
+from shared.activities import ActivityType
 from shared.clock import ManualClock
 from shared.groups import Group, fleet_groups
 from shared.ids import swarm_agent_id
@@ -135,6 +136,13 @@ class SwarmHost:
         link = self.link
         if not self._wait(lambda: link.latest_station is not None, self.cfg.station_timeout_s):
             raise TimeoutError(f"no ground station status within {self.cfg.station_timeout_s} s; is `firefleet ground` running?")
+        # A station on a fresh bank serves while it seeds its policies (ground_station.phase2.seeder):
+        # wait (bounded) until its status lists every line, else the first episodes fly no policy.
+        lines = len(Group) * len(ActivityType)
+        if not self._wait(lambda: link.latest_station is not None and len(link.latest_station.policy_versions) >= lines,
+                          self.cfg.station_timeout_s):
+            log.warning("the station serves %d of %d policy lines after %.0f s (still seeding?); agents on the others hover",
+                        len(link.latest_station.policy_versions) if link.latest_station else 0, lines, self.cfg.station_timeout_s)
         want = len(link.latest_station.policy_versions) if link.latest_station else 0
         self.next_episode = link.latest_station.next_episode if link.latest_station else 0
         deadline = time.monotonic() + self.cfg.station_timeout_s

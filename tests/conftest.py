@@ -10,6 +10,15 @@ import pytest
 from shared.transport import ZenohTransport, loopback_pair_configs
 
 
+def pytest_configure(config: pytest.Config) -> None:
+    """Stations built by tests (and their subprocesses) keep their seed cache in a temporary
+    directory, never in the user's ~/.cache (ground_station.phase2.seed_cache)."""
+    import os
+    import tempfile
+
+    os.environ["XDG_CACHE_HOME"] = tempfile.mkdtemp(prefix="firefleet-test-cache-")
+
+
 @pytest.fixture
 def zenoh_pair() -> Iterator[tuple[ZenohTransport, ZenohTransport]]:
     """(listening side, connecting side), both open; closed after the test."""

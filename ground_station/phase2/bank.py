@@ -38,9 +38,9 @@ import torch
 from ground_station.phase2.export import (
     INPUT_NAME,
     OUTPUT_NAME,
-    export_actor_onnx,
+    VerifiedExport,
+    export_verified,
     sha256_hex,
-    verify_onnx,
 )
 from ground_station.phase2.nets import Actor, Critic
 from ground_station.phase2.ppo import make_optimizer
@@ -512,32 +512,43 @@ class PolicyBank:
             log.info("policy bank: stored %s v%d (%s, parent v%d)", bank_key(group, activity), version, algorithm, parent_version)
             return manifest
 
-    def ensure_seeded(self, seed_fn: Callable[[], Actor], created_s: float) -> dict[str, PolicyManifest]:
+    def missing_seed(self) -> list[tuple[Group, ActivityType]]:
+        """The (group, activity) pairs without a good version: what `ensure_seeded` would seed."""
+        with self._lock:
+            return [(g, a) for g in Group for a in ActivityType if self.latest(g, a) is None]
+
+    def ensure_seeded(self, seed_fn: Callable[[], Actor | VerifiedExport], created_s: float,
+                      should_stop: Callable[[], bool] | None = None) -> dict[str, PolicyManifest]:
         """Give every (group, activity) without a good version a seed version; returns the new manifests.
 
-        `seed_fn` (behaviour cloning, seconds) runs at most once; each pair gets its own copy
-        of that actor, a fresh critic and a fresh optimizer.
+        `seed_fn` (behaviour cloning, or a verified cached seed) runs at most once, without
+        the bank's lock held: it may take a minute, and the station's readers (status, the
+        policy queryable) must not wait for it. It returns an actor, exported and verified
+        here, or a `VerifiedExport`. Each pair gets its own copy of that actor, a fresh critic
+        and a fresh optimizer. `should_stop` is asked between pairs: each stored pair is a
+        whole version (manifest last), the rest are seeded on the next start.
         """
+        if not self.missing_seed():
+            return {}
+        base = seed_fn()
+        seeded = base if isinstance(base, VerifiedExport) else export_verified(base)
+        out: dict[str, PolicyManifest] = {}
         with self._lock:
-            missing = [(g, a) for g in Group for a in ActivityType if self.latest(g, a) is None]
-            if not missing:
-                return {}
-            base = seed_fn()
-            onnx_bytes = export_actor_onnx(base, base.obs_dim)
-            verify_onnx(onnx_bytes, base, base.obs_dim)
-            out: dict[str, PolicyManifest] = {}
-            for g, a in missing:
-                actor = copy.deepcopy(base)
+            for g, a in self.missing_seed():  # again: another writer may have added some meanwhile
+                if should_stop is not None and should_stop():
+                    log.warning("policy bank: seeding stopped with %d pair(s) seeded; the rest are seeded on the next start", len(out))
+                    break
+                actor = copy.deepcopy(seeded.actor)
                 with torch.random.fork_rng(devices=[]):
                     # A fixed seed per pair: the same bank is built from the same seed actor.
                     torch.manual_seed(1000 + 10 * int(g) + int(a))
                     critic = Critic(actor.obs_dim, actor.hidden)
                 optimizer = make_optimizer(actor, critic)
                 out[bank_key(g, a)] = self.add(
-                    g, a, actor, critic, optimizer, onnx_bytes,
+                    g, a, actor, critic, optimizer, seeded.onnx,
                     parent_version=0, algorithm=SEED_ALGORITHM, trained_on_episode=-1, created_s=created_s,
                 )
-            return out
+        return out
 
 
 def restore(state: dict) -> tuple[Actor, Critic, torch.optim.Optimizer]:

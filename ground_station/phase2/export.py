@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import io
 import warnings
+from dataclasses import dataclass
 
 import numpy as np
 import onnxruntime as ort
@@ -91,6 +92,21 @@ def verify_onnx(onnx_bytes: bytes, actor: Actor, obs_dim: int, n: int = 256, ato
     if not diff <= tol:  # also catches NaN
         raise ExportMismatch(f"max |onnx - torch| = {diff:.3g} > {tol:.3g} on {n} observations")
     return diff
+
+
+@dataclass(frozen=True)
+class VerifiedExport:
+    """An actor with its ONNX bytes, checked by `verify_onnx` to compute what it computes."""
+
+    actor: Actor
+    onnx: bytes
+
+
+def export_verified(actor: Actor) -> VerifiedExport:
+    """Export `actor` and check the export (ExportMismatch if ONNX Runtime disagrees)."""
+    onnx_bytes = export_actor_onnx(actor, actor.obs_dim)
+    verify_onnx(onnx_bytes, actor, actor.obs_dim)
+    return VerifiedExport(actor, onnx_bytes)
 
 
 def sha256_hex(data: bytes) -> str:

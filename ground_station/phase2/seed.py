@@ -11,6 +11,7 @@ Training needs no simulator: observations are sampled synthetically from the lay
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -20,6 +21,7 @@ import torch.nn.functional as F
 from ground_station.phase2.nets import Actor
 from shared.action import N_ACTIONS
 from shared.activities import ActivityType
+from shared.errors import FirefleetError
 from shared.groups import Group
 from shared.heuristic import heuristic_actions
 from shared.observation import LAYOUT, OBS_DIM, PATCH_CELLS
@@ -27,10 +29,18 @@ from shared.observation import LAYOUT, OBS_DIM, PATCH_CELLS
 log = logging.getLogger(__name__)
 
 
+class SeedingStopped(FirefleetError):
+    """Behaviour cloning was asked to stop (the station is shutting down); nothing was stored."""
+
+    default_message = "seeding stopped"
+
+
 @dataclass(frozen=True)
 class SeedConfig:
     steps: int = 1500
-    """Gradient steps of behaviour cloning (about 3 s on 2 idle CPU cores, 91-92 % agreement)."""
+    """Gradient steps of behaviour cloning (91-92 % agreement). 24 s to 77 s on the shared
+    2-core VM depending on its load (docs/benchmarks.md "Station start"), which is why the
+    station caches the result (`seed_cache`) and seeds in the background."""
     batch_size: int = 1024
     """Observations per step."""
     dataset_size: int = 120_000
@@ -103,8 +113,12 @@ def agreement(actor: Actor, obs: np.ndarray) -> float:
     return float(np.mean(pred == heuristic_actions(obs)))
 
 
-def seed_actor(obs_dim: int = OBS_DIM, n_actions: int = N_ACTIONS, seed: int = 0, steps: int = SeedConfig.steps) -> Actor:
-    """An actor behaviour-cloned from the heuristic; the same seed gives the same weights."""
+def seed_actor(obs_dim: int = OBS_DIM, n_actions: int = N_ACTIONS, seed: int = 0, steps: int = SeedConfig.steps,
+               should_stop: Callable[[], bool] | None = None) -> Actor:
+    """An actor behaviour-cloned from the heuristic; the same seed gives the same weights.
+
+    `should_stop` is asked before every gradient step (milliseconds apart): when it returns
+    True, SeedingStopped is raised, so a station told to stop does not train on for minutes."""
     if obs_dim != OBS_DIM or n_actions != N_ACTIONS:
         raise ValueError(f"the heuristic speaks the shared layout ({OBS_DIM} -> {N_ACTIONS}), got {obs_dim} -> {n_actions}")
     cfg = SeedConfig(steps=steps)
@@ -122,6 +136,8 @@ def seed_actor(obs_dim: int = OBS_DIM, n_actions: int = N_ACTIONS, seed: int = 0
         actor.train()
         loss = torch.zeros(())
         for _ in range(cfg.steps):
+            if should_stop is not None and should_stop():
+                raise SeedingStopped(f"behaviour cloning stopped before its {cfg.steps} steps ended")
             idx = torch.as_tensor(rng.integers(0, n_data, cfg.batch_size))
             loss = F.cross_entropy(actor(x[idx]), labels[idx])
             opt.zero_grad()
