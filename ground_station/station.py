@@ -162,8 +162,9 @@ class Station:
         """This process's incarnation, in every status: agents re-send what a new one lacks."""
         self.bank = PolicyBank(Path(cfg.bank_dir))
         self.bank.recover()
-        self.seeder = BankSeeder(self.bank, self._seed_policy, created_s=clock.now(),
-                                 torch_threads=cfg.train_threads if background_seeding else None)
+        # train_threads (1 by default) for the cloning too: on a loaded 2-core VM two torch
+        # threads took 29-141 s for what one thread does in 10-11 s (docs/benchmarks.md).
+        self.seeder = BankSeeder(self.bank, self._seed_policy, created_s=clock.now(), torch_threads=cfg.train_threads)
         if self.bank.missing_seed():
             if background_seeding:
                 log.info("policy bank %s: %d line(s) without a policy; seeding them in the background while serving",

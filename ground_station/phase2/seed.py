@@ -38,9 +38,10 @@ class SeedingStopped(FirefleetError):
 @dataclass(frozen=True)
 class SeedConfig:
     steps: int = 1500
-    """Gradient steps of behaviour cloning (91-92 % agreement). 24 s to 77 s on the shared
-    2-core VM depending on its load (docs/benchmarks.md "Station start"), which is why the
-    station caches the result (`seed_cache`) and seeds in the background."""
+    """Gradient steps of behaviour cloning (91-92 % agreement). On the shared, loaded 2-core VM
+    10-11 s with one torch thread, 29-141 s with two (they fight the other jobs for the cores;
+    docs/benchmarks.md "Station start"); the station clones with `train_threads`, caches the
+    result (`seed_cache`) and seeds in the background."""
     batch_size: int = 1024
     """Observations per step."""
     dataset_size: int = 120_000
