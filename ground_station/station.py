@@ -19,6 +19,10 @@ One loop, one thread owns all state; Zenoh threads only queue payloads into inbo
 - With `detector_dir`, the onboard fire detector's releases are served the same way
   (`detector/{version|latest}`) and each newer valid release is announced; the directory
   is re-checked every status period, and bad releases are skipped with a warning.
+A fresh bank's seed policies (`phase2.seed`) come from the seed cache (`phase2.seed_cache`)
+or behaviour cloning; `firefleet ground` runs that on a thread (`phase2.seeder`) and serves
+meanwhile (presence, status, rounds; agents assigned to a line without a policy hover), then
+announces the seeds; no episode is trained before; stopping ends the cloning at its next step.
 Bad inbound payloads are dropped and counted per key kind and reason; nothing stops.
 Ingress is bounded: `shared.codec.decode_ingress` checks every payload against its key
 (the agent id in the key, in the header and in the payload agree and are valid ids) and
@@ -48,6 +52,7 @@ import threading
 import time
 import uuid
 from collections import defaultdict
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -65,6 +70,8 @@ from ground_station.phase2.budget import UpdateBudget
 from ground_station.phase2.learner import SharedLearner
 from ground_station.phase2.merge import MergeStrategy
 from ground_station.phase2.ppo import PPOConfig
+from ground_station.phase2.export import VerifiedExport
+from ground_station.phase2.nets import Actor
 from ground_station.phase2.seed import seed_actor
 from ground_station.phase2.seed_cache import SeedCache, SeedSpec, default_cache_dir
 from ground_station.phase2.seeder import BankSeeder, SeedingResult
@@ -243,11 +250,11 @@ class Station:
             self._announce_detector(self.detectors.latest)  # agents already up learn of it now
 
     # -- seeding -----------------------------------------------------------------------------
-    def _seed_policy(self, should_stop):
+    def _seed_policy(self, should_stop: Callable[[], bool]) -> Actor | VerifiedExport:
         """The seed actor: from the seed cache when it holds a verified one, else trained (and cached)."""
         spec = SeedSpec(seed=self.cfg.seed, steps=self.cfg.seed_steps)
 
-        def train():
+        def train() -> Actor:
             return seed_actor(seed=spec.seed, steps=spec.steps, should_stop=should_stop)
 
         if not self.cfg.seed_cache:
