@@ -24,6 +24,12 @@ installed puts that agent in the candidate's cohort; the link fetches that exact
 newer than installed, as any policy) into the store's staged slot, and the runtime flies it
 for the agents staged on it, the installed one for the rest.
 
+Own presence (issue 10): one liveliness token per host process, `keys.host_alive(host_id)`,
+never one per agent (every token slows each put of the session: docs/benchmarks.md,
+"Presence"). The host id is `host_id`, else `id_prefix` (a swarm host), else the one agent's
+id (a drone is a host of one); every report, upload and status names it, and the station
+learns which agents a host carries from their reports (docs/reliability.md, "Presence").
+
 Station presence: the link watches every station's liveliness token
 (`keys.ALL_STATION_ALIVE`); `station_present` and `station_last_seen_s` (on the injected
 clock, updated by `poll()`) feed the runtime's link-loss failsafe.
@@ -62,6 +68,7 @@ from shared.messages import (
     header,
 )
 from shared.clock import Clock
+from shared.ids import check_id, hosted_by
 from shared.signing import REPLAYED, SignatureRejected, StationTrust
 from shared.transport import Inbox, ZenohTransport
 
@@ -77,8 +84,11 @@ class AgentLink:
                  id_prefix: str | None = None, fetch_timeout_s: float = 5.0, clock: Clock | None = None,
                  radio: "RadioFallback | None" = None, detectors: "DetectorStore | None" = None,
                  trust: StationTrust | None = None, retention: RetentionConfig | None = None,
-                 command_seq_path: Path | None = None) -> None:
+                 command_seq_path: Path | None = None, host_id: str | None = None) -> None:
         self.t = transport
+        self.host_id = self._host_id(runtime, host_id, id_prefix)
+        """This process's host id: its one liveliness token and the `host_id` of what it sends."""
+        runtime.host_id = self.host_id
         self.trust = trust if trust is not None else store.trust
         """The station keys control messages must be signed with."""
         self.command_seq_path = command_seq_path
@@ -132,9 +142,21 @@ class AgentLink:
         transport.inbox(keys.ALL_STATION_STATUS, self.station_in)
         if detectors is not None and detectors.follows_station:
             transport.inbox(keys.detector_latest(), self.detector_in)
-        for aid in runtime.ids:
-            transport.declare_alive(keys.agent_alive(aid))
+        transport.declare_alive(keys.host_alive(self.host_id))
         transport.watch_alive(keys.ALL_STATION_ALIVE, lambda key, alive: self._presence_in.put((key, alive)))
+
+    @staticmethod
+    def _host_id(runtime: AgentRuntime, host_id: str | None, id_prefix: str | None) -> str:
+        hid = host_id if host_id is not None else id_prefix if id_prefix is not None else (
+            runtime.ids[0] if len(runtime.ids) == 1 else None)
+        if hid is None:
+            raise ValueError("an AgentLink for several agents needs host_id or id_prefix")
+        check_id(hid, "host id")
+        # The station drops reports whose host cannot speak for the agent (the ACL's rule).
+        strays = [a for a in runtime.ids if not hosted_by(a, hid)]
+        if strays:
+            raise ValueError(f"host id {hid!r} is not a prefix of agent id(s) {strays[:3]}")
+        return hid
 
     @property
     def station_present(self) -> bool:
@@ -223,6 +245,9 @@ class AgentLink:
             log.warning("station %s restarted (boot %s -> %s)", st.station_id, prev, st.boot_id)
         if restarted or self._resend_on_status:
             self._resend_on_status = False
+            # A new or returning station knows this host by its token but not its agents:
+            # their statuses tell it (before the uploads, whose episode waits for every agent).
+            self.send_status("station")
             self.resend_unacknowledged()
 
     def usable_episode(self, episode: int) -> int:
@@ -402,5 +427,5 @@ class AgentLink:
         for i, aid in enumerate(self.rt.ids):
             msg = AgentStatus(**header(aid, self.rt.next_seq(i), 0.0), agent_id=aid,
                               group=self.rt.groups[i].item(), state=self.rt.state_of(i),
-                              policy_versions=versions, event=event)
+                              policy_versions=versions, event=event, host_id=self.host_id)
             self.t.put(keys.agent_status(aid), codec.encode(msg), keys.QOS_STATUS)

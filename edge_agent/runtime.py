@@ -107,6 +107,9 @@ class AgentRuntime:
         n = len(agent_ids)
         self.ids = list(agent_ids)
         self.index = {a: i for i, a in enumerate(agent_ids)}
+        self.host_id = self.ids[0] if n == 1 else ""
+        """The host process these agents run in, named in every report and upload (schema 1.6):
+        a drone is its own host; the link (`AgentLink`) sets a swarm host's id prefix."""
         self.groups = np.array([int(g) for g in groups], dtype=np.int64)
         self.vehicles = vehicles
         self.fire_sensor = fire_sensor
@@ -386,6 +389,7 @@ class AgentRuntime:
                         intensity=pack_array(patches[i]),
                     ),
                     detections=detections[i] if detections is not None else [],
+                    host_id=self.host_id,
                 )
             )
         return out
@@ -428,4 +432,5 @@ class AgentRuntime:
             logp=pack_array(logp.astype(np.float32)), rewards=pack_array(rewards.astype(np.float32)),
             terminated=False,
             state=None if state is None else pack_array(state.astype(np.float32)),
+            host_id=self.host_id,
         )

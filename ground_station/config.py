@@ -39,9 +39,14 @@ class StationConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     """Wall seconds to wait for missing trajectory uploads before training with what came."""
     status_period_s: float = 0.5
     agent_expiry_s: float = 60.0
-    """Wall seconds without a report after which an agent leaves the fleet (it is no longer
-    assigned, planned with or waited for). Independently of it, a round that had to be
-    planned without some agents does not make the next rounds wait for them."""
+    """The staleness timeout (4 report periods, `shared.units.REPORT_PERIOD_S`): an agent whose
+    reports stop while its host's liveliness token lives leaves the fleet (no longer assigned,
+    planned with or waited for) once its host has reported this long without it, in the host's
+    clock (a swarm host's simulated time, which stands still while it waits for training), or
+    after this many wall seconds without a report for a drone (its own host) or an agent heard
+    only over the radio. All of a host's agents leave at once when its token goes
+    (`ground_station.presence`). Independently of it, a round that had to be planned without
+    some agents does not make the next rounds wait for them."""
     min_transitions: int = 32
     """Fewer merged transitions than this for a (group, activity) and no new version is made."""
     seed: int = 0

@@ -31,7 +31,11 @@ trajectories the newest, counted as "<kind>/inbox_full"); an agent contributes a
 `limits.MAX_TRANSITIONS_PER_AGENT_EPISODE` transitions to an episode. A round or an
 update that raises is logged, counted ("round/failed", "episode/failed") and skipped.
 Rounds wait only for agents that did not miss the previous round (a ghost id delays at
-most one round), and agents that stop reporting leave the fleet after `agent_expiry_s`.
+most one round). Presence is per host process (`ground_station.presence`): one liveliness
+token per swarm host or drone; its agents are known from their statuses and reports (each
+names its `host_id`), all leave the fleet when the token goes, and one that stops reporting
+while its host lives leaves after `agent_expiry_s` of its host's clock (wall clock for a drone).
+A report or status from a host whose token has just gone is dropped ("<kind>/host_absent").
 What steers the fleet is signed with the station's Ed25519 key (`shared.signing`): the
 policy and detector manifests it serves (signed when served, so a key rotation needs no
 bank rewrite), assignments, operator commands (`send_command`, whose `seq` never goes
@@ -62,6 +66,7 @@ from ground_station.config import StationConfig
 from ground_station.detector.releases import DetectorRelease, DetectorReleases
 from ground_station.episode_ledger import EpisodeLedger
 from ground_station.phase1.assign import LsapDistributor
+from ground_station.presence import HostPresence
 from ground_station.phase1.decompose import DecomposeConfig
 from ground_station.phase1.fusion import FireMap
 from ground_station.phase1.planner import plan_round
@@ -86,6 +91,7 @@ from shared.errors import BadMessage
 from shared.groups import Group
 from shared.messages import (
     AgentCommand,
+    AgentStatus,
     Assignment,
     CommandKind,
     DetectorAnnouncement,
@@ -106,12 +112,6 @@ log = logging.getLogger(__name__)
 class _Round:
     first_wall_s: float
     reporters: set[str] = field(default_factory=set)
-
-
-@dataclass
-class _AgentSeen:
-    wall_s: float
-    """`time.monotonic()` of the agent's last accepted report."""
 
 
 @dataclass
@@ -137,6 +137,9 @@ class StationStats:
     rounds_failed: int = 0
     updates_failed: int = 0
     agents_expired: int = 0
+    """Agents dropped as stale: no report for `agent_expiry_s` (docs/reliability.md, "Presence")."""
+    agents_departed: int = 0
+    """Agents dropped because their host's liveliness token went."""
     rollouts: list[dict] = field(default_factory=list)
     """Staged-rollout judgements: episode, policy, candidate, incumbent, verdict, why, steps."""
 
@@ -208,16 +211,13 @@ class Station:
         self.distributor = LsapDistributor()
         self.decompose_cfg = DecomposeConfig()
         self.fleet: dict[str, SensorReport] = {}
-        self.alive: set[str] = set()
+        self.presence = HostPresence(cfg.agent_expiry_s)
         self.previous: dict[str, str] = {}
         self._rounds: dict[float, _Round] = {}
         self._episodes: dict[int, _Episode] = {}
         self._round_s = -1.0
         self._seq = 0
-        self._alive_lock = threading.Lock()
-        self._departed: set[str] = set()
         self._blob_cache: dict[tuple[str, int], bytes] = {}
-        self._seen: dict[str, _AgentSeen] = {}
         self._lagging: set[str] = set()
         """Agents that missed the last round planned: later rounds do not wait for them."""
         self._failures_logged: set[str] = set()
@@ -227,10 +227,13 @@ class Station:
         self.traj_in = transport.inbox(keys.ALL_TRAJECTORIES, Inbox(
             limits.TRAJECTORY_INBOX_MAX_MESSAGES, limits.TRAJECTORY_INBOX_MAX_BYTES, "drop_newest",
             on_drop=lambda key: self.drops.drop("trajectory", codec.INBOX_FULL, key)))
-        transport.watch_alive(keys.ALL_ALIVE, self._on_alive)
-        for key in transport.alive_now(keys.ALL_ALIVE):
-            # Known before the first status goes out: agents re-send to a restarted station on
-            # that status, and trajectories from agents not yet known would be refused.
+        self.status_in = transport.inbox(keys.ALL_STATUS, Inbox(
+            limits.STATUS_INBOX_MAX_MESSAGES, limits.STATUS_INBOX_MAX_BYTES, "drop_oldest",
+            on_drop=lambda key: self.drops.drop("agent_status", codec.INBOX_FULL, key)))
+        transport.watch_alive(keys.ALL_HOSTS_ALIVE, self._on_alive)
+        for key in transport.alive_now(keys.ALL_HOSTS_ALIVE):
+            # Hosts known before the first status goes out: agents answer it (a restarted
+            # station's too) with their statuses, then re-send their uploads (edge_agent.link).
             self._on_alive(key, True)
         transport.queryable(keys.ALL_POLICY_BLOBS, self._serve_policy)
         self.detectors: DetectorReleases | None = None
@@ -295,40 +298,55 @@ class Station:
 
     # -- presence ----------------------------------------------------------------------------
     def _on_alive(self, key: str, alive: bool) -> None:
-        aid = keys.chunk(key, keys.AGENT_ID_CHUNK)
-        with self._alive_lock:
-            if alive:
-                self.alive.add(aid)
-                self._departed.discard(aid)
-            else:
-                self.alive.discard(aid)
-                self._departed.add(aid)
+        """A host's liveliness token came or went (a Zenoh thread)."""
+        self.presence.on_token(key, alive)
 
     def _forget_departed(self) -> None:
-        """Agents whose liveliness token went away leave the fleet (and stop holding up rounds)."""
-        with self._alive_lock:
-            gone, self._departed = self._departed, set()
-        for aid in gone:
+        """The agents of a host whose token went leave the fleet at once (and stop holding up rounds)."""
+        for aid in self.presence.departed():
             self._forget(aid)
+            self.stats.agents_departed += 1
 
     def _forget(self, aid: str) -> None:
         self.fleet.pop(aid, None)
         self.previous.pop(aid, None)
-        self._seen.pop(aid, None)
+        self.presence.forget(aid)
         self._lagging.discard(aid)
 
     def _expire_silent(self) -> None:
-        """Agents with no accepted report for `agent_expiry_s` wall seconds leave the fleet."""
-        cutoff = time.monotonic() - self.cfg.agent_expiry_s
-        for aid in [a for a, seen in self._seen.items() if seen.wall_s < cutoff]:
+        """Agents that stopped reporting while their host lives leave the fleet (`HostPresence.stale`)."""
+        for aid in self.presence.stale():
             self._forget(aid)
             self.stats.agents_expired += 1
             log.info("agent %s expired: no report for %.0f s", aid, self.cfg.agent_expiry_s)
 
     def known_agents(self) -> set[str]:
-        with self._alive_lock:
-            alive = set(self.alive)
-        return alive | set(self.fleet)
+        """Agents carried by a live host, and those heard over the radio (in the fleet only)."""
+        return self.presence.agents() | set(self.fleet)
+
+    def _host_speaks(self, where: str, msg: SensorReport | AgentStatus, radio: bool = False) -> str | None:
+        """The host of an accepted message; None (counted as "<where>/host_absent") if the
+        host's token has just gone: its agents left the fleet, a report still in flight must not
+        bring a ghost back. Radio-borne reports are exempt (their drone is off Zenoh)."""
+        host = msg.host_id or msg.agent_id  # "": its own host (schema 1.5, the radio bridge)
+        if not radio and self.presence.recently_gone(host):
+            self.drops.drop(where, codec.HOST_ABSENT, f"{msg.agent_id} of host {host}")
+            return None
+        return host
+
+    def _ingest_statuses(self) -> None:
+        """Statuses say which agents a host carries before they report (at start, and to a
+        restarted station before the uploads it must wait for)."""
+        for key, payload in self.status_in.drain():
+            sender = keys.chunk(key, keys.AGENT_ID_CHUNK)
+            try:
+                st = codec.decode_ingress(payload, AgentStatus, sender_in_key=sender)
+            except BadMessage as e:
+                self.drops.drop("agent_status", e.reason, e.detail)
+                continue
+            host = self._host_speaks("agent_status", st)
+            if host is not None:
+                self.presence.heard(st.agent_id, host)
 
     # -- policy distribution -----------------------------------------------------------------
     def _serve_policy(self, selector: str, params: str) -> list[tuple[str, bytes]]:
@@ -444,9 +462,12 @@ class Station:
             except Exception as e:  # fusion must not take the station down for one report
                 self.drops.drop("report", "ingest_error", repr(e))
                 continue
+            host = self._host_speaks("report", rep, radio=rep.radio)
+            if host is None:
+                continue
+            self.presence.heard(rep.agent_id, host, rep.sent_s)
             # The fleet keeps what planning needs, not the patch (it is fused into the map).
             self.fleet[rep.agent_id] = msgspec.structs.replace(rep, fire=None, detections=[])
-            self._seen[rep.agent_id] = _AgentSeen(time.monotonic())
             self._lagging.discard(rep.agent_id)
             rnd = self._rounds.get(rep.sent_s)
             if rnd is None:
@@ -465,9 +486,12 @@ class Station:
             except BadMessage as e:
                 self.drops.drop("trajectory", e.reason, e.detail)
                 continue
-            if batch.agent_id not in self.known_agents():
-                self.drops.drop("trajectory", codec.UNKNOWN_AGENT, batch.agent_id)
-                continue
+            host = batch.host_id or batch.agent_id
+            if batch.agent_id not in self.fleet and not self.presence.knows(batch.agent_id):
+                if not self.presence.is_alive(host):
+                    self.drops.drop("trajectory", codec.UNKNOWN_AGENT, batch.agent_id)
+                    continue
+                self.presence.heard(batch.agent_id, host)  # its status was lost: its live host vouches
             if (batch.episode in self.stats.episodes_trained or batch.episode in self.stats.episodes_lost
                     or batch.episode in self.trainer.in_flight):
                 # a late part of an episode handed to the worker would open it again and train it twice
@@ -736,6 +760,7 @@ class Station:
         episode, publish status if due. Never waits for training."""
         self._collect_seeding()
         self._forget_departed()
+        self._ingest_statuses()
         self._ingest_reports()
         self._ingest_trajectories()
         due = self._due_round()

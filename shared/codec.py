@@ -16,7 +16,7 @@ import numpy as np
 
 from shared import limits
 from shared.errors import BadMessage, ContractError
-from shared.ids import check_id
+from shared.ids import check_id, hosted_by
 from shared.messages import (
     AgentCommand,
     AgentStatus,
@@ -59,6 +59,13 @@ BAD_VALUE = "bad_value"
 """A field out of its domain: a non-finite position, a negative episode, ..."""
 INBOX_FULL = "inbox_full"
 """Dropped by a bounded inbox before decoding (`shared.transport.Inbox`)."""
+WRONG_HOST = "wrong_host"
+"""The payload's `host_id` cannot speak for its `agent_id` (not a prefix of it, the router
+ACL's rule: `shared.ids.hosted_by`): an agent claiming another host (schema 1.6)."""
+HOST_ABSENT = "host_absent"
+"""A report or status from a host whose liveliness token has just gone (its agents already
+left the fleet; what was still in flight must not bring them back). Radio-borne reports are
+exempt."""
 
 
 def encode(msg: msgspec.Struct) -> bytes:
@@ -101,7 +108,8 @@ def decode_ingress(data: bytes, expect: type | tuple[type, ...], sender_in_key: 
     kind, the header `sender` against `sender_in_key` (messages an agent sends on its own
     `agent/{id}/...` key), the payload's `agent_id` against the key's id (`agent_in_key`,
     or `sender_in_key` when the message has an `agent_id`: the agent writes about itself),
-    both ids valid key chunks, and finally the content caps and domains (`check_bounds`).
+    both ids valid key chunks, the payload's `host_id` (if any) a prefix of its `agent_id`
+    (`WRONG_HOST`: the router's ACL rule for whose keys a host may write), and finally the content caps and domains (`check_bounds`).
     """
     if len(data) > _payload_cap(expect):
         raise BadMessage(TOO_LARGE, f"{len(data)} bytes")
@@ -119,6 +127,9 @@ def decode_ingress(data: bytes, expect: type | tuple[type, ...], sender_in_key: 
     aid = getattr(msg, "agent_id", None)
     if key_id is not None and aid is not None and aid != key_id:
         raise BadMessage(SENDER_MISMATCH, f"agent_id {aid!r} on key of {key_id!r}")
+    host = getattr(msg, "host_id", "")
+    if host and aid is not None and not hosted_by(aid, host):
+        raise BadMessage(WRONG_HOST, f"host {host!r} cannot speak for agent {aid!r}")
     check_bounds(msg)
     return msg
 

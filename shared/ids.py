@@ -18,3 +18,11 @@ def check_id(value: str, what: str = "id") -> str:
 
 def swarm_agent_id(prefix: str, index: int) -> str:
     return check_id(f"{prefix}-{index:05d}", "agent id")
+
+
+def hosted_by(agent_id: str, host_id: str) -> bool:
+    """Whether host `host_id` may speak for agent `agent_id`: the agent id starts with the host
+    id (a drone is its own host; a swarm host's ids are `{prefix}-{index}`, `swarm_agent_id`).
+    The same rule as the router's ACL, which lets a swarm host write only `agent/{prefix}$*`
+    (`shared.zenoh_acl`), so a report cannot claim a host its key could not come from."""
+    return bool(host_id) and agent_id.startswith(host_id)

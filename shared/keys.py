@@ -35,11 +35,21 @@ QOS_DETECTOR = QoS(reliable_block=True, priority="DATA_HIGH")
 """Like policies: a detector release is a model the agents must not miss, never urgent."""
 
 
+# --- host presence (issue 10) -------------------------------------------------------------
+def host_alive(host_id: str) -> str:
+    """The one liveliness token of an agent host process: a swarm host (host id = its agent id
+    prefix) or a real drone (a host of one: host id = its agent id). One token per process, not
+    per agent: every token in a session's routing tables slows each of its puts (a put costs
+    17 us with none, 1.38 ms with 3000; docs/benchmarks.md, "Presence")."""
+    return f"{ROOT}/host/{check_id(host_id, 'host id')}/alive"
+
+
+ALL_HOSTS_ALIVE = f"{ROOT}/host/*/alive"
+HOST_ID_CHUNK = 3
+"""Index of the host id in `host/{id}/alive`: firefleet/v1/host/{id}."""
+
+
 # --- agent keys ------------------------------------------------------------------------
-def agent_alive(agent_id: str) -> str:
-    return f"{ROOT}/agent/{check_id(agent_id, 'agent id')}/alive"
-
-
 def agent_report(agent_id: str) -> str:
     return f"{ROOT}/agent/{check_id(agent_id, 'agent id')}/report"
 
@@ -60,7 +70,6 @@ def agent_trajectory(agent_id: str, episode: int, part: int) -> str:
     return f"{ROOT}/agent/{check_id(agent_id, 'agent id')}/trajectory/{int(episode)}/{int(part)}"
 
 
-ALL_ALIVE = f"{ROOT}/agent/*/alive"
 ALL_REPORTS = f"{ROOT}/agent/*/report"
 ALL_STATUS = f"{ROOT}/agent/*/status"
 ALL_TRAJECTORIES = f"{ROOT}/agent/*/trajectory/**"
@@ -118,6 +127,7 @@ SIM_TREE = f"{ROOT}/sim/**"
 
 # --- subtrees, for access control (deploy/zenoh, shared.zenoh_acl) ------------------------
 AGENT_TREE = f"{ROOT}/agent/**"
+HOST_TREE = f"{ROOT}/host/**"
 POLICY_TREE = f"{ROOT}/policy/**"
 DETECTOR_TREE = f"{ROOT}/detector/**"
 STATION_TREE = f"{ROOT}/station/**"
@@ -147,13 +157,13 @@ def commands_with_prefix(id_prefix: str) -> str:
 
 def agent_keys(agent_id: str | None = None, id_prefix: str | None = None) -> dict[str, str]:
     """The keys of one agent (`agent_id`) or of every agent whose id starts with `id_prefix`
-    (one swarm host), by name: report, status, alive, trajectory (all parts), assignment,
-    command. Access control (`shared.zenoh_acl`) is built on these."""
+    (one swarm host), by name: report, status, trajectory (all parts), assignment, command.
+    Access control (`shared.zenoh_acl`) is built on these; presence is per host (`host_alive`)."""
     if (agent_id is None) == (id_prefix is None):
         raise ValueError("give exactly one of agent_id, id_prefix")
     c = check_id(agent_id, "agent id") if agent_id is not None else f"{check_id(id_prefix, 'agent id prefix')}$*"
     base = f"{ROOT}/agent/{c}"
-    return {"report": f"{base}/report", "status": f"{base}/status", "alive": f"{base}/alive",
+    return {"report": f"{base}/report", "status": f"{base}/status",
             "trajectory": f"{base}/trajectory/**", "assignment": f"{base}/assignment", "command": f"{base}/command"}
 
 

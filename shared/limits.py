@@ -60,6 +60,9 @@ MAX_ANY_PAYLOAD_BYTES = max(MAX_PAYLOAD_BYTES.values())
 # Station inboxes (Zenoh threads queue, the service loop drains): bounded by count and bytes.
 REPORT_INBOX_MAX_MESSAGES = 50_000
 REPORT_INBOX_MAX_BYTES = 128 * 1024 * 1024
+STATUS_INBOX_MAX_MESSAGES = 50_000
+"""Agent statuses (the station learns a host's agents from them before their first report)."""
+STATUS_INBOX_MAX_BYTES = 64 * 1024 * 1024
 TRAJECTORY_INBOX_MAX_MESSAGES = 50_000
 TRAJECTORY_INBOX_MAX_BYTES = 512 * 1024 * 1024
 

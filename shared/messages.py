@@ -76,6 +76,11 @@ class SensorReport(_Msg, frozen=True, tag="report"):
     detections: list[Detection] = []
     radio: bool = False
     """True when the report reached the station over the telemetry radio, not Zenoh."""
+    host_id: str = ""
+    """The agent host process that sends it (schema 1.6): a swarm host's id prefix, or the
+    agent's own id for a drone; its liveliness token is `keys.host_alive(host_id)` and the id
+    must be a prefix of `agent_id` (`shared.ids.hosted_by`). "": the agent is its own host
+    (a 1.5 sender, or a report the radio bridge rebuilt)."""
 
 
 class Assignment(_Msg, frozen=True, tag="assignment"):
@@ -116,6 +121,11 @@ class TrajectoryBatch(_Msg, frozen=True, tag="trajectory"):
     state: Array | None = None
     """float32[T+1, shared.critic_state.STATE_DIM] beside `obs`, from a simulator host only: the
     centralised critic's input in training (schema 1.5); a real drone sends None."""
+    host_id: str = ""
+    """The agent host process that sends it (schema 1.6): a swarm host's id prefix, or the
+    agent's own id for a drone; its liveliness token is `keys.host_alive(host_id)` and the id
+    must be a prefix of `agent_id` (`shared.ids.hosted_by`). "": the agent is its own host
+    (a 1.5 sender, or a report the radio bridge rebuilt)."""
 
 
 class PolicyManifest(msgspec.Struct, frozen=True):
@@ -218,6 +228,11 @@ class AgentStatus(_Msg, frozen=True, tag="agent_status"):
     """"group/activity" -> version installed; "detector" -> the fire detector version in use
     (an agent with a camera, schema 1.2)."""
     event: str
+    host_id: str = ""
+    """The agent host process that sends it (schema 1.6): a swarm host's id prefix, or the
+    agent's own id for a drone; its liveliness token is `keys.host_alive(host_id)` and the id
+    must be a prefix of `agent_id` (`shared.ids.hosted_by`). "": the agent is its own host
+    (a 1.5 sender, or a report the radio bridge rebuilt)."""
 
 
 class CommandKind(str, enum.Enum):

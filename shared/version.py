@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-SCHEMA_VERSION: tuple[int, int] = (1, 5)
+SCHEMA_VERSION: tuple[int, int] = (1, 6)
 """1.1 added AgentCommand (operator HOLD/RTL/LAND/RESUME); 1.2 added DetectorAnnouncement and
 DetectorBlob (the onboard fire detector shipped like policies); 1.3 appended `signature` (the
 station's Ed25519 signature) to Assignment, AgentCommand, PolicyAnnouncement,
@@ -10,7 +10,9 @@ DetectorAnnouncement and StationStatus, and made AgentCommand's `seq` a replay g
 appended `boot_id`, `episodes_lost` and `next_episode` to StationStatus (crash and restart,
 docs/reliability.md) and `policy_version` to Assignment (staged rollout: the version of the
 line an agent in a candidate's cohort flies); 1.5 appended the optional `state` to
-TrajectoryBatch (the centralised critic's input, from simulator hosts only)."""
+TrajectoryBatch (the centralised critic's input, from simulator hosts only); 1.6 appended
+`host_id` to SensorReport, TrajectoryBatch and AgentStatus (presence per host process, not per
+agent: one liveliness token per swarm host or drone, `keys.host_alive`; issue 10)."""
 """(major, minor) of the wire messages; the major is also the `v1` in every key."""
 
 OBS_LAYOUT_VERSION = 1

@@ -9,9 +9,13 @@ Who may do what (`default_permission: deny`; everything not listed is refused by
 
 | subject | writes | reads |
 | --- | --- | --- |
-| agent `{id}` | `agent/{id}/report`, `/status`, `/trajectory/**`, its `alive` token | its own `assignment` and `command`, `policy/**`, `detector/**`, `station/*/status`, station tokens |
-| swarm host (simulator) `{prefix}` | the same for every `agent/{prefix}$*/...`, plus `sim/**` | the same for its agents, plus `sim/**` |
-| station `{sid}` | `agent/*/assignment`, `agent/*/command`, `agent/*/report` (the radio bridge), `policy/**`, `detector/**`, `station/{sid}/**` | `agent/**`, `station/**`; never `sim/**` |
+| agent `{id}` | `agent/{id}/report`, `/status`, `/trajectory/**`, its host token `host/{id}/alive` | its own `assignment` and `command`, `policy/**`, `detector/**`, `station/*/status`, station tokens |
+| swarm host (simulator) `{prefix}` | the same for every `agent/{prefix}$*/...`, one host token `host/{prefix}/alive`, plus `sim/**` | the same for its agents, plus `sim/**` |
+| station `{sid}` | `agent/*/assignment`, `agent/*/command`, `agent/*/report` (the radio bridge), `policy/**`, `detector/**`, `station/{sid}/**` | `agent/**`, `station/**`, host tokens `host/**`; never `sim/**` |
+
+Presence is one liveliness token per host process (issue 10): a drone's is `host/{its id}/alive`,
+a swarm host's `host/{its prefix}/alive`, exactly, never a wildcard, so no host can declare
+another's token (and make the station keep or drop that host's agents).
 
 Identities are Zenoh user names (`transport/auth/usrpwd`); with mTLS a subject can also
 require the certificate's common name (`cert_common_names`, AND-ed with the user name).
@@ -74,7 +78,7 @@ def _agent_rules(p: Principal) -> list[dict[str, Any]]:
     i = p.ident
     return [
         _rule(f"{i}-put", ["put"], "ingress", own_out + sim),
-        _rule(f"{i}-token", ["liveliness_token"], "ingress", [k["alive"]]),
+        _rule(f"{i}-token", ["liveliness_token"], "ingress", [keys.host_alive(p.name)]),
         _rule(f"{i}-sub", _SUBSCRIBE, "ingress", own_in + shared_in + sim),
         _rule(f"{i}-query", ["query"], "ingress", shared_in),
         _rule(f"{i}-watch", _LIVELINESS_WATCH, "ingress", [keys.ALL_STATION_ALIVE]),
@@ -95,11 +99,11 @@ def _station_rules(p: Principal) -> list[dict[str, Any]]:
         _rule(f"{i}-token", ["liveliness_token"], "ingress", [own]),
         _rule(f"{i}-sub", _SUBSCRIBE, "ingress", [keys.AGENT_TREE, keys.STATION_TREE]),
         _rule(f"{i}-query", ["query"], "ingress", [keys.POLICY_TREE, keys.DETECTOR_TREE, keys.STATION_TREE]),
-        _rule(f"{i}-watch", _LIVELINESS_WATCH, "ingress", [keys.AGENT_TREE, keys.STATION_TREE]),
+        _rule(f"{i}-watch", _LIVELINESS_WATCH, "ingress", [keys.HOST_TREE, keys.STATION_TREE]),
         _rule(f"{i}-recv", ["put", "delete"], "egress", [keys.AGENT_TREE, keys.STATION_TREE]),
         _rule(f"{i}-queries", ["query"], "egress", served),
         _rule(f"{i}-replies", ["reply"], "egress", [keys.POLICY_TREE, keys.DETECTOR_TREE, keys.STATION_TREE]),
-        _rule(f"{i}-tokens", ["liveliness_token"], "egress", [keys.AGENT_TREE, keys.STATION_TREE]),
+        _rule(f"{i}-tokens", ["liveliness_token"], "egress", [keys.HOST_TREE, keys.STATION_TREE]),
     ]
 
 

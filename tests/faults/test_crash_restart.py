@@ -211,7 +211,8 @@ def test_an_episode_open_at_a_crash_and_never_resent_is_marked_lost(zenoh_pair, 
     assert 41 in station.status().episodes_lost
     # its trajectories are refused from now on, like a trained episode's
     traj = msgspec.structs.replace(example_messages()["trajectory"], episode=41)
-    station._on_alive(keys.agent_alive("sw1-00001"), True)
+    station._on_alive(keys.host_alive("sw1"), True)
+    station.presence.heard("sw1-00001", "sw1")  # known, as from its status
     ag_t.put(keys.agent_trajectory("sw1-00001", 41, 0), codec.encode(traj), keys.QOS_TRAJECTORY)
     assert wait_until(lambda: station.drops.snapshot().get("trajectory/stale", 0) == 1, 10.0, poll=station.step)
 
@@ -300,8 +301,9 @@ def test_agents_resend_to_a_restarted_station_which_trains_each_part_once(seeded
 def test_a_duplicate_part_is_dropped_and_counted(zenoh_pair, seeded_bank: Path) -> None:
     st_t, ag_t = zenoh_pair
     station = Station(StationConfig(bank_dir=str(seeded_bank)), st_t, ManualClock())
-    station._on_alive(keys.agent_alive("sw1-00001"), True)
-    station._on_alive(keys.agent_alive("sw1-00002"), True)  # so the episode stays open
+    station._on_alive(keys.host_alive("sw1"), True)
+    for aid in ("sw1-00001", "sw1-00002"):  # the second so the episode stays open
+        station.presence.heard(aid, "sw1")
     traj = msgspec.structs.replace(example_messages()["trajectory"], final=False)
     for _ in range(3):
         ag_t.put(keys.agent_trajectory("sw1-00001", 0, 0), codec.encode(traj), keys.QOS_TRAJECTORY)

@@ -186,20 +186,23 @@ def test_policy_queries_reach_only_the_station(net: Net) -> None:
 
 
 def test_presence_tokens(net: Net) -> None:
-    """The station sees agents' tokens and agents the station's; an agent cannot pose as a station."""
+    """The station sees hosts' tokens (one per drone or swarm host) and agents the station's; an
+    agent cannot pose as a station, nor declare another host's token, nor a swarm host one per agent."""
     stations: list[tuple[str, bool]] = []
-    agents: list[tuple[str, bool]] = []
+    hosts: list[tuple[str, bool]] = []
     net.d2.watch_alive(keys.ALL_STATION_ALIVE, lambda k, a: stations.append((k, a)))
-    net.gs.watch_alive(keys.ALL_ALIVE, lambda k, a: agents.append((k, a)))
+    net.gs.watch_alive(keys.ALL_HOSTS_ALIVE, lambda k, a: hosts.append((k, a)))
     net.d1.declare_alive(keys.station_alive("fake"))        # forbidden
-    net.d1.declare_alive(keys.agent_alive("d2"))            # forbidden: another agent's token
-    net.d1.declare_alive(keys.agent_alive("d1"))
+    net.d1.declare_alive(keys.host_alive("d2"))             # forbidden: another drone's token
+    net.d1.declare_alive(keys.host_alive("d1"))
+    net.sw.declare_alive(keys.host_alive("sw1-00001"))      # forbidden: a host token is per host, not per agent
+    net.sw.declare_alive(keys.host_alive("sw1"))
     net.gs.declare_alive(keys.station_alive("gs1"))
     assert wait_for(lambda: (keys.station_alive("gs1"), True) in stations)
-    assert wait_for(lambda: (keys.agent_alive("d1"), True) in agents)
+    assert wait_for(lambda: {(keys.host_alive("d1"), True), (keys.host_alive("sw1"), True)} <= set(hosts))
     time.sleep(SETTLE_S)
     assert (keys.station_alive("fake"), True) not in stations
-    assert (keys.agent_alive("d2"), True) not in agents
+    assert (keys.host_alive("d2"), True) not in hosts and (keys.host_alive("sw1-00001"), True) not in hosts
 
 
 def test_only_the_simulator_writes_and_reads_sim(net: Net) -> None:
