@@ -12,6 +12,7 @@ COMMANDS = {
     "sim": ("sim.cli_tools", "simulator tools (e.g. `firefleet sim vehicle`)"),
     "demo": ("firefleet.demo", "station and swarm together on loopback, nothing else to start"),
     "train": ("firefleet.train", "train the policies with the two-phase loop in one process (TOML settings)"),
+    "replay": ("ground_station.recording.replay", "play an MCAP recording back onto Zenoh (docs/recordings.md)"),
     "eval": ("firefleet.eval_cli", "evaluate fleets on the held-out scenarios (CSV + Markdown with 95 % CIs)"),
 }
 

@@ -17,13 +17,14 @@ import threading
 import time
 from pathlib import Path
 
-from ground_station.config import StationConfig
+from ground_station.config import RecordingConfig, StationConfig
 from ground_station.station import Station
 from shared import codec, keys
 from shared.clock import WallClock
 from shared.messages import StationStatus
 from shared.cliutil import LOG_LEVELS, OneLineParser, fail
 from shared.errors import ConfigError, TransportError
+from shared.geo import SITL_HOME
 from shared.signing import StationSigner
 from shared.transport import ZenohTransport, loopback_pair_configs
 from sim.cli import add_scenario_args, scenario_from_args, swarm_config_from_args
@@ -35,11 +36,15 @@ log = logging.getLogger(__name__)
 def build_parser(prog: str) -> argparse.ArgumentParser:
     p = OneLineParser(prog=prog, description=(
         "Run the whole two-phase loop at small scale: a ground station and a swarm of virtual "
-        "drones over Zenoh on 127.0.0.1. Writes OUT/summary.json, OUT/fire_final.png and the policy bank "
-        "OUT/bank; a later run with the same OUT continues learning from that bank."))
+        "drones over Zenoh on 127.0.0.1. Writes OUT/summary.json, OUT/fire_final.png, the policy bank "
+        "OUT/bank and the recording OUT/run.mcap; a later run with the same OUT continues learning from that bank."))
     add_scenario_args(p)
     p.add_argument("--out", type=Path, default=Path("runs/demo"), help="output directory (default runs/demo)")
     p.add_argument("--merge", default="weighted", choices=["best", "hybrid", "weighted"], help="trajectory merge strategy (default weighted)")
+    p.add_argument("--record", type=Path, default=None, metavar="FILE",
+                   help="MCAP recording of the run for Foxglove and `firefleet replay` (default OUT/run.mcap; "
+                        "docs/recordings.md)")
+    p.add_argument("--no-record", action="store_true", help="do not record the run")
     p.add_argument("--no-progress", action="store_true", help="do not draw a progress bar")
     p.add_argument("--log-level", default="WARNING", type=str.upper, choices=LOG_LEVELS, help="logging level (default WARNING)")
     return p
@@ -69,8 +74,13 @@ def run_demo(args: argparse.Namespace) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     scenario = scenario_from_args(args)
     station_cfg, swarm_cfg = loopback_pair_configs()
+    # The demo records by default (each run replaces the last one's file); the scenario has no
+    # real place, so the recording is drawn about the default origin (shared.geo.SITL_HOME).
+    record = None if getattr(args, "no_record", False) else (getattr(args, "record", None) or out / "run.mcap")
+    recording = RecordingConfig(path=str(record), overwrite=True, origin_lat_deg=SITL_HOME.lat_deg,
+                                origin_lon_deg=SITL_HOME.lon_deg, origin_amsl_m=SITL_HOME.amsl_m) if record else RecordingConfig()
     scfg = StationConfig(bank_dir=str(out / "bank"), map_size_m=scenario.extent_m, map_cell_m=scenario.config.cell_m,
-                         merge=args.merge, seed=args.seed)
+                         merge=args.merge, seed=args.seed, recording=recording)
     initial_area = scenario.fire.burning_area_m2() / 1e6
     stop = threading.Event()
     progress = _Progress(not args.no_progress)
@@ -114,6 +124,7 @@ def run_demo(args: argparse.Namespace) -> dict:
         "updates": station.stats.updates,
         "sim_seconds": res.sim_seconds,
         "wall_seconds": res.wall_seconds,
+        "recording": station.recorder.stats.as_dict() if station.recorder is not None else None,
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     _write_fire_map(out / "fire_final.png", scenario.fire, swarm_positions)

@@ -107,6 +107,8 @@ def main(argv: list[str] | None = None, prog: str = "firefleet ground") -> int:
             # Serving at once: agents that boot meanwhile see the station (no failsafe RTL) and
             # hover on lines whose seed policy is not announced yet.
             station = Station(cfg, transport, WallClock(), signer=signer, background_seeding=True)
+        except ConfigError as e:  # e.g. a recording path that cannot be written
+            return fail(prog, e)
         except OSError as e:
             return fail(prog, f"policy bank {cfg.bank_dir}: {e.strerror or e}")
         bridge_thread = None

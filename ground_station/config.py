@@ -17,6 +17,67 @@ from shared.ids import check_id
 MERGE_STRATEGIES = ("best", "hybrid", "weighted")
 
 
+class RecordingConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    """`[recording]`: an MCAP recording of what flows through the station (docs/recordings.md)."""
+
+    path: str = ""
+    """The first file, e.g. "runs/station.mcap"; empty (the default): no recording. An existing
+    file is never overwritten (unless `overwrite`): the recording goes on in the next free
+    segment, STEM.1.mcap, STEM.2.mcap, ..."""
+    max_file_mb: float = 256.0
+    """A file is closed and the next segment begun once it holds this much (on disk; it may
+    pass it by at most one chunk, `chunk_kb`)."""
+    max_files: int = 8
+    """Segments kept: beyond it the oldest is deleted, so the disk used is bounded by about
+    max_files x max_file_mb."""
+    chunk_kb: int = 1024
+    """MCAP chunk size (compressed with zstd); what a file may pass `max_file_mb` by."""
+    queue_max_messages: int = 20_000
+    """The writer thread's queue; when full, new items are dropped and counted (the station's
+    loop and Zenoh's threads never wait for the disk)."""
+    queue_max_mb: float = 64.0
+    """The queue's bound in payload bytes (trajectory uploads are large)."""
+    overwrite: bool = False
+    """Delete the earlier segments of `path` at start (the demo does; a station keeps them)."""
+    origin_lat_deg: float | None = None
+    origin_lon_deg: float | None = None
+    origin_amsl_m: float = 0.0
+    """The geodetic point the incident's ENU origin (0, 0) stands for: where LocationFix
+    channels put the drones on the map. Unset: ArduPilot SITL's home (`shared.geo.SITL_HOME`),
+    with a warning: right for simulated runs only."""
+    fire_threshold: float = 0.05
+    """Fused intensity from which a cell is drawn as burning on the map layer (GeoJSON)."""
+    max_fire_polygons: int = 5000
+    """At most this many burning cells in one map-layer message (the strongest are kept)."""
+    track_points: int = 60
+    """Positions of each drone kept in its 3D track (`/drones/scene`)."""
+
+    @property
+    def enabled(self) -> bool:
+        return bool(self.path)
+
+
+def check_recording(rc: RecordingConfig, src: str) -> None:
+    """Range checks of `[recording]`; ConfigError names the key."""
+    for name in ("max_file_mb", "queue_max_mb"):
+        v = getattr(rc, name)
+        if not (math.isfinite(v) and 0 < v <= 1_000_000):
+            raise ConfigError(f"{src}: `recording.{name}` must be in (0, 1e6], got {v}")
+    for name, lo, hi in (("max_files", 1, 100_000), ("chunk_kb", 1, 1_048_576), ("queue_max_messages", 1, 10_000_000),
+                         ("max_fire_polygons", 0, 1_000_000), ("track_points", 1, 100_000)):
+        v = getattr(rc, name)
+        if not lo <= v <= hi:
+            raise ConfigError(f"{src}: `recording.{name}` must be in [{lo}, {hi}], got {v}")
+    if (rc.origin_lat_deg is None) != (rc.origin_lon_deg is None):
+        raise ConfigError(f"{src}: set both `recording.origin_lat_deg` and `recording.origin_lon_deg`, or neither")
+    if rc.origin_lat_deg is not None and not (math.isfinite(rc.origin_lat_deg) and -85 < rc.origin_lat_deg < 85):
+        raise ConfigError(f"{src}: `recording.origin_lat_deg` must be in (-85, 85), got {rc.origin_lat_deg}")
+    if rc.origin_lon_deg is not None and not (math.isfinite(rc.origin_lon_deg) and -180 <= rc.origin_lon_deg <= 180):
+        raise ConfigError(f"{src}: `recording.origin_lon_deg` must be in [-180, 180], got {rc.origin_lon_deg}")
+    if not (math.isfinite(rc.origin_amsl_m) and math.isfinite(rc.fire_threshold) and 0 < rc.fire_threshold <= 1):
+        raise ConfigError(f"{src}: need a finite `recording.origin_amsl_m` and 0 < `recording.fire_threshold` <= 1")
+
+
 class StationConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     station_id: str = "gs1"
     """Key chunk naming this station (firefleet/v1/station/{id})."""
@@ -94,6 +155,8 @@ class StationConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     """Detector release directory (`firefleet ground train-detector --out`); when set, the
     station serves its newest valid release to the agents and announces every newer one
     (the directory is checked every status period). Empty: no detector is served."""
+    recording: RecordingConfig = msgspec.field(default_factory=RecordingConfig)
+    """`[recording]`: MCAP of what flows (Foxglove schemas + the raw Zenoh payloads); off by default."""
 
 
 def load_station_config(path: Path | None, overrides: dict | None = None) -> StationConfig:
@@ -136,6 +199,7 @@ def load_station_config(path: Path | None, overrides: dict | None = None) -> Sta
         raise ConfigError(f"{src}: `update_max_seconds` must be in (0, 3600], got {cfg.update_max_seconds}")
     if cfg.merge_n is not None and cfg.merge_n < 1:
         raise ConfigError(f"{src}: `merge_n` must be >= 1, got {cfg.merge_n}")
+    check_recording(cfg.recording, src)
     try:
         check_id(cfg.station_id, "station id")
     except ContractError as e:

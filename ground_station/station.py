@@ -43,6 +43,9 @@ which episodes were opened, trained and lost is kept in `{bank_dir}/episodes.jso
 station already holds (same agent, episode, part) is dropped as "trajectory/duplicate";
 episodes open when the previous process died wait `episode_timeout_s` for their re-send,
 then are marked lost (`StationStatus.episodes_lost`).
+With `[recording] path`, what flows is recorded to MCAP (`recording.recorder`): a tap on this
+session's puts (Zenoh threads), the fused map and plan after each round (this loop), the
+station's log lines; all through a bounded queue to one writer thread, closed by `close()`.
 """
 
 from __future__ import annotations
@@ -82,7 +85,7 @@ from shared import codec, keys, limits
 from shared.activities import ActivityType
 from shared.clock import Clock
 from shared.signing import StationSigner, load_or_create_signer
-from shared.errors import BadMessage
+from shared.errors import BadMessage, ConfigError
 from shared.groups import Group
 from shared.messages import (
     AgentCommand,
@@ -203,6 +206,7 @@ class Station:
         if self._recovered:
             log.warning("episode(s) %s were open when the station last stopped: waiting %.0f s for the agents to "
                         "re-send them, then they are marked lost", sorted(self._recovered), cfg.episode_timeout_s)
+        self.recorder = self._start_recorder(cfg, transport)
         n_cells = int(round(cfg.map_size_m / cfg.map_cell_m))
         self.firemap = FireMap(cfg.map_origin_east_m, cfg.map_origin_north_m, cfg.map_cell_m, (n_cells, n_cells))
         self.distributor = LsapDistributor()
@@ -248,6 +252,23 @@ class Station:
         """The latest published status; the status queryable (a Zenoh thread) serves these bytes."""
         if self.detectors is not None and self.detectors.latest is not None:
             self._announce_detector(self.detectors.latest)  # agents already up learn of it now
+
+    @staticmethod
+    def _start_recorder(cfg: StationConfig, transport: ZenohTransport):
+        """The MCAP recorder tapping `transport`, or None when `recording.path` is empty.
+        Before the station's first put, so the recording holds every one of them."""
+        if not cfg.recording.enabled:
+            return None
+        try:
+            from ground_station.recording.recorder import StationRecorder  # foxglove-sdk only when recording
+        except ImportError as e:
+            raise ConfigError(f"recording.path is set but {e.name} is not installed (pip install 'firefleet[ground]')") from None
+        try:
+            rec = StationRecorder(cfg.recording, cfg.station_id).start()
+        except OSError as e:
+            raise ConfigError(f"recording.path {cfg.recording.path}: cannot write: {e.strerror or e}") from None
+        rec.tap(transport)
+        return rec
 
     # -- seeding -----------------------------------------------------------------------------
     def _seed_policy(self, should_stop: Callable[[], bool]) -> Actor | VerifiedExport:
@@ -553,6 +574,8 @@ class Station:
             self.stats.assignments_sent += len(acts)
         self.stats.rounds_planned += 1
         self._round_s = round_s
+        if self.recorder is not None:
+            self.recorder.offer_round(round_s, self.firemap, plan)  # a copy into a bounded queue: never waits
         if self.matcher is not None and not self.seeder.running:
             for manifest in self.matcher.after_round(plan.assignment, {a.agent_id: a.group for a in plan.agents}):
                 self._announce(manifest)
@@ -754,12 +777,18 @@ class Station:
     def close(self, timeout_s: float = 10.0) -> bool:
         """Stop the seeding (at its next gradient step; only whole versions are in the bank)
         and the training worker (an update in progress ends at its next minibatch and is
-        stored); returns whether both ended within `timeout_s`. The transport is the caller's."""
+        stored) and the recording (its queue written, the file closed: readable); returns whether
+        all ended within `timeout_s`. The transport is the caller's."""
         seeding_ended = self.seeder.stop(timeout_s)
         res = self.seeder.collect()  # ended by this stop: not announced, only said
         if res is not None:
             self._log_seeding(res)
-        return self.trainer.stop(timeout_s) and seeding_ended
+        trained = self.trainer.stop(timeout_s)
+        recorded = True
+        if self.recorder is not None:
+            recorded = self.recorder.close(timeout_s)
+            log.info("recording closed: %s", self.recorder.stats.as_dict())
+        return trained and seeding_ended and recorded
 
     def run(self, stop: threading.Event) -> None:
         log.info("station %s serving; bank %s%s", self.cfg.station_id, self.bank.served_versions(),

@@ -164,3 +164,45 @@ def policy_latest_selector() -> str:
 
 ALL_STATION_ALIVE = f"{ROOT}/station/*/alive"
 """Liveliness tokens of every station: an agent's link-loss failsafe watches these."""
+
+
+# --- recordings (ground_station.recording) -----------------------------------------------
+RECORDED = (AGENT_TREE, POLICY_TREE, DETECTOR_TREE, STATION_TREE)
+"""What a station's recording taps: every put on the agent, policy, detector and station
+trees (never `sim/**`, the simulator's ground truth). Query replies (policy and detector
+blobs) are not puts and are not recorded."""
+
+
+def key_kind(key: str) -> str:
+    """What a concrete key carries, from its shape: report, agent_status, assignment, command,
+    trajectory, alive, policy, detector, station_status, station_alive, sim, or "" (not ours)."""
+    parts = key.split("/")
+    if "/".join(parts[:2]) != ROOT or len(parts) < 3:
+        return ""
+    tree = parts[2]
+    if tree == "agent" and len(parts) >= 5:
+        leaf = parts[4]
+        if leaf == "trajectory":
+            return "trajectory"
+        return {"report": "report", "status": "agent_status", "assignment": "assignment", "command": "command",
+                "alive": "alive"}.get(leaf, "") if len(parts) == 5 else ""
+    if tree == "policy":
+        return "policy"
+    if tree == "detector":
+        return "detector"
+    if tree == "station" and len(parts) == 5:
+        return {"status": "station_status", "alive": "station_alive"}.get(parts[4], "")
+    if tree == "sim":
+        return "sim"
+    return ""
+
+
+_QOS_BY_KIND = {"report": QOS_REPORT, "agent_status": QOS_STATUS, "assignment": QOS_ASSIGNMENT,
+                "command": QOS_COMMAND, "trajectory": QOS_TRAJECTORY, "policy": QOS_POLICY,
+                "detector": QOS_DETECTOR, "station_status": QOS_STATUS}
+
+
+def qos_for_key(key: str) -> QoS | None:
+    """The QoS a publisher on `key` uses (what a replay puts with); None for a key that no
+    publisher puts on (liveliness, sim, foreign keys)."""
+    return _QOS_BY_KIND.get(key_kind(key))

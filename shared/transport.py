@@ -266,6 +266,12 @@ class ZenohTransport:
                 out.append((str(reply.ok.key_expr), reply.ok.payload.to_bytes()))
         return out
 
+    def connected(self) -> int:
+        """How many peers and routers this session is connected to now (a replay waits for one
+        before its first put: puts before anyone is connected go nowhere)."""
+        info = self.session.info
+        return len(info.peers_zid()) + len(info.routers_zid())
+
     # -- presence ------------------------------------------------------------------------
     def declare_alive(self, key: str) -> None:
         self._handles.append(self.session.liveliness().declare_token(key))

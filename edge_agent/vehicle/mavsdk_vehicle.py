@@ -54,41 +54,15 @@ from edge_agent.vehicle.base import (
 )
 from shared.clock import Clock
 from shared.errors import VehicleError
+from shared.geo import EARTH_RADIUS_M, GeoOrigin, enu_to_global, global_to_enu  # noqa: F401
 from shared.groups import CAPABILITIES, Group
 
 log = logging.getLogger(__name__)
 
 T = TypeVar("T")
 
-EARTH_RADIUS_M = 6_378_137.0
-"""WGS-84 equatorial radius; the flat-earth projection below scales by it."""
-
-
-@dataclass(frozen=True)
-class GeoOrigin:
-    """The geodetic point that ENU (0, 0, 0) stands for: home at connect time."""
-
-    lat_deg: float
-    lon_deg: float
-    amsl_m: float
-
-
-def enu_to_global(east_m: float, north_m: float, up_m: float, origin: GeoOrigin) -> tuple[float, float, float]:
-    """ENU metres about `origin` -> (lat_deg, lon_deg, AMSL m), local flat-earth projection.
-
-    Good to centimetres within a few kilometres of the origin (the error grows as d^2/R),
-    which covers a fire ground; AMSL = origin AMSL + up (flat terrain assumed).
-    """
-    lat = origin.lat_deg + math.degrees(north_m / EARTH_RADIUS_M)
-    lon = origin.lon_deg + math.degrees(east_m / (EARTH_RADIUS_M * math.cos(math.radians(origin.lat_deg))))
-    return lat, lon, origin.amsl_m + up_m
-
-
-def global_to_enu(lat_deg: float, lon_deg: float, amsl_m: float, origin: GeoOrigin) -> tuple[float, float, float]:
-    """(lat_deg, lon_deg, AMSL m) -> ENU metres about `origin`; the inverse of `enu_to_global`."""
-    north = math.radians(lat_deg - origin.lat_deg) * EARTH_RADIUS_M
-    east = math.radians(lon_deg - origin.lon_deg) * EARTH_RADIUS_M * math.cos(math.radians(origin.lat_deg))
-    return east, north, amsl_m - origin.amsl_m
+# The geodesy lives in shared.geo (the station's recordings use it too); re-exported here
+# for the callers that import it from this module.
 
 
 # ArduCopter custom_mode numbers -> the agent's modes (HEARTBEAT.custom_mode).
