@@ -575,7 +575,10 @@ class Station:
         self.stats.rounds_planned += 1
         self._round_s = round_s
         if self.recorder is not None:
-            self.recorder.offer_round(round_s, self.firemap, plan)  # a copy into a bounded queue: never waits
+            try:
+                self.recorder.offer_round(round_s, self.firemap, plan)  # a copy into a bounded queue: never waits
+            except Exception as e:  # the round is planned and sent: a recording fault must not undo that
+                self._failed("recording", e)
         if self.matcher is not None and not self.seeder.running:
             for manifest in self.matcher.after_round(plan.assignment, {a.agent_id: a.group for a in plan.agents}):
                 self._announce(manifest)

@@ -320,3 +320,25 @@ def test_sigterm_leaves_a_readable_recording(tmp_path, seeded_bank) -> None:
     assert counts[RAW_PREFIX + keys.agent_report(AGENTS[0])] == 1 and counts[f"/drones/{AGENTS[0]}/fix"] == 1
     logs = [d for topic, _, _, d in msgs if topic == "/station/log"]
     assert logs, "the station's log lines are recorded"
+
+
+# -- the demo -------------------------------------------------------------------------------
+@pytest.mark.timeout(600)
+def test_the_demo_records_by_default(tmp_path) -> None:
+    from firefleet.demo import build_parser, run_demo
+
+    args = build_parser("test").parse_args(["--agents", "20", "--iterations", "1", "--episode-s", "60", "--grid-cells", "96",
+                                            "--out", str(tmp_path), "--no-progress"])
+    s = run_demo(args)
+    path = tmp_path / "run.mcap"
+    assert s["recording"]["files"] == [str(path)] and s["recording"]["dropped"] == {}
+    counts, msgs = _read(path)
+    fixes = {t: n for t, n in counts.items() if t.startswith("/drones/") and t.endswith("/fix")}
+    assert len(fixes) == 20  # a LocationFix channel per drone
+    for topic, n in fixes.items():
+        aid = topic.split("/")[2]
+        assert counts[RAW_PREFIX + keys.agent_report(aid)] == n  # every report drawn on the map
+    assert counts["/fire/grid"] == counts["/plan/scene"] >= 1
+    assert sum(n for t, n in counts.items() if keys.key_kind(t[len(RAW_PREFIX):]) == "trajectory") >= 20
+    times = [t for _, _, t, _ in msgs]
+    assert times == sorted(times)
