@@ -76,6 +76,8 @@ class _Item:
 @dataclass
 class RecorderStats:
     offered: int = 0
+    samples: int = 0
+    """Zenoh samples among `offered` (each put the tap saw)."""
     written: int = 0
     dropped: dict[str, int] = field(default_factory=dict)
     """"queue_full" (and "write_failed") -> count."""
@@ -86,7 +88,7 @@ class RecorderStats:
     deleted: list[str] = field(default_factory=list)
 
     def as_dict(self) -> dict:
-        return {"offered": self.offered, "written": self.written, "dropped": dict(self.dropped),
+        return {"offered": self.offered, "samples": self.samples, "written": self.written, "dropped": dict(self.dropped),
                 "not_converted": self.not_converted, "files": list(self.files), "deleted": list(self.deleted)}
 
 
@@ -235,6 +237,7 @@ class StationRecorder:
         ok = self._q.push(kind, data, nbytes)
         with self._stats_lock:
             self.stats.offered += 1
+            self.stats.samples += kind == SAMPLE
             if not ok:
                 first = "queue_full" not in self.stats.dropped
                 self.stats.dropped["queue_full"] = self.stats.dropped.get("queue_full", 0) + 1

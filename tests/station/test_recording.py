@@ -105,13 +105,25 @@ def recording(tmp_path_factory, _seeded_bank_template):
                 rep = _report(aid, rnd, 100.0 * i)
                 reports.append(rep)
                 ag_t.put(keys.agent_report(aid), codec.encode(rep), keys.QOS_REPORT)
+            # all three in the inbox before the loop looks: else the first round is planned
+            # with the first reporter alone (it is the whole fleet the station knows)
+            assert wait_until(lambda: len(st.reports_in) == len(AGENTS), 10.0)
             assert wait_until(lambda: st.stats.rounds_planned == (1 if rnd == 0.0 else 2), 15.0, poll=st.step)
         status = msgspec.structs.replace(example_messages()["agent_status"], sender=AGENTS[0], agent_id=AGENTS[0], event="start")
         ag_t.put(keys.agent_status(AGENTS[0]), codec.encode(status), keys.QOS_STATUS)
         traj = msgspec.structs.replace(example_messages()["trajectory"], sender=AGENTS[1], agent_id=AGENTS[1], episode=4, part=0)
         ag_t.put(keys.agent_trajectory(AGENTS[1], 4, 0), codec.encode(traj), keys.QOS_TRAJECTORY)
-        assert wait_until(lambda: sum(sent.values()) >= 6 + 6 + 2 + 2 and st.recorder.queued == 0, 10.0, poll=st.step)
-        time.sleep(0.5)  # nothing else is put: the loop only runs when the test steps it
+        # Nothing else is put (the loop only runs when the test steps it): wait until both sides
+        # saw the same number of puts (6 reports, 3 assignments and a status per round, the
+        # agent status, the upload) and that stays so a moment.
+        def settled() -> bool:
+            with lock:
+                n = sum(sent.values())
+            return n >= 6 + 6 + 2 + 2 and st.recorder.stats.samples == n
+
+        assert wait_until(settled, 15.0, poll=st.step), (sent, st.recorder.stats)
+        time.sleep(0.5)
+        assert settled()
         with lock:
             sent_now = Counter(sent)
         assert st.close(10.0)
