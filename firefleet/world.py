@@ -38,7 +38,7 @@ from shared.messages import Assignment, SensorReport, TrajectoryBatch, header
 from shared.reward import RewardConfig
 from firefleet.team_reward import TeamReward
 from sim.critic_state import CriticState
-from sim.threat_reward import ThreatReward
+from sim.threat_reward import ThreatReward, fly_and_spray
 from shared.units import REPORT_PERIOD_S, m2_to_fire_units
 from sim.scenario import Scenario, ScenarioConfig, build_scenario
 from sim.sensors import SimulatedEnvironmentSensor, SimulatedFireSensor
@@ -201,12 +201,7 @@ class World:
         """Vehicles fly and spray for one tick, the fire steps, ground truth is kept."""
         cfg, fire = self.cfg, self.fire
         if cfg.agents > 0:
-            sprayed = self.vehicles.step(cfg.fire_dt_s)
-            if self.credit is not None:
-                self.credit.before_water(self.vehicles.pos_en, sprayed)
-            fire.apply_water(self.vehicles.pos_en, sprayed)
-            if self.credit is not None:
-                self.credit.after_water()
+            fly_and_spray(self.vehicles, fire, cfg.fire_dt_s, self.credit)
         fire.step(cfg.fire_dt_s)
         self._tick += 1
         self.now_s += cfg.fire_dt_s

@@ -16,6 +16,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from shared.observation import field_slices
+
 STATE_LAYOUT_VERSION = 1
 
 NEAR_CELLS = 7
@@ -44,15 +46,7 @@ class StateLayout:
     dim: int
 
 
-def _build() -> StateLayout:
-    slices, i = {}, 0
-    for name, n in _FIELDS:
-        slices[name] = slice(i, i + n)
-        i += n
-    return StateLayout(STATE_LAYOUT_VERSION, slices, i)
-
-
-STATE_LAYOUT = _build()
+STATE_LAYOUT = StateLayout(STATE_LAYOUT_VERSION, *field_slices(_FIELDS))
 STATE_DIM = STATE_LAYOUT.dim
 
 __all__ = ["STATE_LAYOUT", "STATE_DIM", "STATE_LAYOUT_VERSION", "StateLayout"]

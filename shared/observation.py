@@ -41,12 +41,17 @@ class ObsLayout:
     dim: int
 
 
-def _build_layout() -> ObsLayout:
+def field_slices(fields: list[tuple[str, int]]) -> tuple[dict[str, slice], int]:
+    """(name -> slice, total width) of consecutive named fields: every flat layout here."""
     slices, i = {}, 0
-    for name, n in _FIELDS:
+    for name, n in fields:
         slices[name] = slice(i, i + n)
         i += n
-    return ObsLayout(OBS_LAYOUT_VERSION, slices, i)
+    return slices, i
+
+
+def _build_layout() -> ObsLayout:
+    return ObsLayout(OBS_LAYOUT_VERSION, *field_slices(_FIELDS))
 
 
 LAYOUT = _build_layout()

@@ -35,7 +35,7 @@ from shared.transport import ZenohTransport
 from shared.units import REPORT_PERIOD_S, m2_to_fire_units
 from sim.scenario import Scenario
 from sim.sensors import SimulatedEnvironmentSensor, SimulatedFireSensor
-from sim.threat_reward import ThreatReward
+from sim.threat_reward import ThreatReward, fly_and_spray
 
 log = logging.getLogger(__name__)
 
@@ -220,13 +220,8 @@ class SwarmHost:
                         self._report_round(now, result)
                     if k % decide_every == 0:
                         self.runtime.decide(now)
-                    sprayed = self.vehicles.step(cfg.fire_dt_s)
+                    sprayed = fly_and_spray(self.vehicles, fire, cfg.fire_dt_s, self.credit)
                     result.water_used_l += float(sprayed.sum())
-                    if self.credit is not None:
-                        self.credit.before_water(self.vehicles.pos_en, sprayed)
-                    fire.apply_water(self.vehicles.pos_en, sprayed)
-                    if self.credit is not None:
-                        self.credit.after_water()
                 fire.step(cfg.fire_dt_s)
                 self.clock.advance(cfg.fire_dt_s)
                 done = it * steps_per_episode + k + 1

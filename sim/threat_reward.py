@@ -115,3 +115,17 @@ class ThreatReward:
         out = (self.credit * self.scale).astype(np.float32)
         self.credit[:] = 0.0
         return out
+
+
+def fly_and_spray(vehicles, fire: FireModel, dt_s: float, credit: ThreatReward | None) -> np.ndarray:
+    """One tick: the vehicles fly and spray, the water lands on the fire, and the threat credit
+    (when training with it) sees what each drone's water removed. Returns the litres sprayed
+    per vehicle. `vehicles`: sim's SimulatedVehicleArray (anything with step/pos_en)."""
+    sprayed = vehicles.step(dt_s)
+    if credit is not None:
+        credit.before_water(vehicles.pos_en, sprayed)
+    fire.apply_water(vehicles.pos_en, sprayed)
+    if credit is not None:
+        credit.after_water()
+    return sprayed
+
