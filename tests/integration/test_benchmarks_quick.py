@@ -39,3 +39,15 @@ def test_matcher_benchmark_small_run(tmp_path: Path) -> None:
                     "--rounds", "3", "--out", str(out)], check=True, cwd=ROOT, timeout=280, capture_output=True)
     res = json.loads(out.read_text())
     assert res["agents"] == 200 and res["rounds"] == 3 and 0 < res["median_ms"] <= res["max_ms"]
+
+
+@pytest.mark.timeout(200)
+def test_presence_benchmark_small_run(tmp_path: Path) -> None:
+    """300 agents on one host are one liveliness token (the old way: 300), and every put arrives."""
+    out = tmp_path / "presence.json"
+    subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_presence.py"), "--new", "300", "--old", "300",
+                    "--puts", "200", "--out", str(out)], check=True, cwd=ROOT, timeout=180, capture_output=True)
+    cases = {c["way"]: c for c in json.loads(out.read_text())["cases"]}
+    assert cases["new"]["tokens_seen_by_station"] == 1 and cases["old"]["tokens_seen_by_station"] == 300
+    assert cases["new"]["received"] == cases["old"]["received"] == 200
+    assert cases["new"]["put_us_median"] > 0
