@@ -51,7 +51,7 @@ AGENT = "sw1-00001"
 
 REASONS = frozenset({
     codec.UNDECODABLE, codec.UNKNOWN_KIND, codec.INCOMPATIBLE_MAJOR, codec.SENDER_MISMATCH, codec.BAD_ARRAY,
-    codec.WRONG_KIND, codec.BAD_ID, codec.TOO_LARGE, codec.BAD_VALUE,
+    codec.WRONG_KIND, codec.BAD_ID, codec.TOO_LARGE, codec.BAD_VALUE, codec.WRONG_HOST,
     # shared.radio_codec
     "bad_body", "bad_report", "bad_chunk",
 })
