@@ -16,6 +16,7 @@ EDGE_TESTS: tuple[str, ...] = (
     "tests/onboard/test_agent_mavsdk.py",
     "tests/onboard/test_bench_edge.py",
     "tests/onboard/test_camera_config.py",
+    "tests/onboard/test_picamera2_source.py",
     "tests/onboard/test_env_sensors.py",
     "tests/onboard/test_failsafe.py",
     "tests/onboard/test_radio_fallback.py",

@@ -6,7 +6,8 @@ the source knows it) or None when no frame arrived in time / the source is exhau
 agent never blocks on a camera longer than the source's timeout: a drone whose camera
 stalls keeps flying and reports no fire until frames come back.
 
-Sources here: `OpenCVCamera` (V4L2/CSI device index or a GStreamer pipeline string),
+Sources here: `OpenCVCamera` (a V4L2 device index or path, a GStreamer pipeline string or a
+URL), `Picamera2Source` in `picamera2_source` (the Pi's CSI camera through libcamera),
 `ImageFolderSource`, `VideoFileSource` and `McapImageSource` (foxglove.CompressedImage /
 foxglove.RawImage channels of an MCAP recording; the `mcap` package is imported lazily,
 since the edge extra does not ship it). The simulated source lives in `sim.camera`
@@ -463,13 +464,19 @@ def open_camera_source(source: str, *, width_px: int = 0, height_px: int = 0, re
                        loop: bool = False) -> CameraSource:
     """The source a config's `camera.source` names (see `edge_agent.config.CameraSection`).
 
-    An integer is a device index; "/dev/video*", a GStreamer pipeline (contains "!") or a
-    URL ("scheme://") is opened live with OpenCV; an existing directory is an image folder;
+    "picamera2" (or "picamera2:N") is the Pi camera through Picamera2; an integer is a device
+    index; "/dev/video*", a GStreamer pipeline (contains "!") or a URL ("scheme://") is opened
+    live with OpenCV; an existing directory is an image folder;
     a ".mcap" file a recording; any other existing file a video. Raises CameraError when
     the source cannot be opened (a typo in a path is not a live camera)."""
     s = source.strip()
     if not s:
         raise CameraError("no camera source given")
+    from edge_agent.perception.picamera2_source import Picamera2Settings, Picamera2Source, parse_picamera2_source
+
+    camera_num = parse_picamera2_source(s)
+    if camera_num is not None:  # before paths: "picamera2" is a reserved name, not a file
+        return Picamera2Source(Picamera2Settings(camera_num, width_px or None, height_px or None, read_timeout_s))
     live = dict(width=width_px or None, height=height_px or None, read_timeout_s=read_timeout_s)
     if s.isdigit():
         return OpenCVCamera(int(s), **live)

@@ -63,7 +63,7 @@ def test_the_deploy_example_documents_the_camera_and_flags_override_it(tmp_path:
     serial.write_bytes(b"100000004a3b2c1d\x00")
     cfg = load_agent_config(EXAMPLE, serial_sources=[serial])
     assert cfg.camera.source == "" and cfg.camera.detector_cache_dir == "/var/lib/firefleet/detector"
-    assert "libcamerasrc" in EXAMPLE.read_text()  # the Pi camera pipeline is shown
+    assert 'source = "picamera2"' in EXAMPLE.read_text()  # the Pi camera is shown
     args = build_parser().parse_args(["--camera", "/dev/video2", "--detector-dir", "/opt/det"])
     c = load_agent_config(EXAMPLE, overrides_from_args(args), serial_sources=[serial]).camera
     assert (c.source, c.detector_dir, c.detector_cache_dir) == ("/dev/video2", "/opt/det", "/var/lib/firefleet/detector")
