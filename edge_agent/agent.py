@@ -21,6 +21,10 @@ altitude above home, the configured gimbal heading), and the detector either fro
 release directory or from the ground station -- fetched at start, then hot-swapped on
 every announced newer release that passes verification (`AgentLink`, `DetectorStore`).
 Its hotspots go into the reports. Without a camera the fire sensor sees nothing.
+
+With `[sensors]` the reports carry a BME280's temperature and humidity (I2C, opened at
+start: a wrong bus or address stops the agent with one line) and ArduPilot's wind estimate
+(MAVLink WIND, requested and followed by the MAVSDK vehicle); without, the null sensor.
 """
 
 from __future__ import annotations
@@ -29,12 +33,14 @@ import logging
 import os
 import threading
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from edge_agent.config import AgentConfig
+from edge_agent.env_sensors import Bme280Sensor, CompositeEnvironmentSensor, MavlinkWindSource
 from edge_agent.failsafe import FailsafeAction, FailsafeConfig, FailsafeReason, Geofence, OperatorCommand
 from edge_agent.link import AgentLink
 from edge_agent.policy.store import PolicyStore
@@ -86,13 +92,46 @@ def runtime_config(cfg: AgentConfig, fence: Geofence | None) -> RuntimeConfig:
     )
 
 
-def make_vehicle(cfg: AgentConfig, clock: Clock) -> Vehicle:
-    """The MAVSDK backend from the config (imports mavsdk only when connecting)."""
+def make_vehicle(cfg: AgentConfig, clock: Clock, on_wind: Callable[[dict], object] | None = None) -> Vehicle:
+    """The MAVSDK backend from the config (imports mavsdk only when connecting); `on_wind`
+    gets every WIND message (`[sensors] wind = "ardupilot"`)."""
     from edge_agent.vehicle.mavsdk_vehicle import MavsdkVehicle
 
     v = cfg.vehicle
     return MavsdkVehicle(v.url, cfg.group, clock, call_timeout_s=v.call_timeout_s, pump_servo=v.pump_servo,
-                         pump_on_pwm=v.pump_on_pwm, pump_off_pwm=v.pump_off_pwm)
+                         pump_on_pwm=v.pump_on_pwm, pump_off_pwm=v.pump_off_pwm, on_wind=on_wind)
+
+
+@dataclass
+class EnvironmentSensors:
+    """What `[sensors]` turned on: the sensor the runtime reads and its parts (to close, to feed)."""
+
+    sensor: EnvironmentSensor
+    bme280: Bme280Sensor | None = None
+    wind: MavlinkWindSource | None = None
+
+    def close(self) -> None:
+        if self.bme280 is not None:
+            self.bme280.close()
+            self.bme280 = None
+
+
+def build_environment_sensors(cfg: AgentConfig, clock: Clock, *, dev_dir: Path = Path("/dev"),
+                              smbus: Callable[[int], Any] | None = None) -> EnvironmentSensors:
+    """The `[sensors]` section: nothing configured is the null sensor (temperature and humidity
+    unknown, wind calm); else a composite of the BME280 and ArduPilot's WIND estimate.
+
+    Raises SensorError (one line: no such I2C bus, no permission, nothing or not a BME280 at
+    the address) -- a configured sensor that is not there is a mistake worth stopping for."""
+    s = cfg.sensors
+    if not s.enabled:
+        return EnvironmentSensors(NullEnvironmentSensor())
+    bme = None
+    if s.bme280 is not None:
+        bme = Bme280Sensor.open(s.bme280.bus, s.bme280.address, dev_dir=dev_dir, smbus=smbus)
+        log.info("BME280 on /dev/i2c-%d at 0x%02x", s.bme280.bus, s.bme280.address)
+    wind = MavlinkWindSource(clock, max_age_s=s.wind_max_age_s) if s.wind == "ardupilot" else None
+    return EnvironmentSensors(CompositeEnvironmentSensor(bme, wind), bme, wind)
 
 
 def build_camera_sensor(cfg: AgentConfig, alt_m: Callable[[], float],
@@ -155,18 +194,25 @@ class EdgeAgent:
         if not self.trust.enabled:
             log.warning("no station public key configured (security.station_public_key): policies, detectors, "
                         "assignments and commands from the network will all be refused")
+        # First, before any vehicle thread starts: a sensor or camera that does not open stops the agent here.
+        self.sensors = EnvironmentSensors(env_sensor) if env_sensor is not None else build_environment_sensors(cfg, clock)
         self.camera_source: CameraSource | None = None
         self.detectors: DetectorStore | None = None
         if fire_sensor is None and cfg.camera.enabled:
-            # First, before any vehicle thread starts: a camera that does not open stops the agent here.
-            fire_sensor, self.detectors, self.camera_source = build_camera_sensor(
-                cfg, lambda: float(self.vehicles.alt[0]), self.trust)
+            try:
+                fire_sensor, self.detectors, self.camera_source = build_camera_sensor(
+                    cfg, lambda: float(self.vehicles.alt[0]), self.trust)
+            except BaseException:
+                self.sensors.close()
+                raise
         self._loop: VehicleLoop | None = None
         self.single: SingleVehicleArray | None = None
         if cfg.vehicle.backend == "mavsdk" or vehicle is not None:
             self._loop = VehicleLoop(f"vehicle[{cfg.agent.id}]").start()
+            wind = self.sensors.wind
             self.single = SingleVehicleArray(
-                vehicle if vehicle is not None else make_vehicle(cfg, clock), self._loop, cfg.group, cfg.home_en_m,
+                vehicle if vehicle is not None else make_vehicle(cfg, clock, wind.feed if wind is not None else None),
+                self._loop, cfg.group, cfg.home_en_m,
                 takeoff_alt_m=cfg.vehicle.takeoff_alt_m, fence=self.fence, call_timeout_s=cfg.vehicle.call_timeout_s,
                 home_radius_m=cfg.home.radius_m, clock=clock)
             self.vehicles: SimulatedVehicleArray | SingleVehicleArray = self.single
@@ -174,7 +220,7 @@ class EdgeAgent:
             alt = float(self.fence.clip_up(cfg.vehicle.takeoff_alt_m)) if self.fence is not None else cfg.vehicle.takeoff_alt_m
             self.vehicles = SimulatedVehicleArray.from_groups([cfg.group], np.array([cfg.home_en_m]), alt_m=alt)
         self.runtime = AgentRuntime([cfg.agent.id], [cfg.group], self.vehicles, fire_sensor or NullFireSensor(),
-                                    env_sensor or NullEnvironmentSensor(), store, np.random.default_rng(cfg.agent.seed),
+                                    self.sensors.sensor, store, np.random.default_rng(cfg.agent.seed),
                                     runtime_config(cfg, self.fence))
         # Beside the cached policies: a restarted drone still refuses a replayed old command.
         seq_path = store.cache_dir / "command_seq.json" if store.cache_dir is not None else None
@@ -300,6 +346,7 @@ class EdgeAgent:
                 if self._loop is not None:
                     self._loop.close()
                 self.close_camera()
+                self.sensors.close()
 
     def close_camera(self) -> None:
         if self.camera_source is not None:

@@ -5,7 +5,7 @@ of the embedded defaults; the flags below override single keys of it.
 `firefleet agent check --config FILE` checks the config and the hardware it names instead
 (`edge_agent.preflight`).
 
-Exit status: 0 stopped as asked; 1 a vehicle/link/camera failure (systemd restarts);
+Exit status: 0 stopped as asked; 1 a vehicle/link/camera/sensor failure (systemd restarts);
 2 a bad config or flag; 78 a config that must not fly a real vehicle (the example, no id,
 no home, the example's fence). 2 and 78 are not restarted by the unit.
 """
@@ -21,6 +21,7 @@ from typing import Any
 
 from edge_agent.agent import EdgeAgent
 from edge_agent.config import AgentConfig, flight_refusals, load_agent_config
+from edge_agent.env_sensors import SensorError
 from edge_agent.policy.store import PolicyStore
 from edge_agent.startup import StartupWait
 from shared.clock import WallClock
@@ -56,8 +57,9 @@ def build_parser(prog: str = "firefleet agent") -> argparse.ArgumentParser:
     p.add_argument("--duration-s", type=positive_float, default=None, help="stop after this many seconds (default: run until Ctrl-C)")
     p.add_argument("--policy-cache", type=Path, default=None, help="directory to keep verified policies across restarts (agent.policy_cache_dir)")
     p.add_argument("--camera", default=None, metavar="SOURCE",
-                   help="camera for the onboard fire detector: device index, /dev/video0, GStreamer pipeline, image "
-                        "directory, video or .mcap file (camera.source; default none)")
+                   help="camera for the onboard fire detector: picamera2 (the Pi camera), a V4L2 device index or "
+                        "/dev/video0, GStreamer pipeline, image directory, video or .mcap file (camera.source; "
+                        "default none)")
     p.add_argument("--detector-dir", type=Path, default=None,
                    help="local detector release directory; default: the detector the station serves (camera.detector_dir)")
     p.add_argument("--station-public-key", default=None, metavar="HEX|PATH",
@@ -137,6 +139,11 @@ def main(argv: list[str] | None = None, prog: str = "firefleet agent") -> int:
     except VehicleError as e:
         # Exit non-zero so systemd (Restart=on-failure) tries again.
         log.error("vehicle: %s", e)
+        return 1
+    except SensorError as e:
+        # A configured BME280 that is not there (no /dev/i2c-N, no permission, nothing or
+        # another chip at the address): one line, non-zero; the operator fixes [sensors].
+        log.error("sensors: %s", e)
         return 1
     except FirefleetError as e:
         # A camera that does not open or a local detector that does not verify (CameraError,

@@ -3,7 +3,7 @@
 Decoded from TOML (`firefleet agent --config agent.toml`) into msgspec Structs that reject
 unknown keys; the error names the key, e.g. "agent.toml: unknown key `vehicle.ulr`".
 `deploy/rpi/agent.example.toml` is the commented example a test decodes. Sections: agent,
-vehicle, zenoh, home, geofence, failsafe, radio, camera, security.
+vehicle, zenoh, home, geofence, failsafe, radio, camera, sensors, security.
 Frames: positions are ENU metres about the incident origin every drone and the station share;
 altitudes are metres above the drone's home.
 """
@@ -19,6 +19,7 @@ from typing import Any, Literal
 
 import msgspec
 
+from edge_agent.env_sensors import BME280_ADDRESSES
 from edge_agent.failsafe import Geofence
 from edge_agent.hardware_id import AUTO_ID, SERIAL_SOURCES, auto_agent_id
 from shared.errors import ConfigError, ContractError
@@ -241,9 +242,12 @@ class RadioSection(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
 class CameraSection(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     source: str = ""
     """Where frames come from; empty: no camera (the drone flies and reports without fire
-    sensing). A device index ("0") or path ("/dev/video0"), a GStreamer pipeline (anything
-    with "!", ending in appsink) or a URL ("rtsp://...") for OpenCV; a directory of images;
-    a video file; an .mcap recording (foxglove image channels)."""
+    sensing). "picamera2" (or "picamera2:N"): the Pi's CSI camera through Picamera2 (the
+    python3-picamera2 package; the venv made with --system-site-packages). A V4L2 device
+    index ("0") or path ("/dev/video0", a USB camera), a GStreamer pipeline (anything with
+    "!", ending in appsink; needs an OpenCV built with GStreamer, which the PyPI wheel is not)
+    or a URL ("rtsp://...") for OpenCV; a directory of images; a video file; an .mcap
+    recording (foxglove image channels)."""
     fov_deg: float = 70.0
     """Horizontal field of view of the (nadir, gimbal-held) camera."""
     width_px: int = 0
@@ -275,6 +279,40 @@ class CameraSection(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     @property
     def enabled(self) -> bool:
         return bool(self.source.strip())
+
+
+class Bme280Section(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    bus: int = 1
+    """I2C bus number: /dev/i2c-{bus} (1 on a Raspberry Pi's GPIO header, pins 3 and 5)."""
+    address: int = 0x76
+    """7-bit I2C address: 0x76 (SDO to GND, most breakouts) or 0x77 (SDO to VDDIO)."""
+
+    def __post_init__(self) -> None:
+        if self.bus < 0:
+            raise ValueError("bus must be >= 0 (the N of /dev/i2c-N)")
+        if self.address not in BME280_ADDRESSES:
+            raise ValueError(f"address must be 0x76 or 0x77 (a BME280 answers only there), got {self.address:#x}")
+
+
+class SensorsSection(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    """The environment sensors in every report; none configured: temperature and humidity are
+    reported unknown and the wind calm."""
+
+    bme280: Bme280Section | None = None
+    """Temperature, humidity and pressure from a Bosch BME280 on I2C, e.g.
+    `bme280 = { bus = 1, address = 0x76 }`; unset: none."""
+    wind: Literal["none", "ardupilot"] = "none"
+    """"ardupilot": the flight controller's wind estimate (MAVLink WIND, mavsdk vehicle only)."""
+    wind_max_age_s: float = 10.0
+    """A WIND estimate older than this is unknown (reported calm)."""
+
+    def __post_init__(self) -> None:
+        if not _positive(self.wind_max_age_s):
+            raise ValueError("wind_max_age_s must be a finite number > 0")
+
+    @property
+    def enabled(self) -> bool:
+        return self.bme280 is not None or self.wind != "none"
 
 
 class SecuritySection(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
@@ -318,6 +356,7 @@ class AgentConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     failsafe: FailsafeSection = msgspec.field(default_factory=FailsafeSection)
     radio: RadioSection = msgspec.field(default_factory=RadioSection)
     camera: CameraSection = msgspec.field(default_factory=CameraSection)
+    sensors: SensorsSection = msgspec.field(default_factory=SensorsSection)
     security: SecuritySection = msgspec.field(default_factory=SecuritySection)
 
     @property
@@ -367,6 +406,9 @@ def _merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
 
 def _check(cfg: AgentConfig, source: str) -> None:
     """Rules across sections: what a Struct's own __post_init__ cannot see."""
+    if cfg.sensors.wind == "ardupilot" and cfg.vehicle.backend != "mavsdk":
+        raise ConfigError(f'{source}: `sensors.wind = "ardupilot"` needs `vehicle.backend = "mavsdk"` '
+                          "(the wind estimate comes from the flight controller)")
     g = cfg.geofence
     if not g.enabled:
         return

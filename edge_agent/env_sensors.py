@@ -18,9 +18,11 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import threading
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
@@ -57,6 +59,7 @@ class WindSource(Protocol):
 # -- BME280 -------------------------------------------------------------------------------------
 BME280_ADDRESSES = (0x76, 0x77)  # SDO to GND / to VDDIO
 BME280_CHIP_ID = 0x60
+BMP280_CHIP_ID = 0x58
 REG_CALIB_00 = 0x88  # 0x88..0xA1: T1..T3, P1..P9, (0xA0 unused), H1
 REG_CHIP_ID = 0xD0
 REG_CALIB_26 = 0xE1  # 0xE1..0xE7: H2..H6
@@ -205,10 +208,14 @@ class Bme280Sensor:
         try:
             chip = bus.read_i2c_block_data(address, REG_CHIP_ID, 1)[0]
         except OSError as e:
-            raise SensorError(f"no BME280 answers at I2C 0x{address:02x}: {e}") from None
+            # smbus2 raises errno 121 (Remote I/O error) when nothing acknowledges the address
+            other = " or ".join(f"0x{a:02x}" for a in BME280_ADDRESSES if a != address)
+            raise SensorError(f"no BME280 answers at I2C 0x{address:02x}: {e} (check the wiring, or the address: "
+                              f"{other or 'none'} is the other one; `i2cdetect -y BUS` lists what answers)") from None
         if chip != BME280_CHIP_ID:
             # 0x58 is a BMP280: same pinout and address, but no humidity sensor
-            raise SensorError(f"chip id 0x{chip:02x} at 0x{address:02x} is not a BME280 (0x60)")
+            what = " (a BMP280: no humidity sensor)" if chip == BMP280_CHIP_ID else ""
+            raise SensorError(f"chip id 0x{chip:02x} at 0x{address:02x} is not a BME280 (0x60){what}")
         self.calibration = Bme280Calibration.from_registers(
             bytes(bus.read_i2c_block_data(address, REG_CALIB_00, 26)),
             bytes(bus.read_i2c_block_data(address, REG_CALIB_26, 7)),
@@ -222,13 +229,42 @@ class Bme280Sensor:
             bus.write_byte_data(address, REG_CTRL_MEAS, CTRL_MEAS_VALUE)
 
     @classmethod
-    def open(cls, bus_number: int = 1, address: int = 0x76) -> "Bme280Sensor":
-        """The sensor on /dev/i2c-{bus_number} (1 on a Raspberry Pi's GPIO header)."""
+    def open(cls, bus_number: int = 1, address: int = 0x76, *, dev_dir: Path = Path("/dev"),
+             smbus: Callable[[int], Any] | None = None) -> "Bme280Sensor":
+        """The sensor on /dev/i2c-{bus_number} (1 on a Raspberry Pi's GPIO header).
+
+        Every way this fails is one SensorError line saying what to do: no such bus (I2C
+        off, or the wrong bus number), no permission (the i2c group), nothing or something
+        else at the address. `smbus` makes the bus object (default smbus2.SMBus)."""
+        node = dev_dir / f"i2c-{bus_number}"
+        if not node.exists():
+            raise SensorError(f"{node} does not exist: I2C is off (sudo raspi-config nonint do_i2c 0, or "
+                              f"dtparam=i2c_arm=on in /boot/firmware/config.txt, then reboot) or bus {bus_number} "
+                              "is the wrong one (ls /dev/i2c-*)")
+        if smbus is None:
+            try:
+                from smbus2 import SMBus
+            except ImportError as e:
+                raise SensorError("the BME280 needs the smbus2 package (pip install smbus2)") from e
+            smbus = SMBus
         try:
-            from smbus2 import SMBus
-        except ImportError as e:
-            raise SensorError("the BME280 needs the smbus2 package (pip install smbus2)") from e
-        return cls(SMBus(bus_number), address)
+            bus = smbus(bus_number)
+        except PermissionError as e:
+            raise SensorError(f"{node}: {e.strerror} (uid {os.getuid()}; the service user needs group i2c)") from None
+        except OSError as e:
+            raise SensorError(f"{node} cannot be opened: {e.strerror or e}") from None
+        try:
+            return cls(bus, address)
+        except BaseException:
+            close = getattr(bus, "close", None)
+            if close is not None:
+                close()
+            raise
+
+    def close(self) -> None:
+        close = getattr(self.bus, "close", None)
+        if close is not None:
+            close()
 
     def sample(self) -> ThermoHygro:
         # one burst read of all data registers, so the three values belong to one conversion

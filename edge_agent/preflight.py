@@ -8,22 +8,34 @@ files, a pty, a loopback listener and a missing path.
 Checked: the config decodes and is fit to fly (`flight_refusals`); the MAVLink link (a serial
 device exists, is a character device, opens read/write, is not the Pi's Bluetooth UART nor
 the serial console; a UDP/TCP URL parses); the radio fallback's device and signing key; the
-camera opens and gives a frame (or which backend is missing); the station/router endpoints
-accept a TCP connection. There is no I2C sensor section in the config yet, so no I2C check.
+camera opens and gives a frame (or which backend is missing: OpenCV, GStreamer, Picamera2);
+the `[sensors]` BME280 answers on its I2C bus and address and gives a reading; the
+station/router endpoints accept a TCP connection.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import re
 import socket
 import stat
-from collections.abc import Sequence
+import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
-from edge_agent.config import AgentConfig, CameraSection, RadioSection, flight_refusals, load_agent_config
+from edge_agent.config import (
+    AgentConfig,
+    CameraSection,
+    RadioSection,
+    SensorsSection,
+    flight_refusals,
+    load_agent_config,
+)
+from edge_agent.env_sensors import Bme280Sensor, SensorError
 from edge_agent.hardware_id import SERIAL_SOURCES
 from edge_agent.startup import serial_device_of
 from shared.cliutil import OneLineParser, positive_float
@@ -70,6 +82,10 @@ class System:
     cmdline: Path = Path("/proc/cmdline")
     """The kernel command line: `console=serial0,115200` while the serial console is on."""
     serial_sources: Sequence[Path] = field(default=SERIAL_SOURCES)
+    dev: Path = Path("/dev")
+    """Where /dev/i2c-N is looked for."""
+    smbus: Callable[[int], Any] | None = None
+    """Opens I2C bus N (default smbus2.SMBus); tests pass a fake bus."""
 
 
 def _same_device(a: str, b: Path) -> bool:
@@ -182,6 +198,42 @@ def check_camera(c: CameraSection) -> CheckResult:
     return ok("camera", f"{c.source!r} gives frames{f' ({shape})' if shape else ''}")
 
 
+BME280_SETTLE_S = 0.05
+"""The first conversion after configuring takes under 10 ms at x1 oversampling (datasheet 9.1)."""
+
+
+def check_sensors(s: SensorsSection, system: System = System()) -> list[CheckResult]:
+    """The BME280 opens and reads; ArduPilot's WIND is only named (the agent requests it on connect)."""
+    if not s.enabled:
+        return [ok("sensors", "none configured (reports carry no temperature/humidity, and calm wind)")]
+    out: list[CheckResult] = []
+    if s.bme280 is not None:
+        b = s.bme280
+        try:
+            sensor = Bme280Sensor.open(b.bus, b.address, dev_dir=system.dev, smbus=system.smbus)
+        except SensorError as e:
+            out.append(failed("bme280", str(e)))
+        else:
+            try:
+                time.sleep(BME280_SETTLE_S)
+                r = sensor.sample()
+            except SensorError as e:
+                out.append(failed("bme280", str(e)))
+            else:
+                where = f"{system.dev / f'i2c-{b.bus}'} 0x{b.address:02x}"
+                if math.isnan(r.temperature_c):
+                    out.append(warn("bme280", f"{where} answers as a BME280 but has no conversion yet"))
+                else:
+                    out.append(ok("bme280", f"{where}: {r.temperature_c:.1f} degC, {r.humidity_pct:.0f} %RH, "
+                                            f"{r.pressure_pa / 100:.1f} hPa"))
+            finally:
+                sensor.close()
+    if s.wind == "ardupilot":  # the config refuses it without the mavsdk backend
+        out.append(ok("wind", "ArduPilot's WIND estimate, requested at 1 Hz on connect (not probed here; near zero "
+                              "on a copter without EK3_DRAG_BCOEF_X/Y tuned or an airspeed sensor)"))
+    return out
+
+
 def probe_tcp(host: str, port: int, timeout_s: float) -> str | None:
     """None if a TCP connection opens within `timeout_s`, else why not."""
     try:
@@ -237,6 +289,7 @@ def run_checks(config: Path, *, system: System = System(), timeout_s: float = 2.
     out.append(check_vehicle(cfg, system))
     out += check_radio(cfg.radio, system)
     out.append(check_camera(cfg.camera))
+    out += check_sensors(cfg.sensors, system)
     out += check_zenoh(cfg, timeout_s)
     out.append(check_security(cfg))
     return out

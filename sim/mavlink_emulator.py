@@ -105,6 +105,9 @@ _DEFAULT_PERIODS_S: dict[int, float] = {
     mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 0.5,
 }
 
+# Streams off until a SET_MESSAGE_INTERVAL asks for them (ArduPilot's EXTRA3 WIND is often off).
+_ON_REQUEST_IDS = frozenset({mavlink.MAVLINK_MSG_ID_WIND})
+
 # Global frames: AMSL, relative to home, or terrain (flat terrain: terrain == relative).
 _FRAMES_AMSL = {mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_INT}
 _FRAMES_REL = {
@@ -236,6 +239,8 @@ class MavlinkVehicleEmulator:
         self.pump_pwm_on_threshold = pump_pwm_on_threshold
         self.pump_relay = pump_relay
         self.physics_dt_s = physics_dt_s
+        self.wind: tuple[float, float] = (0.0, 0.0)
+        """(direction the wind comes from, deg -180..180; speed m/s) sent as WIND, once requested."""
         self._time_fn = time_fn
         self._model = CopterModel(config or CopterConfig.from_group(self.group), prearm_ok=prearm_ok)
         self._lock = threading.Lock()
@@ -461,7 +466,7 @@ class MavlinkVehicleEmulator:
             elif interval_us == 0:
                 if msg_id in _DEFAULT_PERIODS_S:
                     self._periods_s[msg_id] = _DEFAULT_PERIODS_S[msg_id]
-            elif msg_id in _DEFAULT_PERIODS_S:
+            elif msg_id in _DEFAULT_PERIODS_S or msg_id in _ON_REQUEST_IDS:
                 self._periods_s[msg_id] = interval_us / 1e6
             return CommandResult.ACCEPTED
         if cmd == mavlink.MAV_CMD_REQUEST_MESSAGE:
@@ -594,6 +599,7 @@ class MavlinkVehicleEmulator:
             mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: self._send_gps_raw,
             mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._send_extended_sys_state,
             mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._send_autopilot_version,
+            mavlink.MAVLINK_MSG_ID_WIND: self._send_wind,
         }
         sender = senders.get(msg_id)
         if sender is None:
@@ -607,6 +613,11 @@ class MavlinkVehicleEmulator:
 
     def _boot_ms(self) -> int:
         return int((self._time_fn() - self._t0) * 1000) & 0xFFFFFFFF
+
+    def _send_wind(self) -> None:
+        assert self._mav is not None
+        direction, speed = self.wind
+        self._mav.wind_send(direction, speed, 0.0)
 
     def _send_heartbeat(self) -> None:
         assert self._mav is not None

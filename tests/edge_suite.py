@@ -27,6 +27,7 @@ EDGE_TESTS: tuple[str, ...] = (
     "tests/onboard/test_memory_deny_write_execute.py",
     "tests/onboard/test_preflight.py",
     "tests/onboard/test_sd_notify.py",
+    "tests/onboard/test_sensors_config.py",
     "tests/onboard/test_systemd_unit.py",
     "tests/security/test_radio_signing.py",
     "tests/security/test_zenoh_acl.py",

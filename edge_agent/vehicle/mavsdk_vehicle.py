@@ -87,6 +87,8 @@ _MAVSDK_MODES: dict[str, FlightMode] = {
 }
 
 _MAV_RESULT_NAMES = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPPORTED", 4: "FAILED", 5: "IN_PROGRESS", 6: "CANCELLED"}
+_MAV_CMD_SET_MESSAGE_INTERVAL = 511
+_MSG_ID_WIND = 168  # ardupilotmega.xml: ArduPilot's wind estimate
 
 
 @dataclass
@@ -152,6 +154,7 @@ class MavsdkVehicle:
         pump_off_pwm: int = 1100,
         altitude_tolerance_m: float = 0.5,
         telemetry_rate_hz: float = 10.0,
+        on_wind: Callable[[dict[str, Any]], Any] | None = None,
     ) -> None:
         self.url = url
         self.group = Group(group)
@@ -166,6 +169,9 @@ class MavsdkVehicle:
         self.pump_off_pwm = pump_off_pwm
         self.altitude_tolerance_m = altitude_tolerance_m
         self.telemetry_rate_hz = telemetry_rate_hz
+        self.on_wind = on_wind
+        """Called with the fields of every WIND message (ArduPilot's wind estimate), e.g.
+        `MavlinkWindSource.feed`; None: WIND is neither requested nor followed."""
         self.origin: GeoOrigin | None = None
         self._mavsdk: Any = None
         self._system: Any = None
@@ -357,6 +363,13 @@ class MavsdkVehicle:
         for name, r in zip(("position", "battery", "gps_info", "in_air"), results):
             if isinstance(r, Exception):
                 log.warning("set_rate_%s failed: %s (using the autopilot's stream rates)", name, r)
+        if self.on_wind is not None:
+            # WIND is in ArduPilot's EXTRA3 stream, off or slow on many setups: ask for 1 Hz.
+            try:
+                await self._send_command_long("WIND message interval", _MAV_CMD_SET_MESSAGE_INTERVAL,
+                                              float(_MSG_ID_WIND), 1e6)
+            except VehicleError as e:
+                log.warning("%s (the wind estimate comes at the autopilot's SRn_EXTRA3 rate, if at all)", e)
 
     def _start_streams(self) -> None:
         t, c = self._telemetry, self._cache
@@ -391,6 +404,13 @@ class MavsdkVehicle:
         self._spawn("heading", t.subscribe_heading, set_attr("heading_deg", lambda h: h.heading_deg))
         self._spawn("flight_mode", t.subscribe_flight_mode, set_attr("mavsdk_mode", lambda m: getattr(m, "name", str(m))))
         self._spawn("heartbeat", lambda: self._direct.subscribe_message("HEARTBEAT"), on_heartbeat)
+        on_wind = self.on_wind
+        if on_wind is not None:
+            def on_wind_message(m: Any) -> None:
+                if m.system_id == self._autopilot_sysid:
+                    on_wind(json.loads(m.fields_json))
+
+            self._spawn("wind", lambda: self._direct.subscribe_message("WIND"), on_wind_message)
 
     async def arm(self, timeout_s: float = 10.0) -> None:
         self._require("arm")
