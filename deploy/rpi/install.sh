@@ -5,8 +5,10 @@
 #   sudo deploy/rpi/install.sh
 #
 # What it does: a system user `firefleet` (in `dialout` for the flight controller's UART,
-# `video` for the camera, `i2c` and `gpio` where they exist), /opt/firefleet/venv with
-# `pip install '.[edge]'` (no torch), the example config as /etc/firefleet/agent.example.toml
+# `video` for the camera, `i2c` for the BME280, `gpio` where it exists), /opt/firefleet/venv
+# (made with --system-site-packages, so the Pi camera's python3-picamera2 is importable) with
+# `pip install '.[edge]'` (no torch; plus the `picamera` extra when python3-picamera2 is
+# installed), the example config as /etc/firefleet/agent.example.toml
 # (refreshed on every run; an operator's /etc/firefleet/agent.toml is never written), and
 # the systemd unit firefleet-agent.service, enabled.
 #
@@ -42,11 +44,12 @@ python3 -c 'import sys; sys.exit(0 if (3, 11) <= sys.version_info[:2] <= (3, 13)
   exit 1
 }
 
-# 1. user and directories; i2c and gpio exist only where raspi-config/the Pi packages made them
-groups=dialout,video
-for g in i2c gpio; do
-  getent group "$g" >/dev/null && groups="$groups,$g"
-done
+# 1. user and directories. Raspberry Pi OS's udev rules give /dev/i2c-* to group i2c; the
+# group is made here where it is missing, so the user is always in it. gpio is only joined
+# where the Pi packages made it.
+getent group i2c >/dev/null || groupadd --system i2c
+groups=dialout,video,i2c
+getent group gpio >/dev/null && groups="$groups,gpio"
 if ! id -u firefleet >/dev/null 2>&1; then
   useradd --system --home-dir "$STATE" --shell /usr/sbin/nologin --groups "$groups" firefleet
 else
@@ -55,14 +58,34 @@ fi
 install -d -m 0755 "$PREFIX" "$ETC"
 install -d -m 0750 -o firefleet -g firefleet "$STATE" "$STATE/policies" "$STATE/detector"
 
-# 2. virtual environment with the edge extra only
-[[ -x "$VENV/bin/python" ]] || python3 -m venv "$VENV"
+# 2. virtual environment with the edge extra only. Always --system-site-packages: Picamera2
+# and its libcamera bindings exist only as Debian packages (python3-picamera2), and a venv
+# made without it would have to be rebuilt the day a camera is fitted. The venv's own
+# packages still come first on sys.path, so the pinned versions are the ones imported. An
+# older venv made without the flag is switched over in place (its packages stay).
+if [[ ! -x "$VENV/bin/python" ]] || ! grep -qx 'include-system-site-packages = true' "$VENV/pyvenv.cfg"; then
+  python3 -m venv --system-site-packages "$VENV"
+fi
+extras=edge
+if dpkg-query -W -f='${Status}' python3-picamera2 2>/dev/null | grep -q 'install ok installed'; then
+  extras=edge,picamera  # simplejpeg built for the venv's numpy 2 (pyproject.toml says why)
+fi
 "$VENV/bin/python" -m pip install --quiet --upgrade pip
-"$VENV/bin/python" -m pip install --quiet "$SRC[edge]"
-"$VENV/bin/python" -c 'import importlib.util, sys; import edge_agent.cli; sys.exit(importlib.util.find_spec("torch") is not None)' || {
+"$VENV/bin/python" -m pip install --quiet "$SRC[$extras]"
+# torch in the venv itself (a system python3-torch beside it is not imported by the agent)
+"$VENV/bin/python" -c 'import importlib.util, sys; import edge_agent.cli; s = importlib.util.find_spec("torch"); sys.exit(s is not None and (s.origin or "").startswith(sys.prefix))' || {
   echo "install.sh: torch is installed in $VENV; the edge agent must run without it" >&2
   exit 1
 }
+if [[ "$extras" == *picamera* ]]; then
+  # one line saying why, if picamera2 does not import in the venv (the agent would say the same)
+  "$VENV/bin/python" -c 'import sys
+from edge_agent.perception.picamera2_source import import_picamera2
+try:
+    import_picamera2()
+except Exception as e:
+    sys.exit(f"install.sh: the Pi camera will not work: {e}")' || true
+fi
 # keep a copy of the sources the unit's Documentation= points at
 install -d -m 0755 "$PREFIX/src/deploy"
 install -m 0644 "$SRC/deploy/README.md" "$PREFIX/src/deploy/README.md"
@@ -87,6 +110,8 @@ if [[ -e "$ETC/agent.toml" ]]; then
 else
   cat <<NEXT
 Next:
+  sudo raspi-config nonint do_i2c 0      # a BME280 on I2C ([sensors]); reboot after it
+  sudo apt install -y --no-install-recommends python3-picamera2 && sudo $0   # the Pi camera, if not installed
   sudo cp $ETC/agent.example.toml $ETC/agent.toml
   sudo -e $ETC/agent.toml          # agent.id, zenoh.connect, home, geofence; then delete 'example = true'
   sudo -u firefleet $VENV/bin/firefleet agent check --config $ETC/agent.toml

@@ -97,3 +97,15 @@ def test_install_accepts_python_3_11_to_3_13(version: tuple[int, int], accepted:
     expr = m.group(1).replace("sys.version_info[:2]", repr(version))
     r = subprocess.run(["python3", "-c", expr], timeout=30)
     assert (r.returncode == 0) is accepted
+
+
+def test_install_gives_the_agent_the_pi_camera_and_i2c() -> None:
+    """Issue 12 item 4: the venv sees python3-picamera2 (a Debian package), the user is in i2c."""
+    body = INSTALL.read_text()
+    assert 'python3 -m venv --system-site-packages "$VENV"' in body
+    # an existing venv made without the flag is switched over, not left blind to picamera2
+    assert "grep -qx 'include-system-site-packages = true' \"$VENV/pyvenv.cfg\"" in body
+    assert "groups=dialout,video,i2c" in body and "groupadd --system i2c" in body
+    assert 'extras=edge,picamera' in body and 'pip install --quiet "$SRC[$extras]"' in body
+    pyproject = (ROOT / "pyproject.toml").read_text()
+    assert re.search(r'(?m)^picamera = \[\n  "simplejpeg==[0-9.]+",\n\]', pyproject)
