@@ -36,8 +36,9 @@ log = logging.getLogger(__name__)
 def build_parser(prog: str) -> argparse.ArgumentParser:
     p = OneLineParser(prog=prog, description=(
         "Run the whole two-phase loop at small scale: a ground station and a swarm of virtual "
-        "drones over Zenoh on 127.0.0.1. Writes OUT/summary.json, OUT/fire_final.png, the policy bank "
-        "OUT/bank and the recording OUT/run.mcap; a later run with the same OUT continues learning from that bank."))
+        "drones over Zenoh on 127.0.0.1. Writes OUT/summary.json, OUT/report.html (charts over time against the "
+        "same fire without drones, and the fire map), OUT/fire_final.png, the policy bank OUT/bank and the recording "
+        "OUT/run.mcap; a later run with the same OUT continues learning from that bank."))
     add_scenario_args(p)
     p.add_argument("--out", type=Path, default=Path("runs/demo"), help="output directory (default runs/demo)")
     p.add_argument("--merge", default="weighted", choices=["best", "hybrid", "weighted"], help="trajectory merge strategy (default weighted)")
@@ -69,7 +70,9 @@ class _Progress:
             self.bar.close()
 
 
-def run_demo(args: argparse.Namespace) -> dict:
+def run_demo(args: argparse.Namespace, argv: list[str] | None = None) -> dict:
+    """Run the demo of `args`; `argv` (the command line, if any) goes into the report's header."""
+    started = time.time()
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     scenario = scenario_from_args(args)
@@ -125,32 +128,32 @@ def run_demo(args: argparse.Namespace) -> dict:
         "sim_seconds": res.sim_seconds,
         "wall_seconds": res.wall_seconds,
         "recording": station.recorder.stats.as_dict() if station.recorder is not None else None,
+        "timeline": res.timeline.as_dict(),
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    _write_fire_map(out / "fire_final.png", scenario.fire, swarm_positions)
+    _write_report(out, args, argv, started, summary, res, scenario, swarm_positions)
     return summary
 
 
-def _write_fire_map(path: Path, fire, drones_en_m: "np.ndarray") -> None:
-    """The final fire as a picture: intensity in colour, burnt ground grey, drones white."""
-    import cv2
-    import numpy as np
+def _write_report(out: Path, args: argparse.Namespace, argv: list[str] | None, started: float, summary: dict,
+                  res, scenario, drones_en_m) -> None:
+    """OUT/report.html and OUT/fire_final.png (the report's fire map, legend, scale bar and time included).
 
-    inten = np.flipud(fire.intensity)  # rows go north; images go down
-    img = cv2.applyColorMap((np.clip(inten, 0, 1) * 255).astype(np.uint8), cv2.COLORMAP_HOT)
-    burnt, burnable = np.asarray(fire.burnt, bool), np.asarray(fire.burnable, bool)
-    veg = np.flipud((fire.intensity <= 0) & burnable & ~burnt)
-    fuel = np.clip(np.flipud(np.asarray(fire.fuel_fraction, float)), 0, 1)
-    img[veg] = np.stack([np.full(veg.sum(), 25), (40 + 80 * fuel[veg]).astype(np.uint8), np.full(veg.sum(), 25)], axis=1)
-    img[np.flipud(burnt)] = (90, 90, 90)
-    img[np.flipud(~burnable)] = (160, 90, 30)
-    scale = max(1, 800 // max(fire.shape))
-    img = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
-    if len(drones_en_m):
-        px = (drones_en_m - fire.origin_en_m) / fire.cell_m * scale
-        for x, y in px:
-            cv2.circle(img, (int(x), int(img.shape[0] - y)), 2, (255, 255, 255), -1)
-    cv2.imwrite(str(path), img)
+    The no-drone baseline is the same scenario rebuilt from its config and stepped alone at the
+    run's own sample times (sim.timeline.no_drone_timeline): the fire `--agents 0` would give,
+    for about a millisecond per simulated second, so no second demo is needed."""
+    from firefleet.report.firemap import fire_map
+    from firefleet.report.html import RunInfo, figure_png
+    from firefleet.report.runs import demo_report
+    from sim.timeline import FireSnapshot, no_drone_timeline
+
+    tl = res.timeline
+    baseline = no_drone_timeline(scenario.config, tl.t_s) if res.agents > 0 else None
+    snap = FireSnapshot.of(scenario.fire, res.sim_seconds, drones_en_m)
+    (out / "fire_final.png").write_bytes(figure_png(fire_map(snap, title="fire at the end of the run")))
+    config = {k: v for k, v in vars(args).items() if k not in ("no_progress", "log_level")}
+    info = RunInfo.collect("demo", argv, config, args.seed, started, time.time() - started)
+    demo_report(out / "report.html", info, summary, tl, baseline, snap)
 
 
 def _query_status(t: ZenohTransport, station_id: str, final_round_s: float | None, timeout_s: float) -> StationStatus:
@@ -178,11 +181,11 @@ def main(argv: list[str] | None = None, prog: str = "firefleet demo") -> int:
     except OSError as e:
         return fail(prog, f"--out {args.out}: {e.strerror or e}")
     try:
-        summary = run_demo(args)
+        summary = run_demo(args, argv=sys.argv[1:] if argv is None else argv)
     except (ConfigError, TransportError) as e:
         return fail(prog, e)
     keys_shown = ("agents", "iterations", "fire_area", "water_used_l", "policy_versions", "agents_on_latest_policy",
                   "assignments", "assignment_violations", "messages_dropped", "wall_seconds")
     print(json.dumps({k: summary[k] for k in keys_shown}, indent=2))
-    print(f"summary written to {args.out / 'summary.json'}", file=sys.stderr)
+    print(f"summary written to {args.out / 'summary.json'}, report to {args.out / 'report.html'}", file=sys.stderr)
     return 0

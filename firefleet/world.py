@@ -17,7 +17,6 @@ objects instead of bytes. Nothing here is a second copy of station or agent logi
 from __future__ import annotations
 
 import time
-from collections import defaultdict
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -42,6 +41,8 @@ from sim.threat_reward import ThreatReward, fly_and_spray
 from shared.units import REPORT_PERIOD_S, m2_to_fire_units
 from sim.scenario import Scenario, ScenarioConfig, build_scenario
 from sim.sensors import SimulatedEnvironmentSensor, SimulatedFireSensor
+# returns_by_policy lives beside the timeline (the swarm host needs it too); re-exported here.
+from sim.timeline import Timeline, returns_by_policy, versions_of
 
 STATION_ID = "inproc"
 
@@ -121,6 +122,8 @@ class RunResult:
     """Litres sprayed during this run."""
     area_curve: list[tuple[float, float]] = field(default_factory=list)
     """(sim s, burning fire units) at every report round."""
+    timeline: Timeline = field(default_factory=Timeline)
+    """This run's samples at every report round and at its end (times and water from the run's start)."""
 
 
 class World:
@@ -186,8 +189,9 @@ class World:
     # then the vehicles fly and spray and the fire steps. `run` drives whole ticks with the
     # agents' own policies; `next_decision` / `act` stop in the middle of a deciding tick so
     # that an outside learner (sim.env) chooses the actions, on the very same sequence.
-    def _tick_start(self, curve: list[tuple[float, float]] | None = None) -> bool:
-        """The report round, if due; True if the agents decide on this tick."""
+    def _tick_start(self, curve: list[tuple[float, float]] | None = None, sample=None) -> bool:
+        """The report round, if due; True if the agents decide on this tick. `sample()` is
+        called after the round (the timeline sees the assignments it made)."""
         cfg = self.cfg
         report_due = self._tick % int(round(cfg.report_period_s / cfg.fire_dt_s)) == 0
         if report_due:
@@ -195,6 +199,8 @@ class World:
                 self._report_round()
             if curve is not None:
                 curve.append((self.now_s, m2_to_fire_units(self.fire.burning_area_m2())))
+            if sample is not None:
+                sample()
         return cfg.agents > 0 and self._tick % int(round(cfg.decision_period_s / cfg.fire_dt_s)) == 0
 
     def _tick_end(self) -> None:
@@ -238,14 +244,21 @@ class World:
         steps = int(round(duration_s / cfg.fire_dt_s))
         start_s = self.now_s
         curve: list[tuple[float, float]] = []
+        timeline = Timeline()
+
+        def sample() -> None:
+            timeline.sample(self.now_s - start_s, fire, float(fire.water_applied_l) - water0,
+                            self.runtime.activity_id, versions_of(self.runtime.store))
+
         for k in range(steps):
-            if self._tick_start(curve):
+            if self._tick_start(curve, sample):
                 self.runtime.decide(self.now_s)
             self._tick_end()
             if progress is not None and k % 60 == 0:
                 progress((k + 1) / steps)
             if stop_when_contained and self.contained_s is not None:
                 break
+        sample()
         return RunResult(
             sim_s=self.now_s - start_s,
             wall_s=time.monotonic() - wall0,
@@ -254,6 +267,7 @@ class World:
             burnt_km2=float(self.ever_burning.sum()) * fire.cell_area_m2 / 1e6,
             water_l=float(fire.water_applied_l) - water0,
             area_curve=curve,
+            timeline=timeline,
         )
 
     def end_episode(self, episode: int) -> list[TrajectoryBatch]:
@@ -261,29 +275,6 @@ class World:
         if self.cfg.agents == 0:
             return []
         return self.runtime.end_episode(episode, self.now_s)
-
-
-def returns_by_policy(batches: list[TrajectoryBatch]) -> dict[str, float]:
-    """"group/activity" -> mean over agents of the reward an agent collected on it this episode;
-    "all" -> mean over agents that acted of everything they collected."""
-    from shared.codec import unpack_array
-
-    per_agent: dict[str, dict[str, float]] = defaultdict(lambda: defaultdict(float))
-    for b in batches:
-        if not b.actions.shape or b.actions.shape[0] == 0:
-            continue
-        key = f"{b.group.key}/{b.activity_type.key}"
-        per_agent[key][b.agent_id] += float(unpack_array(b.rewards, "float32", 1).sum())
-    out = {k: float(np.mean(list(v.values()))) for k, v in sorted(per_agent.items())}
-    totals: dict[str, float] = defaultdict(float)
-    for v in per_agent.values():
-        for agent, r in v.items():
-            totals[agent] += r
-    if totals:
-        out["all"] = float(np.mean(list(totals.values())))
-    return out
-
-
 
 
 class StagedPolicies:

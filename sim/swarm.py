@@ -26,16 +26,19 @@ from edge_agent.link import AgentLink
 from edge_agent.policy.store import PolicyStore
 from edge_agent.runtime import AgentRuntime, RuntimeConfig
 from edge_agent.vehicle.simulated import SimulatedVehicleArray
+from shared import codec
 from shared.activities import ActivityType
 from shared.clock import ManualClock
 from shared.groups import Group, fleet_groups
 from shared.ids import swarm_agent_id
+from shared.messages import TrajectoryBatch
 from shared.signing import StationTrust
 from shared.transport import ZenohTransport
 from shared.units import REPORT_PERIOD_S, m2_to_fire_units
 from sim.scenario import Scenario
 from sim.sensors import SimulatedEnvironmentSensor, SimulatedFireSensor
 from sim.threat_reward import ThreatReward, fly_and_spray
+from sim.timeline import Timeline, returns_by_policy
 
 log = logging.getLogger(__name__)
 
@@ -83,6 +86,8 @@ class SwarmResult:
     """New station incarnations seen while waiting for training."""
     episodes_lost: int = 0
     """Episodes the station marked lost (it restarted and the re-send did not reach it)."""
+    timeline: Timeline = field(default_factory=Timeline)
+    """Ground truth at every report round and at the end; returns per iteration (sim.timeline)."""
 
 
 Progress = Callable[[str, float], None]
@@ -167,6 +172,7 @@ class SwarmHost:
         self.episodes.append(episode)
         result.transitions += link.rt.recorder.transitions
         link.send_trajectories(episode, now_s)
+        result.timeline.end_iteration(now_s, self._episode_returns(episode))
         restarts = link.station_restarts
         deadline = time.monotonic() + self.cfg.training_timeout_s
 
@@ -201,6 +207,20 @@ class SwarmHost:
         if not self._wait(holding, self.cfg.station_timeout_s):
             link.fetch_all_latest()
 
+    def _episode_returns(self, episode: int) -> dict[str, float]:
+        """Returns per (group, activity) of what this host just uploaded for `episode`, read back
+        from the link's retention (the bytes the station gets); {} if it was too big to keep."""
+        assert self.link is not None
+        batches = []
+        for _, payload in self.link.retained.unacknowledged():
+            msg = codec.decode(payload)
+            if isinstance(msg, TrajectoryBatch) and msg.episode == episode:
+                batches.append(msg)
+        return returns_by_policy(batches)
+
+    def _sample(self, now_s: float, result: SwarmResult) -> None:
+        result.timeline.sample(now_s, self.sc.fire, result.water_used_l, self.runtime.activity_id, self.store.versions())
+
     # -- the run ---------------------------------------------------------------------------------
     def run(self) -> SwarmResult:
         cfg, fire = self.cfg, self.sc.fire
@@ -215,9 +235,11 @@ class SwarmHost:
         for it in range(cfg.iterations):
             for k in range(steps_per_episode):
                 now = self.clock.now()
+                if self.link is not None and k % report_every == 0:
+                    self._report_round(now, result)
+                if k % report_every == 0:
+                    self._sample(now, result)
                 if self.link is not None:
-                    if k % report_every == 0:
-                        self._report_round(now, result)
                     if k % decide_every == 0:
                         self.runtime.decide(now)
                     sprayed = fly_and_spray(self.vehicles, fire, cfg.fire_dt_s, self.credit)
@@ -232,11 +254,14 @@ class SwarmHost:
             if self.link is not None:
                 self.progress(f"iteration {it + 1}/{cfg.iterations}: station training", (it + 1) / cfg.iterations)
                 self._train_round(self.clock.now(), result)
+            else:
+                result.timeline.end_iteration(self.clock.now(), {})
         if self.link is not None:
             # a last report round so the station sees which policy version every agent runs
             self._report_round(self.clock.now(), result)
             result.assignments_received = self.link.assignments_received
             result.messages_dropped = self.link.drops.total
+        self._sample(self.clock.now(), result)
         result.policy_versions_held = self.store.versions()
         result.sim_seconds = self.clock.now()
         result.wall_seconds = time.monotonic() - wall0
