@@ -1,4 +1,6 @@
-"""`firefleet eval`: arms x held-out scenarios x seeds -> OUT/eval.csv and OUT/eval.md.
+"""`firefleet eval`: arms x held-out scenarios x seeds -> OUT/eval.csv, OUT/eval.md and
+OUT/report.html (the per-arm metrics as charts, and every arm's first episode over time with
+its final fire map).
 
 Example (the table in docs/results.md):
 
@@ -66,8 +68,10 @@ def main(argv: list[str] | None = None, prog: str = "firefleet eval") -> int:
     scenarios = held_out_set(args.sizes, args.hotspots, args.seeds)
     bar = _Progress(not args.no_progress)
     t0 = time.monotonic()
+    started = time.time()
+    firsts = FirstEpisodes(scenarios[0])
     try:
-        rows = evaluate(arms, scenarios, args.agents, args.cap_s, progress=bar)
+        rows = evaluate(arms, scenarios, args.agents, args.cap_s, progress=bar, on_episode=firsts)
     finally:
         bar.close()
     wall = time.monotonic() - t0
@@ -78,9 +82,48 @@ def main(argv: list[str] | None = None, prog: str = "firefleet eval") -> int:
               f"{args.agents} agents, cap {args.cap_s:.0f} s; means with 95 % CIs over seeds; {wall:.0f} s wall.\n\n")
     (args.out / "eval.md").write_text(header + table)
     (args.out / "eval_args.json").write_text(json.dumps({k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()}, indent=1))
+    from firefleet.report.html import RunInfo
+    from firefleet.report.runs import eval_report
+
+    config = {k: v for k, v in vars(args).items() if k not in ("no_progress", "log_level", "adaptation")}
+    info = RunInfo.collect("eval", sys.argv[1:] if argv is None else argv, config, f"held-out v{EVAL_SET_VERSION}",
+                           started, time.time() - started)
+    firsts.add_no_drone_run(args.cap_s)
+    eval_report(args.out / "report.html", info, rows, header + table, firsts.timelines, firsts.maps,
+                f"{firsts.scenario.name} seed {firsts.scenario.seed}")
     print(header + table)
-    print(f"rows in {args.out / 'eval.csv'}", file=sys.stderr)
+    print(f"rows in {args.out / 'eval.csv'}, report in {args.out / 'report.html'}", file=sys.stderr)
     return 0
+
+
+class FirstEpisodes:
+    """The `evaluate` hook that keeps, per arm, the time series and final fire of its episode
+    on one scenario (the first of the set): the report's per-arm curves and maps. Every arm
+    flies the same fire there, and the arm `none` is its no-drone run."""
+
+    def __init__(self, scenario) -> None:
+        self.scenario = scenario
+        self.timelines: dict = {}
+        self.maps: dict = {}
+
+    def __call__(self, arm, sc, world, res) -> None:
+        from sim.timeline import FireSnapshot
+
+        if sc != self.scenario:
+            return
+        self.timelines[arm.name] = res.timeline
+        self.maps[arm.name] = FireSnapshot.of(world.fire, world.now_s, world.vehicles.pos_en)
+
+    def add_no_drone_run(self, cap_s: float) -> None:
+        """Without a `none` arm, the same fire stepped alone to the cap (about a millisecond per
+        simulated second), so the per-arm chart still has its no-drone curve."""
+        from shared.units import REPORT_PERIOD_S
+        from sim.timeline import no_drone_timeline
+
+        if "none" in self.timelines or not self.timelines:
+            return
+        times = [k * REPORT_PERIOD_S for k in range(int(cap_s // REPORT_PERIOD_S) + 1)]
+        self.timelines = {"none": no_drone_timeline(self.scenario.config(), times), **self.timelines}
 
 
 def adaptation_main(args: argparse.Namespace, prog: str) -> int:

@@ -26,7 +26,7 @@ import numpy as np
 from scipy import stats as sstats
 
 from edge_agent.policy.store import PolicyStore
-from firefleet.world import PolicySource, TeacherPolicies, World, WorldConfig, returns_by_policy
+from firefleet.world import PolicySource, RunResult, TeacherPolicies, World, WorldConfig, returns_by_policy
 from ground_station.phase2.bank import PolicyBank
 from shared.activities import ActivityType
 from shared.groups import Group
@@ -142,8 +142,13 @@ class EpisodeMetrics:
         return d
 
 
+EpisodeHook = Callable[["Arm", "EvalScenario", World, RunResult], None]
+"""Called after each episode is flown, before its trajectories are collected (the report keeps
+the time series and the final fire of some episodes this way)."""
+
+
 def run_episode(arm: Arm, policies: PolicySource, sc: EvalScenario, agents: int, cap_s: float,
-                grid_cells: int = 200, wind_shift_deg: float = 0.0) -> EpisodeMetrics:
+                grid_cells: int = 200, wind_shift_deg: float = 0.0, on_episode: EpisodeHook | None = None) -> EpisodeMetrics:
     n = 0 if arm.kind == "none" else agents
     cfg = sc.config(grid_cells)
     if wind_shift_deg:
@@ -151,6 +156,8 @@ def run_episode(arm: Arm, policies: PolicySource, sc: EvalScenario, agents: int,
     world = World(cfg, policies, WorldConfig(agents=n, greedy=arm.greedy, seed=sc.seed))
     initial_km2 = float(world.ever_burning.sum()) * world.fire.cell_area_m2 / 1e6
     res = world.run(cap_s, stop_when_contained=True)
+    if on_episode is not None:
+        on_episode(arm, sc, world, res)
     rets = returns_by_policy(world.end_episode(0))
     return EpisodeMetrics(
         arm=arm.name, scenario=sc.name, seed=sc.seed, agents=n, contained=res.contained_s is not None,
@@ -162,7 +169,8 @@ def run_episode(arm: Arm, policies: PolicySource, sc: EvalScenario, agents: int,
 
 def evaluate(arms: Sequence[Arm], scenarios: Sequence[EvalScenario], agents: int, cap_s: float,
              progress: Callable[[str, float], None] | None = None, grid_cells: int = 200,
-             policies: dict[str, PolicySource] | None = None, wind_shift_deg: float = 0.0) -> list[EpisodeMetrics]:
+             policies: dict[str, PolicySource] | None = None, wind_shift_deg: float = 0.0,
+             on_episode: EpisodeHook | None = None) -> list[EpisodeMetrics]:
     """Every arm on every scenario; `policies` overrides what an arm flies (by arm name)."""
     out: list[EpisodeMetrics] = []
     total = len(arms) * len(scenarios)
@@ -171,7 +179,7 @@ def evaluate(arms: Sequence[Arm], scenarios: Sequence[EvalScenario], agents: int
         for j, sc in enumerate(scenarios):
             if progress is not None:
                 progress(f"{arm.name} {sc.name} seed {sc.seed}", (i * len(scenarios) + j) / total)
-            out.append(run_episode(arm, pol, sc, agents, cap_s, grid_cells, wind_shift_deg))
+            out.append(run_episode(arm, pol, sc, agents, cap_s, grid_cells, wind_shift_deg, on_episode))
     if progress is not None:
         progress("done", 1.0)
     return out

@@ -9,7 +9,9 @@ evaluated on *validation* scenarios (held-out seeds that neither training nor th
 best-scoring snapshot, so selecting it does not bias the test set.
 
 Writes OUT/config.toml (the resolved settings), OUT/bank, OUT/updates.csv (one row per
-policy update), OUT/curve.csv + OUT/curve.png (validation growth over iterations).
+policy update), OUT/curve.csv + OUT/curve.png (validation growth over iterations) and
+OUT/report.html (the curve, returns and versions per iteration, and the last iteration's time
+series against the same fire without drones, with its fire map: firefleet/report/).
 """
 
 from __future__ import annotations
@@ -199,8 +201,13 @@ class TrainResult:
     wall_s: float
 
 
-def train(cfg: TrainConfig, out: Path, progress=None) -> TrainResult:
-    """Run the regime; see the module docstring. Deterministic for (scenario_seed, policy_seed)."""
+def train(cfg: TrainConfig, out: Path, progress=None, argv: list[str] | None = None) -> TrainResult:
+    """Run the regime; see the module docstring. Deterministic for (scenario_seed, policy_seed).
+    `argv` (the command line, if any) goes into the report's header."""
+    from firefleet.report.runs import TrainHistory
+
+    started = time.time()
+    hist = TrainHistory()
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.toml").write_text(to_toml(cfg))
     wall0 = time.monotonic()
@@ -321,6 +328,11 @@ def train(cfg: TrainConfig, out: Path, progress=None) -> TrainResult:
                 updates.append({"iteration": it, "policy": key, "version": r.manifest.version,
                                 "train_return": rets.get(key, float("nan")),
                                 **{k: v for k, v in r.stats.items() if isinstance(v, float)}})
+        hist.returns.append(rets)
+        hist.newest.append(dict(newest))
+        hist.served.append(bank.served_versions())
+        if it == cfg.iterations - 1:
+            _keep_last_episode(hist, world, res, rets)
         log.info("iteration %d: burning %.3f fu, burnt %.3f km2, returns %s", it, res.burning_fu, res.burnt_km2, rets)
         if cfg.eval_every and (it + 1) == cfg.shift_at:
             say(f"iteration {it + 1}/{cfg.iterations}: validating before and after the wind shift", (it + 0.9) / cfg.iterations)
@@ -342,8 +354,30 @@ def train(cfg: TrainConfig, out: Path, progress=None) -> TrainResult:
     if curve:
         plot_curve(curve, out / "curve.png", f"{cfg.algorithm}, {cfg.merge}-N, reward {cfg.reward_region}, {cfg.agents} agents, "
                    f"{len(vset)} validation fires")
+    from firefleet.report.html import RunInfo
+    from firefleet.report.runs import train_report
+
+    info = RunInfo.collect("train", argv, msgspec.structs.asdict(cfg), f"scenario {cfg.scenario_seed}, policy {cfg.policy_seed}",
+                           started, time.time() - started)
+    train_report(out / "report.html", info, curve, out / "curve.png" if curve else None, updates, hist)
     say("done", 1.0)
     return TrainResult(curve, updates, bank.root, bank.served_versions(), time.monotonic() - wall0)
+
+
+def _keep_last_episode(hist, world: World, res, rets: dict[str, float]) -> None:
+    """The last iteration's time series, its no-drone baseline and its final fire, for the report.
+
+    The baseline is the world's scenario rebuilt and stepped alone up to the end of this
+    iteration (with mode = "continue" that covers every iteration before it), sampled at the
+    run's own times, then cut to this iteration's window."""
+    from sim.timeline import FireSnapshot, no_drone_timeline
+
+    tl = res.timeline
+    tl.end_iteration(res.sim_s, rets)
+    start = world.now_s - res.sim_s
+    hist.last = tl
+    hist.last_baseline = no_drone_timeline(world.sc.config, [start + t for t in tl.t_s]).window(start, world.now_s)
+    hist.last_map = FireSnapshot.of(world.fire, world.now_s, world.vehicles.pos_en)
 
 
 def _write_rows(path: Path, rows: list[dict]) -> None:
@@ -391,6 +425,7 @@ def plot_curve(curve: list[dict], path: Path, title: str) -> None:
     for a in (ax, bx):
         a.grid(alpha=0.3)
         a.legend(fontsize=8)
+        a.xaxis.get_major_locator().set_params(integer=True)  # iterations are whole numbers
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     fig.savefig(path)
@@ -433,10 +468,11 @@ def main(argv: list[str] | None = None, prog: str = "firefleet train") -> int:
 
     bar = _Progress(not args.no_progress)
     try:
-        res = train(cfg, args.out, progress=bar)
+        res = train(cfg, args.out, progress=bar, argv=sys.argv[1:] if argv is None else argv)
     finally:
         bar.close()
     print(json.dumps({"served": res.served, "wall_s": round(res.wall_s, 1), "curve": [
         {k: c[k] for k in ("iteration", "growth_km2", "growth_lo", "growth_hi")} for c in res.curve]}, indent=1))
-    print(f"bank in {res.bank_dir}; curve in {args.out / 'curve.csv'} and {args.out / 'curve.png'}", file=sys.stderr)
+    print(f"bank in {res.bank_dir}; curve in {args.out / 'curve.csv'} and {args.out / 'curve.png'}; "
+          f"report in {args.out / 'report.html'}", file=sys.stderr)
     return 0

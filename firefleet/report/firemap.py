@@ -58,30 +58,54 @@ def _fire_norm() -> colors.Normalize:
     return colors.Normalize(vmin=BURNING_THRESHOLD - 0.25, vmax=1.0, clip=True)
 
 
+def view_box(snap: FireSnapshot, pad: float = 0.35, min_frac: float = 0.3) -> tuple[float, float, float, float]:
+    """(x0, y0, side, side) in km: the square around what burnt, burns and flies, padded, at
+    least `min_frac` of the raster; the whole raster when that is most of it. A small fire on
+    a large raster is otherwise a few pixels in a field of green."""
+    rows, cols = snap.intensity.shape
+    x0, y0 = snap.origin_en_m[0] / 1000.0, snap.origin_en_m[1] / 1000.0
+    w, h = cols * snap.cell_m / 1000.0, rows * snap.cell_m / 1000.0
+    r, c = np.nonzero((snap.intensity > BURNING_THRESHOLD) | snap.burnt)
+    xs = list(x0 + (c + 0.5) * snap.cell_m / 1000.0) + list(snap.drones_en_m[:, 0] / 1000.0)
+    ys = list(y0 + (r + 0.5) * snap.cell_m / 1000.0) + list(snap.drones_en_m[:, 1] / 1000.0)
+    if not xs:
+        return x0, y0, w, h
+    side = max(max(xs) - min(xs), max(ys) - min(ys)) * (1 + 2 * pad)
+    side = max(side, min_frac * max(w, h))
+    if side >= 0.8 * max(w, h):
+        return x0, y0, w, h
+    cx, cy = (max(xs) + min(xs)) / 2, (max(ys) + min(ys)) / 2
+    vx = min(max(cx - side / 2, x0), x0 + w - side)
+    vy = min(max(cy - side / 2, y0), y0 + h - side)
+    return vx, vy, side, side
+
+
 def fire_map(snap: FireSnapshot, title: str = "fire map") -> Figure:
     rows, cols = snap.intensity.shape
     x0, y0 = snap.origin_en_m[0] / 1000.0, snap.origin_en_m[1] / 1000.0
     w, h = cols * snap.cell_m / 1000.0, rows * snap.cell_m / 1000.0
+    vx, vy, vw, vh = view_box(snap)
     fig = Figure(figsize=(9.0, 7.2), dpi=100, layout="constrained")
     ax = fig.subplots()
     ax.imshow(fire_rgb(snap), origin="lower", extent=(x0, x0 + w, y0, y0 + h), interpolation="nearest")
     if len(snap.drones_en_m):
         ax.scatter(snap.drones_en_m[:, 0] / 1000.0, snap.drones_en_m[:, 1] / 1000.0, s=9, c="white",
                    edgecolors="black", linewidths=0.4, zorder=3)
-    ax.set_xlim(x0, x0 + w)
-    ax.set_ylim(y0, y0 + h)
+    ax.set_xlim(vx, vx + vw)
+    ax.set_ylim(vy, vy + vh)
     ax.set_xlabel("east, km")
     ax.set_ylabel("north, km")
     ax.set_aspect("equal")
     when = format_sim_time(snap.t_s)
-    ax.set_title(f"{title} at t = {when} (simulated)", fontsize=11)
+    zoom = "" if (vw, vh) == (w, h) else f"\n(zoomed to {vw:.1f} km of the {w:.1f} km map)"
+    ax.set_title(f"{title} at t = {when} (simulated){zoom}", fontsize=11)
     # the time on the map itself too, so a cropped screenshot still says when it is
     ax.text(0.02, 0.97, f"t = {when}", transform=ax.transAxes, ha="left", va="top", fontsize=10,
             bbox={"boxstyle": "round", "facecolor": "white", "alpha": 0.85})
-    length = nice_length_km(w)
+    length = nice_length_km(vw)
     label = f"{length:g} km" if length >= 1 else f"{length * 1000:g} m"
     ax.add_artist(AnchoredSizeBar(ax.transData, length, label, "lower right", pad=0.6, sep=4, color="black",
-                                  frameon=True, size_vertical=h / 150.0))
+                                  frameon=True, size_vertical=vh / 150.0))
     burning = int((snap.intensity > BURNING_THRESHOLD).sum())
     area_km2 = burning * snap.cell_m**2 / 1e6
     handles = [Patch(facecolor=(0.3, 0.55, 0.15), label="vegetation (darker: more fuel)"),

@@ -32,6 +32,16 @@ def line_style(key: str) -> dict:
     return {"color": _GROUP_COLOURS.get(g, "grey"), "linestyle": _ACTIVITY_DASH.get(a, "-.")}
 
 
+def _integer_y(ax, values: Sequence[float]) -> None:
+    """Whole-number ticks with half a version of room, also when every line is on one version."""
+    from matplotlib.ticker import MaxNLocator
+
+    vals = [v for v in values if math.isfinite(v)]
+    if vals:
+        ax.set_ylim(min(vals) - 0.5, max(vals) + 0.5)
+    ax.yaxis.set_major_locator(MaxNLocator(integer=True))
+
+
 def _minutes(ts: Sequence[float]) -> list[float]:
     return [t / 60.0 for t in ts]
 
@@ -95,7 +105,7 @@ def returns_per_line(returns: Sequence[dict[str, float]], x: Sequence[int | str]
         for j, (it, r) in enumerate(zip(x, returns)):
             vals = [r.get(k, math.nan) for k in keys]
             pos = [i - 0.4 + width * (j + 0.5) for i in range(len(keys))]
-            label = it if isinstance(it, str) else f"{xlabel.split(' ')[0]} {it}"
+            label = it if isinstance(it, str) else f"iteration {it}"
             ax.bar(pos, vals, width=width * 0.95, label=label, alpha=0.85)
         ax.set_xticks(range(len(keys)), keys, fontsize=8)
         ax.set_xlabel("policy line (group/activity); all = per agent over every line")
@@ -104,6 +114,8 @@ def returns_per_line(returns: Sequence[dict[str, float]], x: Sequence[int | str]
         for k in keys:
             ax.plot(x, [r.get(k, math.nan) for r in returns], marker="." if len(x) < 40 else None, label=k, **line_style(k))
         ax.set_xlabel(xlabel)
+        if all(isinstance(v, int) for v in x):
+            ax.xaxis.get_major_locator().set_params(integer=True)
     ax.set_ylabel("return per agent (sum of rewards)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, ncols=4 if len(keys) > 4 else 1, loc="best")
@@ -127,28 +139,34 @@ def versions_over_time(tl: Timeline) -> Figure:
     _iteration_marks(ax, tl)
     ax.set_xlabel("simulated time, min")
     ax.set_ylabel("policy version flown")
-    ax.yaxis.get_major_locator().set_params(integer=True)
+    _integer_y(ax, [float(x) for v in tl.versions for x in v.values()])
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, ncols=3, loc="upper left")
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))  # outside: the lines fill the top
     ax.set_title("policy versions over time (lines offset slightly to stay apart)", fontsize=10)
     return fig
 
 
-def versions_over_iterations(iterations: Sequence[int], versions: Sequence[dict[str, int]], served: Sequence[dict[str, int]] | None = None) -> Figure:
+def versions_over_iterations(iterations: Sequence[int], versions: Sequence[dict[str, int]],
+                             served: Sequence[dict[str, int]] | None = None) -> Figure:
+    """Per line: the newest version after each iteration (line) and the one the bank served (crosses)."""
     fig, (ax,) = new_figure(height_in=3.0)
     keys = [k for k in LINES if any(k in v for v in versions)]
     for n, k in enumerate(keys):
         off = 0.04 * (n - len(keys) / 2)
-        ax.step(iterations, [v.get(k, math.nan) + off for v in versions], where="post", label=f"{k} newest", **line_style(k))
+        ax.plot(iterations, [v.get(k, math.nan) + off for v in versions], marker="o", markersize=3,
+                drawstyle="steps-post", label=k, **line_style(k))
         if served is not None:
-            ax.plot(iterations, [v.get(k, math.nan) + off for v in served], marker="o", markersize=3, linestyle="none",
-                    color=line_style(k)["color"], label=f"{k} served" if n == 0 else None)
+            ax.plot(iterations, [v.get(k, math.nan) + off for v in served], marker="x", markersize=5, linestyle="none",
+                    color=line_style(k)["color"])
+    if served is not None:
+        ax.plot([], [], marker="x", linestyle="none", color="black", label="served by the bank")
     ax.set_xlabel("training iteration")
     ax.set_ylabel("policy version")
-    ax.yaxis.get_major_locator().set_params(integer=True)
+    ax.xaxis.get_major_locator().set_params(integer=True)
+    _integer_y(ax, [float(x) for v in [*versions, *(served or [])] for x in v.values()])
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, ncols=3, loc="upper left")
-    ax.set_title("policy versions over training (newest after each iteration; dots: served)", fontsize=10)
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    ax.set_title("policy versions over training (newest after each iteration; crosses: served)", fontsize=10)
     return fig
 
 
@@ -176,12 +194,19 @@ def arm_bars(arms: Sequence[str], metrics: Sequence[tuple[str, str, Sequence]]) 
         err = [[max(0.0, c.mean - c.lo) if math.isfinite(c.lo) else 0.0 for c in cis],
                [max(0.0, c.hi - c.mean) if math.isfinite(c.hi) else 0.0 for c in cis]]
         ax.bar(range(len(arms)), means, yerr=err, capsize=4, color=[f"C{i}" for i in range(len(arms))],
-               label="mean; bar = 95 % CI")
+               label="mean over seeds; whisker: 95 % CI")
         ax.set_xticks(range(len(arms)), arms, rotation=20, ha="right", fontsize=8)
         ax.set_ylabel(ylabel)
         ax.set_title(title, fontsize=10)
         ax.grid(alpha=0.3, axis="y")
-        ax.legend(fontsize=7, loc="best")
+        # headroom above the tallest whisker, so the legend sits clear of the bars
+        tops = [m + e for m, e in zip(means, err[1]) if math.isfinite(m)]
+        lows = [min(0.0, m - e) for m, e in zip(means, err[0]) if math.isfinite(m)]
+        if tops:
+            top = max(max(tops), 0.0)
+            bottom = min(lows)
+            ax.set_ylim(bottom, top + 0.35 * (top - bottom or 1.0))
+        ax.legend(fontsize=7, loc="upper center")
     return fig
 
 

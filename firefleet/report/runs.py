@@ -26,12 +26,17 @@ SECTION_CURVE = "Learning curve"
 SECTION_ARMS = "Metrics per arm"
 
 
+def _ci(lo: float, hi: float) -> str:
+    return f"[{lo:.4g}, {hi:.4g}]" if math.isfinite(lo) and math.isfinite(hi) else "— (one seed)"
+
+
 def _change_pct(with_: float, without: float) -> float:
     return 100.0 * (with_ - without) / without if without else math.nan
 
 
 def _episode_sections(rep: HtmlReport, tl: Timeline, baseline: Timeline | None, snap: FireSnapshot | None,
-                      returns: Sequence[dict[str, float]] | None = None, what: str = "the run") -> None:
+                      returns: Sequence[dict[str, float]] | None = None, returns_x: Sequence[int] | None = None,
+                      what: str = "the run") -> None:
     """The time-series sections shared by the demo and the train report's last episode."""
     rep.section(SECTION_FIRE)
     rep.figure(plots.fire_over_time(tl, baseline),
@@ -40,7 +45,7 @@ def _episode_sections(rep: HtmlReport, tl: Timeline, baseline: Timeline | None, 
     rep.section(SECTION_WATER)
     rep.figure(plots.water_over_time(tl), f"Litres sprayed by the fleet since the start of {what}.")
     rep.section(SECTION_RETURNS)
-    rep.figure(plots.returns_per_line(returns if returns is not None else tl.returns),
+    rep.figure(plots.returns_per_line(returns if returns is not None else tl.returns, x=returns_x),
                "Mean over agents of the reward each collected on a (group, activity) line in an iteration, from the "
                "trajectories the agents uploaded; 'all' sums every line per agent.")
     rep.section(SECTION_VERSIONS)
@@ -100,7 +105,7 @@ def train_report(path: Path, info: RunInfo, curve: list[dict], curve_png: Path |
                                            "the first validation (OUT/curve.png, from OUT/curve.csv).")
     if curve:
         rep.table(["iteration", "growth, km²", "95 % CI", "change vs first, %", "water, L", "fleet return"],
-                  [[c["iteration"], c["growth_km2"], f"[{c['growth_lo']:.4g}, {c['growth_hi']:.4g}]", c["change_pct"],
+                  [[c["iteration"], c["growth_km2"], _ci(c["growth_lo"], c["growth_hi"]), c["change_pct"],
                     c["water_l"], c["fleet_return"]] for c in curve])
     else:
         rep.paragraph("no validation (eval_every = 0)")
@@ -114,7 +119,7 @@ def train_report(path: Path, info: RunInfo, curve: list[dict], curve_png: Path |
     if hist.last is not None:
         rep.paragraph(f"The sections below are the last training iteration ({len(hist.returns)}).")
         _episode_sections(rep, hist.last, hist.last_baseline, hist.last_map, returns=hist.returns[-1:],
-                          what="the last training iteration")
+                          returns_x=[len(hist.returns)], what="the last training iteration")
     return rep.write(path)
 
 
