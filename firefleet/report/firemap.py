@@ -116,7 +116,8 @@ def fire_map(snap: FireSnapshot, title: str = "fire map") -> Figure:
     if len(snap.drones_en_m):
         handles.append(Line2D([], [], marker="o", linestyle="none", markerfacecolor="white", markeredgecolor="black",
                               label=f"drone ({len(snap.drones_en_m)})"))
-    ax.legend(handles=handles, loc="upper right", fontsize=8, framealpha=0.9)
+    # below the map, so that it hides none of it
+    ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.09), ncols=3, fontsize=8, frameon=False)
     bar = fig.colorbar(cm.ScalarMappable(norm=colors.Normalize(BURNING_THRESHOLD, 1.0),
                                          cmap=_truncated_cmap()), ax=ax, shrink=0.8)
     bar.set_label("fire intensity of burning cells (normalised, 0..1)")

@@ -103,7 +103,7 @@ def fmt(v: Any) -> str:
     if isinstance(v, float):
         if v != v:  # NaN
             return "—"
-        return f"{v:.4g}"
+        return f"{v:.0f}" if abs(v) >= 1000 else f"{v:.4g}"  # litres as 18835, not 1.884e+04
     return str(v)
 
 

@@ -118,7 +118,7 @@ def returns_per_line(returns: Sequence[dict[str, float]], x: Sequence[int | str]
             ax.xaxis.get_major_locator().set_params(integer=True)
     ax.set_ylabel("return per agent (sum of rewards)")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, ncols=4 if len(keys) > 4 else 1, loc="best")
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))  # outside: bars and lines fill the axes
     ax.set_title("returns per (group, activity)", fontsize=10)
     return fig
 
