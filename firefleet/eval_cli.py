@@ -15,8 +15,14 @@ import logging
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from firefleet.evaluate import EVAL_SET_VERSION, FIRE_SIZES_FU, HOTSPOT_COUNTS, Arm, evaluate, held_out_set, markdown_table, write_csv
+from firefleet.evaluate import (EVAL_SET_VERSION, FIRE_SIZES_FU, HOTSPOT_COUNTS, Arm, EvalScenario, evaluate, held_out_set,
+                                markdown_table, write_csv)
+
+if TYPE_CHECKING:  # annotations only: the report's types, without importing them at start
+    from firefleet.world import RunResult, World
+    from sim.timeline import FireSnapshot, Timeline
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
@@ -101,12 +107,12 @@ class FirstEpisodes:
     on one scenario (the first of the set): the report's per-arm curves and maps. Every arm
     flies the same fire there, and the arm `none` is its no-drone run."""
 
-    def __init__(self, scenario) -> None:
+    def __init__(self, scenario: EvalScenario) -> None:
         self.scenario = scenario
-        self.timelines: dict = {}
-        self.maps: dict = {}
+        self.timelines: dict[str, Timeline] = {}
+        self.maps: dict[str, FireSnapshot] = {}
 
-    def __call__(self, arm, sc, world, res) -> None:
+    def __call__(self, arm: Arm, sc: EvalScenario, world: World, res: RunResult) -> None:
         from sim.timeline import FireSnapshot
 
         if sc != self.scenario:
