@@ -114,11 +114,11 @@ def measure_rounds(station, ag_t, agents, rounds: int, period_s: float, first_ro
         t_round = time.monotonic()  # the period includes feeding the station's next episode
         if while_fn is not None:
             while_fn()
-        before = station.stats.rounds_planned
+        before = station.stats.planning_passes
         for k, p in reports(agents, sent_s, rng):
             ag_t.put(k, p, keys.QOS_REPORT)
         t_sent = time.monotonic()
-        while station.stats.rounds_planned == before and time.monotonic() - t_sent < 30:
+        while station.stats.planning_passes == before and time.monotonic() - t_sent < 30:
             time.sleep(0.001)
         t_plan = time.monotonic()
         lat.append(t_plan - t_sent)

@@ -32,6 +32,9 @@ from sim.swarm import SwarmHost
 
 log = logging.getLogger(__name__)
 
+DEMO_PLAN_PERIOD_S = 0.1
+"""The demo station's planning period (wall seconds): about a simulated second at the swarm's pace."""
+
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
     p = OneLineParser(prog=prog, description=(
@@ -79,8 +82,10 @@ def run_demo(args: argparse.Namespace) -> dict:
     record = None if getattr(args, "no_record", False) else (getattr(args, "record", None) or out / "run.mcap")
     recording = RecordingConfig(path=str(record), overwrite=True, origin_lat_deg=SITL_HOME.lat_deg,
                                 origin_lon_deg=SITL_HOME.lon_deg, origin_amsl_m=SITL_HOME.amsl_m) if record else RecordingConfig()
+    # The swarm runs faster than real time and waits for each round's plan: a short planning
+    # period (wall clock) keeps that wait short; its rounds are planned whole, once each.
     scfg = StationConfig(bank_dir=str(out / "bank"), map_size_m=scenario.extent_m, map_cell_m=scenario.config.cell_m,
-                         merge=args.merge, seed=args.seed, recording=recording)
+                         merge=args.merge, seed=args.seed, recording=recording, plan_period_s=DEMO_PLAN_PERIOD_S)
     initial_area = scenario.fire.burning_area_m2() / 1e6
     stop = threading.Event()
     progress = _Progress(not args.no_progress)

@@ -94,8 +94,20 @@ class StationConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     """Trajectory merge strategy: best | hybrid | weighted (Best-N, Hybrid-N, Weighted-N)."""
     merge_n: int | None = None
     """N of the merge strategy; default a quarter of the reporting agents."""
+    plan_period_s: float = 1.0
+    """The planning period, seconds of the station's planning clock (monotonic wall time for
+    `firefleet ground`): at most one plan per period, made as soon as the period has news (a
+    report not planned yet), from the latest report of every agent; a period without news
+    plans nothing (`ground_station.phase1.periodic`). A plan of 3000 agents costs about 0.5 s
+    of CPU on a 2-core station: raise it for a large fleet of real drones (their reports come
+    every 15 s anyway); a simulated swarm faster than real time wants it short (the demo: 0.1)."""
+    report_fresh_s: float = 30.0
+    """An agent whose latest report arrived longer ago than this (planning clock) is left out
+    of the plans as stale (2 report periods); presence removes it after `agent_expiry_s`."""
     round_timeout_s: float = 3.0
-    """Wall seconds to wait for the rest of a report round before planning with what came."""
+    """A host speaking for several agents (a swarm host) reports them with one time; while only
+    part of such a round has arrived, its new reports are held out of the plans, at most this
+    many seconds of the planning clock, so the round is planned whole. A drone is never held."""
     episode_timeout_s: float = 30.0
     """Wall seconds to wait for missing trajectory uploads before training with what came."""
     status_period_s: float = 0.5
@@ -186,7 +198,8 @@ def load_station_config(path: Path | None, overrides: dict | None = None) -> Sta
     if cfg.kappa < 1 or cfg.map_cell_m <= 0 or cfg.map_size_m < cfg.map_cell_m:
         raise ConfigError(f"station config {path or '(defaults)'}: need kappa >= 1 and 0 < map_cell_m <= map_size_m")
     src = f"station config {path or '(defaults)'}"
-    for name in ("round_timeout_s", "episode_timeout_s", "status_period_s", "agent_expiry_s", "map_size_m", "map_cell_m"):
+    for name in ("plan_period_s", "report_fresh_s", "round_timeout_s", "episode_timeout_s", "status_period_s",
+                 "agent_expiry_s", "map_size_m", "map_cell_m"):
         v = getattr(cfg, name)
         if not (math.isfinite(v) and v > 0):
             raise ConfigError(f"{src}: `{name}` must be a finite number > 0, got {v}")

@@ -1,8 +1,14 @@
 """The ground station service: phase 1 (refocus) and phase 2 (refine) over Zenoh.
 
 One loop, one thread owns all state; Zenoh threads only queue payloads into inboxes.
-- Every report round (the agents' 15 s reports) is fused into the fire map, decomposed
-  into activities and assigned (phase 1); assignments go to every known agent.
+- Every report is fused into the fire map as it arrives. Planning (phase 1: decompose into
+  activities, assign) keeps the station's own period: every `plan_period_s` of its planning
+  clock (injected; monotonic wall time by default) that brought news, one plan from the
+  latest report of every agent (stale ones, older than `report_fresh_s`, left out), sent to
+  every agent planned (`phase1.periodic`: nothing waits for a "round" to be complete; a swarm
+  host's round stays whole, held at most `round_timeout_s`; a late report goes into the next
+  plan). Each assignment answers its agent's report (`Assignment.round_s` = that report's
+  `sent_s`, the agent's own clock).
 - Every episode's trajectory uploads are merged per (group, activity) and the policy is
   updated with PPO, exported to ONNX, stored in the bank and announced (phase 2). The
   updates run on the training worker's thread (`phase2.worker`), never on this loop, so
@@ -30,8 +36,8 @@ against the caps of `shared.limits`; the inboxes are bounded (reports drop the o
 trajectories the newest, counted as "<kind>/inbox_full"); an agent contributes at most
 `limits.MAX_TRANSITIONS_PER_AGENT_EPISODE` transitions to an episode. A round or an
 update that raises is logged, counted ("round/failed", "episode/failed") and skipped.
-Rounds wait only for agents that did not miss the previous round (a ghost id delays at
-most one round). Presence is per host process (`ground_station.presence`): one liveliness
+A host round released without some of its members does not wait for them again until they
+report (a ghost id delays its host's round at most once). Presence is per host process (`ground_station.presence`): one liveliness
 token per swarm host or drone; its agents are known from their statuses and reports (each
 names its `host_id`), all leave the fleet when the token goes, and one that stops reporting
 while its host lives leaves after `agent_expiry_s` of its host's clock (wall clock for a drone).
@@ -72,6 +78,7 @@ from ground_station.phase1.assign import LsapDistributor
 from ground_station.presence import HostPresence
 from ground_station.phase1.decompose import DecomposeConfig
 from ground_station.phase1.fusion import FireMap
+from ground_station.phase1.periodic import PeriodicConfig, PeriodicPlanner, PlanInput
 from ground_station.phase1.planner import plan_round
 from ground_station.phase2.bank import PolicyBank, bank_key
 from ground_station.phase2.budget import UpdateBudget
@@ -86,9 +93,10 @@ from ground_station.phase2.seeder import BankSeeder, SeedingResult
 from ground_station.phase2.rollout import PROMOTE, REJECT, StagedCandidate, cohort, judge
 from ground_station.phase2.similarity import PolicyMatcher
 from ground_station.phase2.worker import EpisodeOutcome, TrainingJob, TrainingWorker
+from ground_station.loop_stats import CycleStats
 from shared import codec, keys, limits
 from shared.activities import ActivityType
-from shared.clock import Clock
+from shared.clock import Clock, WallClock
 from shared.signing import StationSigner, load_or_create_signer
 from shared.errors import BadMessage, ConfigError
 from shared.groups import Group
@@ -112,12 +120,6 @@ log = logging.getLogger(__name__)
 
 
 @dataclass
-class _Round:
-    first_wall_s: float
-    reporters: set[str] = field(default_factory=set)
-
-
-@dataclass
 class _Episode:
     first_wall_s: float
     batches: list[TrajectoryBatch] = field(default_factory=list)
@@ -130,7 +132,8 @@ class _Episode:
 
 @dataclass
 class StationStats:
-    rounds_planned: int = 0
+    planning_passes: int = 0
+    """Plans made and sent (the planner's own counters: `Station.planner.counters`)."""
     assignments_sent: int = 0
     assignment_violations: int = 0
     violations_by_kind: dict[str, int] = field(default_factory=lambda: defaultdict(int))
@@ -156,11 +159,15 @@ def station_signer(cfg: StationConfig) -> StationSigner:
 
 class Station:
     def __init__(self, cfg: StationConfig, transport: ZenohTransport, clock: Clock,
-                 signer: StationSigner | None = None, background_seeding: bool = False) -> None:
-        """`background_seeding`: a bank that lacks seed policies is seeded on a thread while the
+                 signer: StationSigner | None = None, background_seeding: bool = False,
+                 plan_clock: Clock | None = None) -> None:
+        """`clock` stamps what the station sends. `plan_clock` paces planning (`plan_period_s`,
+        `report_fresh_s`, `round_timeout_s` are seconds of it); None: the monotonic wall clock.
+        `background_seeding`: a bank that lacks seed policies is seeded on a thread while the
         station already serves (`phase2.seeder`; what `firefleet ground` does); else here,
         before the constructor returns (in-process hosts that need the policies from the start)."""
         self.cfg = cfg
+        self.plan_clock: Clock = plan_clock if plan_clock is not None else WallClock()
         self.signer = signer if signer is not None else station_signer(cfg)
         self._signed_manifests: dict[tuple[str, int], object] = {}
         self._sign_lock = threading.Lock()
@@ -214,16 +221,19 @@ class Station:
         self.firemap = FireMap(cfg.map_origin_east_m, cfg.map_origin_north_m, cfg.map_cell_m, (n_cells, n_cells))
         self.distributor = LsapDistributor()
         self.decompose_cfg = DecomposeConfig()
-        self.fleet: dict[str, SensorReport] = {}
         self.presence = HostPresence(cfg.agent_expiry_s)
+        self.planner = PeriodicPlanner(PeriodicConfig(cfg.plan_period_s, cfg.report_fresh_s, cfg.round_timeout_s),
+                                       members=self._host_members)
+        self.fleet: dict[str, SensorReport] = self.planner.latest
+        """Agent -> its latest report (the patch fused and stripped); the planner's."""
         self.previous: dict[str, str] = {}
-        self._rounds: dict[float, _Round] = {}
+        self.cycles = CycleStats()
+        """Durations of the loop's steps, apart while an update trains (`loop_stats`)."""
+        self._queue_full_logged: set[int] = set()
         self._episodes: dict[int, _Episode] = {}
         self._round_s = -1.0
         self._seq = 0
         self._blob_cache: dict[tuple[str, int], bytes] = {}
-        self._lagging: set[str] = set()
-        """Agents that missed the last round planned: later rounds do not wait for them."""
         self._failures_logged: set[str] = set()
         self.reports_in = transport.inbox(keys.ALL_REPORTS, Inbox(
             limits.REPORT_INBOX_MAX_MESSAGES, limits.REPORT_INBOX_MAX_BYTES, "drop_oldest",
@@ -329,10 +339,13 @@ class Station:
             self.stats.agents_departed += 1
 
     def _forget(self, aid: str) -> None:
-        self.fleet.pop(aid, None)
+        self.planner.forget(aid)
         self.previous.pop(aid, None)
         self.presence.forget(aid)
-        self._lagging.discard(aid)
+
+    def _host_members(self, host: str) -> set[str]:
+        """The agents a live host carries (what its round waits for); empty for a host without a token."""
+        return set(self.presence.members.get(host, ())) if self.presence.is_alive(host) else set()
 
     def _expire_silent(self) -> None:
         """Agents that stopped reporting while their host lives leave the fleet (`HostPresence.stale`)."""
@@ -488,14 +501,7 @@ class Station:
                 continue
             self.presence.heard(rep.agent_id, host, rep.sent_s)
             # The fleet keeps what planning needs, not the patch (it is fused into the map).
-            self.fleet[rep.agent_id] = msgspec.structs.replace(rep, fire=None, detections=[])
-            self._lagging.discard(rep.agent_id)
-            rnd = self._rounds.get(rep.sent_s)
-            if rnd is None:
-                if len(self._rounds) >= limits.MAX_PENDING_ROUNDS:
-                    self._plan_safely(min(self._rounds), complete=False)
-                rnd = self._rounds[rep.sent_s] = _Round(time.monotonic())
-            rnd.reporters.add(rep.agent_id)
+            self.planner.offer(msgspec.structs.replace(rep, fire=None, detections=[]), host, self.plan_clock.now())
 
     def _ingest_trajectories(self) -> None:
         for key, payload in self.traj_in.drain():
@@ -542,33 +548,22 @@ class Station:
 
     # -- phase 1 -----------------------------------------------------------------------------
     def waited_for(self) -> set[str]:
-        """The agents a round or an episode waits for: known, and not behind on the last round."""
-        return self.known_agents() - self._lagging
+        """The agents an episode waits for: known, and not left behind by their host's last round."""
+        return self.known_agents() - self.planner.lagging
 
-    def _due_round(self) -> tuple[float, bool] | None:
-        """(round, complete) of the oldest open round if it is due, else None."""
-        if not self._rounds:
-            return None
-        r = min(self._rounds)
-        rnd = self._rounds[r]
-        complete = self.waited_for() <= rnd.reporters
-        if complete or time.monotonic() - rnd.first_wall_s > self.cfg.round_timeout_s:
-            return r, complete
-        return None
-
-    def _plan_safely(self, round_s: float, complete: bool = True) -> None:
-        """Plan a round; one that raises is logged (once per exception type), counted and skipped."""
-        rnd = self._rounds.get(round_s)
-        if not complete and rnd is not None:
-            missing = self.waited_for() - rnd.reporters
-            if missing:
-                log.info("round %.1f planned without %d agent(s); later rounds do not wait for them", round_s, len(missing))
-            self._lagging |= missing
+    def _plan_if_due(self) -> None:
+        """The period's plan, if due on the planning clock; one that raises is logged (once
+        per exception type), counted and skipped (its news is not planned again)."""
+        now = self.plan_clock.now()
+        if not self.planner.due(now):
+            return
+        inp = self.planner.take(now)
+        if inp is None:
+            return  # news only from a host whose round is still coming in: held, planned later this period
         try:
-            self.plan_round(round_s)
+            self.plan(inp)
         except Exception as e:
-            self._rounds.pop(round_s, None)
-            self._round_s = max(self._round_s, round_s)
+            self._round_s = max(self._round_s, inp.round_s)
             self.stats.rounds_failed += 1
             self._failed("round", e)
 
@@ -579,9 +574,12 @@ class Station:
             self._failures_logged.add(name)
             log.exception("%s failed and was skipped (further %s failures of this type are only counted)", what, what)
 
-    def plan_round(self, round_s: float) -> None:
-        self._rounds.pop(round_s, None)
-        plan = plan_round(self.firemap, self.fleet, self.previous, self.distributor, round_s,
+    def plan(self, inp: PlanInput) -> None:
+        """Decompose, assign, check and send one plan; every planned agent gets an assignment
+        that answers the report it was planned with (its `sent_s`, on its own clock)."""
+        if inp.stale:
+            log.debug("plan at %.2f: %d agent(s) left out as stale", inp.now_s, len(inp.stale))
+        plan = plan_round(self.firemap, inp.reports, self.previous, self.distributor, inp.round_s,
                           self.cfg.kappa, self.decompose_cfg)
         self.stats.assignment_violations += plan.violations.total
         for kind in ("capability", "coverage", "kappa", "unknown"):
@@ -592,16 +590,16 @@ class Station:
             acts = plan.assignment.get(a.agent_id, [])
             self._seq += 1
             msg = self.signer.sign(Assignment(**header(self.cfg.station_id, self._seq, self.clock.now()),
-                                              agent_id=a.agent_id, round_s=round_s, activities=acts,
-                                              policy_version=staged.get(a.agent_id, 0)))
+                                              agent_id=a.agent_id, round_s=inp.reports[a.agent_id].sent_s,
+                                              activities=acts, policy_version=staged.get(a.agent_id, 0)))
             self.t.put(keys.agent_assignment(a.agent_id), codec.encode(msg), keys.QOS_ASSIGNMENT)
             self.stats.assignments_sent += len(acts)
-        self.stats.rounds_planned += 1
-        self._round_s = round_s
+        self.stats.planning_passes += 1
+        self._round_s = inp.round_s
         if self.recorder is not None:
             try:
-                self.recorder.offer_round(round_s, self.firemap, plan)  # a copy into a bounded queue: never waits
-            except Exception as e:  # the round is planned and sent: a recording fault must not undo that
+                self.recorder.offer_round(inp.round_s, self.firemap, plan)  # a copy into a bounded queue: never waits
+            except Exception as e:  # the plan is made and sent: a recording fault must not undo that
                 self._failed("recording", e)
         if self.matcher is not None and not self.seeder.running:
             for manifest in self.matcher.after_round(plan.assignment, {a.agent_id: a.group for a in plan.agents}):
@@ -670,9 +668,18 @@ class Station:
         return TrainingJob(episode, groups, self.clock.now())
 
     def _submit_episode(self, episode: int) -> bool:
-        """Hand a due episode to the training worker; False (it stays open) while its queue is full."""
+        """Hand a due episode to the training worker; False while its queue is full. A full
+        queue is counted and logged once per episode ("episode/queue_full"); the episode stays
+        open, its trajectories kept (the open episodes are capped by `limits.MAX_PENDING_ROUNDS`:
+        beyond it new episodes' uploads are dropped as "trajectory/too_large")."""
         if not self.trainer.has_room() or not self.trainer.submit(self._job(episode)):
+            if episode not in self._queue_full_logged:
+                self._queue_full_logged.add(episode)
+                self.drops.drop("episode", "queue_full", f"episode {episode}")
+                log.warning("episode %d waits: the training queue is full (%d queued, train_queue_max = %d)",
+                            episode, len(self.trainer.in_flight), self.cfg.train_queue_max)
             return False
+        self._queue_full_logged.discard(episode)
         del self._episodes[episode]
         return True
 
@@ -740,6 +747,11 @@ class Station:
             boot_id=self.boot_id,
             episodes_lost=self.stats.episodes_lost[-limits.MAX_STATUS_EPISODES:],
             next_episode=self.ledger.next_episode,
+            planning_passes=self.planner.counters.planning_passes,
+            rounds_planned=self.planner.counters.rounds_planned,
+            late_reports=self.planner.counters.late_reports,
+            training_in_flight=len(self.trainer.in_flight),
+            cycle_max_ms=1000.0 * self.cycles.take_max(),
         ))
 
     # -- operator commands ---------------------------------------------------------------------
@@ -782,16 +794,22 @@ class Station:
 
     # -- the loop ----------------------------------------------------------------------------
     def step(self) -> None:
-        """One pass: ingest, plan a due round, announce what the worker trained, hand it a due
-        episode, publish status if due. Never waits for training."""
+        """One pass: ingest, plan if the period is due, announce what the worker trained, hand
+        it a due episode, publish status if due. Never waits for training; timed (`cycles`)."""
+        t0 = time.perf_counter()
+        training = self.trainer.busy_since is not None
+        try:
+            self._step()
+        finally:
+            self.cycles.record(time.perf_counter() - t0, training)
+
+    def _step(self) -> None:
         self._collect_seeding()
         self._forget_departed()
         self._ingest_statuses()
         self._ingest_reports()
         self._ingest_trajectories()
-        due = self._due_round()
-        if due is not None:
-            self._plan_safely(*due)
+        self._plan_if_due()
         self._collect_training()
         e = self._due_episode()
         if e is not None:

@@ -283,6 +283,17 @@ class StationStatus(_Msg, frozen=True, tag="station_status"):
     next_episode: int = 0
     """One above every episode number this station (and its bank) has ever seen (schema 1.4):
     a (re)started swarm numbers its episodes from here, so it never reuses one."""
+    planning_passes: int = 0
+    """Plans made since start (schema 1.7): at most one per `plan_period_s` of the station's clock."""
+    rounds_planned: int = 0
+    """Host report rounds (one host, one report time) that reached a plan (schema 1.7); with
+    `planning_passes`, passes per round (1 for a lockstep swarm host)."""
+    late_reports: int = 0
+    """Reports of a host round an earlier plan already held part of (schema 1.7): planned in the next."""
+    training_in_flight: int = 0
+    """Episodes handed to the training worker and not yet done with (schema 1.7)."""
+    cycle_max_ms: float = 0.0
+    """The station loop's longest step since the previous status, milliseconds (schema 1.7)."""
 
 
 Message = (

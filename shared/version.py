@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-SCHEMA_VERSION: tuple[int, int] = (1, 6)
+SCHEMA_VERSION: tuple[int, int] = (1, 7)
 """1.1 added AgentCommand (operator HOLD/RTL/LAND/RESUME); 1.2 added DetectorAnnouncement and
 DetectorBlob (the onboard fire detector shipped like policies); 1.3 appended `signature` (the
 station's Ed25519 signature) to Assignment, AgentCommand, PolicyAnnouncement,
@@ -12,7 +12,9 @@ docs/reliability.md) and `policy_version` to Assignment (staged rollout: the ver
 line an agent in a candidate's cohort flies); 1.5 appended the optional `state` to
 TrajectoryBatch (the centralised critic's input, from simulator hosts only); 1.6 appended
 `host_id` to SensorReport, TrajectoryBatch and AgentStatus (presence per host process, not per
-agent: one liveliness token per swarm host or drone, `keys.host_alive`; issue 10)."""
+agent: one liveliness token per swarm host or drone, `keys.host_alive`; issue 10); 1.7 appended
+`planning_passes`, `rounds_planned`, `late_reports`, `training_in_flight` and `cycle_max_ms` to
+StationStatus (planning on the station's clock, issue 10 item 3)."""
 """(major, minor) of the wire messages; the major is also the `v1` in every key."""
 
 OBS_LAYOUT_VERSION = 1

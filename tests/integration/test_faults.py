@@ -65,7 +65,7 @@ def test_station_drops_and_counts_malformed_payloads_and_keeps_serving(station_a
     assert len(link.store.versions()) == 6
     link.send_reports(0.0)
     assert wait_until(lambda: link.assignments_received >= 2, 10.0, poll=link.poll)
-    assert station.stats.rounds_planned >= 1
+    assert station.stats.planning_passes >= 1
 
 
 @pytest.mark.timeout(120)

@@ -135,7 +135,7 @@ def test_station_drops_a_report_whose_agent_id_is_not_the_keys_and_keeps_plannin
     assert wait_until(lambda: st.drops.snapshot().get("report/sender_mismatch", 0) == 2, 10.0, poll=st.step)
     assert st.fleet == {}
     _put_report(t, _report("ag-00001", 15.0))
-    assert wait_until(lambda: st.stats.rounds_planned == 1, 10.0, poll=st.step)
+    assert wait_until(lambda: st.stats.planning_passes == 1, 10.0, poll=st.step)
     assert set(st.fleet) == {"ag-00001"}
 
 
@@ -156,26 +156,28 @@ def test_a_round_that_raises_is_counted_and_skipped_and_the_next_is_planned(stat
     assert wait_until(lambda: st.stats.rounds_failed == 1, 10.0, poll=st.step)
     assert st.drops.snapshot().get("round/failed") == 1
     _put_report(t, _report("ag-00001", 15.0))
-    assert wait_until(lambda: st.stats.rounds_planned == 1, 10.0, poll=st.step)
+    assert wait_until(lambda: st.stats.planning_passes == 1, 10.0, poll=st.step)
     assert st._round_s == 15.0
 
 
 @pytest.mark.timeout(60)
-def test_a_ghost_id_delays_at_most_one_round(station) -> None:
+def test_a_ghost_id_delays_no_plan(station) -> None:
+    """Plans keep the station's period (`phase1.periodic`): nothing waits for an agent that
+    went quiet; it is planned with its last report until that is stale or it expires."""
     st, t = station
     for aid in ("ag-00001", "ag-00002", "ghost-1"):
         _put_report(t, _report(aid, 0.0))
-    assert wait_until(lambda: st.stats.rounds_planned == 1, 10.0, poll=st.step)
+    assert wait_until(lambda: st.stats.planning_passes >= 1 and len(st.fleet) == 3, 10.0, poll=st.step)
     waits = []
     for r in (15.0, 30.0, 45.0):  # the ghost never reports again
-        t0 = time.monotonic()
+        t0, n = time.monotonic(), st.stats.planning_passes
         for aid in ("ag-00001", "ag-00002"):
             _put_report(t, _report(aid, r))
-        n = st.stats.rounds_planned
-        assert wait_until(lambda: st.stats.rounds_planned == n + 1, 10.0, poll=st.step)
+        assert wait_until(lambda: st._round_s == r, 10.0, poll=st.step)  # planned with this round's reports
+        assert st.stats.planning_passes > n
         waits.append(time.monotonic() - t0)
-    assert waits[0] >= 0.9, waits  # the first round after it went quiet waits out round_timeout_s (1 s)
-    assert max(waits[1:]) < 0.5, waits  # the later ones do not wait for it
+    assert max(waits) < st.cfg.plan_period_s + 1.0, waits  # a period at most (+ slack on a loaded machine)
+    assert st.planner.counters.rounds_released_incomplete == 0  # host-less agents are never held
     assert "ghost-1" in st.fleet  # it is still planned with until it expires
 
 

@@ -108,7 +108,7 @@ def recording(tmp_path_factory, _seeded_bank_template):
             # all three in the inbox before the loop looks: else the first round is planned
             # with the first reporter alone (it is the whole fleet the station knows)
             assert wait_until(lambda: len(st.reports_in) == len(AGENTS), 10.0)
-            assert wait_until(lambda: st.stats.rounds_planned == (1 if rnd == 0.0 else 2), 15.0, poll=st.step)
+            assert wait_until(lambda: st.stats.planning_passes == (1 if rnd == 0.0 else 2), 15.0, poll=st.step)
         status = msgspec.structs.replace(example_messages()["agent_status"], sender=AGENTS[0], agent_id=AGENTS[0], event="start")
         ag_t.put(keys.agent_status(AGENTS[0]), codec.encode(status), keys.QOS_STATUS)
         traj = msgspec.structs.replace(example_messages()["trajectory"], sender=AGENTS[1], agent_id=AGENTS[1], episode=4, part=0)

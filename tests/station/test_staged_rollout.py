@@ -113,7 +113,7 @@ def test_station_stages_a_new_version_on_its_share_and_promotes_it_on_live_retur
     announced = ag_t.inbox(keys.ALL_POLICY_LATEST, Inbox())
     for aid in ids:
         ag_t.put(keys.agent_report(aid), codec.encode(_report(aid, 15.0)), keys.QOS_REPORT)
-    assert wait_until(lambda: st.stats.rounds_planned >= 1, 20.0, poll=st.step)
+    assert wait_until(lambda: st.stats.planning_passes >= 1, 20.0, poll=st.step)
 
     # Episode 0 on the served v1: the update makes v2, staged, not announced, v1 still served.
     for aid in ids:

@@ -137,7 +137,7 @@ TRAIN_S = 3.0
 
 
 def _station(seeded_bank: Path, st_t: ZenohTransport, **over) -> Station:
-    cfg = StationConfig(bank_dir=str(seeded_bank), round_timeout_s=0.5, update_max_seconds=TRAIN_S, **over)
+    cfg = StationConfig(bank_dir=str(seeded_bank), plan_period_s=0.1, update_max_seconds=TRAIN_S, **over)
     return Station(cfg, st_t, ManualClock())
 
 
@@ -163,12 +163,12 @@ def test_rounds_are_planned_while_an_episode_trains_and_the_version_is_announced
     loop.start()
     try:
         _send_round(ag_t, 15.0)
-        assert wait_until(lambda: st.stats.rounds_planned == 1 and set(st.fleet) == set(AGENTS), 15.0)
+        assert wait_until(lambda: st.stats.planning_passes >= 1 and set(st.fleet) == set(AGENTS), 15.0)
         # 8 agents x 2 parts x 4000: over the default 50 000-transition budget, so the update
         # always outlasts TRAIN_S (one part each finished under 3 s on an idle machine).
         _send_episode(ag_t, 0, parts=2)
         assert wait_until(lambda: st.trainer.busy_since is not None, 30.0), "the episode never started training"
-        planned_at_start = st.stats.rounds_planned
+        planned_at_start = st.stats.planning_passes
         sent_s, planned_while_training = 30.0, []
         deadline = time.monotonic() + 60.0
         # A report round every 0.3 s while the update runs: each must be planned during it.
@@ -177,7 +177,7 @@ def test_rounds_are_planned_while_an_episode_trains_and_the_version_is_announced
             sent_s += 15.0
             time.sleep(0.3)
             if st.trainer.busy_since is not None:
-                planned_while_training.append(st.stats.rounds_planned)
+                planned_while_training.append(st.stats.planning_passes)
         assert planned_while_training and planned_while_training[-1] >= planned_at_start + 3, planned_while_training
         assert wait_until(lambda: 0 in st.stats.episodes_trained, 60.0)
         assert st.stats.episodes_trained == [0] and st.stats.updates_failed == 0
@@ -197,7 +197,7 @@ def test_a_late_part_of_an_episode_in_training_is_not_trained_twice(zenoh_pair, 
     st_t, ag_t = zenoh_pair
     st = _station(seeded_bank, st_t)
     _send_round(ag_t, 15.0)
-    assert wait_until(lambda: st.stats.rounds_planned == 1, 15.0, poll=st.step)
+    assert wait_until(lambda: st.stats.planning_passes >= 1, 15.0, poll=st.step)
     _send_episode(ag_t, 0)
     assert wait_until(lambda: 0 in st.trainer.in_flight, 30.0, poll=st.step)
     late = _batch(AGENTS[0], 0, 50, seed=99, part=1)
@@ -217,15 +217,16 @@ def test_a_failing_update_is_counted_and_the_episode_is_done_with(zenoh_pair, se
     # served), so the update cannot restore the networks and raises StateUnreadable.
     (seeded_bank / G.key / A.key / "v00001" / "state.pt").write_bytes(b"not a torch file")
     _send_round(ag_t, 15.0)
-    assert wait_until(lambda: st.stats.rounds_planned == 1, 15.0, poll=st.step)
+    assert wait_until(lambda: st.stats.planning_passes >= 1, 15.0, poll=st.step)
     _send_episode(ag_t, 0, steps=100)
     assert wait_until(lambda: 0 in st.stats.episodes_trained, 60.0, poll=st.step)
     assert st.stats.updates_failed == 1 and st.stats.updates == []
     assert st.drops.snapshot().get("episode/failed") == 1
     assert st.bank.served(G, A).manifest.version == 1
     # the loop goes on: the next round is planned
+    n = st.stats.planning_passes
     _send_round(ag_t, 30.0)
-    assert wait_until(lambda: st.stats.rounds_planned == 2, 15.0, poll=st.step)
+    assert wait_until(lambda: st.stats.planning_passes > n and st.fleet[AGENTS[-1]].sent_s == 30.0, 15.0, poll=st.step)
     assert st.close(20.0)
 
 
@@ -239,7 +240,7 @@ def test_stopping_the_station_joins_the_worker_mid_update(zenoh_pair, seeded_ban
     loop.start()
     try:
         _send_round(ag_t, 15.0)
-        assert wait_until(lambda: st.stats.rounds_planned == 1, 15.0)
+        assert wait_until(lambda: st.stats.planning_passes >= 1, 15.0)
         _send_episode(ag_t, 0)
         assert wait_until(lambda: st.trainer.busy_since is not None, 30.0)
         time.sleep(0.5)
