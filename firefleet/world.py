@@ -7,11 +7,17 @@ arms must be reproducible, so `World` wires the very same components directly:
 
     SimulatedVehicleArray + simulated sensors (sim)         the world
     AgentRuntime (edge_agent), one per world                 operateAgent, batched
-    FireMap.ingest + phase1.planner.plan_round (station)     every report round
+    FireMap.ingest + phase1.periodic + plan_round (station)  every report round
     AgentRuntime.end_episode -> TrajectoryBatch               what the learner merges
 
 Messages are the real `SensorReport` / `Assignment` / `TrajectoryBatch` structs, passed as
 objects instead of bytes. Nothing here is a second copy of station or agent logic.
+
+The station's planning clock here is the simulated clock: the world's `PeriodicPlanner` has
+the report interval as its period, and every report round (all agents report at one tick) is
+planned at that tick, once, exactly as before the station planned on its own period; training
+stays with the caller (`firefleet train` updates synchronously between episodes), so a seed
+gives the same run.
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ from edge_agent.vehicle.simulated import SimulatedVehicleArray
 from ground_station.phase1.assign import Distributor, make_distributor
 from ground_station.phase1.decompose import DecomposeConfig
 from ground_station.phase1.fusion import FireMap
+from ground_station.phase1.periodic import PeriodicConfig, PeriodicPlanner
 from ground_station.phase1.planner import plan_round
 from shared.activities import ActivityType
 from shared.groups import Group, fleet_groups
@@ -150,7 +157,10 @@ class World:
         )
         self.distributor = distributor or make_distributor(cfg.distributor)
         self.decompose_cfg = decompose_cfg
-        self.fleet: dict[str, SensorReport] = {}
+        report_every = int(round(cfg.report_period_s / cfg.fire_dt_s))
+        # the station's planner on the simulated clock; its period is the report interval as ticked
+        self.planner = PeriodicPlanner(PeriodicConfig(period_s=report_every * cfg.fire_dt_s))
+        self.fleet: dict[str, SensorReport] = self.planner.latest
         self.previous: dict[str, str] = {}
         self.now_s = 0.0
         self.ever_burning = self.fire.burning().copy()
@@ -171,8 +181,12 @@ class World:
         for rep in self.runtime.reports(self.now_s):
             if rep.fire is not None:
                 self.firemap.ingest(rep.fire, rep.sent_s)
-            self.fleet[rep.agent_id] = rep
-        plan = plan_round(self.firemap, self.fleet, self.previous, self.distributor, self.now_s, self.cfg.kappa, self.decompose_cfg)
+            self.planner.offer(rep, self.cfg.id_prefix, self.now_s)
+        inp = self.planner.take(self.now_s)
+        if inp is None:  # the report interval is the planning period: every round is due at its tick
+            raise RuntimeError(f"report round at {self.now_s} s was not due on the planning period")
+        plan = plan_round(self.firemap, inp.reports, self.previous, self.distributor, inp.round_s, self.cfg.kappa,
+                          self.decompose_cfg)
         self.violations += plan.violations.total
         self.previous = plan.previous()
         for a in plan.agents:
