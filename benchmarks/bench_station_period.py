@@ -12,7 +12,9 @@ Per N: report rounds the swarm sent, planning passes the station made, passes pe
 host rounds planned, late reports, the swarm's late rounds, wall time and simulated seconds
 per wall second, and the loop's step times (`Station.cycles`) apart for steps taken while
 an update trained, with the statuses published during training and the longest gap between
-two of them (the status period is 0.5 s). Prints and writes JSON.
+two of them within one update (the status period is 0.5 s). The swarm itself waits while the
+station trains, so the steps during training ingest uploads and publish status; planning
+latency under training with reports flowing is `bench_training_loop.py`. Prints and writes JSON.
 """
 
 from __future__ import annotations
@@ -32,7 +34,9 @@ sys.path.insert(0, str(ROOT))
 
 
 def run_one(agents: int, iterations: int, episode_s: float, seed: int, tmp: Path) -> dict:
-    from firefleet.demo import DEMO_PLAN_PERIOD_S, build_parser
+    import firefleet.demo as demo
+    from firefleet.demo import build_parser
+    from ground_station.loop_stats import CycleStats
     from ground_station.config import StationConfig
     from ground_station.station import Station
     from shared.clock import WallClock
@@ -45,8 +49,10 @@ def run_one(agents: int, iterations: int, episode_s: float, seed: int, tmp: Path
                                              "--episode-s", str(episode_s), "--seed", str(seed), "--no-progress",
                                              "--no-record", "--out", str(tmp / f"a{agents}")])
     scenario = scenario_from_args(args)
+    DEMO_PLAN_PERIOD_S = getattr(demo, "DEMO_PLAN_PERIOD_S", None)
+    period = {"plan_period_s": DEMO_PLAN_PERIOD_S} if DEMO_PLAN_PERIOD_S else {}  # None: a tree from before
     scfg = StationConfig(bank_dir=str(tmp / f"a{agents}" / "bank"), map_size_m=scenario.extent_m,
-                         map_cell_m=scenario.config.cell_m, seed=seed, plan_period_s=DEMO_PLAN_PERIOD_S)
+                         map_cell_m=scenario.config.cell_m, seed=seed, **period)
     signer = StationSigner.generate()
     sw_cfg = swarm_config_from_args(args)
     sw_cfg.station_public_key = signer.public_hex
@@ -61,6 +67,16 @@ def run_one(agents: int, iterations: int, episode_s: float, seed: int, tmp: Path
             statuses.append((time.monotonic(), station.trainer.busy_since is not None))
 
         station.publish_status = timed_publish  # type: ignore[method-assign]
+        cycles = CycleStats()
+        step = station.step
+
+        def timed_step() -> None:  # timed here too, so the same script measures a tree from before
+            t0 = time.perf_counter()
+            busy = station.trainer.busy_since is not None
+            step()
+            cycles.record(time.perf_counter() - t0, busy)
+
+        station.step = timed_step  # type: ignore[method-assign]
         stop = threading.Event()
         loop = threading.Thread(target=station.run, args=(stop,), name="station", daemon=True)
         loop.start()
@@ -74,29 +90,29 @@ def run_one(agents: int, iterations: int, episode_s: float, seed: int, tmp: Path
                 report_round(now_s, result)
 
             host._report_round = counted  # type: ignore[method-assign]
-            station.cycles.reset()
+            cycles.reset()
             res = host.run()
         finally:
             stop.set()
             loop.join(30)
-    passes = station.stats.planning_passes
+    passes = getattr(station.stats, "planning_passes", None) or getattr(station.stats, "rounds_planned", 0)
     train_times = [t for t, busy in statuses if busy]
-    gaps = [b - a for a, b in zip(train_times, train_times[1:])]
-    c = station.planner.counters
+    gaps = [b - a for (a, busy_a), (b, busy_b) in zip(statuses, statuses[1:]) if busy_a and busy_b]
+    c = station.planner.counters if hasattr(station, "planner") else None
     return {
         "agents": agents, "iterations": iterations, "episode_s": episode_s,
         "report_rounds_sent": sent[0], "planning_passes": passes,
         "passes_per_round": round(passes / sent[0], 3) if sent[0] else None,
-        "host_rounds_planned": c.rounds_planned, "late_reports": c.late_reports, "rounds_held": c.rounds_held,
-        "rounds_released_incomplete": c.rounds_released_incomplete,
+        **({"host_rounds_planned": c.rounds_planned, "late_reports": c.late_reports, "rounds_held": c.rounds_held,
+            "rounds_released_incomplete": c.rounds_released_incomplete} if c is not None else {}),
         "swarm_late_rounds": res.late_rounds, "swarm_late_trainings": res.late_trainings,
         "episodes_trained": station.stats.episodes_trained, "updates": len(station.stats.updates),
         "wall_s": round(res.wall_seconds, 1), "sim_s_per_wall_s": round(res.sim_seconds / res.wall_seconds, 2),
         "cycle_ms": {k: {m: round(v, 2) if isinstance(v, float) else v for m, v in d.items()}
-                     for k, d in station.cycles.summary().items()},
+                     for k, d in cycles.summary().items()},
         "statuses_while_training": len(train_times),
         "status_gap_s_max_while_training": round(max(gaps), 3) if gaps else None,
-        "plan_period_s": scfg.plan_period_s,
+        "plan_period_s": getattr(scfg, "plan_period_s", None),
     }
 
 

@@ -7,7 +7,7 @@ A real `Station` runs its loop (`Station.run`) on a thread, on a real Zenoh sess
 127.0.0.1, with a freshly seeded policy bank. A second session plays the fleet: every
 `--period-s` wall seconds it publishes one report round (`--agents` reports with fire
 patches, the 50:35:15 group mix) and notes when the station has planned it
-(`rounds_planned` goes up). Three phases, `--rounds` rounds each:
+(the station's last plan holds the round's reports; planning period 0.02 s). Three phases, `--rounds` rounds each:
 
 * idle: no training;
 * thread: an episode of `--agents` x `--steps` transitions (both activities, every group:
@@ -51,6 +51,9 @@ from shared.observation import OBS_DIM
 from shared.testing import example_messages
 
 MIX = [(Group.SMALL, 0.50), (Group.MEDIUM, 0.35), (Group.LARGE, 0.15)]
+PLAN_PERIOD_S = 0.02
+"""The station's planning period here: short, so the latency measured is the loop's, not the
+wait for the next boundary (`ground_station.phase1.periodic`)."""
 
 
 def fleet(n: int) -> list[tuple[str, Group]]:
@@ -114,11 +117,12 @@ def measure_rounds(station, ag_t, agents, rounds: int, period_s: float, first_ro
         t_round = time.monotonic()  # the period includes feeding the station's next episode
         if while_fn is not None:
             while_fn()
-        before = station.stats.planning_passes
         for k, p in reports(agents, sent_s, rng):
             ag_t.put(k, p, keys.QOS_REPORT)
         t_sent = time.monotonic()
-        while station.stats.planning_passes == before and time.monotonic() - t_sent < 30:
+        # planned = the station's last plan holds this round (`_round_s`: its newest report time);
+        # these agents have no host token, so a round may be split over two plans: the second counts
+        while station._round_s < sent_s and time.monotonic() - t_sent < 30:
             time.sleep(0.001)
         t_plan = time.monotonic()
         lat.append(t_plan - t_sent)
@@ -163,7 +167,8 @@ def main() -> None:
         res: dict = {"agents": a.agents, "steps_per_agent": a.steps, "transitions_per_episode": a.agents * a.steps,
                      "period_s": a.period_s}
         with ZenohTransport(st_cfg) as st_t, ZenohTransport(ag_cfg) as ag_t:
-            station = Station(StationConfig(bank_dir=str(bank_dir), round_timeout_s=5.0), st_t, ManualClock())
+            station = Station(StationConfig(bank_dir=str(bank_dir), round_timeout_s=5.0,
+                                                plan_period_s=PLAN_PERIOD_S), st_t, ManualClock())
             stop = threading.Event()
             loop = threading.Thread(target=station.run, args=(stop,), name="station", daemon=True)
             loop.start()

@@ -67,5 +67,6 @@ TRAJECTORY_INBOX_MAX_MESSAGES = 50_000
 TRAJECTORY_INBOX_MAX_BYTES = 512 * 1024 * 1024
 
 MAX_PENDING_ROUNDS = 8
-"""Report rounds (distinct report times) the station keeps open at once; the oldest is
-planned with what it has when a newer one would exceed this."""
+"""Episodes the station keeps open at once (collecting uploads, or waiting for the training
+queue); beyond it a new episode's uploads are dropped as "trajectory/too_large". (Report rounds
+are no longer kept open: the station plans on its period, `ground_station.phase1.periodic`.)"""
