@@ -22,11 +22,14 @@ from shared.messages import (
     AgentStatus,
     Array,
     Assignment,
+    AssignmentBatch,
     DetectorBlob,
     Message,
     PolicyBlob,
+    ReportBatch,
     SensorReport,
     StationStatus,
+    StatusBatch,
     TrajectoryBatch,
 )
 from shared.version import SCHEMA_VERSION, is_compatible
@@ -212,6 +215,23 @@ def check_bounds(msg: Message) -> None:
         _text("boot_id", msg.boot_id)
     elif isinstance(msg, AgentCommand):
         _text("reason", msg.reason)
+    elif isinstance(msg, (ReportBatch, StatusBatch, AssignmentBatch)):
+        # The batch's own bounds; each item is checked on its own by `shared.batch`.
+        try:
+            check_id(msg.host_id, "host id")
+        except ContractError as e:
+            raise BadMessage(BAD_ID, str(e)) from None
+        n = len(_batch_items(msg))
+        if n > limits.MAX_BATCH_ITEMS:
+            raise BadMessage(TOO_LARGE, f"{n} items in one batch (at most {limits.MAX_BATCH_ITEMS})")
+
+
+def _batch_items(msg: ReportBatch | StatusBatch | AssignmentBatch) -> list:
+    if isinstance(msg, ReportBatch):
+        return msg.reports
+    if isinstance(msg, StatusBatch):
+        return msg.statuses
+    return msg.assignments
 
 
 def pack_array(a: np.ndarray) -> Array:

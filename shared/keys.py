@@ -49,6 +49,27 @@ HOST_ID_CHUNK = 3
 """Index of the host id in `host/{id}/alive`: firefleet/v1/host/{id}."""
 
 
+# --- batched traffic of a host that speaks for many agents (schema 1.8, issue 10 item 2) --------
+def host_reports(host_id: str) -> str:
+    """A host's report rounds, one `ReportBatch` per round (a drone reports on `agent_report`)."""
+    return f"{ROOT}/host/{check_id(host_id, 'host id')}/reports"
+
+
+def host_statuses(host_id: str) -> str:
+    """A host's coalesced status events, one `StatusBatch` per flush."""
+    return f"{ROOT}/host/{check_id(host_id, 'host id')}/statuses"
+
+
+def host_assignments(host_id: str) -> str:
+    """The station's `AssignmentBatch` for a host's agents (the answer to its `ReportBatch`)."""
+    return f"{ROOT}/host/{check_id(host_id, 'host id')}/assignments"
+
+
+ALL_HOST_REPORTS = f"{ROOT}/host/*/reports"
+ALL_HOST_STATUSES = f"{ROOT}/host/*/statuses"
+ALL_HOST_ASSIGNMENTS = f"{ROOT}/host/*/assignments"
+
+
 # --- agent keys ------------------------------------------------------------------------
 def agent_report(agent_id: str) -> str:
     return f"{ROOT}/agent/{check_id(agent_id, 'agent id')}/report"
@@ -177,15 +198,18 @@ ALL_STATION_ALIVE = f"{ROOT}/station/*/alive"
 
 
 # --- recordings (ground_station.recording) -----------------------------------------------
-RECORDED = (AGENT_TREE, POLICY_TREE, DETECTOR_TREE, STATION_TREE)
+RECORDED = (AGENT_TREE, POLICY_TREE, DETECTOR_TREE, STATION_TREE, ALL_HOST_REPORTS, ALL_HOST_STATUSES,
+            ALL_HOST_ASSIGNMENTS)
 """What a station's recording taps: every put on the agent, policy, detector and station
-trees (never `sim/**`, the simulator's ground truth). Query replies (policy and detector
+trees and the hosts' batches (never `sim/**`, the simulator's ground truth; liveliness tokens
+are not puts). Query replies (policy and detector
 blobs) are not puts and are not recorded."""
 
 
 def key_kind(key: str) -> str:
     """What a concrete key carries, from its shape: report, agent_status, assignment, command,
-    trajectory, alive, policy, detector, station_status, station_alive, sim, or "" (not ours)."""
+    trajectory, alive, policy, detector, station_status, station_alive, report_batch,
+    status_batch, assignment_batch, sim, or "" (not ours)."""
     parts = key.split("/")
     if "/".join(parts[:2]) != ROOT or len(parts) < 3:
         return ""
@@ -196,6 +220,8 @@ def key_kind(key: str) -> str:
             return "trajectory"
         return {"report": "report", "status": "agent_status", "assignment": "assignment", "command": "command",
                 "alive": "alive"}.get(leaf, "") if len(parts) == 5 else ""
+    if tree == "host" and len(parts) == 5:
+        return {"reports": "report_batch", "statuses": "status_batch", "assignments": "assignment_batch"}.get(parts[4], "")
     if tree == "policy":
         return "policy"
     if tree == "detector":
@@ -209,7 +235,8 @@ def key_kind(key: str) -> str:
 
 _QOS_BY_KIND = {"report": QOS_REPORT, "agent_status": QOS_STATUS, "assignment": QOS_ASSIGNMENT,
                 "command": QOS_COMMAND, "trajectory": QOS_TRAJECTORY, "policy": QOS_POLICY,
-                "detector": QOS_DETECTOR, "station_status": QOS_STATUS}
+                "detector": QOS_DETECTOR, "station_status": QOS_STATUS, "report_batch": QOS_REPORT,
+                "status_batch": QOS_STATUS, "assignment_batch": QOS_ASSIGNMENT}
 
 
 def qos_for_key(key: str) -> QoS | None:

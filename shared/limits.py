@@ -41,6 +41,11 @@ publishes the newest of each; at one 300 s episode at a time that is 3.5 days)."
 MAX_TEXT = 256
 """Characters of free text (states, events, reasons, activity ids)."""
 
+MAX_BATCH_ITEMS = 4096
+"""Reports, statuses or assignments in one batch of a host (schema 1.8); a host with more
+agents splits its round into several batches (`shared.batch.chunks`). One batch is one
+Zenoh put: 3000 reports in one took ~0.6 ms against ~0.6 s as singles (issue 10)."""
+
 MAX_PAYLOAD_BYTES: dict[str, int] = {
     "report": 256 * 1024,
     "trajectory": 4 * 1024 * 1024,
@@ -52,6 +57,9 @@ MAX_PAYLOAD_BYTES: dict[str, int] = {
     "detector_announcement": 16 * 1024,
     "policy_blob": MAX_BLOB_BYTES + 64 * 1024,
     "detector_blob": MAX_BLOB_BYTES + 64 * 1024,
+    "report_batch": 32 * 1024 * 1024,
+    "status_batch": 8 * 1024 * 1024,
+    "assignment_batch": 32 * 1024 * 1024,
 }
 """Encoded bytes per message kind (the `kind` tag), checked before any decoding."""
 
@@ -63,6 +71,9 @@ REPORT_INBOX_MAX_BYTES = 128 * 1024 * 1024
 STATUS_INBOX_MAX_MESSAGES = 50_000
 """Agent statuses (the station learns a host's agents from them before their first report)."""
 STATUS_INBOX_MAX_BYTES = 64 * 1024 * 1024
+BATCH_INBOX_MAX_MESSAGES = 256
+"""Host batches (reports, statuses) queued on the station; a round of a 3000-agent host is ~2 MB."""
+BATCH_INBOX_MAX_BYTES = 256 * 1024 * 1024
 TRAJECTORY_INBOX_MAX_MESSAGES = 50_000
 TRAJECTORY_INBOX_MAX_BYTES = 512 * 1024 * 1024
 

@@ -296,9 +296,45 @@ class StationStatus(_Msg, frozen=True, tag="station_status"):
     """The station loop's longest step since the previous status, milliseconds (schema 1.7)."""
 
 
+class ReportBatch(_Msg, frozen=True, tag="report_batch"):
+    """One report round of a host that speaks for many agents (a swarm host), in one message on
+    `keys.host_reports(host_id)` (schema 1.8, issue 10 item 2). The header's `sender` is the host
+    id; each report is the `SensorReport` a lone drone would send (its own header, `agent_id`,
+    `host_id`), so the station checks each one as it checks a single and drops offenders one by
+    one (`shared.batch`). A host with more agents than `limits.MAX_BATCH_ITEMS` (or bytes than
+    the kind's payload cap) sends its round in several batches with the same `sent_s`."""
+
+    host_id: str
+    reports: list[SensorReport]
+
+
+class StatusBatch(_Msg, frozen=True, tag="status_batch"):
+    """A host's coalesced status events (schema 1.8) on `keys.host_statuses(host_id)`: the latest
+    `AgentStatus` of every agent whose state changed since the host's last flush."""
+
+    host_id: str
+    statuses: list[AgentStatus]
+
+
+class AssignmentBatch(_Msg, frozen=True, tag="assignment_batch"):
+    """The assignments of one host's agents from one plan (schema 1.8), on
+    `keys.host_assignments(host_id)`: the station's answer to a `ReportBatch`.
+
+    Signed once: `signature` is the station's Ed25519 signature over the whole batch (its own
+    context, `shared.signing.CONTEXTS`), so it covers every byte of every assignment in it and
+    the host it is for; the assignments inside carry no signature of their own and are accepted
+    only inside a batch that verifies (a tampered or forged batch moves nobody). Replays stay
+    refused per agent: each assignment keeps its `agent_id` and `round_s`, and an agent takes
+    none whose round is older than its last (docs/security.md, "Batched traffic")."""
+
+    host_id: str
+    assignments: list[Assignment]
+    signature: str = ""
+
+
 Message = (
     SensorReport | Assignment | TrajectoryBatch | PolicyAnnouncement | PolicyBlob | AgentStatus | AgentCommand | StationStatus
-    | DetectorAnnouncement | DetectorBlob
+    | DetectorAnnouncement | DetectorBlob | ReportBatch | StatusBatch | AssignmentBatch
 )
 
 MESSAGE_TYPES: tuple[type, ...] = (
@@ -312,7 +348,14 @@ MESSAGE_TYPES: tuple[type, ...] = (
     StationStatus,
     DetectorAnnouncement,
     DetectorBlob,
+    ReportBatch,
+    StatusBatch,
+    AssignmentBatch,
 )
+
+BATCH_SINCE: tuple[int, int] = (1, 8)
+"""The schema from which a station takes batches: a host batches only for a station whose
+status says it speaks at least this (an older station hears singles, as before)."""
 
 
 def header(sender: str, seq: int, sent_s: float) -> dict:

@@ -34,6 +34,7 @@ from shared.errors import ConfigError
 from shared.messages import (
     AgentCommand,
     Assignment,
+    AssignmentBatch,
     DetectorAnnouncement,
     DetectorManifest,
     PolicyAnnouncement,
@@ -52,6 +53,7 @@ CONTEXTS: dict[type, bytes] = {
     PolicyAnnouncement: b"firefleet/v1/policy-announcement\0",
     DetectorAnnouncement: b"firefleet/v1/detector-announcement\0",
     StationStatus: b"firefleet/v1/station-status\0",
+    AssignmentBatch: b"firefleet/v1/assignment-batch\0",
 }
 """Every type the station signs, with its context string."""
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import msgspec
 import numpy as np
 
 from shared.activities import Activity, ActivityType
@@ -12,6 +13,7 @@ from shared.messages import (
     AgentCommand,
     AgentStatus,
     Assignment,
+    AssignmentBatch,
     CommandKind,
     Detection,
     DetectorAnnouncement,
@@ -21,8 +23,10 @@ from shared.messages import (
     PolicyAnnouncement,
     PolicyBlob,
     PolicyManifest,
+    ReportBatch,
     SensorReport,
     StationStatus,
+    StatusBatch,
     TrajectoryBatch,
     header,
 )
@@ -84,6 +88,16 @@ def example_messages() -> dict[str, object]:
         "detector_blob": DetectorBlob(**header("gs1", 9, 341.0), manifest=example_detector_manifest(),
                                       onnx=b"\x08\x08"),
     }
+    hosted = msgspec.structs.replace(out["report"], host_id="sw1")
+    out["report_batch"] = ReportBatch(**header("sw1", 11, 105.0), host_id="sw1",
+                                      reports=[hosted, msgspec.structs.replace(hosted, sender="sw1-00002",
+                                                                               agent_id="sw1-00002", fire=None)])
+    out["status_batch"] = StatusBatch(**header("sw1", 12, 0.0), host_id="sw1",
+                                      statuses=[msgspec.structs.replace(out["agent_status"], host_id="sw1")])
+    out["assignment_batch"] = AssignmentBatch(**header("gs1", 13, 105.2), host_id="sw1",
+                                              assignments=[out["assignment"],
+                                                           msgspec.structs.replace(out["assignment"], agent_id="sw1-00002",
+                                                                                   activities=[])])
     assert {type(m) for m in out.values()} == set(MESSAGE_TYPES), "every message kind needs an example"
     return out
 

@@ -174,6 +174,8 @@ class ZenohTransport:
         self._session: zenoh.Session | None = None
         self._handles: list[object] = []
         self._publishers: dict[str, zenoh.Publisher] = {}
+        self._pub_lock = threading.Lock()
+        """Puts may come from several threads (a replay, the recorder's tap): one declaration per key."""
 
     # -- lifetime ------------------------------------------------------------------------
     def open(self) -> "ZenohTransport":
@@ -194,6 +196,12 @@ class ZenohTransport:
         return self
 
     def close(self) -> None:
+        for pub in self._publishers.values():
+            try:
+                pub.undeclare()
+            except zenoh.ZError as e:  # already gone with the session
+                log.debug("undeclare failed: %s", e)
+        self._publishers.clear()
         for h in reversed(self._handles):
             try:
                 h.undeclare()  # type: ignore[attr-defined]
@@ -218,14 +226,46 @@ class ZenohTransport:
         return self._session
 
     # -- publish -------------------------------------------------------------------------
+    MAX_PUBLISHERS = 1024
+    """Declared publishers kept at once (the oldest is undeclared beyond it): a station answering
+    thousands of single-reporting agents must not hold one per agent forever."""
+
     def put(self, key: str, payload: bytes, qos: QoS) -> None:
-        self.session.put(
-            key,
-            payload,
-            congestion_control=zenoh.CongestionControl.BLOCK if qos.reliable_block else zenoh.CongestionControl.DROP,
-            priority=getattr(zenoh.Priority, qos.priority),
-            express=qos.express,
-        )
+        """Put through a publisher declared once per (key, QoS) and kept: a declared publisher
+        resolves its key and QoS once, where `session.put` does it on every call (issue 10 item 2:
+        the hot keys are a host's batch keys, the station's per-host assignment keys and its
+        status; docs/benchmarks.md, "Batched traffic", for what a put costs either way)."""
+        try:
+            self._publisher(key, qos).put(payload)
+        except zenoh.ZError:
+            # Undeclared under us (evicted by another thread's put beyond MAX_PUBLISHERS): the
+            # session's own put has the same QoS and delivery; a closed session raises again here.
+            self.session.put(key, payload, **self._qos_args(qos))
+
+    @staticmethod
+    def _qos_args(qos: QoS) -> dict:
+        return {"congestion_control": zenoh.CongestionControl.BLOCK if qos.reliable_block else zenoh.CongestionControl.DROP,
+                "priority": getattr(zenoh.Priority, qos.priority), "express": qos.express}
+
+    def _publisher(self, key: str, qos: QoS) -> zenoh.Publisher:
+        pk = f"{key}\0{qos.reliable_block}{qos.priority}{qos.express}"
+        pub = self._publishers.get(pk)
+        if pub is not None:
+            return pub
+        with self._pub_lock:
+            pub = self._publishers.get(pk)
+            if pub is not None:
+                return pub
+            if len(self._publishers) >= self.MAX_PUBLISHERS:
+                old_key = next(iter(self._publishers))
+                old = self._publishers.pop(old_key)
+                try:
+                    old.undeclare()
+                except zenoh.ZError as e:
+                    log.debug("undeclare of a publisher failed: %s", e)
+            pub = self.session.declare_publisher(key, **self._qos_args(qos))
+            self._publishers[pk] = pub
+            return pub
 
     # -- subscribe -----------------------------------------------------------------------
     def subscribe(self, key_expr: str, callback: Callable[[str, bytes], None]) -> None:

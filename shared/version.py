@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-SCHEMA_VERSION: tuple[int, int] = (1, 7)
+SCHEMA_VERSION: tuple[int, int] = (1, 8)
 """1.1 added AgentCommand (operator HOLD/RTL/LAND/RESUME); 1.2 added DetectorAnnouncement and
 DetectorBlob (the onboard fire detector shipped like policies); 1.3 appended `signature` (the
 station's Ed25519 signature) to Assignment, AgentCommand, PolicyAnnouncement,
@@ -14,7 +14,10 @@ TrajectoryBatch (the centralised critic's input, from simulator hosts only); 1.6
 `host_id` to SensorReport, TrajectoryBatch and AgentStatus (presence per host process, not per
 agent: one liveliness token per swarm host or drone, `keys.host_alive`; issue 10); 1.7 appended
 `planning_passes`, `rounds_planned`, `late_reports`, `training_in_flight` and `cycle_max_ms` to
-StationStatus (planning on the station's clock, issue 10 item 3)."""
+StationStatus (planning on the station's clock, issue 10 item 3); 1.8 added ReportBatch,
+StatusBatch and AssignmentBatch (a host that speaks for many agents sends one message per
+report round and gets one signed batch of assignments back, on `host/{id}/...` keys; a drone
+keeps the single kinds; issue 10 item 2)."""
 """(major, minor) of the wire messages; the major is also the `v1` in every key."""
 
 OBS_LAYOUT_VERSION = 1

@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import logging
 import math
+from collections import defaultdict
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -25,6 +27,8 @@ log = logging.getLogger(__name__)
 # Two cell sizes closer than this (relative) are treated as equal; it keeps patches produced
 # with a float cell size (e.g. 20.000000001 m) on the exact 1:1 path.
 _SAME_CELL_RTOL = 1e-6
+_MANY_CELLS = 1 << 20
+"""Most patch cells `ingest_many` places in one array pass (bounds its scratch memory)."""
 
 
 class FireMap:
@@ -127,6 +131,115 @@ class FireMap:
         if touched < values.size:
             log.debug("patch at t=%.1f older than the map for %d of %d cells", time_s, values.size - touched, values.size)
         return touched
+
+    def ingest_many(self, patches: Sequence[FirePatch], times: Sequence[float]) -> tuple[int, dict[int, BadMessage]]:
+        """Fuse a whole report round at once (issue 10 item 2: 3000 patches in a few ms, where
+        `ingest` costs tens of us of Python per patch). The result is the same as `ingest` of each
+        patch in any order: a cell ends with the newest time that observed it and, among the
+        observations of that time (its previous value too if it was seen then), the hottest.
+
+        Returns (map cells updated, {index of a malformed patch: why}); malformed patches are
+        left out and the rest fused. Patches on the map's own cell size (what a swarm sends) are
+        placed with array operations, one raster shape at a time and at most `_MANY_CELLS`
+        cells per pass (a hostile batch of big patches costs time, not memory); others (a
+        drone's detector, coarser rasters) go through `ingest`'s per-patch resampling."""
+        if len(patches) != len(times):
+            raise ValueError("one time per patch")
+        refused: dict[int, BadMessage] = {}
+        by_shape: dict[tuple[int, int], list[int]] = defaultdict(list)
+        general: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        for i, (p, t) in enumerate(zip(patches, times)):
+            a = p.intensity
+            if (a.dtype == "uint8" and len(a.shape) == 2 and a.shape[0] > 0 and a.shape[1] > 0
+                    and len(a.data) == a.shape[0] * a.shape[1] and math.isfinite(t)
+                    and abs(p.cell_m - self.cell_m) <= self.cell_m * _SAME_CELL_RTOL
+                    and math.isfinite(p.origin_east_m) and math.isfinite(p.origin_north_m)):
+                by_shape[(a.shape[0], a.shape[1])].append(i)
+                continue
+            try:  # the general path: its checks say why a patch is malformed
+                block = self._block(p, t)
+            except BadMessage as e:
+                refused[i] = e
+                continue
+            if block is not None:
+                r0, c0, values = block
+                rr, cc = np.mgrid[r0:r0 + values.shape[0], c0:c0 + values.shape[1]]
+                general.append(((rr * self.shape[1] + cc).ravel(), values.ravel(), np.full(values.size, float(t))))
+        updated = np.zeros(self.intensity.size, dtype=bool)
+        if general:
+            self._merge(*(np.concatenate(parts) for parts in zip(*general)), updated)
+        for (h, w), idx in by_shape.items():
+            step = max(1, _MANY_CELLS // ((h + 1) * (w + 1)))
+            for k in range(0, len(idx), step):
+                part = idx[k:k + step]
+                self._merge(*self._place_same_cell([patches[i] for i in part], [float(times[i]) for i in part], h, w),
+                            updated)
+        return int(np.count_nonzero(updated)), refused
+
+    def _block(self, patch: FirePatch, time_s: float):
+        """`ingest`'s checks and resampling of one patch: (r0, c0, values) or None (off the map)."""
+        img = unpack_array(patch.intensity, dtype="uint8", ndim=2)
+        pcell = float(patch.cell_m)
+        pe0, pn0 = float(patch.origin_east_m), float(patch.origin_north_m)
+        if not (math.isfinite(pcell) and pcell > 0 and math.isfinite(pe0) and math.isfinite(pn0)):
+            raise BadMessage(BAD_ARRAY, f"fire patch geometry cell_m={pcell!r} origin=({pe0!r}, {pn0!r})")
+        if not math.isfinite(time_s):
+            raise BadMessage(BAD_ARRAY, f"fire patch time {time_s!r}")
+        if img.size == 0:
+            return None
+        if pcell >= self.cell_m * (1.0 - _SAME_CELL_RTOL):
+            return self._sample_coarser(img, pe0, pn0, pcell)
+        return self._aggregate_finer(img, pe0, pn0, pcell)
+
+    def _place_same_cell(self, patches: list[FirePatch], times: list[float], h: int, w: int):
+        """`_sample_coarser` for P patches of one shape on the map's cell size at once: (flat map
+        index, value, time) of every map cell they cover (at most (h + 1) x (w + 1) each). Same
+        float expressions as the per-patch path, so the same cells and values."""
+        cell = self.cell_m
+        n = len(patches)
+        imgs = np.frombuffer(b"".join(p.intensity.data for p in patches), dtype=np.uint8).reshape(n, h, w)
+        geo = np.array([(p.origin_east_m, p.origin_north_m, p.cell_m) for p in patches], dtype=np.float64)
+        pe0, pn0, pcell = geo[:, 0], geo[:, 1], geo[:, 2]
+
+        def axis(origin_map: float, origin_patch: np.ndarray, n_patch: int, n_map: int):
+            lo = np.maximum(np.ceil((origin_patch - origin_map) / cell - 0.5), 0).astype(np.int64)
+            hi = np.minimum(np.ceil((origin_patch + n_patch * pcell - origin_map) / cell - 0.5), n_map).astype(np.int64)
+            k = int(max((hi - lo).max(), 0))
+            idx = lo[:, None] + np.arange(k)[None, :]
+            valid = idx < hi[:, None]
+            centre = origin_map + (idx + 0.5) * cell
+            src = np.clip(np.floor((centre - origin_patch[:, None]) / pcell[:, None]).astype(np.int64), 0, n_patch - 1)
+            return idx, valid, src
+
+        rows, rvalid, pr = axis(self.origin_north_m, pn0, h, self.shape[0])
+        cols, cvalid, pc = axis(self.origin_east_m, pe0, w, self.shape[1])
+        mask = rvalid[:, :, None] & cvalid[:, None, :]
+        values = imgs[np.arange(n)[:, None, None], pr[:, :, None], pc[:, None, :]]
+        flat = rows[:, :, None] * self.shape[1] + cols[:, None, :]
+        stamp = np.broadcast_to(np.asarray(times, dtype=np.float64)[:, None, None], mask.shape)
+        return flat[mask], values[mask].astype(np.float32) / np.float32(255.0), stamp[mask]
+
+    def _merge(self, flat: np.ndarray, values: np.ndarray, stamps: np.ndarray, updated: np.ndarray) -> None:
+        """Fuse observations (flat cell index, value, time), oldest time first: per time, the
+        hottest value per cell, then `ingest`'s rule (newer replaces, same time keeps the hotter).
+        Marks the cells it changed in `updated`."""
+        inten = self.intensity.reshape(-1)
+        seen_all = self.last_seen_s.reshape(-1)
+        scratch = np.empty(inten.size, dtype=np.float32)
+        uniq = np.unique(stamps)
+        for t in uniq:
+            sel = slice(None) if len(uniq) == 1 else stamps == t
+            scratch.fill(-1.0)  # values are >= 0: -1 marks a cell nobody observed at t
+            np.maximum.at(scratch, flat[sel], values[sel])
+            hit = np.flatnonzero(scratch >= 0.0)
+            v = scratch[hit]
+            cur = inten[hit]
+            seen = seen_all[hit]
+            newer = t > seen
+            same = t == seen
+            inten[hit] = np.where(newer, v, np.where(same, np.maximum(cur, v), cur))
+            seen_all[hit] = np.where(newer | same, t, seen)
+            updated[hit[newer | same]] = True
 
     def _sample_coarser(self, img: np.ndarray, pe0: float, pn0: float, pcell: float):
         """Patch cells as large or larger than map cells: each map cell whose centre lies in

@@ -172,3 +172,52 @@ def test_malformed_patches_are_bad_messages():
     with pytest.raises(BadMessage):
         fm.ingest(patch(float("nan"), 0.0, 10.0, [[1]]), 1.0)
     assert not fm.intensity.any()
+
+
+# -- a whole round at once (issue 10 item 2) ------------------------------------------------------
+
+def _random_round(rng: np.random.Generator, n: int) -> tuple[list[FirePatch], list[float]]:
+    """Patches like a swarm's (11 x 11 on the map's cell, some over the edge or off the map),
+    with a few finer and coarser ones, repeated and older times, and malformed ones."""
+    patches, times = [], []
+    for i in range(n):
+        kind = rng.integers(10)
+        cell = 10.0 if kind < 7 else (4.0 if kind == 7 else 25.0)
+        shape = (11, 11) if kind < 6 else tuple(int(x) for x in rng.integers(1, 7, size=2))
+        e0, n0 = rng.uniform(-80.0, 260.0, size=2)
+        img = rng.integers(0, 256, size=shape, dtype=np.uint8)
+        p = patch(float(e0), float(n0), cell, img)
+        if kind == 9 and rng.random() < 0.3:
+            p = FirePatch(origin_east_m=float(e0), origin_north_m=float(n0), cell_m=cell,
+                          intensity=Array(dtype="uint8", shape=[3, 3], data=b"\x00" * 5))  # malformed
+        patches.append(p)
+        times.append(float(rng.choice([5.0, 10.0, 10.0, 15.0])))
+    return patches, times
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_a_round_fused_at_once_equals_one_patch_at_a_time(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    one, many = FireMap(0.0, 0.0, 10.0, (20, 24)), FireMap(0.0, 0.0, 10.0, (20, 24))
+    for fm in (one, many):  # a map with history: some cells already seen at 10 s
+        fm.ingest(patch(30.0, 30.0, 10.0, np.full((6, 6), 120)), time_s=10.0)
+    patches, times = _random_round(rng, 60)
+    bad = set()
+    for i, (p, t) in enumerate(zip(patches, times)):
+        try:
+            one.ingest(p, t)
+        except BadMessage:
+            bad.add(i)
+    _, refused = many.ingest_many(patches, times)
+    assert set(refused) == bad and all(e.reason == "bad_array" for e in refused.values())
+    np.testing.assert_array_equal(many.intensity, one.intensity)
+    np.testing.assert_array_equal(many.last_seen_s, one.last_seen_s)
+
+
+def test_a_round_fused_at_once_counts_the_cells_it_changed() -> None:
+    fm = FireMap(0.0, 0.0, 10.0, (10, 10))
+    n, refused = fm.ingest_many([patch(0.0, 0.0, 10.0, np.full((2, 2), 9)), patch(10.0, 10.0, 10.0, np.full((2, 2), 50))],
+                                [1.0, 1.0])
+    assert refused == {} and n == 7  # two 2 x 2 patches sharing one cell, which keeps the hotter
+    assert fm.intensity[1, 1] == pytest.approx(50 / 255) and fm.intensity[0, 0] == pytest.approx(9 / 255)
+    assert fm.ingest_many([], []) == (0, {})
