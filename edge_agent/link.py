@@ -39,6 +39,17 @@ episode are kept (`edge_agent.retention`, bounded) until a station status lists 
 as trained or lost. On the first status after the station's liveliness returns, or from a
 new station incarnation (`StationStatus.boot_id`), what is still unacknowledged is re-sent;
 the station drops parts it already has.
+
+Batched traffic (schema 1.8, issue 10 item 2, `shared.batch`): a host that speaks for other
+agents than itself (a swarm host: its host id is not its one agent's id) sends each report
+round as one `ReportBatch` on `keys.host_reports(host_id)`, and its status events coalesced:
+`send_status` only notes the event, and the next `flush_statuses` (at the end of every `poll`,
+before every report round and upload) sends one `StatusBatch` with the latest status of every
+agent. The station answers with one `AssignmentBatch` per plan, signed once over all of it;
+the link verifies that signature, then takes each assignment under the same per-agent replay
+rule as a single. It batches only for a station whose status says it speaks schema
+`BATCH_SINCE` or later (an older station gets singles) and keeps listening for singles. A drone
+(a host of one) always speaks for itself with the single kinds.
 """
 
 from __future__ import annotations
@@ -54,9 +65,10 @@ from typing import TYPE_CHECKING
 from edge_agent.policy.store import PolicyStore, atomic_write
 from edge_agent.retention import RetentionConfig, TrajectoryRetention
 from edge_agent.runtime import AgentRuntime
-from shared import codec, keys
+from shared import batch, codec, keys, limits
 from shared.errors import BadMessage, PolicyRejected
 from shared.messages import (
+    BATCH_SINCE,
     AgentCommand,
     AgentStatus,
     Assignment,
@@ -64,7 +76,9 @@ from shared.messages import (
     DetectorBlob,
     PolicyAnnouncement,
     PolicyBlob,
+    ReportBatch,
     StationStatus,
+    StatusBatch,
     header,
 )
 from shared.clock import Clock
@@ -123,6 +137,15 @@ class AgentLink:
         self._resend_on_status = False
         self.assignments_received = 0
         self._status_seq = 0
+        self.speaks_for_many = self.host_id not in runtime.ids
+        """A host of other agents than itself (a swarm host): it batches for a station that takes
+        batches. A drone (its host id is its agent id) always sends singles."""
+        self._batch_seq = 0
+        self._pending_events: list[str] = []
+        """Status events noted since the last flush (a batching host coalesces them)."""
+        self.status_events_coalesced = 0
+        """Status events that went out inside another event's batch instead of on their own."""
+        self.assignment_batches_in = Inbox()
         # Presence changes arrive on Zenoh threads; poll() applies them on the owner's thread.
         self._presence_in: queue.SimpleQueue[tuple[str, bool]] = queue.SimpleQueue()
         self.stations_alive: set[str] = set()
@@ -138,6 +161,8 @@ class AgentLink:
         else:
             for aid in runtime.ids:
                 transport.inbox(keys.agent_command(aid), self.commands_in)
+        if self.speaks_for_many:
+            transport.inbox(keys.host_assignments(self.host_id), self.assignment_batches_in)
         transport.inbox(keys.ALL_POLICY_LATEST, self.policy_in)
         transport.inbox(keys.ALL_STATION_STATUS, self.station_in)
         if detectors is not None and detectors.follows_station:
@@ -192,20 +217,20 @@ class AgentLink:
                 self._resend_on_status = True
 
     # -- inbound -----------------------------------------------------------------------------
+    @property
+    def batching(self) -> bool:
+        """Whether this link sends batches now: it speaks for many and the station takes them."""
+        st = self.latest_station
+        return self.speaks_for_many and st is not None and tuple(st.schema) >= BATCH_SINCE
+
     def poll(self) -> None:
         self._poll_presence()
         for key, payload in self.assignments_in.drain():
             msg = self._addressed("assignment", key, payload, Assignment)
-            if msg is None:
-                continue
-            i = self.rt.index.get(msg.agent_id)
-            if i is not None and msg.round_s < self.rt.last_round_s[i]:
-                self.drops.drop("assignment", REPLAYED, f"round {msg.round_s} after {self.rt.last_round_s[i]}")
-                continue
-            if not self.rt.on_assignment(msg):
-                self.drops.drop("assignment", codec.UNKNOWN_AGENT, msg.agent_id)
-                continue
-            self.assignments_received += 1
+            if msg is not None:
+                self._apply_assignment(msg)
+        for key, payload in self.assignment_batches_in.drain():
+            self._on_assignment_batch(payload)
         self._fetch_staged()
         for key, payload in self.commands_in.drain():
             self._on_command(key, payload)
@@ -233,6 +258,35 @@ class AgentLink:
                 continue
             if self.detectors is not None and self.detectors.follows_station and self.detectors.version < dann.manifest.version:
                 self.fetch_detector(keys.detector_blob(dann.manifest.version))
+        self.flush_statuses()  # what this pass installed or changed, in one batch
+
+    def _apply_assignment(self, msg: Assignment) -> None:
+        """A verified assignment (single, or out of a verified batch): the per-agent replay rule,
+        then the runtime."""
+        i = self.rt.index.get(msg.agent_id)
+        if i is not None and msg.round_s < self.rt.last_round_s[i]:
+            self.drops.drop("assignment", REPLAYED, f"round {msg.round_s} after {self.rt.last_round_s[i]}")
+            return
+        if not self.rt.on_assignment(msg):
+            self.drops.drop("assignment", codec.UNKNOWN_AGENT, msg.agent_id)
+            return
+        self.assignments_received += 1
+
+    def _on_assignment_batch(self, payload: bytes) -> None:
+        """The station's batch for this host: refused whole ("assignment_batch/<reason>") unless it
+        decodes, names this host and its one signature verifies; then item by item."""
+        try:
+            got = batch.unpack_assignments(payload, self.host_id, self.trust)
+        except BadMessage as e:
+            self.drops.drop("assignment_batch", e.reason, e.detail)
+            return
+        except SignatureRejected as e:
+            self.drops.drop("assignment_batch", e.reason, str(e))
+            return
+        for reason, detail in got.refused:
+            self.drops.drop("assignment", reason, detail)
+        for msg in got.accepted:
+            self._apply_assignment(msg)
 
     def _on_station_status(self, st: StationStatus) -> None:
         """Release acknowledged uploads; re-send the rest to a new or returning station."""
@@ -261,6 +315,7 @@ class AgentLink:
 
     def resend_unacknowledged(self) -> int:
         """Put every kept, unacknowledged upload again; returns how many."""
+        self.flush_statuses()  # statuses first: they tell a new station whom the uploads are from
         uploads = self.retained.unacknowledged()
         for key, payload in uploads:
             self.t.put(key, payload, keys.QOS_TRAJECTORY)
@@ -404,15 +459,27 @@ class AgentLink:
     # -- outbound ----------------------------------------------------------------------------
     def send_reports(self, now_s: float) -> int:
         reps = self.rt.reports(now_s)
-        for r in reps:
-            if self.radio is not None and self.radio.active:
-                # WiFi is out of range: skip Zenoh entirely so a half-dead link cannot block the loop
+        if self.radio is not None and self.radio.active:
+            # WiFi is out of range: skip Zenoh entirely so a half-dead link cannot block the loop
+            for r in reps:
                 self.radio.send(r)
-            else:
-                self.t.put(keys.agent_report(r.agent_id), codec.encode(r), keys.QOS_REPORT)
+            return len(reps)
+        if self.batching:
+            self.flush_statuses()
+
+            def make(part: list) -> ReportBatch:
+                self._batch_seq += 1
+                return ReportBatch(**header(self.host_id, self._batch_seq, now_s), host_id=self.host_id, reports=part)
+
+            for payload in batch.encode_chunks(reps, make, "report_batch"):
+                self.t.put(keys.host_reports(self.host_id), payload, keys.QOS_REPORT)
+            return len(reps)
+        for r in reps:
+            self.t.put(keys.agent_report(r.agent_id), codec.encode(r), keys.QOS_REPORT)
         return len(reps)
 
     def send_trajectories(self, episode: int, now_s: float) -> int:
+        self.flush_statuses()
         batches = self.rt.end_episode(episode, now_s)
         uploads = [(keys.agent_trajectory(b.agent_id, b.episode, b.part), codec.encode(b)) for b in batches]
         for key, payload in uploads:
@@ -421,11 +488,37 @@ class AgentLink:
         return len(batches)
 
     def send_status(self, event: str) -> None:
+        """Every agent's status after `event`: at once, one message per agent, for a drone or a
+        station that takes no batches; noted and sent with the next `flush_statuses` (one
+        `StatusBatch`) by a batching host."""
+        if self.batching:
+            self._pending_events.append(event)
+            return
+        for msg in self._statuses(event):
+            self.t.put(keys.agent_status(msg.agent_id), codec.encode(msg), keys.QOS_STATUS)
+
+    def flush_statuses(self) -> int:
+        """Send the status events noted since the last flush as one batch; returns the events."""
+        events, self._pending_events = self._pending_events, []
+        if not events:
+            return 0
+        self.status_events_coalesced += len(events) - 1
+        # The statuses say the state now; the events say why, newest last, within the text cap.
+        text = "; ".join(dict.fromkeys(events))
+        text = text if len(text) <= limits.MAX_TEXT else "..." + text[-(limits.MAX_TEXT - 3):]
+
+        def make(part: list) -> StatusBatch:
+            self._batch_seq += 1
+            return StatusBatch(**header(self.host_id, self._batch_seq, 0.0), host_id=self.host_id, statuses=part)
+
+        for payload in batch.encode_chunks(self._statuses(text), make, "status_batch"):
+            self.t.put(keys.host_statuses(self.host_id), payload, keys.QOS_STATUS)
+        return len(events)
+
+    def _statuses(self, event: str) -> list[AgentStatus]:
         versions = self.store.versions()
         if self.detectors is not None and self.detectors.version > 0:
             versions["detector"] = self.detectors.version
-        for i, aid in enumerate(self.rt.ids):
-            msg = AgentStatus(**header(aid, self.rt.next_seq(i), 0.0), agent_id=aid,
-                              group=self.rt.groups[i].item(), state=self.rt.state_of(i),
-                              policy_versions=versions, event=event, host_id=self.host_id)
-            self.t.put(keys.agent_status(aid), codec.encode(msg), keys.QOS_STATUS)
+        return [AgentStatus(**header(aid, self.rt.next_seq(i), 0.0), agent_id=aid, group=self.rt.groups[i].item(),
+                            state=self.rt.state_of(i), policy_versions=versions, event=event, host_id=self.host_id)
+                for i, aid in enumerate(self.rt.ids)]

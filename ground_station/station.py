@@ -69,12 +69,12 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import msgspec
 
 from ground_station.config import StationConfig
 from ground_station.detector.releases import DetectorRelease, DetectorReleases
 from ground_station.episode_ledger import EpisodeLedger
 from ground_station.phase1.assign import LsapDistributor
+from ground_station.ingest import ReportIngest
 from ground_station.presence import HostPresence
 from ground_station.phase1.decompose import DecomposeConfig
 from ground_station.phase1.fusion import FireMap
@@ -94,7 +94,7 @@ from ground_station.phase2.rollout import PROMOTE, REJECT, StagedCandidate, coho
 from ground_station.phase2.similarity import PolicyMatcher
 from ground_station.phase2.worker import EpisodeOutcome, TrainingJob, TrainingWorker
 from ground_station.loop_stats import CycleStats
-from shared import codec, keys, limits
+from shared import batch, codec, keys, limits
 from shared.activities import ActivityType
 from shared.clock import Clock, WallClock
 from shared.signing import StationSigner, load_or_create_signer
@@ -104,6 +104,7 @@ from shared.messages import (
     AgentCommand,
     AgentStatus,
     Assignment,
+    AssignmentBatch,
     CommandKind,
     DetectorAnnouncement,
     DetectorBlob,
@@ -135,6 +136,8 @@ class StationStats:
     planning_passes: int = 0
     """Plans made and sent (the planner's own counters: `Station.planner.counters`)."""
     assignments_sent: int = 0
+    assignment_batches_sent: int = 0
+    """`AssignmentBatch` messages put (one per batching host per plan, more past the caps)."""
     assignment_violations: int = 0
     violations_by_kind: dict[str, int] = field(default_factory=lambda: defaultdict(int))
     episodes_trained: list[int] = field(default_factory=list)
@@ -244,6 +247,15 @@ class Station:
         self.status_in = transport.inbox(keys.ALL_STATUS, Inbox(
             limits.STATUS_INBOX_MAX_MESSAGES, limits.STATUS_INBOX_MAX_BYTES, "drop_oldest",
             on_drop=lambda key: self.drops.drop("agent_status", codec.INBOX_FULL, key)))
+        # A host speaking for many agents batches (schema 1.8, `ground_station.ingest`).
+        self.report_batches_in = transport.inbox(keys.ALL_HOST_REPORTS, Inbox(
+            limits.BATCH_INBOX_MAX_MESSAGES, limits.BATCH_INBOX_MAX_BYTES, "drop_oldest",
+            on_drop=lambda key: self.drops.drop("report_batch", codec.INBOX_FULL, key)))
+        self.status_batches_in = transport.inbox(keys.ALL_HOST_STATUSES, Inbox(
+            limits.BATCH_INBOX_MAX_MESSAGES, limits.BATCH_INBOX_MAX_BYTES, "drop_oldest",
+            on_drop=lambda key: self.drops.drop("status_batch", codec.INBOX_FULL, key)))
+        self.ingest = ReportIngest(self.firemap, self.presence, self.planner, self.drops, self.plan_clock)
+        """Reports and statuses in, single or batched; knows who is answered in a batch."""
         transport.watch_alive(keys.ALL_HOSTS_ALIVE, self._on_alive)
         for key in transport.alive_now(keys.ALL_HOSTS_ALIVE):
             # Hosts known before the first status goes out: agents answer it (a restarted
@@ -340,6 +352,7 @@ class Station:
 
     def _forget(self, aid: str) -> None:
         self.planner.forget(aid)
+        self.ingest.forget(aid)
         self.previous.pop(aid, None)
         self.presence.forget(aid)
 
@@ -358,29 +371,8 @@ class Station:
         """Agents carried by a live host, and those heard over the radio (in the fleet only)."""
         return self.presence.agents() | set(self.fleet)
 
-    def _host_speaks(self, where: str, msg: SensorReport | AgentStatus, radio: bool = False) -> str | None:
-        """The host of an accepted message; None (counted as "<where>/host_absent") if the
-        host's token has just gone: its agents left the fleet, a report still in flight must not
-        bring a ghost back. Radio-borne reports are exempt (their drone is off Zenoh)."""
-        host = msg.host_id or msg.agent_id  # "": its own host (schema 1.5, the radio bridge)
-        if not radio and self.presence.recently_gone(host):
-            self.drops.drop(where, codec.HOST_ABSENT, f"{msg.agent_id} of host {host}")
-            return None
-        return host
-
     def _ingest_statuses(self) -> None:
-        """Statuses say which agents a host carries before they report (at start, and to a
-        restarted station before the uploads it must wait for)."""
-        for key, payload in self.status_in.drain():
-            sender = keys.chunk(key, keys.AGENT_ID_CHUNK)
-            try:
-                st = codec.decode_ingress(payload, AgentStatus, sender_in_key=sender)
-            except BadMessage as e:
-                self.drops.drop("agent_status", e.reason, e.detail)
-                continue
-            host = self._host_speaks("agent_status", st)
-            if host is not None:
-                self.presence.heard(st.agent_id, host)
+        self.ingest.statuses(self.status_in.drain(), self.status_batches_in.drain())
 
     # -- policy distribution -----------------------------------------------------------------
     def _serve_policy(self, selector: str, params: str) -> list[tuple[str, bytes]]:
@@ -484,24 +476,7 @@ class Station:
 
     # -- ingress -----------------------------------------------------------------------------
     def _ingest_reports(self) -> None:
-        for key, payload in self.reports_in.drain():
-            sender = keys.chunk(key, keys.AGENT_ID_CHUNK)
-            try:
-                rep = codec.decode_ingress(payload, SensorReport, sender_in_key=sender)
-                if rep.fire is not None:
-                    self.firemap.ingest(rep.fire, rep.sent_s)
-            except BadMessage as e:
-                self.drops.drop("report", e.reason, e.detail)
-                continue
-            except Exception as e:  # fusion must not take the station down for one report
-                self.drops.drop("report", "ingest_error", repr(e))
-                continue
-            host = self._host_speaks("report", rep, radio=rep.radio)
-            if host is None:
-                continue
-            self.presence.heard(rep.agent_id, host, rep.sent_s)
-            # The fleet keeps what planning needs, not the patch (it is fused into the map).
-            self.planner.offer(msgspec.structs.replace(rep, fire=None, detections=[]), host, self.plan_clock.now())
+        self.ingest.reports(self.reports_in.drain(), self.report_batches_in.drain())
 
     def _ingest_trajectories(self) -> None:
         for key, payload in self.traj_in.drain():
@@ -586,14 +561,22 @@ class Station:
             self.stats.violations_by_kind[kind] += int(getattr(plan.violations, kind))
         self.previous = plan.previous()
         staged = self._staged_cohorts(plan)
+        by_host: dict[str, list[Assignment]] = defaultdict(list)
+        now = self.clock.now()
         for a in plan.agents:
             acts = plan.assignment.get(a.agent_id, [])
             self._seq += 1
-            msg = self.signer.sign(Assignment(**header(self.cfg.station_id, self._seq, self.clock.now()),
-                                              agent_id=a.agent_id, round_s=inp.reports[a.agent_id].sent_s,
-                                              activities=acts, policy_version=staged.get(a.agent_id, 0)))
-            self.t.put(keys.agent_assignment(a.agent_id), codec.encode(msg), keys.QOS_ASSIGNMENT)
+            msg = Assignment(**header(self.cfg.station_id, self._seq, now), agent_id=a.agent_id,
+                             round_s=inp.reports[a.agent_id].sent_s, activities=acts,
+                             policy_version=staged.get(a.agent_id, 0))
             self.stats.assignments_sent += len(acts)
+            host = self.ingest.batched.get(a.agent_id)
+            if host is not None:
+                by_host[host].append(msg)  # signed with its host's batch, below
+            else:  # an agent that speaks for itself (a drone) gets its own signed single
+                self.t.put(keys.agent_assignment(a.agent_id), codec.encode(self.signer.sign(msg)), keys.QOS_ASSIGNMENT)
+        for host, assignments in by_host.items():
+            self._send_assignment_batches(host, assignments, now)
         self.stats.planning_passes += 1
         self._round_s = inp.round_s
         if self.recorder is not None:
@@ -605,6 +588,19 @@ class Station:
             for manifest in self.matcher.after_round(plan.assignment, {a.agent_id: a.group for a in plan.agents}):
                 self._announce(manifest)
         self.publish_status()
+
+    def _send_assignment_batches(self, host: str, assignments: list[Assignment], now: float) -> None:
+        """One host's assignments of this plan as one `AssignmentBatch` (more past the caps),
+        each batch signed once by the station: the signature covers every assignment in it
+        (docs/security.md, "Batched traffic")."""
+        def make(part: list[Assignment]) -> AssignmentBatch:
+            self._seq += 1
+            return self.signer.sign(AssignmentBatch(**header(self.cfg.station_id, self._seq, now), host_id=host,
+                                                    assignments=part))
+
+        for payload in batch.encode_chunks(assignments, make, "assignment_batch"):
+            self.t.put(keys.host_assignments(host), payload, keys.QOS_ASSIGNMENT)
+            self.stats.assignment_batches_sent += 1
 
     def _staged_cohorts(self, plan) -> dict[str, int]:
         """agent id -> the staged version it flies this round, for the cohorts of staged lines."""

@@ -47,6 +47,12 @@ class TransportConfig:
     above are applied on top of it, except `mode`, which comes from the file unless given."""
     overrides: dict[str, object] = field(default_factory=dict)
     """Zenoh config keys ("transport/link/tls/root_ca_certificate") set last, as JSON values."""
+    declared_publishers: bool | None = None
+    """Put through declared publishers (`ZenohTransport.put`). None: yes, except in client mode.
+    Zenoh 1.x's declared publisher filters on the writer side, from the subscriber declarations
+    its router forwards; the ACL router of deploy/zenoh forwards none to clients, and there the
+    publishers dropped puts (measured: tests/security lost reports and assignments), so a client
+    puts through its session and the router routes (/work/shared/notes/integration-facts.md)."""
 
     def to_zenoh(self) -> zenoh.Config:
         cfg = zenoh.Config.from_file(self.config_file) if self.config_file else zenoh.Config()
@@ -175,6 +181,7 @@ class ZenohTransport:
         self._handles: list[object] = []
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._pub_lock = threading.Lock()
+        self._declare_publishers = True
         """Puts may come from several threads (a replay, the recorder's tap): one declaration per key."""
 
     # -- lifetime ------------------------------------------------------------------------
@@ -182,7 +189,10 @@ class ZenohTransport:
         """Open the session; TransportError (one line, naming the endpoints) if Zenoh refuses."""
         if self._session is None:
             try:
-                self._session = zenoh.open(self.config.to_zenoh())
+                zcfg = self.config.to_zenoh()
+                use = self.config.declared_publishers
+                self._declare_publishers = use if use is not None else json.loads(zcfg.get_json("mode")) != "client"
+                self._session = zenoh.open(zcfg)
             except zenoh.ZError as e:
                 c = self.config
                 where = "; ".join(f"{k} {', '.join(v)}" for k, v in (("listen", c.listen), ("connect", c.connect)) if v)
@@ -234,7 +244,11 @@ class ZenohTransport:
         """Put through a publisher declared once per (key, QoS) and kept: a declared publisher
         resolves its key and QoS once, where `session.put` does it on every call (issue 10 item 2:
         the hot keys are a host's batch keys, the station's per-host assignment keys and its
-        status; docs/benchmarks.md, "Batched traffic", for what a put costs either way)."""
+        status; docs/benchmarks.md, "Batched traffic", for what a put costs either way). A
+        client session puts through the session (`TransportConfig.declared_publishers`)."""
+        if not self._declare_publishers:
+            self.session.put(key, payload, **self._qos_args(qos))
+            return
         try:
             self._publisher(key, qos).put(payload)
         except zenoh.ZError:

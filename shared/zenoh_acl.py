@@ -10,8 +10,8 @@ Who may do what (`default_permission: deny`; everything not listed is refused by
 | subject | writes | reads |
 | --- | --- | --- |
 | agent `{id}` | `agent/{id}/report`, `/status`, `/trajectory/**`, its host token `host/{id}/alive` | its own `assignment` and `command`, `policy/**`, `detector/**`, `station/*/status`, station tokens |
-| swarm host (simulator) `{prefix}` | the same for every `agent/{prefix}$*/...`, one host token `host/{prefix}/alive`, plus `sim/**` | the same for its agents, plus `sim/**` |
-| station `{sid}` | `agent/*/assignment`, `agent/*/command`, `agent/*/report` (the radio bridge), `policy/**`, `detector/**`, `station/{sid}/**` | `agent/**`, `station/**`, host tokens `host/**`; never `sim/**` |
+| swarm host (simulator) `{prefix}` | the same for every `agent/{prefix}$*/...`, one host token `host/{prefix}/alive`, its batches `host/{prefix}/reports` and `/statuses`, plus `sim/**` | the same for its agents, its `host/{prefix}/assignments`, plus `sim/**` |
+| station `{sid}` | `agent/*/assignment`, `host/*/assignments`, `agent/*/command`, `agent/*/report` (the radio bridge), `policy/**`, `detector/**`, `station/{sid}/**` | `agent/**`, `station/**`, `host/*/reports`, `host/*/statuses`, host tokens `host/**`; never `sim/**` |
 
 Presence is one liveliness token per host process (issue 10): a drone's is `host/{its id}/alive`,
 a swarm host's `host/{its prefix}/alive`, exactly, never a wildcard, so no host can declare
@@ -36,6 +36,8 @@ ALL_MESSAGES = ["put", "delete", "declare_subscriber", "query", "reply", "declar
                 "liveliness_token", "liveliness_query", "declare_liveliness_subscriber"]
 _SUBSCRIBE = ["declare_subscriber"]
 _LIVELINESS_WATCH = ["declare_liveliness_subscriber", "liveliness_query"]
+_HOST_BATCHES_IN = [keys.ALL_HOST_REPORTS, keys.ALL_HOST_STATUSES]
+"""What the station reads of the host tree besides tokens: the swarm hosts' batches."""
 
 
 @dataclass(frozen=True)
@@ -73,6 +75,9 @@ def _agent_rules(p: Principal) -> list[dict[str, Any]]:
     k = keys.agent_keys(p.name) if p.role == "agent" else keys.agent_keys(id_prefix=p.name)
     own_out = [k["report"], k["status"], k["trajectory"]]
     own_in = [k["assignment"], k["command"]]
+    if p.role == "swarm":  # it speaks for many: its batches (schema 1.8), exactly its own host keys
+        own_out += [keys.host_reports(p.name), keys.host_statuses(p.name)]
+        own_in += [keys.host_assignments(p.name)]
     shared_in = [keys.POLICY_TREE, keys.DETECTOR_TREE, keys.ALL_STATION_STATUS]
     sim = [keys.SIM_TREE] if p.role == "swarm" else []
     i = p.ident
@@ -94,13 +99,14 @@ def _station_rules(p: Principal) -> list[dict[str, Any]]:
     i = p.ident
     return [
         _rule(f"{i}-put", ["put", "delete"], "ingress",
-              [keys.ALL_ASSIGNMENTS, keys.ALL_COMMANDS, keys.ALL_REPORTS, keys.POLICY_TREE, keys.DETECTOR_TREE, own]),
+              [keys.ALL_ASSIGNMENTS, keys.ALL_HOST_ASSIGNMENTS, keys.ALL_COMMANDS, keys.ALL_REPORTS, keys.POLICY_TREE,
+               keys.DETECTOR_TREE, own]),
         _rule(f"{i}-serve", ["declare_queryable", "reply"], "ingress", served),
         _rule(f"{i}-token", ["liveliness_token"], "ingress", [own]),
-        _rule(f"{i}-sub", _SUBSCRIBE, "ingress", [keys.AGENT_TREE, keys.STATION_TREE]),
+        _rule(f"{i}-sub", _SUBSCRIBE, "ingress", [keys.AGENT_TREE, keys.STATION_TREE, *_HOST_BATCHES_IN]),
         _rule(f"{i}-query", ["query"], "ingress", [keys.POLICY_TREE, keys.DETECTOR_TREE, keys.STATION_TREE]),
         _rule(f"{i}-watch", _LIVELINESS_WATCH, "ingress", [keys.HOST_TREE, keys.STATION_TREE]),
-        _rule(f"{i}-recv", ["put", "delete"], "egress", [keys.AGENT_TREE, keys.STATION_TREE]),
+        _rule(f"{i}-recv", ["put", "delete"], "egress", [keys.AGENT_TREE, keys.STATION_TREE, *_HOST_BATCHES_IN]),
         _rule(f"{i}-queries", ["query"], "egress", served),
         _rule(f"{i}-replies", ["reply"], "egress", [keys.POLICY_TREE, keys.DETECTOR_TREE, keys.STATION_TREE]),
         _rule(f"{i}-tokens", ["liveliness_token"], "egress", [keys.HOST_TREE, keys.STATION_TREE]),

@@ -133,6 +133,34 @@ def test_agent_reports_only_under_its_own_key(net: Net) -> None:
     assert seen.count(keys.agent_report("d1")) == 1 and keys.agent_report("d2") not in seen
 
 
+def test_host_batches_only_under_the_swarm_hosts_own_keys(net: Net) -> None:
+    """Schema 1.8 batches: only the swarm host writes its `host/sw1/reports` and `/statuses`
+    (not an agent, not under another host id); only the station writes `host/sw1/assignments`,
+    which only the swarm host reads."""
+    gs_in = [net.gs.inbox(keys.ALL_HOST_REPORTS), net.gs.inbox(keys.ALL_HOST_STATUSES)]
+    sw_asg = net.sw_b.inbox(keys.host_assignments("sw1"))
+    d1_asg = net.d1.inbox(keys.host_assignments("sw1"))
+    time.sleep(SETTLE_S)
+    for k in (keys.host_reports("sw1"), keys.host_statuses("sw1")):
+        net.d1.put(k, b"forged", keys.QOS_REPORT)                      # an agent posing as the host
+    net.sw.put(keys.host_reports("d1"), b"forged", keys.QOS_REPORT)      # another host's key
+    net.sw.put(keys.host_assignments("sw1"), b"forged", keys.QOS_ASSIGNMENT)  # a host steering itself
+    net.d1.put(keys.host_assignments("sw1"), b"forged", keys.QOS_ASSIGNMENT)
+    for k in (keys.host_reports("sw1"), keys.host_statuses("sw1")):
+        net.sw.put(k, b"own", keys.QOS_REPORT)                         # allowed (control)
+    net.gs.put(keys.host_assignments("sw1"), b"station", keys.QOS_ASSIGNMENT)
+    seen: list[list[str]] = [[], []]
+    assert wait_for(lambda: all(len(keys_in(b, s)) >= 1 for b, s in zip(gs_in, seen)))
+    assert wait_for(lambda: len(sw_asg) >= 1)
+    time.sleep(SETTLE_S)
+    for b, s in zip(gs_in, seen):
+        keys_in(b, s)
+    assert seen == [[keys.host_reports("sw1")], [keys.host_statuses("sw1")]]
+    assert [p for _, p in sw_asg.drain()] == [b"station"]
+    # d1 sees its own forged put (a session dispatches locally), never the station's batch
+    assert [p for _, p in d1_asg.drain()] == [b"forged"]
+
+
 def test_only_the_station_steers(net: Net) -> None:
     """Assignments, commands, policy and detector announcements from an agent never arrive."""
     d2_in = [net.d2.inbox(keys.agent_assignment("d2")), net.d2.inbox(keys.agent_command("d2")),
