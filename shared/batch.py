@@ -123,11 +123,11 @@ def unpack_assignments(payload: bytes, host_in_key: str, trust: StationTrust) ->
             if a.agent_id in seen:
                 raise BadMessage(codec.DUPLICATE, f"a second assignment for {a.agent_id} in one batch")
             codec.check_bounds(a)
-        except ContractError as e:
-            out.refused.append((codec.BAD_ID, str(e)))
-            continue
-        except BadMessage as e:
+        except BadMessage as e:  # before ContractError: a BadMessage is one
             out.refused.append((e.reason, e.detail))
+            continue
+        except ContractError as e:  # check_id's
+            out.refused.append((codec.BAD_ID, str(e)))
             continue
         seen.add(a.agent_id)
         out.accepted.append(a)
