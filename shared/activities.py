@@ -25,7 +25,7 @@ class ActivityType(enum.IntEnum):
         raise ValueError(f"unknown activity type {text!r}; expected one of {[a.key for a in cls]}")
 
 
-class Activity(msgspec.Struct, frozen=True, forbid_unknown_fields=False):
+class Activity(msgspec.Struct, frozen=True, forbid_unknown_fields=False, gc=False):
     """One activity w_jt of the decomposed task W(t).
 
     `target_*` is where an agent should work (segment midpoint or hotspot centroid);

@@ -32,13 +32,15 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from operator import attrgetter
 from typing import Generic, TypeVar
 
 import msgspec
+import numpy as np
 
 from shared import codec, limits
 from shared.errors import BadMessage, ContractError
-from shared.ids import check_id, hosted_by
+from shared.ids import check_id, hosted_by, valid_id
 from shared.messages import AgentStatus, Assignment, AssignmentBatch, ReportBatch, SensorReport, StatusBatch
 from shared.signing import StationTrust
 
@@ -94,7 +96,54 @@ def _unpack(batch, items: Sequence, host: str) -> Unpacked:
 def unpack_reports(payload: bytes, host_in_key: str) -> Unpacked[SensorReport]:
     """A `ReportBatch` from the key of `host_in_key`; BadMessage if the batch itself is refused."""
     batch = _batch_of(payload, ReportBatch, host_in_key)
-    return _unpack(batch, batch.reports, host_in_key)
+    return _unpack_reports(batch, host_in_key)
+
+
+_REPORT_FLOATS = ("east_m", "north_m", "up_m", "vel_east_mps", "vel_north_mps", "battery_pct", "water_l", "sent_s")
+"""The floats `codec.check_bounds` requires finite in a report (its `_finite("report", ...)`)."""
+_PATCH_FLOATS = ("origin_east_m", "origin_north_m", "cell_m")
+
+
+def _unpack_reports(batch: ReportBatch, host: str) -> Unpacked[SensorReport]:
+    """`_unpack` for reports, with the common case checked in one pass: the float domains of all
+    reports at once (numpy), the rest with plain comparisons. Only a report this pass accepts
+    is accepted without `check_item`, and it accepts nothing `check_item` would refuse; any
+    other goes through `check_item` (which then says why, or accepts it)."""
+    reps = batch.reports
+    out: Unpacked[SensorReport] = Unpacked(batch)
+    if not reps:
+        return out
+    n = len(reps)
+    # One column at a time (map + attrgetter, no per-report tuples: they cost the collector's time).
+    cols = [np.fromiter(map(attrgetter(name), reps), np.float64, n) for name in _REPORT_FLOATS]
+    fires = [r.fire for r in reps]
+    if all(f is not None for f in fires):
+        cols += [np.fromiter(map(attrgetter(name), fires), np.float64, n) for name in _PATCH_FLOATS]
+        cell_ok = cols[-1] > 0
+    else:
+        cols += [np.fromiter((getattr(f, name) if f is not None else 1.0 for f in fires), np.float64, n)
+                 for name in _PATCH_FLOATS]
+        cell_ok = cols[-1] > 0
+    finite = (np.isfinite(np.stack(cols)).all(axis=0) & cell_ok).tolist()
+    text, dets, cells = limits.MAX_TEXT, limits.MAX_DETECTIONS, limits.MAX_FIRE_PATCH_CELLS
+    seen: set[str] = set()
+    for r, ok in zip(reps, finite):
+        aid, f = r.agent_id, r.fire
+        if not (ok and r.sender == aid and r.host_id == host and aid.startswith(host) and aid not in seen
+                and valid_id(aid) and len(r.state) <= text and (r.activity_id is None or len(r.activity_id) <= text)
+                and len(r.detections) <= dets
+                and (f is None or (len(sh := f.intensity.shape) == 2 and sh[0] >= 0 and sh[1] >= 0
+                                   and sh[0] * sh[1] <= cells))):
+            try:
+                check_item(r, host)
+                if aid in seen:
+                    raise BadMessage(codec.DUPLICATE, f"a second item for {aid} in one batch")
+            except BadMessage as e:
+                out.refused.append((e.reason, e.detail))
+                continue
+        seen.add(aid)
+        out.accepted.append(r)
+    return out
 
 
 def unpack_statuses(payload: bytes, host_in_key: str) -> Unpacked[AgentStatus]:

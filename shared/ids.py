@@ -16,6 +16,11 @@ def check_id(value: str, what: str = "id") -> str:
     return value
 
 
+def valid_id(value: str) -> bool:
+    """`check_id` as a predicate (for loops over many ids)."""
+    return isinstance(value, str) and _ID.match(value) is not None
+
+
 def swarm_agent_id(prefix: str, index: int) -> str:
     return check_id(f"{prefix}-{index:05d}", "agent id")
 

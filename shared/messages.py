@@ -3,6 +3,11 @@
 Every message starts with the same header fields: `schema` (major, minor), `sender`,
 `seq` (per-sender, for loss/duplicate detection) and `sent_s` (the sender's clock).
 Evolution rule: a minor version only appends fields with defaults; never rename or retype.
+
+Every wire struct is `gc=False`: messages are trees of plain values (no reference cycles), and
+leaving them out of the garbage collector's tracking halves the decode of a 3000-report batch
+(the collector otherwise runs several passes over the new objects; docs/benchmarks.md,
+"Batched traffic").
 """
 
 from __future__ import annotations
@@ -16,7 +21,7 @@ from shared.groups import Group
 from shared.version import SCHEMA_VERSION
 
 
-class Array(msgspec.Struct, frozen=True):
+class Array(msgspec.Struct, frozen=True, gc=False):
     """A numpy array on the wire; `shared.codec.pack_array`/`unpack_array` check the dtype."""
 
     dtype: str
@@ -24,14 +29,14 @@ class Array(msgspec.Struct, frozen=True):
     data: bytes
 
 
-class _Msg(msgspec.Struct, frozen=True, tag_field="kind", forbid_unknown_fields=False):
+class _Msg(msgspec.Struct, frozen=True, tag_field="kind", forbid_unknown_fields=False, gc=False):
     schema: tuple[int, int]
     sender: str
     seq: int
     sent_s: float
 
 
-class FirePatch(msgspec.Struct, frozen=True):
+class FirePatch(msgspec.Struct, frozen=True, gc=False):
     """What a drone sees of the fire: a georeferenced intensity raster.
 
     Cell (row 0, col 0) has its south-west corner at (`origin_east_m`, `origin_north_m`);
@@ -45,7 +50,7 @@ class FirePatch(msgspec.Struct, frozen=True):
     intensity: Array
 
 
-class Detection(msgspec.Struct, frozen=True):
+class Detection(msgspec.Struct, frozen=True, gc=False):
     """A hotspot the drone's detector found, placed on the ground."""
 
     east_m: float
@@ -128,7 +133,7 @@ class TrajectoryBatch(_Msg, frozen=True, tag="trajectory"):
     (a 1.5 sender, or a report the radio bridge rebuilt)."""
 
 
-class PolicyManifest(msgspec.Struct, frozen=True):
+class PolicyManifest(msgspec.Struct, frozen=True, gc=False):
     group: Group
     activity_type: ActivityType
     version: int
@@ -162,7 +167,7 @@ class PolicyBlob(_Msg, frozen=True, tag="policy_blob"):
     onnx: bytes
 
 
-class DetectorManifest(msgspec.Struct, frozen=True):
+class DetectorManifest(msgspec.Struct, frozen=True, gc=False):
     """The onboard fire detector's release manifest on the wire (schema 1.2).
 
     It mirrors the JSON `firefleet ground train-detector` writes next to the graph

@@ -15,6 +15,7 @@ import logging
 import math
 from collections import defaultdict
 from collections.abc import Sequence
+from operator import attrgetter
 
 import numpy as np
 
@@ -27,6 +28,13 @@ log = logging.getLogger(__name__)
 # Two cell sizes closer than this (relative) are treated as equal; it keeps patches produced
 # with a float cell size (e.g. 20.000000001 m) on the exact 1:1 path.
 _SAME_CELL_RTOL = 1e-6
+_INTENSITY = attrgetter("intensity")
+_SHAPE = attrgetter("shape")
+_DTYPE = attrgetter("dtype")
+_DATA = attrgetter("data")
+_ORIGIN_E = attrgetter("origin_east_m")
+_ORIGIN_N = attrgetter("origin_north_m")
+_CELL = attrgetter("cell_m")
 _MANY_CELLS = 1 << 20
 """Most patch cells `ingest_many` places in one array pass (bounds its scratch memory)."""
 
@@ -145,6 +153,14 @@ class FireMap:
         drone's detector, coarser rasters) go through `ingest`'s per-patch resampling."""
         if len(patches) != len(times):
             raise ValueError("one time per patch")
+        updated = np.zeros(self.intensity.size, dtype=bool)
+        if not patches:
+            return 0, {}
+        uniform = self._uniform(patches, times)
+        if uniform is not None:  # the swarm's round: one shape, the map's cell, all finite
+            (h, w), geo, t = uniform
+            self._merge_same_cell(list(patches), geo, t, h, w, updated)
+            return int(np.count_nonzero(updated)), {}
         refused: dict[int, BadMessage] = {}
         by_shape: dict[tuple[int, int], list[int]] = defaultdict(list)
         general: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
@@ -165,16 +181,46 @@ class FireMap:
                 r0, c0, values = block
                 rr, cc = np.mgrid[r0:r0 + values.shape[0], c0:c0 + values.shape[1]]
                 general.append(((rr * self.shape[1] + cc).ravel(), values.ravel(), np.full(values.size, float(t))))
-        updated = np.zeros(self.intensity.size, dtype=bool)
         if general:
             self._merge(*(np.concatenate(parts) for parts in zip(*general)), updated)
         for (h, w), idx in by_shape.items():
-            step = max(1, _MANY_CELLS // ((h + 1) * (w + 1)))
-            for k in range(0, len(idx), step):
-                part = idx[k:k + step]
-                self._merge(*self._place_same_cell([patches[i] for i in part], [float(times[i]) for i in part], h, w),
-                            updated)
+            part = [patches[i] for i in idx]
+            self._merge_same_cell(part, self._geo(part), np.array([float(times[i]) for i in idx]), h, w, updated)
         return int(np.count_nonzero(updated)), refused
+
+    @staticmethod
+    def _geo(patches: Sequence[FirePatch]) -> np.ndarray:
+        """float64[3, P]: origin east, origin north, cell of each patch (column by column: no
+        per-patch tuples for the collector to chase)."""
+        n = len(patches)
+        return np.stack([np.fromiter(map(_attr, patches), np.float64, n)
+                         for _attr in (_ORIGIN_E, _ORIGIN_N, _CELL)])
+
+    def _uniform(self, patches: Sequence[FirePatch], times: Sequence[float]):
+        """((h, w), geo, times) if every patch is a well-formed h x w uint8 raster on the map's cell
+        size with finite geometry and time (one check per property over all patches), else None."""
+        n = len(patches)
+        arrs = list(map(_INTENSITY, patches))
+        shapes = list(map(_SHAPE, arrs))
+        first = shapes[0]
+        if not (len(first) == 2 and first[0] > 0 and first[1] > 0 and shapes.count(first) == n
+                and list(map(_DTYPE, arrs)).count("uint8") == n
+                and list(map(len, map(_DATA, arrs))).count(first[0] * first[1]) == n):
+            return None
+        geo = self._geo(patches)
+        t = np.asarray(times, dtype=np.float64)
+        if not (np.isfinite(geo).all() and np.isfinite(t).all()
+                and (np.abs(geo[2] - self.cell_m) <= self.cell_m * _SAME_CELL_RTOL).all()):
+            return None
+        return (int(first[0]), int(first[1])), geo, t
+
+    def _merge_same_cell(self, patches: list[FirePatch], geo: np.ndarray, times: np.ndarray, h: int, w: int,
+                         updated: np.ndarray) -> None:
+        """Place and fuse same-cell patches of one shape, at most `_MANY_CELLS` cells per pass."""
+        step = max(1, _MANY_CELLS // ((h + 1) * (w + 1)))
+        for k in range(0, len(patches), step):
+            sl = slice(k, k + step)
+            self._merge(*self._place_same_cell(patches[sl], geo[:, sl], times[sl], h, w), updated)
 
     def _block(self, patch: FirePatch, time_s: float):
         """`ingest`'s checks and resampling of one patch: (r0, c0, values) or None (off the map)."""
@@ -191,15 +237,15 @@ class FireMap:
             return self._sample_coarser(img, pe0, pn0, pcell)
         return self._aggregate_finer(img, pe0, pn0, pcell)
 
-    def _place_same_cell(self, patches: list[FirePatch], times: list[float], h: int, w: int):
+    def _place_same_cell(self, patches: list[FirePatch], geo: np.ndarray, times: np.ndarray, h: int, w: int):
         """`_sample_coarser` for P patches of one shape on the map's cell size at once: (flat map
-        index, value, time) of every map cell they cover (at most (h + 1) x (w + 1) each). Same
-        float expressions as the per-patch path, so the same cells and values."""
+        index, value, time) of every map cell they cover (at most (h + 1) x (w + 1) each); the time
+        is one float when all are equal. Same float expressions as the per-patch path, so the same
+        cells and values."""
         cell = self.cell_m
         n = len(patches)
         imgs = np.frombuffer(b"".join(p.intensity.data for p in patches), dtype=np.uint8).reshape(n, h, w)
-        geo = np.array([(p.origin_east_m, p.origin_north_m, p.cell_m) for p in patches], dtype=np.float64)
-        pe0, pn0, pcell = geo[:, 0], geo[:, 1], geo[:, 2]
+        pe0, pn0, pcell = geo[0], geo[1], geo[2]
 
         def axis(origin_map: float, origin_patch: np.ndarray, n_patch: int, n_map: int):
             lo = np.maximum(np.ceil((origin_patch - origin_map) / cell - 0.5), 0).astype(np.int64)
@@ -213,20 +259,30 @@ class FireMap:
 
         rows, rvalid, pr = axis(self.origin_north_m, pn0, h, self.shape[0])
         cols, cvalid, pc = axis(self.origin_east_m, pe0, w, self.shape[1])
-        mask = rvalid[:, :, None] & cvalid[:, None, :]
-        values = imgs[np.arange(n)[:, None, None], pr[:, :, None], pc[:, None, :]]
-        flat = rows[:, :, None] * self.shape[1] + cols[:, None, :]
-        stamp = np.broadcast_to(np.asarray(times, dtype=np.float64)[:, None, None], mask.shape)
-        return flat[mask], values[mask].astype(np.float32) / np.float32(255.0), stamp[mask]
+        # Flat indices by broadcast sums (int32: the map and a pass of patches stay far below
+        # 2**31 cells), cheaper than 3-D fancy indexing.
+        flat = ((rows * self.shape[1]).astype(np.int32)[:, :, None] + cols.astype(np.int32)[:, None, :]).reshape(n, -1)
+        t0 = float(times[0])
+        one_time = bool((times == t0).all())
+        if (rvalid.all() and cvalid.all() and pr.shape[1] == h and pc.shape[1] == w
+                and (pr == np.arange(h)).all() and (pc == np.arange(w)).all()):
+            # every patch inside the map and on its grid (what a swarm sends): cell for cell
+            values = imgs.reshape(-1).astype(np.float32) / np.float32(255.0)
+            return flat.reshape(-1), values, (t0 if one_time else np.repeat(times, h * w))
+        src = ((np.arange(n, dtype=np.int32) * np.int32(h * w))[:, None, None] + (pr * w).astype(np.int32)[:, :, None]
+               + pc.astype(np.int32)[:, None, :]).reshape(n, -1)
+        mask = (rvalid[:, :, None] & cvalid[:, None, :]).reshape(n, -1)
+        values = imgs.reshape(-1)[src[mask]].astype(np.float32) / np.float32(255.0)
+        return flat[mask], values, (t0 if one_time else np.repeat(times, mask.sum(axis=1)))
 
-    def _merge(self, flat: np.ndarray, values: np.ndarray, stamps: np.ndarray, updated: np.ndarray) -> None:
-        """Fuse observations (flat cell index, value, time), oldest time first: per time, the
-        hottest value per cell, then `ingest`'s rule (newer replaces, same time keeps the hotter).
-        Marks the cells it changed in `updated`."""
+    def _merge(self, flat: np.ndarray, values: np.ndarray, stamps: np.ndarray | float, updated: np.ndarray) -> None:
+        """Fuse observations (flat cell index, value, time: per observation, or one for all),
+        oldest time first: per time, the hottest value per cell, then `ingest`'s rule (newer
+        replaces, same time keeps the hotter). Marks the cells it changed in `updated`."""
         inten = self.intensity.reshape(-1)
         seen_all = self.last_seen_s.reshape(-1)
         scratch = np.empty(inten.size, dtype=np.float32)
-        uniq = np.unique(stamps)
+        uniq = [float(stamps)] if isinstance(stamps, float) else np.unique(stamps)
         for t in uniq:
             sel = slice(None) if len(uniq) == 1 else stamps == t
             scratch.fill(-1.0)  # values are >= 0: -1 marks a cell nobody observed at t

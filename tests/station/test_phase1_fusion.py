@@ -176,12 +176,14 @@ def test_malformed_patches_are_bad_messages():
 
 # -- a whole round at once (issue 10 item 2) ------------------------------------------------------
 
-def _random_round(rng: np.random.Generator, n: int) -> tuple[list[FirePatch], list[float]]:
+def _random_round(rng: np.random.Generator, n: int, uniform: bool = False) -> tuple[list[FirePatch], list[float]]:
     """Patches like a swarm's (11 x 11 on the map's cell, some over the edge or off the map),
-    with a few finer and coarser ones, repeated and older times, and malformed ones."""
+    with a few finer and coarser ones, repeated and older times, and malformed ones; with
+    `uniform`, only the swarm's kind (on the grid or not, one time or several)."""
     patches, times = [], []
+    one_time = uniform and rng.random() < 0.5
     for i in range(n):
-        kind = rng.integers(10)
+        kind = rng.integers(6) if uniform else rng.integers(10)
         cell = 10.0 if kind < 7 else (4.0 if kind == 7 else 25.0)
         shape = (11, 11) if kind < 6 else tuple(int(x) for x in rng.integers(1, 7, size=2))
         e0, n0 = rng.uniform(-80.0, 260.0, size=2)
@@ -190,18 +192,21 @@ def _random_round(rng: np.random.Generator, n: int) -> tuple[list[FirePatch], li
         if kind == 9 and rng.random() < 0.3:
             p = FirePatch(origin_east_m=float(e0), origin_north_m=float(n0), cell_m=cell,
                           intensity=Array(dtype="uint8", shape=[3, 3], data=b"\x00" * 5))  # malformed
+        if uniform and rng.random() < 0.7:  # on the map's grid, as the simulated sensor places them
+            p = patch(float(np.floor(e0 / 10.0) * 10.0), float(np.floor(n0 / 10.0) * 10.0), cell, img)
         patches.append(p)
-        times.append(float(rng.choice([5.0, 10.0, 10.0, 15.0])))
+        times.append(10.0 if one_time else float(rng.choice([5.0, 10.0, 10.0, 15.0])))
     return patches, times
 
 
+@pytest.mark.parametrize("uniform", [False, True])
 @pytest.mark.parametrize("seed", range(8))
-def test_a_round_fused_at_once_equals_one_patch_at_a_time(seed: int) -> None:
+def test_a_round_fused_at_once_equals_one_patch_at_a_time(seed: int, uniform: bool) -> None:
     rng = np.random.default_rng(seed)
     one, many = FireMap(0.0, 0.0, 10.0, (20, 24)), FireMap(0.0, 0.0, 10.0, (20, 24))
     for fm in (one, many):  # a map with history: some cells already seen at 10 s
         fm.ingest(patch(30.0, 30.0, 10.0, np.full((6, 6), 120)), time_s=10.0)
-    patches, times = _random_round(rng, 60)
+    patches, times = _random_round(rng, 60, uniform)
     bad = set()
     for i, (p, t) in enumerate(zip(patches, times)):
         try:
@@ -221,3 +226,18 @@ def test_a_round_fused_at_once_counts_the_cells_it_changed() -> None:
     assert refused == {} and n == 7  # two 2 x 2 patches sharing one cell, which keeps the hotter
     assert fm.intensity[1, 1] == pytest.approx(50 / 255) and fm.intensity[0, 0] == pytest.approx(9 / 255)
     assert fm.ingest_many([], []) == (0, {})
+
+
+def test_a_swarm_round_on_the_grid_inside_the_map_fuses_cell_for_cell() -> None:
+    """The swarm's common case (every patch on the map's grid and inside it, one report time)
+    takes the shortest path; it must still equal one patch at a time."""
+    rng = np.random.default_rng(3)
+    one, many = FireMap(0.0, 0.0, 10.0, (40, 40)), FireMap(0.0, 0.0, 10.0, (40, 40))
+    patches = [patch(float(c * 10.0), float(r * 10.0), 10.0, rng.integers(0, 256, size=(11, 11), dtype=np.uint8))
+               for r, c in rng.integers(0, 29, size=(200, 2))]
+    for p in patches:
+        one.ingest(p, 15.0)
+    n, refused = many.ingest_many(patches, [15.0] * len(patches))
+    assert refused == {} and n == int(np.isfinite(one.last_seen_s).sum())
+    np.testing.assert_array_equal(many.intensity, one.intensity)
+    np.testing.assert_array_equal(many.last_seen_s, one.last_seen_s)
