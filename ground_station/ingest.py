@@ -86,11 +86,15 @@ class ReportIngest:
                 accepted.append((rep, host))
         accepted = self._fuse(accepted)
         now = self.plan_clock.now()
-        heard, offer, replace = self.presence.heard, self.planner.offer, msgspec.structs.replace
+        by_host: dict[str, list[SensorReport]] = {}
         for rep, host in accepted:
-            heard(rep.agent_id, host, rep.sent_s)
-            # The fleet keeps what planning needs, not the patch (it is fused into the map).
-            offer(replace(rep, fire=None, detections=[]), host, now)
+            by_host.setdefault(host, []).append(rep)
+        offer, replace = self.planner.offer, msgspec.structs.replace
+        for host, reps in by_host.items():
+            self.presence.heard_reports(reps, host)
+            for rep in reps:
+                # The fleet keeps what planning needs, not the patch (it is fused into the map).
+                offer(replace(rep, fire=None, detections=[]), host, now)
         self.counters.reports += len(accepted)
         return len(accepted)
 

@@ -112,6 +112,17 @@ class HostPresence:
 
     def heard(self, agent_id: str, host: str, host_s: float | None = None) -> None:
         """An accepted message from `agent_id` of `host`; `host_s` is a report's `sent_s`."""
+        self._heard_one(agent_id, host, host_s, self.wall(), self.is_alive(host))
+
+    def heard_reports(self, reports: list, host: str) -> None:
+        """`heard` for the reports of one host (a batch): the host's liveness and the wall clock
+        read once, not once per report."""
+        wall, alive = self.wall(), self.is_alive(host)
+        one = self._heard_one
+        for rep in reports:
+            one(rep.agent_id, host, rep.sent_s, wall, alive)
+
+    def _heard_one(self, agent_id: str, host: str, host_s: float | None, wall: float, alive: bool) -> None:
         prev_host = self._host_of.get(agent_id)
         if prev_host is not None and prev_host != host:
             self.forget(agent_id)  # moved to another host process (a restarted swarm under a new prefix)
@@ -121,9 +132,9 @@ class HostPresence:
         else:
             self._host_first_s.setdefault(host, host_s)
             self._host_last_s[host] = max(self._host_last_s.get(host, host_s), host_s)
-        self._heard[agent_id] = _Heard(self.wall(), host_s)
+        self._heard[agent_id] = _Heard(wall, host_s)
         self._host_of[agent_id] = host
-        if self.is_alive(host):
+        if alive:
             self.members.setdefault(host, set()).add(agent_id)
 
     def forget(self, agent_id: str) -> None:
