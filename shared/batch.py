@@ -156,10 +156,21 @@ def unpack_assignments(payload: bytes, host_in_key: str, trust: StationTrust) ->
     the batch does not decode or names another host; `shared.signing.SignatureRejected` if its
     signature does not verify (nothing in it is taken). Items for agents outside the host, from
     another sender than the batch's, or out of bounds are refused one by one."""
+    batch = decode_assignment_batch(payload, host_in_key)
+    trust.verify(batch)  # before anything in it is looked at
+    return assignment_items(batch, host_in_key)
+
+
+def decode_assignment_batch(payload: bytes, host_in_key: str) -> AssignmentBatch:
+    """The batch as a whole: decoded, within its caps, for the host of the key (no signature check)."""
     batch = codec.decode_ingress(payload, AssignmentBatch)
     if batch.host_id != host_in_key:
         raise BadMessage(codec.SENDER_MISMATCH, f"host_id {batch.host_id!r} on the key of host {host_in_key!r}")
-    trust.verify(batch)
+    return batch
+
+
+def assignment_items(batch: AssignmentBatch, host_in_key: str) -> Unpacked[Assignment]:
+    """The items of a batch whose signature the caller has verified, checked one by one."""
     out: Unpacked[Assignment] = Unpacked(batch)
     seen: set[str] = set()
     for a in batch.assignments:
@@ -207,4 +218,5 @@ def encode_chunks(items: Sequence[T], make: Callable[[list[T]], msgspec.Struct],
     return out
 
 
-__all__ = ["Unpacked", "check_item", "encode_chunks", "unpack_assignments", "unpack_reports", "unpack_statuses"]
+__all__ = ["Unpacked", "assignment_items", "check_item", "decode_assignment_batch", "encode_chunks",
+           "unpack_assignments", "unpack_reports", "unpack_statuses"]

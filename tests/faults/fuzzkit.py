@@ -24,17 +24,20 @@ from dataclasses import dataclass, field
 
 import msgspec
 
-from shared import codec, keys, limits
+from shared import batch, codec, keys, limits
 from shared.errors import BadMessage
 from shared.messages import (
     AgentCommand,
     Assignment,
+    AssignmentBatch,
     DetectorAnnouncement,
     DetectorBlob,
     PolicyAnnouncement,
     PolicyBlob,
+    ReportBatch,
     SensorReport,
     StationStatus,
+    StatusBatch,
     TrajectoryBatch,
 )
 from shared.radio_codec import (
@@ -48,10 +51,13 @@ from shared.transport import Inbox
 
 AGENT = "sw1-00001"
 """The agent id of every example message that names one."""
+HOST = "sw1"
+"""The host id of the example batches (`shared.testing`)."""
 
 REASONS = frozenset({
     codec.UNDECODABLE, codec.UNKNOWN_KIND, codec.INCOMPATIBLE_MAJOR, codec.SENDER_MISMATCH, codec.BAD_ARRAY,
     codec.WRONG_KIND, codec.BAD_ID, codec.TOO_LARGE, codec.BAD_VALUE, codec.WRONG_HOST,
+    codec.DUPLICATE,  # a second item for one agent in a host's batch (shared.batch)
     # shared.radio_codec
     "bad_body", "bad_report", "bad_chunk",
 })
@@ -116,6 +122,35 @@ def _broadcast(kind: type) -> Callable[[str, bytes], object]:
     return lambda key, payload: codec.decode_ingress(payload, kind)
 
 
+def _host_key(leaf: str) -> Callable[[str], str]:
+    """The key of a host's batches: the example host for the example agent, else the fuzzed id."""
+    tmpl = keys.host_reports("idx").replace("/idx/reports", "/{id}/" + leaf)
+    return lambda aid: _raw_key(tmpl, HOST if aid == AGENT else aid)
+
+
+def _items_checked(got: batch.Unpacked):
+    """A batch's per-item refusals must carry reasons of the contract too."""
+    stray = [r for r, _ in got.refused if r not in REASONS]
+    if stray:
+        raise AssertionError(f"item reasons outside REASONS: {stray}")
+    return got.batch
+
+
+def decode_report_batch(key: str, payload: bytes) -> ReportBatch:
+    """What `ReportIngest.reports` runs on a host's batch (then `FireMap.ingest_many`)."""
+    return _items_checked(batch.unpack_reports(payload, keys.chunk(key, keys.HOST_ID_CHUNK)))
+
+
+def decode_status_batch(key: str, payload: bytes) -> StatusBatch:
+    return _items_checked(batch.unpack_statuses(payload, keys.chunk(key, keys.HOST_ID_CHUNK)))
+
+
+def decode_assignment_batch(key: str, payload: bytes) -> AssignmentBatch:
+    """What `AgentLink._on_assignment_batch` runs, its signature check aside (as for singles)."""
+    host = keys.chunk(key, keys.HOST_ID_CHUNK)
+    return _items_checked(batch.assignment_items(batch.decode_assignment_batch(payload, host), host))
+
+
 def decode_radio_body(key: str, payload: bytes) -> SensorReport:
     """What `RadioBridge.handle_message` runs on a reassembled body before publishing it."""
     rep = CompactReport.decode(payload).to_report()
@@ -153,6 +188,10 @@ def targets() -> list[Target]:
         Target("agent/policy_blob", PolicyBlob, _broadcast(PolicyBlob), fixed(keys.ALL_POLICY_LATEST), [enc["policy_blob"]]),
         Target("agent/detector_blob", DetectorBlob, _broadcast(DetectorBlob), fixed(keys.detector_latest()),
                [enc["detector_blob"]]),
+        Target("station/report_batch", ReportBatch, decode_report_batch, _host_key("reports"), [enc["report_batch"]]),
+        Target("station/status_batch", StatusBatch, decode_status_batch, _host_key("statuses"), [enc["status_batch"]]),
+        Target("agent/assignment_batch", AssignmentBatch, decode_assignment_batch, _host_key("assignments"),
+               [enc["assignment_batch"]]),
         Target("radio/compact_report", SensorReport, decode_radio_body, fixed("radio"), [radio_body],
                fixup=reseal_radio_body),
         Target("radio/chunk", bytes, decode_radio_chunk, fixed("radio"),
@@ -183,7 +222,8 @@ def random_value(rng: random.Random, depth: int = 0) -> object:
         return rng.randbytes(rng.randrange(16))
     if c == 6:
         return rng.choice(["report", "assignment", "trajectory", "agent_command", "station_status", "policy_blob",
-                           "detector_blob", "policy_announcement", "detector_announcement", "agent_status", AGENT])
+                           "detector_blob", "policy_announcement", "detector_announcement", "agent_status",
+                           "report_batch", "status_batch", "assignment_batch", AGENT])
     if c == 7:
         return [random_value(rng, depth + 1) for _ in range(rng.randrange(4))]
     if c == 8:
@@ -255,11 +295,17 @@ def structural(rng: random.Random, seed: bytes) -> bytes:
         elif op == 6:
             doc["kind"] = random_value(rng) if rng.random() < 0.3 else rng.choice(
                 ["report", "assignment", "trajectory", "agent_command", "station_status", "policy_blob",
-                 "detector_blob", "policy_announcement", "detector_announcement", "agent_status"])
+                 "detector_blob", "policy_announcement", "detector_announcement", "agent_status", "report_batch",
+                 "status_batch", "assignment_batch"])
         else:
-            for k in ("agent_id", "sender"):
+            for k in ("agent_id", "sender", "host_id"):
                 if k in doc:
                     doc[k] = rng.choice(_KEY_IDS)
+            for items in ("reports", "statuses", "assignments"):  # one item of a batch claims another id
+                if isinstance(doc.get(items), list) and doc[items] and isinstance(doc[items][0], dict):
+                    item = dict(rng.choice(doc[items]))
+                    item[rng.choice(["agent_id", "sender", "host_id"])] = rng.choice(_KEY_IDS)
+                    doc[items] = [*doc[items], item]
     try:
         out = _ENC.encode(doc)
     except (TypeError, OverflowError, ValueError):

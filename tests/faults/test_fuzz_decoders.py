@@ -38,7 +38,9 @@ from shared import codec, keys
 from shared.clock import ManualClock
 from shared.errors import BadMessage
 from shared.groups import Group
-from shared.messages import AgentCommand, Assignment, SensorReport, TrajectoryBatch
+from shared import batch as batches
+from shared.messages import (AgentCommand, Assignment, AssignmentBatch, ReportBatch, SensorReport, StatusBatch,
+                             TrajectoryBatch)
 from shared.radio_codec import (
     FIREFLEET_TUNNEL_PAYLOAD_TYPE,
     CompactReport,
@@ -218,6 +220,78 @@ def test_station_ingress_counts_every_fuzzed_trajectory(fake_station) -> None:
 
     batch()
     assert not [k for k in station.drops.snapshot() if k.startswith(("loop/", "episode/"))]
+
+
+@pytest.mark.parametrize("name", ["station/report_batch", "station/status_batch"])
+def test_station_ingress_counts_every_fuzzed_batch_whole_or_item_by_item(name: str, fake_station) -> None:
+    station, _ = fake_station
+    target = TARGETS[name]
+    inbox, whole, item = ((station.report_batches_in, "report_batch", "report") if name == "station/report_batch"
+                          else (station.status_batches_in, "status_batch", "agent_status"))
+
+    @handler
+    @given(rng=st.randoms(use_true_random=False), n=st.integers(1, 10))
+    def run(rng: random.Random, n: int) -> None:
+        payloads = [(fuzz_key(rng, target) if rng.random() < 0.3 else target.key_for(AGENT), mutate(rng, target, POOL))
+                    for _ in range(n)]
+        want_whole, want_items = Counter(), Counter()
+        for key, p in payloads:
+            try:
+                b = target.decode(key, p)
+            except BadMessage as e:
+                want_whole[e.reason] += 1
+                continue
+            host = keys.chunk(key, keys.HOST_ID_CHUNK)
+            got = batches.unpack_reports(p, host) if whole == "report_batch" else batches.unpack_statuses(p, host)
+            want_items.update(r for r, _ in got.refused)
+            assert b is got.batch or b == got.batch
+        before = station.drops.snapshot()
+        for key, p in payloads:
+            inbox.push(key, p)
+        station.step()
+        after = station.drops.snapshot()
+        assert _delta(after, before, whole) == want_whole, "a batch refused whole is counted once, by its reason"
+        got_items = _delta(after, before, item)
+        # fusion may refuse a patch the checks let through (a malformed raster): "bad_array" on top
+        extra = got_items - want_items
+        assert set(extra) <= {"bad_array"} and not (want_items - got_items), (got_items, want_items)
+
+    run()
+    assert not [k for k in station.drops.snapshot() if k.startswith(("loop/", "round/")) or k.endswith("/ingest_error")]
+
+
+def test_agent_link_counts_every_fuzzed_assignment_batch(station_signer, trust) -> None:
+    t = FakeTransport()
+    ids, groups = [AGENT, "sw1-00002"], [Group.SMALL, Group.MEDIUM]
+    store = PolicyStore(trust=trust)
+    rt = AgentRuntime(ids, groups, SimulatedVehicleArray.from_groups(groups, np.zeros((2, 2))), NullFireSensor(),
+                      NullEnvironmentSensor(), store, np.random.default_rng(0))
+    link = AgentLink(t, rt, store, id_prefix="sw1")  # type: ignore[arg-type]
+    target = TARGETS["agent/assignment_batch"]
+
+    @handler
+    @given(rng=st.randoms(use_true_random=False), n=st.integers(1, 8))
+    def run(rng: random.Random, n: int) -> None:
+        payloads = [_maybe_signed(rng, target, mutate(rng, target, POOL), station_signer) for _ in range(n)]
+        verified = items = 0
+        for p in payloads:
+            try:
+                b = batches.decode_assignment_batch(p, link.host_id)
+                trust.verify(b)
+            except (BadMessage, SignatureRejected):
+                continue
+            verified += 1
+            items += len(b.assignments)
+        before, got0 = link.drops.snapshot(), link.assignments_received
+        for p in payloads:
+            link.assignment_batches_in.push(keys.host_assignments(link.host_id), p)
+        link.poll()
+        after = link.drops.snapshot()
+        assert sum(_delta(after, before, "assignment_batch").values()) + verified == n
+        # every item of a verified batch is obeyed or counted (wrong host, replay, bounds, ...)
+        assert sum(_delta(after, before, "assignment").values()) + link.assignments_received - got0 == items
+
+    run()
 
 
 @pytest.fixture
@@ -432,10 +506,11 @@ def test_fuzzed_payloads_over_zenoh_are_counted_and_services_keep_serving(zenoh_
 
 
 def test_fuzz_profile_is_ci_sized() -> None:
-    """The CI run stays a few thousand examples: 11 decoders x (mutations + random bytes)."""
-    assert 11 * (FUZZ_EXAMPLES + max(50, FUZZ_EXAMPLES // 3)) <= 20_000 or os.environ.get("FIREFLEET_FUZZ_EXAMPLES")
-    assert len(TARGETS) == 11 and REASONS >= {"undecodable", "bad_body", "bad_chunk"}
-    assert {AgentCommand, Assignment, TrajectoryBatch, SensorReport} <= {t.kind for t in TARGETS.values()}
+    """The CI run stays a few thousand examples: 14 decoders x (mutations + random bytes)."""
+    assert 14 * (FUZZ_EXAMPLES + max(50, FUZZ_EXAMPLES // 3)) <= 20_000 or os.environ.get("FIREFLEET_FUZZ_EXAMPLES")
+    assert len(TARGETS) == 14 and REASONS >= {"undecodable", "bad_body", "bad_chunk", "duplicate"}
+    assert {AgentCommand, Assignment, TrajectoryBatch, SensorReport, ReportBatch, StatusBatch,
+            AssignmentBatch} <= {t.kind for t in TARGETS.values()}
 
 
 def test_an_assignment_with_a_nan_round_or_negative_staged_version_is_refused() -> None:
