@@ -491,21 +491,32 @@ class AgentLink:
         """Every agent's status after `event`: at once, one message per agent, for a drone or a
         station that takes no batches; noted and sent with the next `flush_statuses` (one
         `StatusBatch`) by a batching host."""
-        if self.batching:
+        if self.speaks_for_many and (self.batching or self.latest_station is None):
+            # Before the first station status a host of many does not know yet whether to batch:
+            # it holds the events (policies installed at start, say) rather than put one status
+            # per agent per event; they go with the first flush after the status.
             self._pending_events.append(event)
             return
+        self._put_statuses(event)
+
+    def _put_statuses(self, event: str) -> None:
         for msg in self._statuses(event):
             self.t.put(keys.agent_status(msg.agent_id), codec.encode(msg), keys.QOS_STATUS)
 
     def flush_statuses(self) -> int:
-        """Send the status events noted since the last flush as one batch; returns the events."""
-        events, self._pending_events = self._pending_events, []
-        if not events:
+        """Send the status events noted since the last flush as one batch (as singles to a
+        station older than `BATCH_SINCE`); returns the events. Before the first station status
+        the events stay noted."""
+        if not self._pending_events or self.latest_station is None:
             return 0
+        events, self._pending_events = self._pending_events, []
         self.status_events_coalesced += len(events) - 1
         # The statuses say the state now; the events say why, newest last, within the text cap.
         text = "; ".join(dict.fromkeys(events))
         text = text if len(text) <= limits.MAX_TEXT else "..." + text[-(limits.MAX_TEXT - 3):]
+        if not self.batching:
+            self._put_statuses(text)
+            return len(events)
 
         def make(part: list) -> StatusBatch:
             self._batch_seq += 1

@@ -165,6 +165,18 @@ class Inbox:
             return len(self._q)
 
 
+@dataclass(frozen=True)
+class _SessionPut:
+    """A key without a declared publisher: `put(payload)` through the session, same QoS."""
+
+    session: zenoh.Session
+    key: str
+    qos: dict
+
+    def put(self, payload: bytes) -> None:
+        self.session.put(self.key, payload, **self.qos)
+
+
 QueryHandler = Callable[[str, str], list[tuple[str, bytes]]]
 """(selector key expression, parameters) -> replies as (concrete key, payload); [] for none.
 
@@ -181,6 +193,8 @@ class ZenohTransport:
         self._handles: list[object] = []
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._pub_lock = threading.Lock()
+        self._puts_seen: dict[str, int] = {}
+        """Puts per key not yet hot (`HOT_AFTER`), bounded."""
         self._declare_publishers = True
         """Puts may come from several threads (a replay, the recorder's tap): one declaration per key."""
 
@@ -236,9 +250,13 @@ class ZenohTransport:
         return self._session
 
     # -- publish -------------------------------------------------------------------------
-    MAX_PUBLISHERS = 1024
-    """Declared publishers kept at once (the oldest is undeclared beyond it): a station answering
-    thousands of single-reporting agents must not hold one per agent forever."""
+    MAX_PUBLISHERS = 256
+    """Declared publishers kept at once; past it, new keys put through the session. Declaring
+    one costs ~170 us here (docs/benchmarks.md, "Batched traffic"): worth it for a key put again
+    and again (a host's batch keys, a drone's own keys, the station's status and per-host
+    assignment keys), not for thousands of per-agent keys or one-off trajectory parts."""
+    HOT_AFTER = 2
+    """A key gets a declared publisher on this many-th put (keys put once never do)."""
 
     def put(self, key: str, payload: bytes, qos: QoS) -> None:
         """Put through a publisher declared once per (key, QoS) and kept: a declared publisher
@@ -261,7 +279,9 @@ class ZenohTransport:
         return {"congestion_control": zenoh.CongestionControl.BLOCK if qos.reliable_block else zenoh.CongestionControl.DROP,
                 "priority": getattr(zenoh.Priority, qos.priority), "express": qos.express}
 
-    def _publisher(self, key: str, qos: QoS) -> zenoh.Publisher:
+    def _publisher(self, key: str, qos: QoS) -> "zenoh.Publisher | _SessionPut":
+        """The key's declared publisher, or the session (which puts the same way) for a key not
+        hot yet or once MAX_PUBLISHERS are declared."""
         pk = f"{key}\0{qos.reliable_block}{qos.priority}{qos.express}"
         pub = self._publishers.get(pk)
         if pub is not None:
@@ -270,13 +290,13 @@ class ZenohTransport:
             pub = self._publishers.get(pk)
             if pub is not None:
                 return pub
-            if len(self._publishers) >= self.MAX_PUBLISHERS:
-                old_key = next(iter(self._publishers))
-                old = self._publishers.pop(old_key)
-                try:
-                    old.undeclare()
-                except zenoh.ZError as e:
-                    log.debug("undeclare of a publisher failed: %s", e)
+            n = self._puts_seen.get(pk, 0) + 1
+            if n < self.HOT_AFTER or len(self._publishers) >= self.MAX_PUBLISHERS:
+                if len(self._puts_seen) >= 16 * self.MAX_PUBLISHERS:
+                    self._puts_seen.clear()  # bounded: a forgotten key just waits for its HOT_AFTER again
+                self._puts_seen[pk] = n
+                return _SessionPut(self.session, key, self._qos_args(qos))
+            self._puts_seen.pop(pk, None)
             pub = self.session.declare_publisher(key, **self._qos_args(qos))
             self._publishers[pk] = pub
             return pub
