@@ -25,7 +25,7 @@ from shared.action import decode_actions
 from shared.activities import ActivityType
 from shared.codec import pack_array
 from shared.groups import CAPABILITIES, Group
-from shared.messages import AgentState, Assignment, FirePatch, SensorReport, TrajectoryBatch, header
+from shared.messages import AgentState, Array, Assignment, FirePatch, SensorReport, TrajectoryBatch, header
 from shared.critic_state import STATE_DIM
 from shared.observation import OBS_DIM, featurize
 from shared.reward import DEFAULT_REWARD, RewardConfig, reward
@@ -359,40 +359,70 @@ class AgentRuntime:
         # A detector-backed sensor (one drone) keeps the hotspots of its latest frame.
         last = getattr(self.fire_sensor, "last_detections", None)
         detections = [list(last)] if last is not None and self.n == 1 else None
+        # Per-agent values computed for all agents at once; the loop only builds the structs
+        # (a 3000-agent swarm host builds a round every 15 s: issue 10, "report building").
+        n = self.n
+        pos, vel, water = v.pos_en.tolist(), v.vel_en.tolist(), v.water_l.tolist()
+        alt = np.asarray(getattr(v, "alt", np.zeros(n)), dtype=np.float64).tolist()
+        battery = np.asarray(getattr(v, "battery_pct", np.full(n, 100.0)), dtype=np.float64).tolist()
+        states = self.states()
+        groups = [Group(int(g)) for g in self.groups]
+        atypes = {int(a): ActivityType(int(a)) for a in np.unique(self.activity_type)}
+        versions: dict[tuple[Group, ActivityType], int] = {}
+        speed_l, from_l = speed.tolist(), wind_from.tolist()
+        temp_l, hum_l = env.temperature_c.tolist(), env.humidity_pct.tolist()
+        origin, cell_m = sensed.origin_en_m.tolist(), float(sensed.cell_m)
+        shape = list(patches.shape[1:])
         out = []
         for i, aid in enumerate(self.ids):
-            atype = ActivityType(int(self.activity_type[i])) if self.ever_assigned[i] else None
+            atype = atypes[int(self.activity_type[i])] if self.ever_assigned[i] else None
+            version = 0
+            if atype is not None:
+                key = (groups[i], atype)
+                version = versions.get(key, -1)
+                if version < 0:
+                    version = versions[key] = self.store.version(*key)
             out.append(
                 SensorReport(
                     **header(aid, self.next_seq(i), now_s),
                     agent_id=aid,
-                    group=Group(int(self.groups[i])),
-                    east_m=float(v.pos_en[i, 0]),
-                    north_m=float(v.pos_en[i, 1]),
-                    up_m=float(getattr(v, "alt", np.zeros(self.n))[i]),
-                    vel_east_mps=float(v.vel_en[i, 0]),
-                    vel_north_mps=float(v.vel_en[i, 1]),
-                    battery_pct=float(getattr(v, "battery_pct", np.full(self.n, 100.0))[i]),
-                    water_l=float(v.water_l[i]),
-                    state=self.state_of(i),
+                    group=groups[i],
+                    east_m=pos[i][0],
+                    north_m=pos[i][1],
+                    up_m=alt[i],
+                    vel_east_mps=vel[i][0],
+                    vel_north_mps=vel[i][1],
+                    battery_pct=battery[i],
+                    water_l=water[i],
+                    state=states[i],
                     activity_id=self.activity_id[i],
                     activity_type=atype,
-                    policy_version=self.policy_version_of(i) if atype is not None else 0,
-                    wind_speed_mps=float(speed[i]),
-                    wind_from_deg=float(wind_from[i]),
-                    temperature_c=float(env.temperature_c[i]),
-                    humidity_pct=float(env.humidity_pct[i]),
+                    policy_version=version,
+                    wind_speed_mps=speed_l[i],
+                    wind_from_deg=from_l[i],
+                    temperature_c=temp_l[i],
+                    humidity_pct=hum_l[i],
                     fire=FirePatch(
-                        origin_east_m=float(sensed.origin_en_m[i, 0]),
-                        origin_north_m=float(sensed.origin_en_m[i, 1]),
-                        cell_m=float(sensed.cell_m),
-                        intensity=pack_array(patches[i]),
+                        origin_east_m=origin[i][0],
+                        origin_north_m=origin[i][1],
+                        cell_m=cell_m,
+                        intensity=Array(dtype="uint8", shape=list(shape), data=patches[i].tobytes()),
                     ),
                     detections=detections[i] if detections is not None else [],
                     host_id=self.host_id,
                 )
             )
         return out
+
+    def states(self) -> list[str]:
+        """`state_of` of every agent, computed at once."""
+        dist = np.linalg.norm(self.target_en - self.vehicles.pos_en, axis=1)
+        near = dist <= self.activity_radius + self.cfg.executing_margin_m
+        st = np.where(near, AgentState.EXECUTING.value, AgentState.TRANSIT.value).astype(object)
+        st[~self.has_activity] = AgentState.IDLE.value
+        st[self.hold] = AgentState.FAILSAFE.value
+        st[self.refilling] = AgentState.REFILLING.value
+        return st.tolist()
 
     def end_episode(self, episode: int, now_s: float) -> list[TrajectoryBatch]:
         """Close the last step and cut this episode's segments into upload messages.
