@@ -43,7 +43,9 @@ from shared.activities import Activity
 from shared.errors import BadMessage
 from shared.geo import SITL_HOME, GeoOrigin
 from shared.groups import Group
-from shared.messages import AgentCommand, AgentStatus, DetectorAnnouncement, PolicyAnnouncement, SensorReport, TrajectoryBatch
+from shared.ids import hosted_by
+from shared.messages import (AgentCommand, AgentStatus, DetectorAnnouncement, PolicyAnnouncement, ReportBatch, SensorReport,
+                             StatusBatch, TrajectoryBatch)
 from shared.version import SCHEMA_VERSION
 
 log = logging.getLogger(__name__)
@@ -318,7 +320,7 @@ class StationRecorder:
         kind = keys.key_kind(key)
         raw_key = key
         msg = None
-        if kind in ("report", "agent_status", "command", "trajectory", "policy", "detector"):
+        if kind in ("report", "agent_status", "command", "trajectory", "policy", "detector", "report_batch", "status_batch"):
             try:
                 msg = codec.decode(payload)
             except BadMessage:
@@ -332,13 +334,16 @@ class StationRecorder:
         n = 1
         aid = keys.chunk(key, keys.AGENT_ID_CHUNK) if key.count("/") >= keys.AGENT_ID_CHUNK else ""
         if kind == "report" and isinstance(msg, SensorReport) and msg.agent_id == aid and self._finite_position(msg):
-            self._channel(fix_topic(aid), lambda: LocationFixChannel(fix_topic(aid), context=self._ctx)).log(
-                fx.location_fix(msg, self.origin, ns), log_time=ns)
-            pos = (msg.east_m, msg.north_m, msg.up_m)
-            self._positions[aid] = pos
-            self._groups[aid] = msg.group
-            self._tracks.setdefault(aid, deque(maxlen=self.cfg.track_points)).append(pos)
-            n += 1
+            n += self._fix(msg, ns)
+        elif kind in ("report_batch", "status_batch") and isinstance(msg, (ReportBatch, StatusBatch)):
+            # a host's batch (schema 1.8): each item of an agent under the key's host, as a single would be
+            host = keys.chunk(key, keys.HOST_ID_CHUNK)
+            if isinstance(msg, ReportBatch):
+                n += sum(self._fix(r, ns) for r in msg.reports if hosted_by(r.agent_id, host) and self._finite_position(r))
+            else:
+                events = sorted({st.event for st in msg.statuses if hosted_by(st.agent_id, host)})
+                self._log(logging.INFO, "agent", f"host {host}: {len(msg.statuses)} agent status(es): {'; '.join(events)}", ns)
+                n += 1
         elif isinstance(msg, AgentStatus) and msg.agent_id == aid:
             self._log(logging.INFO, "agent", f"agent {aid}: {msg.event} (state {msg.state})", ns)
             n += 1
@@ -356,6 +361,17 @@ class StationRecorder:
             with self._stats_lock:
                 self.stats.not_converted += 1
         return n
+
+    def _fix(self, msg: SensorReport, ns: int) -> int:
+        """A report as its agent's LocationFix, and its track point; returns the messages written."""
+        aid = msg.agent_id
+        self._channel(fix_topic(aid), lambda: LocationFixChannel(fix_topic(aid), context=self._ctx)).log(
+            fx.location_fix(msg, self.origin, ns), log_time=ns)
+        pos = (msg.east_m, msg.north_m, msg.up_m)
+        self._positions[aid] = pos
+        self._groups[aid] = msg.group
+        self._tracks.setdefault(aid, deque(maxlen=self.cfg.track_points)).append(pos)
+        return 1
 
     @staticmethod
     def _finite_position(r: SensorReport) -> bool:

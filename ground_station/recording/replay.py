@@ -149,7 +149,8 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     return p
 
 
-KINDS = ("report", "agent_status", "assignment", "command", "trajectory", "policy", "detector", "station_status")
+KINDS = ("report", "agent_status", "assignment", "command", "trajectory", "policy", "detector", "station_status",
+         "report_batch", "status_batch", "assignment_batch")
 
 
 def main(argv: list[str] | None = None, prog: str = "firefleet replay") -> int:

@@ -349,7 +349,9 @@ def test_the_demo_records_by_default(tmp_path) -> None:
     assert len(fixes) == 20  # a LocationFix channel per drone
     for topic, n in fixes.items():
         aid = topic.split("/")[2]
-        assert counts[RAW_PREFIX + keys.agent_report(aid)] == n  # every report drawn on the map
+        # every report drawn on the map: the swarm host sends them in its batches (schema 1.8)
+        sent = counts.get(RAW_PREFIX + keys.agent_report(aid), 0) + counts.get(RAW_PREFIX + keys.host_reports("sw1"), 0)
+        assert sent == n and counts.get(RAW_PREFIX + keys.host_reports("sw1"), 0) >= 1
     assert counts["/fire/grid"] == counts["/plan/scene"] >= 1
     assert sum(n for t, n in counts.items() if keys.key_kind(t[len(RAW_PREFIX):]) == "trajectory") >= 20
     times = [t for _, _, t, _ in msgs]
