@@ -8,7 +8,7 @@ and verify, one per agent or one batch.
 The reports are what a swarm host sends (`SensorReport` with an 11 x 11 uint8 fire patch on the
 map's cell size, ~600 bytes each, one `sent_s`), on a `--map-cells`² fused map of 30 m cells
 (160: the demo's 4.8 km). Figures are medians over `--repeats` runs of a fresh map each time,
-in milliseconds:
+in milliseconds (the map is made before each timed run):
 
 - `singles_old`: the loop before batching (as in commit c9ec01f): `decode_ingress` and
   `FireMap.ingest` per report;
@@ -16,7 +16,8 @@ in milliseconds:
   (decode, checks, fusion of every patch at once, presence and planner bookkeeping), on N
   single payloads or on one `ReportBatch`;
 - `batch_decode_fuse`: the ≤ 50 ms target's part of it: `shared.batch.unpack_reports` (one
-  decode + per-report checks) and `FireMap.ingest_many`;
+  decode + per-report checks) and `FireMap.ingest_many` (`*_cpu_ms`: the same in process CPU
+  time, what the machine's other load does not inflate);
 - `sign_singles` / `sign_batch`, `verify_singles` / `verify_batch`: the station's Ed25519
   signing of N assignments one by one against one `AssignmentBatch`, and an agent host's
   verification of them.
@@ -84,13 +85,18 @@ def _ingest(map_cells: int) -> ReportIngest:
                         ManualClock(0.5))
 
 
-def _median_ms(fn, repeats: int, setup=None) -> float:
-    times = []
+def _median_ms(fn, repeats: int, setup=None, cpu: list | None = None) -> float:
+    """Median wall ms of `fn(setup())`; with `cpu`, the median process CPU ms is appended to it
+    (on a loaded machine the wall time also holds the other processes' turns)."""
+    times, cpus = [], []
     for _ in range(repeats):
         arg = setup() if setup is not None else None
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn(arg)
+        cpus.append(time.process_time() - c0)
         times.append(time.perf_counter() - t0)
+    if cpu is not None:
+        cpu.append(1000.0 * statistics.median(cpus))
     return 1000.0 * statistics.median(times)
 
 
@@ -101,22 +107,23 @@ def run(n: int, repeats: int, map_cells: int) -> dict:
     batch_payload = codec.encode(ReportBatch(**header(HOST, 1, 15.0), host_id=HOST, reports=reps))
     one = [(keys.host_reports(HOST), batch_payload)]
 
-    def old_way(_) -> None:
-        fm = FireMap(0.0, 0.0, CELL_M, (map_cells, map_cells))
+    def old_way(fm: FireMap) -> None:
         for key, payload in singles:
             rep = codec.decode_ingress(payload, SensorReport, sender_in_key=keys.chunk(key, keys.AGENT_ID_CHUNK))
             fm.ingest(rep.fire, rep.sent_s)
 
-    def decode_fuse(_) -> None:
-        fm = FireMap(0.0, 0.0, CELL_M, (map_cells, map_cells))
+    def decode_fuse(fm: FireMap) -> None:
         got = batch.unpack_reports(batch_payload, HOST)
         fm.ingest_many([r.fire for r in got.accepted], [r.sent_s for r in got.accepted])
 
     fig = {"agents": n, "map_cells": map_cells, "report_bytes": len(singles[0][1]), "batch_bytes": len(batch_payload)}
-    fig["singles_old_ms"] = _median_ms(old_way, repeats)
+    fig["singles_old_ms"] = _median_ms(old_way, repeats, lambda: FireMap(0.0, 0.0, CELL_M, (map_cells, map_cells)))
     fig["singles_ms"] = _median_ms(lambda ing: ing.reports(singles, []), repeats, lambda: _ingest(map_cells))
-    fig["batch_ms"] = _median_ms(lambda ing: ing.reports([], one), repeats, lambda: _ingest(map_cells))
-    fig["batch_decode_fuse_ms"] = _median_ms(decode_fuse, repeats)
+    cpu: list[float] = []
+    fig["batch_ms"] = _median_ms(lambda ing: ing.reports([], one), repeats, lambda: _ingest(map_cells), cpu)
+    fig["batch_decode_fuse_ms"] = _median_ms(decode_fuse, repeats, lambda: FireMap(0.0, 0.0, CELL_M, (map_cells, map_cells)),
+                                             cpu=cpu)
+    fig["batch_cpu_ms"], fig["batch_decode_fuse_cpu_ms"] = cpu
     ing = _ingest(map_cells)
     ing.reports([], one)
     assert ing.counters.reports == n and ing.drops.total == 0, ing.drops.snapshot()

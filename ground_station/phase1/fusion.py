@@ -279,19 +279,31 @@ class FireMap:
         """Fuse observations (flat cell index, value, time: per observation, or one for all),
         oldest time first: per time, the hottest value per cell, then `ingest`'s rule (newer
         replaces, same time keeps the hotter). Marks the cells it changed in `updated`."""
+        if flat.size == 0:
+            return
         inten = self.intensity.reshape(-1)
         seen_all = self.last_seen_s.reshape(-1)
-        scratch = np.empty(inten.size, dtype=np.float32)
+        # The scratch spans only the flat range the observations touch (a swarm covers a part
+        # of a 1024 x 1024 map), not the whole map.
+        lo = int(flat.min())
+        flat = flat - lo
+        scratch = np.empty(int(flat.max()) + 1, dtype=np.float32)
         uniq = [float(stamps)] if isinstance(stamps, float) else np.unique(stamps)
         for t in uniq:
             sel = slice(None) if len(uniq) == 1 else stamps == t
             scratch.fill(-1.0)  # values are >= 0: -1 marks a cell nobody observed at t
             np.maximum.at(scratch, flat[sel], values[sel])
-            hit = np.flatnonzero(scratch >= 0.0)
-            v = scratch[hit]
-            cur = inten[hit]
+            local = np.flatnonzero(scratch >= 0.0)
+            v = scratch[local]
+            hit = local + lo
             seen = seen_all[hit]
             newer = t > seen
+            if newer.all():  # a round newer than all the map knows of these cells: it replaces
+                inten[hit] = v
+                seen_all[hit] = t
+                updated[hit] = True
+                continue
+            cur = inten[hit]
             same = t == seen
             inten[hit] = np.where(newer, v, np.where(same, np.maximum(cur, v), cur))
             seen_all[hit] = np.where(newer | same, t, seen)

@@ -51,3 +51,14 @@ def test_presence_benchmark_small_run(tmp_path: Path) -> None:
     assert cases["new"]["tokens_seen_by_station"] == 1 and cases["old"]["tokens_seen_by_station"] == 300
     assert cases["new"]["received"] == cases["old"]["received"] == 200
     assert cases["new"]["put_us_median"] > 0
+
+
+@pytest.mark.timeout(200)
+def test_ingest_benchmark_quick_mode(tmp_path: Path) -> None:
+    """300 reports, single and batched, through the station's ingest; one signed batch of assignments."""
+    out = tmp_path / "ingest.json"
+    subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_ingest.py"), "--quick", "--out", str(out)],
+                   check=True, cwd=ROOT, timeout=180, capture_output=True)
+    res = json.loads(out.read_text())
+    assert res["agents"] == 300 and res["batch_bytes"] > 300 * 500
+    assert 0 < res["batch_decode_fuse_ms"] <= res["batch_ms"] and res["sign_batch_ms"] > 0
