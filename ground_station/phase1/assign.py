@@ -2,9 +2,11 @@
 sum_a x_aw >= r(w) (staff every activity) and sum_w x_aw <= kappa(a) (bounded workload).
 
 `Distributor` is the seam: anything with `assign(activities, agents, kappa, previous)` can be
-the station's task distributor. `LsapDistributor` is the first one; the heuristic A*
-distributor with the danger quotient and the rule-based ablation plug in beside it and
-register in `DISTRIBUTORS`.
+the station's task distributor. `LsapDistributor` ("lsap") is the fast one;
+`ExactDistributor` ("exact", phase1.exact) proves the optimum of the same objective
+(phase1.costs, one source of truth) and is the yardstick; the heuristic A* distributor with
+the danger quotient and the rule-based ablation plug in beside them and register in
+`DISTRIBUTORS`.
 
 LsapDistributor, step by step:
 
@@ -40,7 +42,6 @@ LsapDistributor, step by step:
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
 from typing import Mapping, Protocol, Sequence, runtime_checkable
 
 import numpy as np
@@ -51,37 +52,26 @@ from scipy.spatial import cKDTree
 
 from shared.activities import Activity
 from shared.groups import CAPABILITIES, Group
+from ground_station.phase1.costs import (
+    AssignConfig,
+    backbone_matching,
+    FILL_S,
+    PRIORITY_S,
+    Problem,
+    build_problem,
+    finite_inputs,
+    pair_cost,
+    place_extras,
+    slots,
+)
 from ground_station.phase1.decompose import AgentInfo
+from ground_station.phase1.exact import ExactDistributor
 
 log = logging.getLogger(__name__)
 
-_FILL_S = 1.0e7
-"""Reward for staffing a slot, in seconds of travel: larger than any real travel time."""
-_PRIORITY_S = 1.0e5
-"""Spread of slot priorities (first slot of the most complex activity highest)."""
 _FORBIDDEN = 1.0e12
 _LP_FILL_S = 1.0e5
 """The fill reward in the coarse transport LP: larger than travel, small enough for HiGHS."""
-
-
-@dataclass(frozen=True)
-class AssignConfig:
-    overcapability_penalty_s: float = 5.0
-    """Per capability level above an activity's min_group, in seconds of travel."""
-    stickiness_bonus_s: float = 10.0
-    """Bonus for keeping an agent on its previous activity id, in seconds of travel."""
-    extra_balance_s: float = 30.0
-    """Cost of each extra agent already on an activity, for agents beyond sum r(w)."""
-    dense_max_pairs: int = 250_000
-    lp_max_pairs: int = 200_000
-    """With kappa > 1, feasible agent x activity pairs up to which the exact flow LP is used."""
-    """Agents x slots up to which the exact dense solver is used."""
-    knn_activities: int = 12
-    knn_agents_per_group: int = 8
-    transport_tiles: int = 8
-    """Tiles per side of the coarse transport plan that guides the sparse solver."""
-    transport_knn: int = 6
-    extra_candidates: int = 8
 
 
 Assignment = dict[str, list[Activity]]
@@ -107,20 +97,6 @@ class Distributor(Protocol):
     ) -> Assignment: ...
 
 
-@dataclass
-class _Problem:
-    """Arrays for one assignment call; agent index i, activity index j, slot index s."""
-
-    pos: np.ndarray  # (n, 2) agent east, north
-    group: np.ndarray  # (n,) int
-    speed: np.ndarray  # (n,) m/s
-    prev: np.ndarray  # (n,) activity index or -1
-    act_pos: np.ndarray  # (m, 2)
-    act_min: np.ndarray  # (m,) int
-    req: np.ndarray  # (m,) r(w)
-    complexity: np.ndarray  # (m,)
-
-
 class LsapDistributor:
     """Linear-sum-assignment distributor (see the module docstring)."""
 
@@ -143,53 +119,29 @@ class LsapDistributor:
         if len(set(ids)) != len(ids):
             raise ValueError("duplicate agent ids")
         out: Assignment = {aid: [] for aid in ids}
-        agents_ok = [i for i, a in enumerate(agents) if np.isfinite(a.east_m) and np.isfinite(a.north_m)]
-        acts_ok = [j for j, w in enumerate(activities) if np.isfinite(w.target_east_m) and np.isfinite(w.target_north_m)]
-        if len(agents_ok) < len(agents) or len(acts_ok) < len(activities):
-            log.warning("ignoring %d agents and %d activities with non-finite positions", len(agents) - len(agents_ok), len(activities) - len(acts_ok))
-        if not agents_ok or not acts_ok:
+        ag, acts = finite_inputs(activities, agents)
+        if not ag or not acts:
             return out
-        ag = [agents[i] for i in agents_ok]
-        acts = [activities[j] for j in acts_ok]
-        prob = self._problem(acts, ag, previous or {})
+        prob = build_problem(acts, ag, previous or {})
         held = self._staff_slots(prob, kappa)
-        self._place_extras(prob, held)
+        place_extras(self.cfg, prob, held)
         for i, js in enumerate(held):
             out[ag[i].agent_id] = [acts[j] for j in js]
         return out
 
     # ------------------------------------------------------------------ setup
-    @staticmethod
-    def _problem(acts: Sequence[Activity], agents: Sequence[AgentInfo], previous: Mapping[str, str]) -> _Problem:
-        index: dict[str, int] = {}
-        for j, w in enumerate(acts):
-            index.setdefault(w.id, j)
-        return _Problem(
-            pos=np.array([[a.east_m, a.north_m] for a in agents], dtype=np.float64),
-            group=np.array([int(a.group) for a in agents], dtype=np.int64),
-            speed=np.array([CAPABILITIES[Group(a.group)].max_speed_mps for a in agents], dtype=np.float64),
-            prev=np.array([index.get(previous.get(a.agent_id, ""), -1) for a in agents], dtype=np.int64),
-            act_pos=np.array([[w.target_east_m, w.target_north_m] for w in acts], dtype=np.float64),
-            act_min=np.array([int(w.min_group) for w in acts], dtype=np.int64),
-            req=np.array([max(1, int(w.required_agents)) for w in acts], dtype=np.int64),
-            complexity=np.array([max(0.0, float(w.complexity)) for w in acts], dtype=np.float64),
-        )
-
-    def _pair_cost(self, p: _Problem, origin: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
+    def _pair_cost(self, p: Problem, origin: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
         """C(a, w) for agent/activity index arrays (broadcast), without the fill reward."""
-        d = np.hypot(origin[i, 0] - p.act_pos[j, 0], origin[i, 1] - p.act_pos[j, 1])
-        c = d / p.speed[i]
-        c = c + self.cfg.overcapability_penalty_s * np.maximum(0, p.group[i] - p.act_min[j])
-        return c - self.cfg.stickiness_bonus_s * (p.prev[i] == j)
+        return pair_cost(self.cfg, p, origin, i, j)
 
     # ------------------------------------------------------------------ step 1 + 2
-    def _staff_slots(self, p: _Problem, kappa: int) -> list[list[int]]:
+    def _staff_slots(self, p: Problem, kappa: int) -> list[list[int]]:
         if kappa > 1:
             held_lp = self._staff_flow_lp(p, kappa)
             if held_lp is not None:
                 return held_lp
         held: list[list[int]] = [[] for _ in range(len(p.group))]
-        slot_act, bonus = self._slots(p)
+        slot_act, bonus = slots(p)
         open_slots = np.arange(slot_act.size)
         origin = p.pos.copy()
         for rnd in range(kappa):
@@ -211,14 +163,14 @@ class LsapDistributor:
             log.debug("%d slots left unstaffed (not enough capable agents)", open_slots.size)
         return held
 
-    def _staff_flow_lp(self, p: _Problem, kappa: int) -> list[list[int]] | None:
+    def _staff_flow_lp(self, p: Problem, kappa: int) -> list[list[int]] | None:
         """Exact kappa > 1 staffing as a min-cost flow LP; None if too big or not integral."""
         n, m = len(p.group), len(p.req)
         pi, pj = np.nonzero(p.group[:, None] >= p.act_min[None, :])
         nv = pi.size
         if nv == 0 or nv > self.cfg.lp_max_pairs:
             return None
-        slot_act, bonus = self._slots(p)
+        slot_act, bonus = slots(p)
         ns = slot_act.size
         cost = np.r_[self._pair_cost(p, p.pos, pi, pj), -bonus]
         # activity j: sum_i x_ij - sum_slots(j) y = 0 (flow conservation at the activity)
@@ -240,20 +192,9 @@ class LsapDistributor:
             held[int(pi[v])].append(int(pj[v]))
         return held
 
-    @staticmethod
-    def _slots(p: _Problem) -> tuple[np.ndarray, np.ndarray]:
-        """Each activity's r(w) slots (their activity index) and each slot's fill reward: it
-        dominates travel, and favours first slots and complex activities when agents are
-        short (starting two activities beats two of three seats on one)."""
-        slot_act = np.repeat(np.arange(len(p.req)), p.req)
-        slot_rank = np.arange(slot_act.size) - np.repeat(np.cumsum(p.req) - p.req, p.req)
-        cmax = p.complexity.max() if p.complexity.size and p.complexity.max() > 0 else 1.0
-        bonus = _FILL_S + _PRIORITY_S * (1.0 + p.complexity[slot_act] / cmax) / (1.0 + slot_rank)
-        return slot_act, bonus
-
     def _solve(
         self,
-        p: _Problem,
+        p: Problem,
         origin: np.ndarray,
         rows: np.ndarray,
         slots: np.ndarray,
@@ -313,7 +254,7 @@ class LsapDistributor:
         has_prev = rows[p.prev[rows] >= 0]
         cand_i.append(has_prev)
         cand_j.append(p.prev[has_prev])
-        bi, bs = self._backbone(p, origin, rows, slots, slot_act)
+        bi, bs = backbone_matching(p, origin, rows, slots, slot_act)
         cand_i.append(bi)
         cand_j.append(slot_act[bs])
         ci = np.concatenate(cand_i)
@@ -333,7 +274,7 @@ class LsapDistributor:
         ei = np.repeat(ci, reps)
         within = np.arange(reps.sum()) - np.repeat(np.cumsum(reps) - reps, reps)
         es = slots_sorted[np.repeat(first[cj], reps) + within]
-        offset = _FILL_S + 2.0 * _PRIORITY_S + cfg.stickiness_bonus_s + 1.0
+        offset = FILL_S + 2.0 * PRIORITY_S + cfg.stickiness_bonus_s + 1.0
         ec = offset + self._pair_cost(p, origin, ei, slot_act[es]) - bonus[es]
 
         # local indices: rows 0..n-1 real agents, n..n+S-1 one "leave it open" dummy per slot
@@ -349,7 +290,7 @@ class LsapDistributor:
         real = mr < rows.size
         return [(int(rows[a]), int(slots[b])) for a, b in zip(mr[real], mc[real])]
 
-    def _guided(self, p: _Problem, origin, rows, slots, slot_act) -> tuple[np.ndarray, np.ndarray]:
+    def _guided(self, p: Problem, origin, rows, slots, slot_act) -> tuple[np.ndarray, np.ndarray]:
         """Candidate pairs from a coarse transportation plan.
 
         Nearest-neighbour candidates are local; the optimum is not when agents and work are
@@ -438,70 +379,10 @@ class LsapDistributor:
             return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
         return np.concatenate(out_i), np.concatenate(out_j)
 
-    @staticmethod
-    def _backbone(p: _Problem, origin, rows, slots, slot_act) -> tuple[np.ndarray, np.ndarray]:
-        """A maximum-cardinality matching (capabilities nest, so serving the most demanding
-        slots first with the least capable agent that qualifies is optimal), paired by angle
-        round the work so that it is also a sensible fallback."""
-        centre = p.act_pos[slot_act[slots]].mean(axis=0)
-        a_ang = np.arctan2(origin[rows, 1] - centre[1], origin[rows, 0] - centre[0])
-        s_pos = p.act_pos[slot_act[slots]]
-        s_ang = np.arctan2(s_pos[:, 1] - centre[1], s_pos[:, 0] - centre[0])
-        used = np.zeros(rows.size, dtype=bool)
-        out_i: list[np.ndarray] = []
-        out_s: list[np.ndarray] = []
-        grp = p.group[rows]
-        for level in sorted({int(g) for g in Group}, reverse=True):
-            sl = np.flatnonzero(p.act_min[slot_act[slots]] == level)
-            if sl.size == 0:
-                continue
-            elig = np.flatnonzero(~used & (grp >= level))
-            elig = elig[np.lexsort((a_ang[elig], grp[elig]))][: sl.size]
-            if elig.size == 0:
-                continue
-            used[elig] = True
-            elig = elig[np.argsort(a_ang[elig], kind="stable")]
-            sl = sl[np.argsort(s_ang[sl], kind="stable")][: elig.size]
-            out_i.append(rows[elig])
-            out_s.append(slots[sl])
-        if not out_i:
-            return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-        return np.concatenate(out_i), np.concatenate(out_s)
 
-    # ------------------------------------------------------------------ step 3
-    def _place_extras(self, p: _Problem, held: list[list[int]]) -> None:
-        idle = np.array([i for i, h in enumerate(held) if not h], dtype=np.int64)
-        if idle.size == 0:
-            return
-        extras = np.zeros(len(p.req), dtype=np.float64)
-        cand_list: list[np.ndarray] = []
-        base_list: list[np.ndarray] = []
-        who: list[np.ndarray] = []
-        for g in Group:
-            ai = idle[p.group[idle] == g]
-            aj = np.flatnonzero(p.act_min <= g)
-            if ai.size == 0 or aj.size == 0:
-                continue  # no feasible activity: these agents stay idle ([])
-            k = min(self.cfg.extra_candidates, aj.size)
-            _, nn = cKDTree(p.act_pos[aj]).query(p.pos[ai], k=list(range(1, k + 1)))
-            cj = aj[nn]
-            cand_list.extend(cj)
-            base_list.extend(self._pair_cost(p, p.pos, ai[:, None], cj))
-            who.append(ai)
-        if not who:
-            return
-        agents = np.concatenate(who)
-        nearest = np.array([b.min() for b in base_list])
-        # Closest agents choose first: they are the ones an activity benefits from soonest.
-        for t in np.lexsort((agents, nearest)).tolist():
-            cj, base = cand_list[t], base_list[t]
-            choice = int(cj[np.argmin(base + self.cfg.extra_balance_s * extras[cj])])
-            held[int(agents[t])].append(choice)
-            extras[choice] += 1
-
-
-DISTRIBUTORS: dict[str, type] = {LsapDistributor.name: LsapDistributor}
-"""Distributor name -> class; the A* and rule-based distributors register here."""
+DISTRIBUTORS: dict[str, type] = {LsapDistributor.name: LsapDistributor, ExactDistributor.name: ExactDistributor}
+"""Distributor name -> class; the A* and rule-based distributors register here. `exact`
+(phase1.exact) is the proven optimum of the same objective: the yardstick."""
 
 
 def make_distributor(name: str = "lsap", **kwargs) -> Distributor:
@@ -521,4 +402,4 @@ def assign(
     return LsapDistributor().assign(activities, agents, kappa=kappa, previous=previous)
 
 
-__all__ = ["AssignConfig", "Assignment", "Distributor", "LsapDistributor", "DISTRIBUTORS", "make_distributor", "assign"]
+__all__ = ["AssignConfig", "Assignment", "Distributor", "LsapDistributor", "ExactDistributor", "DISTRIBUTORS", "make_distributor", "assign"]
