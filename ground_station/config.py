@@ -10,6 +10,7 @@ from pathlib import Path
 
 import msgspec
 
+from ground_station.phase1.assign import DISTRIBUTORS
 from shared.errors import ConfigError, ContractError
 from shared.ids import check_id
 
@@ -90,6 +91,9 @@ class StationConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     map_cell_m: float = 30.0
     kappa: int = 1
     """kappa(a): most activities one agent works on at a time."""
+    distributor: str = "lsap"
+    """Phase-1 task distributor, a name in phase1.assign.DISTRIBUTORS: "lsap" (fast) or "exact"
+    (the proven optimum of the same objective)."""
     merge: str = "weighted"
     """Trajectory merge strategy: best | hybrid | weighted (Best-N, Hybrid-N, Weighted-N)."""
     merge_n: int | None = None
@@ -183,6 +187,9 @@ def load_station_config(path: Path | None, overrides: dict | None = None) -> Sta
     if not (0.0 < cfg.rollout_share < 1.0) or cfg.rollout_min_steps < 1 or cfg.rollout_max_episodes < 1:
         raise ConfigError(f"station config {path or '(defaults)'}: need 0 < rollout_share < 1, rollout_min_steps >= 1 "
                           f"and rollout_max_episodes >= 1")
+    if cfg.distributor not in DISTRIBUTORS:
+        raise ConfigError(f"station config {path or '(defaults)'}: `distributor` must be one of {sorted(DISTRIBUTORS)}, "
+                          f"got {cfg.distributor!r}")
     if cfg.kappa < 1 or cfg.map_cell_m <= 0 or cfg.map_size_m < cfg.map_cell_m:
         raise ConfigError(f"station config {path or '(defaults)'}: need kappa >= 1 and 0 < map_cell_m <= map_size_m")
     src = f"station config {path or '(defaults)'}"

@@ -51,3 +51,20 @@ def test_presence_benchmark_small_run(tmp_path: Path) -> None:
     assert cases["new"]["tokens_seen_by_station"] == 1 and cases["old"]["tokens_seen_by_station"] == 300
     assert cases["new"]["received"] == cases["old"]["received"] == 200
     assert cases["new"]["put_us_median"] > 0
+
+
+@pytest.mark.timeout(300)
+def test_assign_benchmark_quick_mode(tmp_path: Path) -> None:
+    """Every registered distributor on 25 and 300 agents: timed, checker-clean, never better than exact."""
+    out = tmp_path / "assign.json"
+    subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_assign.py"), "--quick", "--out", str(out)],
+                   check=True, cwd=ROOT, timeout=280, capture_output=True)
+    res = json.loads(out.read_text())
+    assert [s["agents"] for s in res["sizes"]] == [25, 300] and res["cycles"] == 3
+    for s in res["sizes"]:
+        assert {"exact", "lsap"} <= set(s["distributors"])
+        for name, d in s["distributors"].items():
+            assert 0 < d["median_ms"] <= d["max_ms"], name
+            assert d["violations"] == 0 and d["unstaffed_max"] <= 0, name
+            assert d["gap_pct_median"] >= -1e-6, name  # the exact optimum is the floor
+        assert s["distributors"]["exact"]["gap_pct_max"] == 0.0

@@ -1,0 +1,171 @@
+"""The exact distributor: brute force agrees on small instances, HiGHS/dense LSA agree on
+larger ones, and every registered distributor's output passes the independent checker."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from ground_station.phase1.assign import DISTRIBUTORS, AssignConfig, LsapDistributor, make_distributor
+from ground_station.phase1.check import check_assignment
+from ground_station.phase1.costs import build_problem, staffing_objective
+from ground_station.phase1.decompose import AgentInfo
+from ground_station.phase1.duals import Flow, NotOptimalError, potentials
+from ground_station.phase1.exact import ExactConfig, ExactDistributor
+from shared.activities import Activity, ActivityType
+from shared.groups import Group, fleet_groups
+
+CFG = AssignConfig()
+
+
+def act(i: str, e: float, n: float, g: Group = Group.SMALL, r: int = 1, c: float = 1.0) -> Activity:
+    return Activity(id=i, type=ActivityType.FIGHT_EDGE, target_east_m=e, target_north_m=n, radius_m=10.0,
+                    complexity=c, min_group=g, required_agents=r)
+
+
+def random_instance(rng: np.random.Generator, n: int, m: int, side: float = 2000.0):
+    acts = [act(f"w{j}", *rng.uniform(0, side, 2), Group(int(rng.choice(3, p=[0.5, 0.3, 0.2]))), int(rng.integers(1, 4)),
+                float(rng.uniform(0.1, 5))) for j in range(m)]
+    agents = [AgentInfo(f"a{i}", Group(int(rng.integers(0, 3))), *map(float, rng.uniform(0, side, 2))) for i in range(n)]
+    previous = {a.agent_id: f"w{rng.integers(0, m)}" for a in agents if rng.random() < 0.3}
+    return acts, agents, previous
+
+
+def value(acts, agents, previous, held_by_id) -> float:
+    p = build_problem(acts, agents, previous)
+    index = {w.id: j for j, w in enumerate(acts)}
+    return staffing_objective(CFG, p, [[index[w.id] for w in held_by_id[a.agent_id]] for a in agents]).total
+
+
+def brute_force(acts, agents, previous, kappa: int) -> float:
+    """The optimum over every assignment: each agent takes a capable subset of <= kappa activities."""
+    p = build_problem(acts, agents, previous)
+    options = []
+    for a in agents:
+        capable = [j for j, w in enumerate(acts) if a.group >= w.min_group]
+        options.append([s for k in range(kappa + 1) for s in itertools.combinations(capable, k)])
+    return min(staffing_objective(CFG, p, [list(s) for s in choice]).total for choice in itertools.product(*options))
+
+
+@pytest.mark.parametrize("kappa", [1, 2])
+def test_matches_brute_force_on_small_random_instances(kappa):
+    rng = np.random.default_rng(kappa)
+    for _ in range(12 if kappa == 1 else 6):
+        n, m = int(rng.integers(1, 6)), int(rng.integers(1, 4))
+        acts, agents, previous = random_instance(rng, n, m)
+        d = ExactDistributor(exact=ExactConfig(knn=1))  # tiny candidate lists: pricing must find the rest
+        p = build_problem(acts, agents, previous)
+        held, _ = d.staff(p, kappa)
+        got = staffing_objective(CFG, p, held).total
+        assert got == pytest.approx(brute_force(acts, agents, previous, kappa), rel=1e-12, abs=1e-6)
+
+
+def test_matches_dense_lsa_and_the_flow_lp_on_larger_instances():
+    rng = np.random.default_rng(7)
+    acts, agents, previous = random_instance(rng, 120, 60)
+    exact = ExactDistributor(exact=ExactConfig(knn=2)).assign(acts, agents, previous=previous)
+    dense = LsapDistributor(AssignConfig(dense_max_pairs=10**12)).assign(acts, agents, previous=previous)
+    assert value(acts, agents, previous, exact) == pytest.approx(value(acts, agents, previous, dense), rel=1e-12)
+    exact2 = ExactDistributor(exact=ExactConfig(knn=2)).assign(acts, agents, kappa=2, previous=previous)
+    lp2 = LsapDistributor().assign(acts, agents, kappa=2, previous=previous)  # all pairs fit the exact flow LP
+    assert value(acts, agents, previous, exact2) == pytest.approx(value(acts, agents, previous, lp2), rel=1e-12)
+
+
+def test_pricing_adds_the_long_move_no_neighbour_list_has():
+    # Only the far large drone may take the medium job: with knn=1 the initial candidates
+    # still hold it (backbone), but a cheaper swap needs a pair no list contains.
+    rng = np.random.default_rng(3)
+    acts, agents, previous = random_instance(rng, 400, 200, side=6000.0)
+    d = ExactDistributor(exact=ExactConfig(knn=1, warm_start=False))
+    got = d.assign(acts, agents, previous=previous)
+    assert d.stats.added > 0 and d.stats.rounds > 1
+    ref = ExactDistributor(exact=ExactConfig(knn=30, warm_start=False)).assign(acts, agents, previous=previous)
+    assert value(acts, agents, previous, got) == pytest.approx(value(acts, agents, previous, ref), rel=1e-12)
+    assert check_assignment(acts, agents, got).total == 0
+
+
+def test_warm_start_gives_the_same_optimum_in_fewer_rounds():
+    rng = np.random.default_rng(5)
+    acts, agents, previous = random_instance(rng, 300, 150, side=5000.0)
+    d = ExactDistributor(exact=ExactConfig(knn=2))
+    first = d.assign(acts, agents, previous=previous)
+    cold_rounds = d.stats.rounds
+    again = d.assign(acts, agents, previous=previous)
+    assert value(acts, agents, previous, again) == pytest.approx(value(acts, agents, previous, first), rel=1e-12)
+    assert d.stats.rounds <= cold_rounds and d.stats.rounds == 1
+
+
+def test_potentials_refuse_a_flow_that_is_not_optimal():
+    acts = [act("w", 0.0, 0.0)]
+    agents = [AgentInfo("near", Group.SMALL, 10.0, 0.0), AgentInfo("far", Group.SMALL, 5000.0, 0.0)]
+    p = build_problem(acts, agents, {})
+    from ground_station.phase1.costs import pair_cost
+
+    ai, aj = np.array([0, 1]), np.array([0, 0])
+    flow = Flow(ai, aj, pair_cost(CFG, p, p.pos, ai, aj), np.array([False, True]))  # the far one staffs it
+    with pytest.raises(NotOptimalError):
+        potentials(p, flow, kappa=1)
+
+
+def test_registered_and_validated_by_name():
+    assert "exact" in DISTRIBUTORS and isinstance(make_distributor("exact"), ExactDistributor)
+    assert make_distributor("exact").assign([], [AgentInfo("a", Group.SMALL, 0.0, 0.0)]) == {"a": []}
+    with pytest.raises(ValueError):
+        make_distributor("exact").assign([act("w", 0.0, 0.0)], [], kappa=0)
+
+
+instances = st.fixed_dictionaries({
+    "acts": st.lists(st.tuples(st.floats(0, 3000), st.floats(0, 3000), st.sampled_from(list(Group)), st.integers(1, 3),
+                               st.floats(0.1, 5)), min_size=1, max_size=14),
+    "agents": st.lists(st.tuples(st.floats(0, 3000), st.floats(0, 3000), st.sampled_from(list(Group))), min_size=1, max_size=25),
+    "prev": st.lists(st.integers(-1, 13), max_size=25),
+})
+
+
+@settings(max_examples=60, deadline=None)
+@given(inst=instances, kappa=st.integers(1, 3), name=st.sampled_from(sorted(DISTRIBUTORS)))
+def test_every_distributor_keeps_capability_r_and_kappa(inst, kappa, name):
+    """Property: for every registered distributor the checker finds no capability, kappa or
+    unknown violation and no avoidable unstaffed slot; no agent sits twice on one activity."""
+    acts = [act(f"w-{j}", e, n, g, r, c) for j, (e, n, g, r, c) in enumerate(inst["acts"])]
+    agents = [AgentInfo(f"a-{i}", g, e, n) for i, (e, n, g) in enumerate(inst["agents"])]
+    previous = {f"a-{i}": f"w-{j}" for i, j in enumerate(inst["prev"]) if j >= 0 and i < len(agents)}
+    asg = make_distributor(name).assign(acts, agents, kappa=kappa, previous=previous)
+    assert set(asg) == {a.agent_id for a in agents}
+    v = check_assignment(acts, agents, asg, kappa=kappa)
+    assert v.capability == 0 and v.kappa == 0 and v.unknown == 0, v.details
+    for held in asg.values():
+        assert len({w.id for w in held}) == len(held)
+    if name == "exact" or kappa == 1 or sum(w.required_agents for w in acts) <= len(agents):
+        assert v.coverage == 0, v.details  # lsap's greedy kappa rounds are the documented exception
+
+
+def test_every_distributor_passes_the_checker_at_3000_agents():
+    rng = np.random.default_rng(11)
+    side = 6000.0
+    agents = [AgentInfo(f"a{i}", g, *map(float, rng.uniform(0, side, 2))) for i, g in enumerate(fleet_groups(3000))]
+    acts = [act(f"w{j}", *rng.uniform(0, side, 2), Group(int(rng.choice(3, p=[0.6, 0.3, 0.1]))), int(rng.integers(1, 4)))
+            for j in range(1500)]
+    values = {}
+    for name in sorted(DISTRIBUTORS):
+        asg = make_distributor(name).assign(acts, agents)
+        assert check_assignment(acts, agents, asg).total == 0, name
+        values[name] = value(acts, agents, {}, asg)
+    assert all(values["exact"] <= v + 1e-6 for v in values.values())  # nothing beats the optimum
+
+
+def test_configs_accept_exact_and_refuse_unknown_names():
+    from firefleet.train import load_train_config
+    from ground_station.config import load_station_config
+    from shared.errors import ConfigError
+
+    assert load_station_config(None, {"distributor": "exact"}).distributor == "exact"
+    assert load_train_config(None, {"distributor": "exact"}).distributor == "exact"
+    with pytest.raises(ConfigError, match="distributor"):
+        load_station_config(None, {"distributor": "nope"})
+    with pytest.raises(ConfigError, match="distributor"):
+        load_train_config(None, {"distributor": "nope"})
