@@ -74,7 +74,7 @@ import msgspec
 from ground_station.config import StationConfig
 from ground_station.detector.releases import DetectorRelease, DetectorReleases
 from ground_station.episode_ledger import EpisodeLedger
-from ground_station.phase1.assign import LsapDistributor
+from ground_station.phase1.assign import make_distributor
 from ground_station.presence import HostPresence
 from ground_station.phase1.decompose import DecomposeConfig
 from ground_station.phase1.fusion import FireMap
@@ -219,7 +219,7 @@ class Station:
         self.recorder = self._start_recorder(cfg, transport)
         n_cells = int(round(cfg.map_size_m / cfg.map_cell_m))
         self.firemap = FireMap(cfg.map_origin_east_m, cfg.map_origin_north_m, cfg.map_cell_m, (n_cells, n_cells))
-        self.distributor = LsapDistributor()
+        self.distributor = make_distributor(cfg.distributor)
         self.decompose_cfg = DecomposeConfig()
         self.presence = HostPresence(cfg.agent_expiry_s)
         self.planner = PeriodicPlanner(PeriodicConfig(cfg.plan_period_s, cfg.report_fresh_s, cfg.round_timeout_s),
