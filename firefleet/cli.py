@@ -14,6 +14,7 @@ COMMANDS = {
     "train": ("firefleet.train", "train the policies with the two-phase loop in one process (TOML settings)"),
     "replay": ("ground_station.recording.replay", "play an MCAP recording back onto Zenoh (docs/recordings.md)"),
     "eval": ("firefleet.eval_cli", "evaluate fleets on the held-out scenarios (CSV + Markdown with 95 % CIs)"),
+    "deploy": ("firefleet.deploy", "deployment tools (e.g. `firefleet deploy wheelhouse`: wheels for an offline Pi install)"),
 }
 
 

@@ -3,6 +3,11 @@
 # Idempotent: run it again after `git pull` to update. Run from a checkout, as root:
 #
 #   sudo deploy/rpi/install.sh
+#   sudo deploy/rpi/install.sh --wheelhouse DIR   # offline: from `firefleet deploy wheelhouse`
+#
+# With --wheelhouse (or a wheelhouse at deploy/rpi/wheelhouse/, used when present) the venv is
+# filled from that folder only, with no network: its SHA256SUMS checked, its CPU and Python
+# matched to this Pi's, `pip --isolated install --no-index` (deploy/rpi/wheelhouse-install.sh).
 #
 # What it does: a system user `firefleet` (in `dialout` for the flight controller's UART,
 # `video` for the camera, `i2c` for the BME280, `gpio` where it exists), /opt/firefleet/venv
@@ -23,9 +28,28 @@ VENV="$PREFIX/venv"
 ETC=/etc/firefleet
 STATE=/var/lib/firefleet
 UNIT=/etc/systemd/system/firefleet-agent.service
-if [[ $# -gt 0 && "$1" != "--no-start" ]]; then
-  echo "install.sh: unknown argument $1 (it takes none; --no-start is accepted and is what it always does)" >&2
-  exit 2
+WHEELHOUSE=""
+while [[ $# -gt 0 ]]; do
+  case "$1" in
+    --no-start) shift ;;  # accepted; what it always does
+    --wheelhouse)
+      [[ $# -ge 2 ]] || { echo "install.sh: --wheelhouse needs a directory" >&2; exit 2; }
+      WHEELHOUSE="$2"; shift 2 ;;
+    --wheelhouse=*) WHEELHOUSE="${1#*=}"; shift ;;
+    *)
+      echo "install.sh: unknown argument $1 (it takes --wheelhouse DIR; --no-start is accepted and is what it always does)" >&2
+      exit 2 ;;
+  esac
+done
+if [[ -z "$WHEELHOUSE" && -f "$SRC/deploy/rpi/wheelhouse/manifest.json" ]]; then
+  WHEELHOUSE="$SRC/deploy/rpi/wheelhouse"
+fi
+if [[ -n "$WHEELHOUSE" ]]; then
+  [[ -f "$WHEELHOUSE/manifest.json" ]] || {
+    echo "install.sh: --wheelhouse $WHEELHOUSE: no manifest.json there (build one with firefleet deploy wheelhouse)" >&2
+    exit 2
+  }
+  WHEELHOUSE="$(cd "$WHEELHOUSE" && pwd)"
 fi
 
 if [[ $EUID -ne 0 ]]; then
@@ -70,8 +94,21 @@ extras=edge
 if dpkg-query -W -f='${Status}' python3-picamera2 2>/dev/null | grep -q 'install ok installed'; then
   extras=edge,picamera  # simplejpeg built for the venv's numpy 2 (pyproject.toml says why)
 fi
-"$VENV/bin/python" -m pip install --quiet --upgrade pip
-"$VENV/bin/python" -m pip install --quiet "$SRC[$extras]"
+if [[ -n "$WHEELHOUSE" ]]; then
+  # offline: checksums, CPU and Python checked, then pip --isolated --no-index from it alone
+  echo "install.sh: installing from the wheelhouse $WHEELHOUSE (no network)"
+  bash "$SRC/deploy/rpi/wheelhouse-install.sh" "$WHEELHOUSE" "$VENV/bin/python" "$extras"
+  # the unit and example config below come from this checkout: say so if the wheels do not
+  python3 - "$WHEELHOUSE/manifest.json" "$(git -C "$SRC" rev-parse HEAD 2>/dev/null || true)" <<'PYWARN' || true
+import json, sys
+built = (json.load(open(sys.argv[1])).get("source_commit") or "").removesuffix("-dirty")
+if built and sys.argv[2] and built != sys.argv[2]:
+    print(f"install.sh: WARNING: the wheelhouse was built from commit {built[:12]}, this checkout is {sys.argv[2][:12]}", file=sys.stderr)
+PYWARN
+else
+  "$VENV/bin/python" -m pip install --quiet --upgrade pip
+  "$VENV/bin/python" -m pip install --quiet "$SRC[$extras]"
+fi
 # torch in the venv itself (a system python3-torch beside it is not imported by the agent)
 "$VENV/bin/python" -c 'import importlib.util, sys; import edge_agent.cli; s = importlib.util.find_spec("torch"); sys.exit(s is not None and (s.origin or "").startswith(sys.prefix))' || {
   echo "install.sh: torch is installed in $VENV; the edge agent must run without it" >&2
