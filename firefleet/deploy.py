@@ -124,10 +124,12 @@ def _run(cmd: list[str], what: str, timeout: float) -> subprocess.CompletedProce
 
 
 def _copy_sources(src: Path, dst: Path) -> None:
-    """The checkout without venvs, build output or VCS data: `build/` left by an earlier
-    in-tree build would leak deleted modules into the wheel."""
-    def ignore(_d: str, names: list[str]) -> set[str]:
-        return {n for n in names if n in _SKIP or n.endswith((".egg-info", ".pyc"))}
+    """The checkout without venvs, build output, VCS data or wheelhouses: `build/` left by an
+    earlier in-tree build would leak deleted modules into the wheel."""
+    def ignore(d: str, names: list[str]) -> set[str]:
+        # nor wheelhouses (an earlier deploy/rpi/wheelhouse, or this build's own staging dir)
+        return {n for n in names if n in _SKIP or n.endswith((".egg-info", ".pyc")) or n.startswith(".wheelhouse-")
+                or (Path(d, n) / SUMS).is_file() and (Path(d, n) / MANIFEST).is_file()}
 
     shutil.copytree(src, dst, ignore=ignore, symlinks=True)
 

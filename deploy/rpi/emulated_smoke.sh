@@ -3,13 +3,16 @@
 # qemu-user (no binfmt), the aarch64 wheelhouse installed into an aarch64 venv with no index,
 # `firefleet agent --help`, then an agent smoke run against a station on loopback.
 #
-#   deploy/rpi/emulated_smoke.sh [--host-python PY] [--wheelhouse DIR] [--work DIR] [--keep]
+#   deploy/rpi/emulated_smoke.sh [--suite bookworm|trixie] [--host-python PY] [--wheelhouse DIR] [--work DIR] [--keep]
+#
+# --suite: bookworm (default; Raspberry Pi OS bookworm: CPython 3.11, glibc 2.36) or trixie
+# (CPython 3.13, glibc 2.41).
 #
 # What runs where:
 #   host (native x86_64): this script, debootstrap --foreign, sha256sum, the wheelhouse build
-#     (`PY -m firefleet deploy wheelhouse --platform aarch64 --python 3.11`, unless --wheelhouse)
+#     (`PY -m firefleet deploy wheelhouse --platform aarch64 --python 3.11|3.13`, unless --wheelhouse)
 #     and the ground station (`PY -m firefleet ground`, which needs the ground extra: torch).
-#   emulated (qemu-aarch64-static -cpu cortex-a72, bookworm's python3.11 and glibc 2.36):
+#   emulated (qemu-aarch64-static -cpu cortex-a72, the suite's own python3 and glibc):
 #     the venv, deploy/rpi/wheelhouse-install.sh's pip (--no-index, --no-compile), the agent
 #     (`VENV/bin/firefleet agent`, simulated vehicle, Zenoh peer to tcp/127.0.0.1:PORT) and a
 #     probe that reloads the policies the agent cached (signatures, onnxruntime) and runs one.
@@ -34,19 +37,24 @@ HOST_PY="${HOST_PY:-python3}"
 WH=""
 WORK=""
 KEEP=0
+SUITE=bookworm
 while [[ $# -gt 0 ]]; do
   case "$1" in
     --host-python) HOST_PY="$2"; shift 2 ;;
     --wheelhouse) WH="$2"; shift 2 ;;
     --work) WORK="$2"; shift 2 ;;
     --keep) KEEP=1; shift ;;
-    -h|--help) sed -n '2,30p' "$0"; exit 0 ;;
+    --suite) SUITE="$2"; shift 2 ;;
+    -h|--help) sed -n '2,33p' "$0"; exit 0 ;;
     *) echo "emulated_smoke.sh: unknown argument $1 (see --help)" >&2; exit 2 ;;
   esac
 done
 CACHE="${FIREFLEET_ARM64_CACHE:-$HOME/.cache/firefleet-arm64}"
-SUITE=bookworm
-PYV=3.11
+case "$SUITE" in
+  bookworm) PYV=3.11 ;;
+  trixie) PYV=3.13 ;;
+  *) echo "emulated_smoke.sh: --suite $SUITE: bookworm or trixie" >&2; exit 2 ;;
+esac
 PI_CPU="${PI_CPU:-cortex-a72}"
 MIRROR="${DEBIAN_MIRROR:-http://deb.debian.org/debian}"
 ROOTFS="$CACHE/$SUITE-arm64"
@@ -95,8 +103,8 @@ if [[ ! -f "$ROOTFS/.firefleet-complete" ]]; then
   command -v debootstrap >/dev/null || die "debootstrap is not installed (apt-get install debootstrap)"
   rm -rf "$ROOTFS" "$ROOTFS.partial"
   debootstrap --arch=arm64 --foreign --variant=minbase --include="python$PYV,ca-certificates" \
-    "$SUITE" "$ROOTFS.partial" "$MIRROR" >"$CACHE/debootstrap.log" 2>&1 \
-    || { tail -5 "$CACHE/debootstrap.log" >&2; die "debootstrap failed (log: $CACHE/debootstrap.log)"; }
+    "$SUITE" "$ROOTFS.partial" "$MIRROR" >"$CACHE/debootstrap-$SUITE.log" 2>&1 \
+    || { tail -5 "$CACHE/debootstrap-$SUITE.log" >&2; die "debootstrap failed (log: $CACHE/debootstrap-$SUITE.log)"; }
   for deb in "$ROOTFS.partial"/var/cache/apt/archives/*.deb; do dpkg -x "$deb" "$ROOTFS.partial"; done
   rm -rf "$ROOTFS.partial"/var/cache/apt/archives/*.deb "$ROOTFS.partial"/debootstrap
   # -L ROOT serves ROOT's files in place of the host's: an empty ROOT/tmp would hide /tmp
@@ -162,7 +170,7 @@ cat >"$WORK/agent.toml" <<TOML
 id = "arm64-smoke"
 group = "small"
 report_period_s = 5.0
-duration_s = 40.0
+duration_s = 20.0
 policy_cache_dir = "$WORK/policies"
 [vehicle]
 backend = "simulated"

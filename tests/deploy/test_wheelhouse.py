@@ -75,6 +75,21 @@ def test_requirements_come_from_pyproject_without_torch() -> None:
         requirements(ROOT / "pyproject.toml", ["camera"])
 
 
+def test_the_project_wheel_is_built_from_a_clean_copy(tmp_path: Path) -> None:
+    """No venvs, build/ output or wheelhouses in the copy: `--out deploy/rpi/wheelhouse` puts the
+    staging directory inside the checkout, which must not copy itself."""
+    from firefleet.deploy import _copy_sources
+
+    src = tmp_path / "src"
+    for rel in ("pkg/a.py", "build/lib/old.py", ".venv/bin/python", "pkg/x.egg-info/PKG-INFO", ".wheelhouse-1/wheels/w.whl",
+                "deploy/rpi/wheelhouse/SHA256SUMS", "deploy/rpi/wheelhouse/manifest.json", "deploy/rpi/install.sh"):
+        (src / rel).parent.mkdir(parents=True, exist_ok=True)
+        (src / rel).write_text("x")
+    _copy_sources(src, tmp_path / "copy")
+    got = sorted(str(p.relative_to(tmp_path / "copy")) for p in (tmp_path / "copy").rglob("*") if p.is_file())
+    assert got == ["deploy/rpi/install.sh", "pkg/a.py"]
+
+
 def test_cli_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["wheelhouse", "--platform", "armhf", "--python", "3.11", "--out", str(tmp_path / "w")]) == 2
     err = capsys.readouterr().err.strip()

@@ -22,6 +22,8 @@ ROOT = Path(__file__).resolve().parents[2]
     (["agent", "--help"], "--vehicle"),
     (["sim", "--help"], "vehicle"),
     (["sim", "vehicle", "--help"], "--listen"),
+    (["deploy", "--help"], "wheelhouse"),
+    (["deploy", "wheelhouse", "--help"], "--platform"),
 ])
 def test_every_command_explains_itself(cmd: list[str], expect: str) -> None:
     r = subprocess.run([sys.executable, "-m", "firefleet", *cmd], capture_output=True, text=True, timeout=120, cwd=ROOT)
