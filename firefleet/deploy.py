@@ -30,7 +30,7 @@ import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
-from shared.cliutil import OneLineParser, fail
+from shared.cliutil import OneLineParser, fail, positive_float
 
 ROOT = Path(__file__).resolve().parents[1]
 PLATFORMS = ("aarch64", "x86_64")
@@ -276,7 +276,7 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
                    help=f"the target's glibc, newest manylinux tag accepted (default {DEFAULT_GLIBC}, bookworm; "
                         "trixie runs it too)")
     p.add_argument("--force", action="store_true", help="replace an existing wheelhouse at --out")
-    p.add_argument("--timeout-s", type=float, default=900.0, help="bound on each pip step (default 900)")
+    p.add_argument("--timeout-s", type=positive_float, default=900.0, help="bound on each pip step (default 900)")
     return p
 
 
