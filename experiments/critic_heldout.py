@@ -8,7 +8,9 @@ training never uses), for one training-length episode each, recording the centra
 critic's state, and scores each line's stored critic as `losses/explained_variance` scores
 it in training: its values (denormalised with the stored value-normalisation statistics)
 against the TD(lambda) returns computed with those values, over every transition of the
-line. Prints per line and in all (transition-weighted), per fire and pooled.
+line. Prints per line (pooled over the fires, and per fire), the lines' figures weighted by
+their transitions, and all lines pooled (each transition scored by its own line's critic; this
+also counts the variance between lines, as one explained variance over a MAPPO batch would).
 """
 from __future__ import annotations
 
@@ -99,6 +101,11 @@ def main() -> None:
         v = np.concatenate([x for x, _ in pooled[k]]); r = np.concatenate([y for _, y in pooled[k]])
         per_fire = [ev(x, y) for x, y in pooled[k] if len(y) > 1]
         lines.append(f"| {k} | {len(r)} | {ev(v, r):.3f} | {np.nanmedian(per_fire):.3f} [{np.nanmin(per_fire):.2f}, {np.nanmax(per_fire):.2f}] |")
+    per_line = {k: (ev(np.concatenate([x for x, _ in xs]), np.concatenate([y for _, y in xs])),
+                    sum(len(y) for _, y in xs)) for k, xs in pooled.items()}
+    weighted = sum(e * n for e, n in per_line.values()) / sum(n for _, n in per_line.values())
+    lines.append(f"| lines, transition-weighted (each line's EV x its transitions) | "
+                 f"{sum(n for _, n in per_line.values())} | {weighted:.3f} | |")
     fires = [e for _, e, _ in rows]
     allv = np.concatenate([x for k in pooled for x, _ in pooled[k]])
     allr = np.concatenate([y for k in pooled for _, y in pooled[k]])
