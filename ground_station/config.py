@@ -78,6 +78,31 @@ def check_recording(rc: RecordingConfig, src: str) -> None:
         raise ConfigError(f"{src}: need a finite `recording.origin_amsl_m` and 0 < `recording.fire_threshold` <= 1")
 
 
+class LiveConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    """`[live]`: a Foxglove WebSocket server with the recording's channels, for watching a
+    station in the Foxglove app as it runs (docs/recordings.md). The protocol has no
+    authentication: anyone who reaches the port sees everything the station sees."""
+
+    enabled: bool = False
+    host: str = "127.0.0.1"
+    """Loopback by default. Another address puts every drone's position, the plan and the raw
+    payloads on that network, unauthenticated: the operator's decision (a tunnel, a firewall)."""
+    port: int = 8765
+    """Foxglove's default port; 0: any free port (tests)."""
+    message_backlog: int = 1024
+    """Messages queued per client; a client that reads slower loses the oldest (foxglove-sdk's
+    server), so a slow or stalled viewer never holds up the station."""
+
+
+def check_live(lc: LiveConfig, src: str) -> None:
+    if not lc.host.strip():
+        raise ConfigError(f"{src}: `live.host` must not be empty (127.0.0.1 for this machine only)")
+    if not 0 <= lc.port <= 65535:
+        raise ConfigError(f"{src}: `live.port` must be in [0, 65535], got {lc.port}")
+    if not 1 <= lc.message_backlog <= 1_000_000:
+        raise ConfigError(f"{src}: `live.message_backlog` must be in [1, 1000000], got {lc.message_backlog}")
+
+
 class StationConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     station_id: str = "gs1"
     """Key chunk naming this station (firefleet/v1/station/{id})."""
@@ -162,6 +187,8 @@ class StationConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     (the directory is checked every status period). Empty: no detector is served."""
     recording: RecordingConfig = msgspec.field(default_factory=RecordingConfig)
     """`[recording]`: MCAP of what flows (Foxglove schemas + the raw Zenoh payloads); off by default."""
+    live: LiveConfig = msgspec.field(default_factory=LiveConfig)
+    """`[live]`: the same channels on a Foxglove WebSocket server (`firefleet ground --live`); off by default."""
 
 
 def load_station_config(path: Path | None, overrides: dict | None = None) -> StationConfig:
@@ -171,7 +198,12 @@ def load_station_config(path: Path | None, overrides: dict | None = None) -> Sta
             raw = tomllib.loads(Path(path).read_text())
         except (OSError, tomllib.TOMLDecodeError) as e:
             raise ConfigError(f"cannot read station config {path}: {e}") from None
-    raw.update({k: v for k, v in (overrides or {}).items() if v is not None})
+    for k, v in (overrides or {}).items():
+        if isinstance(v, dict):  # a table's keys (e.g. {"live": {"port": 9000}}) override the file's one by one
+            table = raw.get(k) if isinstance(raw.get(k), dict) else {}
+            raw[k] = {**table, **{kk: vv for kk, vv in v.items() if vv is not None}}
+        elif v is not None:
+            raw[k] = v
     try:
         cfg = msgspec.convert(raw, StationConfig)
     except msgspec.ValidationError as e:
@@ -205,6 +237,7 @@ def load_station_config(path: Path | None, overrides: dict | None = None) -> Sta
     if cfg.merge_n is not None and cfg.merge_n < 1:
         raise ConfigError(f"{src}: `merge_n` must be >= 1, got {cfg.merge_n}")
     check_recording(cfg.recording, src)
+    check_live(cfg.live, src)
     try:
         check_id(cfg.station_id, "station id")
     except ContractError as e:

@@ -258,16 +258,17 @@ class Station:
 
     @staticmethod
     def _start_recorder(cfg: StationConfig, transport: ZenohTransport):
-        """The MCAP recorder tapping `transport`, or None when `recording.path` is empty.
-        Before the station's first put, so the recording holds every one of them."""
-        if not cfg.recording.enabled:
+        """The recorder tapping `transport` (to MCAP and/or the live view), or None when
+        `recording.path` is empty and `live` off. Before the station's first put, so the
+        recording holds every one of them."""
+        if not (cfg.recording.enabled or cfg.live.enabled):
             return None
         try:
             from ground_station.recording.recorder import StationRecorder  # foxglove-sdk only when recording
         except ImportError as e:
-            raise ConfigError(f"recording.path is set but {e.name} is not installed (pip install 'firefleet[ground]')") from None
+            raise ConfigError(f"recording.path or live is set but {e.name} is not installed (pip install 'firefleet[ground]')") from None
         try:
-            rec = StationRecorder(cfg.recording, cfg.station_id).start()
+            rec = StationRecorder.for_station(cfg).start()  # ConfigError if the live port is taken
         except OSError as e:
             raise ConfigError(f"recording.path {cfg.recording.path}: cannot write: {e.strerror or e}") from None
         rec.tap(transport)

@@ -1,4 +1,4 @@
-"""`StationRecorder`: what flows through a station, to MCAP, off the station's threads.
+"""`StationRecorder`: what flows through a station, to MCAP and/or a live view, off the station's threads.
 
 Who calls what:
 - Zenoh's threads: `offer_sample(key, payload)` for every put on `keys.RECORDED` (the
@@ -8,12 +8,15 @@ Who calls what:
 - any thread that logs under `ground_station`: a logging handler, `offer_log`.
 Every offer only appends to a bounded queue (messages and bytes) and returns: when it is
 full the item is dropped and counted (`stats.dropped`), nothing ever waits for the disk. One
-writer thread owns the MCAP file, the Foxglove channels and the per-drone state it derives
-(last position, track), converts (`foxglove_msgs`) and writes. Log times come from one clock
-read inside the queue's lock, so they never go back in the file, whatever thread offered.
-Files are bounded: a segment is closed and the next begun past `max_file_mb`, and only the
-newest `max_files` segments are kept. `close()` drains the queue and closes the file, so a
-station stopped by SIGTERM leaves a readable recording.
+writer thread owns the Foxglove channels, the sinks and the per-drone state it derives (last
+position, track), converts (`foxglove_msgs`) and logs each message once; foxglove-sdk hands it
+to every sink (`sinks`): an MCAP file (`[recording] path`) and/or a Foxglove WebSocket server
+(`[live]`, `live.LiveSink`), so both carry the same channels. A Foxglove message that no sink
+takes (live only, nobody subscribed) is not built. Log times come from one clock read inside
+the queue's lock, so they never go back in the file, whatever thread offered. Files are
+bounded: a segment is closed and the next begun past `max_file_mb`, and only the newest
+`max_files` segments are kept. `close()` drains the queue, closes the file and stops the
+server, so a station stopped by SIGTERM leaves a readable recording.
 """
 
 from __future__ import annotations
@@ -23,28 +26,29 @@ import math
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import foxglove
 import numpy as np
 from foxglove.channels import GeoJsonChannel, GridChannel, LocationFixChannel, LogChannel, SceneUpdateChannel
-from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 
-from ground_station.config import RecordingConfig
+from ground_station.config import LiveConfig, RecordingConfig, StationConfig
 from ground_station.phase1.fusion import FireMap
 from ground_station.phase1.planner import RoundPlan
 from ground_station.recording import foxglove_msgs as fx
 from ground_station.recording.format import (
     KEY_METADATA, RAW_ENCODING, RAW_SCHEMA_ENCODING, RAW_SCHEMA_NAME, RAW_SCHEMA_TEXT, TOPIC_DRONES, TOPIC_FIRE_GRID,
-    TOPIC_FIRE_MAP, TOPIC_LOG, TOPIC_PLAN, TRAJECTORY_TEMPLATE, existing_segments, fix_topic, raw_topic, segment_path)
+    TOPIC_FIRE_MAP, TOPIC_LOG, TOPIC_PLAN, TRAJECTORY_TEMPLATE, fix_topic, raw_topic)
+from ground_station.recording.live import LiveSink
+from ground_station.recording.sinks import McapSink, Sink
 from shared import codec, keys
 from shared.activities import Activity
 from shared.errors import BadMessage
 from shared.geo import SITL_HOME, GeoOrigin
 from shared.groups import Group
 from shared.messages import AgentCommand, AgentStatus, DetectorAnnouncement, PolicyAnnouncement, SensorReport, TrajectoryBatch
-from shared.version import SCHEMA_VERSION
 
 log = logging.getLogger(__name__)
 
@@ -86,10 +90,13 @@ class RecorderStats:
     files: list[str] = field(default_factory=list)
     """Every segment opened, oldest first (some may have been deleted since: `deleted`)."""
     deleted: list[str] = field(default_factory=list)
+    live: str | None = None
+    """The live view's URL (ws://host:port) while it is served."""
 
     def as_dict(self) -> dict:
         return {"offered": self.offered, "samples": self.samples, "written": self.written, "dropped": dict(self.dropped),
-                "not_converted": self.not_converted, "files": list(self.files), "deleted": list(self.deleted)}
+                "not_converted": self.not_converted, "files": list(self.files), "deleted": list(self.deleted),
+                "live": self.live}
 
 
 class _BoundedQueue:
@@ -162,23 +169,24 @@ def geo_origin(cfg: RecordingConfig) -> GeoOrigin:
 
 
 class StationRecorder:
-    def __init__(self, cfg: RecordingConfig, station_id: str, logger_name: str = "ground_station") -> None:
-        if not cfg.enabled:
-            raise ValueError("recording.path is empty: nothing to record to")
+    def __init__(self, cfg: RecordingConfig, station_id: str, logger_name: str = "ground_station",
+                 live: LiveConfig | None = None) -> None:
+        """Sinks: the MCAP file when `cfg.path` is set, the live server when `live.enabled`."""
         self.cfg = cfg
         self.station_id = station_id
-        self.path = Path(cfg.path)
         self.origin = geo_origin(cfg)
         self.stats = RecorderStats()
+        self.mcap = McapSink(cfg, station_id, self.origin, self.stats) if cfg.enabled else None
+        self.live = LiveSink(live, station_id) if live is not None and live.enabled else None
+        self.sinks: list[Sink] = [s for s in (self.mcap, self.live) if s is not None]
+        if not self.sinks:
+            raise ValueError("recording.path is empty and live is off: nothing to record to")
         self._q = _BoundedQueue(cfg.queue_max_messages, int(cfg.queue_max_mb * 1024 * 1024))
         self._stats_lock = threading.Lock()
         self._closing = False
         self._thread: threading.Thread | None = None
         self._ctx = foxglove.Context()  # private: channels of two recorders in one process never mix
         self._channels: dict[str, object] = {}
-        self._writer = None
-        self._segment = -1
-        self._since_size_check = 0
         self._positions: dict[str, tuple[float, float, float]] = {}
         self._groups: dict[str, Group] = {}
         self._tracks: dict[str, deque[tuple[float, float, float]]] = {}
@@ -186,30 +194,41 @@ class StationRecorder:
         self._logger = logging.getLogger(logger_name)
         self._write_failures_logged = False
 
+    @classmethod
+    def for_station(cls, cfg: StationConfig) -> "StationRecorder":
+        return cls(cfg.recording, cfg.station_id, live=cfg.live)
+
     # -- lifetime ------------------------------------------------------------------------
     def start(self) -> "StationRecorder":
-        """Open the first segment (OSError here, at start, if the path cannot be written) and
-        start the writer thread and the log handler."""
+        """Open the sinks (OSError here, at start, if the file cannot be written; ConfigError if
+        the live port cannot be bound) and start the writer thread and the log handler."""
         if self.cfg.origin_lat_deg is None:
             log.warning("recording: no origin_lat_deg/origin_lon_deg set; drones are drawn about ArduPilot SITL's home "
                         "(%.6f, %.6f), right for simulated runs only", self.origin.lat_deg, self.origin.lon_deg)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        old = existing_segments(self.path)
-        if self.cfg.overwrite:
-            for p in old.values():
-                p.unlink(missing_ok=True)
-            old = {}
-        self._open_segment(max(old) + 1 if old else 0, old)
+        opened: list[Sink] = []
+        try:
+            for sink in self.sinks:
+                sink.open(self._ctx)
+                opened.append(sink)
+        except BaseException:
+            for sink in opened:  # neither half-started: no file left open, no port left bound
+                sink.close()
+            raise
+        if self.live is not None:
+            self.stats.live = self.live.url
         self._thread = threading.Thread(target=self._run, name="recorder", daemon=True)
         self._thread.start()
         self._logger.addHandler(self._handler)
-        log.info("recording to %s (segments of %.0f MB, the newest %d kept)", self.current_file, self.cfg.max_file_mb,
-                 self.cfg.max_files)
+        log.info("recording to %s", " and ".join(s.describe() for s in self.sinks))
         return self
 
     @property
-    def current_file(self) -> Path:
-        return segment_path(self.path, self._segment)
+    def path(self) -> Path | None:
+        return self.mcap.path if self.mcap is not None else None
+
+    @property
+    def current_file(self) -> Path | None:
+        return self.mcap.current_file if self.mcap is not None else None
 
     def tap(self, transport) -> None:
         """Record every put on `keys.RECORDED` that this transport's session sees (its own too)."""
@@ -226,7 +245,8 @@ class StationRecorder:
         self._thread.join(timeout_s)
         done = not self._thread.is_alive()
         if not done:
-            log.error("recording: the writer did not finish within %.0f s; %s may be unreadable", timeout_s, self.current_file)
+            log.error("recording: the writer did not finish within %.0f s; %s may be unreadable", timeout_s,
+                      self.current_file or "the live view")
         self._thread = None
         return done
 
@@ -274,22 +294,35 @@ class StationRecorder:
                 continue
             if item.kind == STOP:
                 break
-            try:
-                n = self._write(item)
-                with self._stats_lock:
-                    self.stats.written += n
-            except Exception as e:  # a bad item or a disk error: counted, never the end of the station
-                with self._stats_lock:
-                    self.stats.dropped["write_failed"] = self.stats.dropped.get("write_failed", 0) + 1
-                if not self._write_failures_logged:
-                    self._write_failures_logged = True
-                    log.error("recording: writing a %s item failed (%r); further failures are only counted", item.kind, e)
-            self._maybe_rotate()
-        self._close_writer()
+            self._handle(item)
+            for sink in self.sinks:
+                sink.after_item()
+        for sink in self.sinks:
+            sink.close()
+        self.stats.live = None
+
+    def _handle(self, item: _Item) -> None:
+        if self.mcap is not None and not self.mcap.is_open:
+            # a segment that could not be opened (full disk; retried on the size check, logged
+            # by the sink): the item is not in the file, though the live view still gets it
+            self._count_drop("write_failed")
+            if self.live is None:
+                return
+        try:
+            n = self._write(item)
+            with self._stats_lock:
+                self.stats.written += n
+        except Exception as e:  # a bad item or a disk error: counted, never the end of the station
+            self._count_drop("write_failed")
+            if not self._write_failures_logged:
+                self._write_failures_logged = True
+                log.error("recording: writing a %s item failed (%r); further failures are only counted", item.kind, e)
+
+    def _count_drop(self, why: str) -> None:
+        with self._stats_lock:
+            self.stats.dropped[why] = self.stats.dropped.get(why, 0) + 1
 
     def _write(self, item: _Item) -> int:
-        if self._writer is None:  # a segment that could not be opened (full disk): retried on the size check
-            raise OSError("no recording file is open")
         if item.kind == SAMPLE:
             key, payload = item.data  # type: ignore[misc]
             return self._write_sample(key, payload, item.ns)
@@ -304,6 +337,15 @@ class StationRecorder:
         if ch is None:
             ch = self._channels[topic] = make()
         return ch
+
+    @staticmethod
+    def _emit(ch, build: Callable[[], object], ns: int) -> int:
+        """Log `build()` on `ch` if a sink takes it (a file, a subscribed live client); else the
+        message is not built at all. 1 if logged."""
+        if not ch.has_sinks():
+            return 0
+        ch.log(build(), log_time=ns)
+        return 1
 
     def _raw_channel(self, key: str):
         return self._channel(raw_topic(key), lambda: foxglove.Channel(
@@ -332,13 +374,12 @@ class StationRecorder:
         n = 1
         aid = keys.chunk(key, keys.AGENT_ID_CHUNK) if key.count("/") >= keys.AGENT_ID_CHUNK else ""
         if kind == "report" and isinstance(msg, SensorReport) and msg.agent_id == aid and self._finite_position(msg):
-            self._channel(fix_topic(aid), lambda: LocationFixChannel(fix_topic(aid), context=self._ctx)).log(
-                fx.location_fix(msg, self.origin, ns), log_time=ns)
-            pos = (msg.east_m, msg.north_m, msg.up_m)
+            ch = self._channel(fix_topic(aid), lambda: LocationFixChannel(fix_topic(aid), context=self._ctx))
+            n += self._emit(ch, lambda: fx.location_fix(msg, self.origin, ns), ns)
+            pos = (msg.east_m, msg.north_m, msg.up_m)  # the scenes need it, whoever watches the fix
             self._positions[aid] = pos
             self._groups[aid] = msg.group
             self._tracks.setdefault(aid, deque(maxlen=self.cfg.track_points)).append(pos)
-            n += 1
         elif isinstance(msg, AgentStatus) and msg.agent_id == aid:
             self._log(logging.INFO, "agent", f"agent {aid}: {msg.event} (state {msg.state})", ns)
             n += 1
@@ -363,62 +404,22 @@ class StationRecorder:
 
     def _write_round(self, snap: RoundSnapshot, ns: int) -> int:
         ctx = self._ctx
-        self._channel(TOPIC_FIRE_GRID, lambda: GridChannel(TOPIC_FIRE_GRID, context=ctx)).log(
-            fx.fire_grid(snap.intensity_u8, snap.origin_east_m, snap.origin_north_m, snap.cell_m, ns), log_time=ns)
-        geo, left_out = fx.fire_geojson(snap.intensity_u8, snap.origin_east_m, snap.origin_north_m, snap.cell_m, self.origin,
-                                        self.cfg.fire_threshold, self.cfg.max_fire_polygons)
-        self._channel(TOPIC_FIRE_MAP, lambda: GeoJsonChannel(TOPIC_FIRE_MAP, context=ctx)).log(geo, log_time=ns)
-        self._channel(TOPIC_PLAN, lambda: SceneUpdateChannel(TOPIC_PLAN, context=ctx)).log(
-            fx.plan_scene(snap.activities, snap.assignment, self._positions, ns), log_time=ns)
-        self._channel(TOPIC_DRONES, lambda: SceneUpdateChannel(TOPIC_DRONES, context=ctx)).log(
-            fx.drone_scene(self._tracks, self._groups, ns), log_time=ns)
+        grid = self._channel(TOPIC_FIRE_GRID, lambda: GridChannel(TOPIC_FIRE_GRID, context=ctx))
+        n = self._emit(grid, lambda: fx.fire_grid(snap.intensity_u8, snap.origin_east_m, snap.origin_north_m,
+                                                  snap.cell_m, ns), ns)
+        geo_ch = self._channel(TOPIC_FIRE_MAP, lambda: GeoJsonChannel(TOPIC_FIRE_MAP, context=ctx))
+        left_out = 0
+        if geo_ch.has_sinks():
+            geo, left_out = fx.fire_geojson(snap.intensity_u8, snap.origin_east_m, snap.origin_north_m, snap.cell_m,
+                                            self.origin, self.cfg.fire_threshold, self.cfg.max_fire_polygons)
+            geo_ch.log(geo, log_time=ns)
+            n += 1
+        plan = self._channel(TOPIC_PLAN, lambda: SceneUpdateChannel(TOPIC_PLAN, context=ctx))
+        n += self._emit(plan, lambda: fx.plan_scene(snap.activities, snap.assignment, self._positions, ns), ns)
+        drones = self._channel(TOPIC_DRONES, lambda: SceneUpdateChannel(TOPIC_DRONES, context=ctx))
+        n += self._emit(drones, lambda: fx.drone_scene(self._tracks, self._groups, ns), ns)
         assigned = sum(1 for v in snap.assignment.values() if v)
         extra = f"; {left_out} burning cells not drawn on the map layer" if left_out else ""
         self._log(logging.INFO, "round", f"round {snap.round_s:.1f} s planned: {len(snap.activities)} activities, "
                                          f"{assigned} drones assigned, {snap.violations} violations{extra}", ns)
-        return 5
-
-    # -- files ---------------------------------------------------------------------------
-    def _open_segment(self, index: int, existing: dict[int, Path]) -> None:
-        path = segment_path(self.path, index)
-        opts = MCAPWriteOptions(compression=MCAPCompression.Zstd, chunk_size=self.cfg.chunk_kb * 1024,
-                                compression_threads=0)  # no zstd thread pool: a 2-core station has no core to spare
-        self._writer = foxglove.open_mcap(path, allow_overwrite=True, context=self._ctx, writer_options=opts)
-        self._segment = index
-        self._since_size_check = 0
-        self._writer.write_metadata("firefleet", {
-            "station_id": self.station_id, "schema_version": ".".join(map(str, SCHEMA_VERSION)),
-            "segment": str(index), "frame": "enu: metres east, north, up about the incident origin",
-            "origin_lat_deg": repr(self.origin.lat_deg), "origin_lon_deg": repr(self.origin.lon_deg),
-            "origin_amsl_m": repr(self.origin.amsl_m),
-            "origin_configured": str(self.cfg.origin_lat_deg is not None).lower()})
-        self.stats.files.append(str(path))
-        existing = {**existing, index: path}
-        for i in sorted(existing):
-            if i <= index - self.cfg.max_files:  # bounded disk: only the newest max_files segments stay
-                existing[i].unlink(missing_ok=True)
-                self.stats.deleted.append(str(existing[i]))
-
-    def _maybe_rotate(self) -> None:
-        self._since_size_check += 1
-        if self._since_size_check < 64:  # a stat() per item would cost more than the write
-            return
-        self._since_size_check = 0
-        try:
-            if self._writer is not None and self.current_file.stat().st_size < self.cfg.max_file_mb * 1024 * 1024:
-                return
-            self._close_writer()
-            self._open_segment(self._segment + 1, existing_segments(self.path))
-        except Exception as e:  # foxglove raises its own error types for I/O failures
-            if not self._write_failures_logged:
-                self._write_failures_logged = True
-                log.error("recording: cannot open the next segment of %s (%s); retrying, what comes meanwhile is "
-                          "counted as write_failed", self.path, e)
-
-    def _close_writer(self) -> None:
-        if self._writer is not None:
-            try:
-                self._writer.close()
-            except Exception as e:
-                log.error("recording: closing %s failed: %r", self.current_file, e)
-            self._writer = None
+        return n + 1
