@@ -17,7 +17,8 @@ import threading
 import time
 from pathlib import Path
 
-from ground_station.config import RecordingConfig, StationConfig
+from ground_station.cli import add_live_args
+from ground_station.config import LiveConfig, RecordingConfig, StationConfig, check_live
 from ground_station.station import Station
 from shared import codec, keys
 from shared.clock import WallClock
@@ -46,6 +47,7 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
                    help="MCAP recording of the run for Foxglove and `firefleet replay` (default OUT/run.mcap; "
                         "docs/recordings.md)")
     p.add_argument("--no-record", action="store_true", help="do not record the run")
+    add_live_args(p)
     p.add_argument("--no-progress", action="store_true", help="do not draw a progress bar")
     p.add_argument("--log-level", default="WARNING", type=str.upper, choices=LOG_LEVELS, help="logging level (default WARNING)")
     return p
@@ -80,10 +82,11 @@ def run_demo(args: argparse.Namespace, argv: list[str] | None = None) -> dict:
     # The demo records by default (each run replaces the last one's file); the scenario has no
     # real place, so the recording is drawn about the default origin (shared.geo.SITL_HOME).
     record = None if getattr(args, "no_record", False) else (getattr(args, "record", None) or out / "run.mcap")
-    recording = RecordingConfig(path=str(record), overwrite=True, origin_lat_deg=SITL_HOME.lat_deg,
-                                origin_lon_deg=SITL_HOME.lon_deg, origin_amsl_m=SITL_HOME.amsl_m) if record else RecordingConfig()
+    recording = RecordingConfig(path=str(record) if record else "", overwrite=True, origin_lat_deg=SITL_HOME.lat_deg,
+                                origin_lon_deg=SITL_HOME.lon_deg, origin_amsl_m=SITL_HOME.amsl_m)
+    live = _live_config(args)
     scfg = StationConfig(bank_dir=str(out / "bank"), map_size_m=scenario.extent_m, map_cell_m=scenario.config.cell_m,
-                         merge=args.merge, seed=args.seed, recording=recording)
+                         merge=args.merge, seed=args.seed, recording=recording, live=live)
     initial_area = scenario.fire.burning_area_m2() / 1e6
     stop = threading.Event()
     progress = _Progress(not args.no_progress)
@@ -93,6 +96,9 @@ def run_demo(args: argparse.Namespace, argv: list[str] | None = None) -> dict:
     sw_cfg.station_public_key = signer.public_hex
     with ZenohTransport(station_cfg) as st_transport, ZenohTransport(swarm_cfg) as sw_transport:
         station = Station(scfg, st_transport, WallClock(), signer=signer)
+        if station.recorder is not None and station.recorder.live is not None:
+            print(f"live view: {station.recorder.live.url} (Foxglove: Open connection -> Foxglove WebSocket)",
+                  file=sys.stderr, flush=True)
         thread = threading.Thread(target=station.run, args=(stop,), name="station", daemon=True)
         thread.start()
         try:
@@ -133,6 +139,16 @@ def run_demo(args: argparse.Namespace, argv: list[str] | None = None) -> dict:
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     _write_report(out, args, argv, started, summary, res, scenario, swarm_positions)
     return summary
+
+
+def _live_config(args: argparse.Namespace) -> LiveConfig:
+    """`--live`, `--live-host`, `--live-port` as the station's `[live]` (ConfigError if out of range)."""
+    default = LiveConfig()
+    live = LiveConfig(enabled=bool(getattr(args, "live", None)),
+                      host=getattr(args, "live_host", None) or default.host,
+                      port=default.port if getattr(args, "live_port", None) is None else args.live_port)
+    check_live(live, "--live")
+    return live
 
 
 def _write_report(out: Path, args: argparse.Namespace, argv: list[str] | None, started: float, summary: dict,

@@ -49,8 +49,25 @@ def build_parser(prog: str = "firefleet ground") -> argparse.ArgumentParser:
                         "the radio bridge then refuses unsigned or wrongly signed frames and counts them")
     p.add_argument("--radio-signing-link-id", type=int, default=0, metavar="N",
                    help="signing link id of the bridge's own stream, 0..255 (default 0)")
+    add_live_args(p)
     p.add_argument("--log-level", default="INFO", type=str.upper, choices=LOG_LEVELS, help="logging level (default INFO)")
     return p
+
+
+def add_live_args(p: argparse.ArgumentParser) -> None:
+    """--live, --live-host, --live-port: the station's live view (`[live]`; the demo takes them too)."""
+    p.add_argument("--live", action="store_true", default=None,
+                   help="serve a live view for the Foxglove app (Open connection -> Foxglove WebSocket -> "
+                        "ws://127.0.0.1:8765): the recording's channels, as they happen ([live]; docs/recordings.md)")
+    p.add_argument("--live-host", default=None, metavar="HOST",
+                   help="address the live view binds to (default 127.0.0.1; the protocol has no authentication, so "
+                        "another address exposes the station's data to that network)")
+    p.add_argument("--live-port", type=int, default=None, metavar="PORT", help="port of the live view (default 8765)")
+
+
+def live_overrides(args: argparse.Namespace) -> dict:
+    """The `[live]` keys the flags set (None: the file's or the default)."""
+    return {"enabled": args.live, "host": args.live_host, "port": args.live_port}
 
 
 def main(argv: list[str] | None = None, prog: str = "firefleet ground") -> int:
@@ -74,7 +91,8 @@ def main(argv: list[str] | None = None, prog: str = "firefleet ground") -> int:
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
         cfg = load_station_config(args.config, {"bank_dir": args.bank_dir, "merge": args.merge, "map_size_m": args.map_size_m,
-                                                 "detector_dir": args.detector_dir, "signing_key": args.signing_key})
+                                                 "detector_dir": args.detector_dir, "signing_key": args.signing_key,
+                                                 "live": live_overrides(args)})
         if args.zenoh_config is not None and not args.zenoh_config.is_file():
             raise ConfigError(f"--zenoh-config {args.zenoh_config}: no such file")
         signer = station_signer(cfg)
@@ -107,10 +125,13 @@ def main(argv: list[str] | None = None, prog: str = "firefleet ground") -> int:
             # Serving at once: agents that boot meanwhile see the station (no failsafe RTL) and
             # hover on lines whose seed policy is not announced yet.
             station = Station(cfg, transport, WallClock(), signer=signer, background_seeding=True)
-        except ConfigError as e:  # e.g. a recording path that cannot be written
+        except ConfigError as e:  # e.g. a recording path that cannot be written, the live port taken
             return fail(prog, e)
         except OSError as e:
             return fail(prog, f"policy bank {cfg.bank_dir}: {e.strerror or e}")
+        if station.recorder is not None and station.recorder.live is not None:
+            print(f"live view: {station.recorder.live.url} (Foxglove: Open connection -> Foxglove WebSocket)",
+                  file=sys.stderr, flush=True)
         bridge_thread = None
         if args.radio:
             from ground_station.radio_bridge import RadioBridge, RadioBridgeConfig
