@@ -91,7 +91,7 @@ def test_a_live_client_receives_the_drones_positions_and_the_fused_fire_map(tmp_
                     ag_t.put(keys.agent_report(aid), codec.encode(rep), keys.QOS_REPORT)
                 assert wait_until(lambda: len(st.reports_in) == len(AGENTS), 10.0)
                 n = {0.0: 1, 15.0: 2, 30.0: 3}[rnd]
-                assert wait_until(lambda: st.stats.rounds_planned == n, 15.0, poll=st.step)
+                assert wait_until(lambda: st.stats.planning_passes == n, 15.0, poll=st.step)
                 # the channels are made by the first round: subscribed (as advertised) before the next
                 assert wait_until(lambda: set(client.topics()) == watched, 10.0), (client.advertised.keys(), client.error)
             assert wait_until(lambda: len(client.messages("/fire/grid")) >= 2, 10.0), client.error
