@@ -4,9 +4,10 @@ sum_a x_aw >= r(w) (staff every activity) and sum_w x_aw <= kappa(a) (bounded wo
 `Distributor` is the seam: anything with `assign(activities, agents, kappa, previous)` can be
 the station's task distributor. `LsapDistributor` ("lsap") is the fast one;
 `ExactDistributor` ("exact", phase1.exact) proves the optimum of the same objective
-(phase1.costs, one source of truth) and is the yardstick; the heuristic A* distributor with
-the danger quotient and the rule-based ablation plug in beside them and register in
-`DISTRIBUTORS`.
+(phase1.costs, one source of truth) and is the yardstick; `AStarDistributor` ("astar",
+phase1.astar) is the paper's heuristic A* over partial assignments with the danger
+quotient, and `RulesDistributor` ("rules", phase1.rules) the rule-based ablation. All four
+register in `DISTRIBUTORS`.
 
 LsapDistributor, step by step:
 
@@ -65,7 +66,9 @@ from ground_station.phase1.costs import (
     slots,
 )
 from ground_station.phase1.decompose import AgentInfo
+from ground_station.phase1.astar import AStarDistributor
 from ground_station.phase1.exact import ExactDistributor
+from ground_station.phase1.rules import RulesDistributor
 
 log = logging.getLogger(__name__)
 
@@ -380,9 +383,15 @@ class LsapDistributor:
         return np.concatenate(out_i), np.concatenate(out_j)
 
 
-DISTRIBUTORS: dict[str, type] = {LsapDistributor.name: LsapDistributor, ExactDistributor.name: ExactDistributor}
-"""Distributor name -> class; the A* and rule-based distributors register here. `exact`
-(phase1.exact) is the proven optimum of the same objective: the yardstick."""
+DISTRIBUTORS: dict[str, type] = {
+    LsapDistributor.name: LsapDistributor,
+    ExactDistributor.name: ExactDistributor,
+    AStarDistributor.name: AStarDistributor,
+    RulesDistributor.name: RulesDistributor,
+}
+"""Distributor name -> class. `exact` (phase1.exact) is the proven optimum of the same
+objective: the yardstick; `astar` (phase1.astar) the paper's danger-quotient A* over partial
+assignments; `rules` (phase1.rules) the rule-based ablation."""
 
 
 def make_distributor(name: str = "lsap", **kwargs) -> Distributor:
@@ -402,4 +411,4 @@ def assign(
     return LsapDistributor().assign(activities, agents, kappa=kappa, previous=previous)
 
 
-__all__ = ["AssignConfig", "Assignment", "Distributor", "LsapDistributor", "ExactDistributor", "DISTRIBUTORS", "make_distributor", "assign"]
+__all__ = ["AssignConfig", "Assignment", "Distributor", "LsapDistributor", "ExactDistributor", "AStarDistributor", "RulesDistributor", "DISTRIBUTORS", "make_distributor", "assign"]
