@@ -70,6 +70,8 @@ class AStarConfig:
     """Bounded search: a move picks r(w) of the activity's r(w) + extra quickest free candidates."""
     knn: int = 6
     """Bounded search: candidate agents per capable group per activity."""
+    repair_passes: int = 30
+    """Bounded search: passes of the local repair after the search (0: none)."""
 
 
 @dataclass
@@ -165,6 +167,8 @@ class AStarDistributor:
             self.stats.exhaustive = held is not None
         if held is None:
             held = self._bounded(p, kappa)
+            if self.astar.repair_passes:
+                self._repair(p, kappa, held)
         return held
 
     # ------------------------------------------------------------------ exhaustive A*
@@ -245,6 +249,7 @@ class AStarDistributor:
         A = self.astar
         L = _Loads(p.n, kappa)
         cands, costs, floor = self._candidates(p)
+        self._cands = cands
         order = self._order
         rank = {j: d for d, j in enumerate(order)}
         claims: list[list[int]] = [[] for _ in range(p.n)]  # agent -> activities listing it
@@ -296,6 +301,69 @@ class AStarDistributor:
                 held[i].append(node.act)
             node = node.parent
         return held
+
+    # ------------------------------------------------------------------ local repair
+    def _repair(self, p: Problem, kappa: int, held: list[list[int]]) -> None:
+        """Improve the bounded search's staffing in place with moves that keep every
+        activity's seat count (so the fill rewards, and the number of staffed slots, stay
+        as the search left them; the objective then changes by the travel cost alone):
+
+        * replace: a seat's agent gives way to a listed candidate with spare capacity;
+        * swap: two seated agents exchange activities (capabilities and one seat per
+          activity respected).
+
+        A sequential search fixes early activities before it sees the later ones' needs;
+        these exchanges undo the worst of those choices. Stops at a local optimum or after
+        `repair_passes` passes. Not part of A*: a stated post-pass, measured in the bench."""
+        cfg = self.cfg
+        px, py = p.pos[:, 0].tolist(), p.pos[:, 1].tolist()
+        wx, wy = p.act_pos[:, 0].tolist(), p.act_pos[:, 1].tolist()
+        spd, grp, prev = p.speed.tolist(), p.group.tolist(), p.prev.tolist()
+        amin = p.act_min.tolist()
+        pen, stick = cfg.overcapability_penalty_s, cfg.stickiness_bonus_s
+
+        def cost(i: int, j: int) -> float:
+            d = ((px[i] - wx[j]) ** 2 + (py[i] - wy[j]) ** 2) ** 0.5 / spd[i]
+            return d + pen * max(0, grp[i] - amin[j]) - (stick if prev[i] == j else 0.0)
+
+        cands = self._cands
+        holders: list[set[int]] = [set() for _ in range(p.m)]
+        for i, js in enumerate(held):
+            for j in js:
+                holders[j].add(i)
+        eps = 1e-9
+        for _ in range(self.astar.repair_passes):
+            improved = False
+            for j in range(p.m):
+                for i in list(holders[j]):
+                    if i not in holders[j]:
+                        continue
+                    c_ij = cost(i, j)
+                    for i2 in cands[j]:
+                        if i2 == i or i2 in holders[j]:
+                            continue
+                        if len(held[i2]) < kappa:  # replace i by a free i2
+                            if cost(i2, j) < c_ij - eps:
+                                holders[j].discard(i); holders[j].add(i2)
+                                held[i].remove(j); held[i2].append(j)
+                                improved = True
+                                break
+                            continue
+                        for j2 in held[i2]:  # swap: i takes i2's j2, i2 takes j
+                            if grp[i] < amin[j2] or i in holders[j2]:
+                                continue
+                            if cost(i, j2) + cost(i2, j) < c_ij + cost(i2, j2) - eps:
+                                holders[j].discard(i); holders[j].add(i2)
+                                holders[j2].discard(i2); holders[j2].add(i)
+                                held[i].remove(j); held[i].append(j2)
+                                held[i2].remove(j2); held[i2].append(j)
+                                improved = True
+                                break
+                        else:
+                            continue
+                        break
+            if not improved:
+                break
 
     def _scan(self, p: Problem, j: int, L: _Loads, load: int, k: int) -> list[tuple[float, int]]:
         """Every free capable agent's cost for activity j, the k quickest (the slow path)."""
