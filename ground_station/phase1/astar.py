@@ -64,13 +64,15 @@ class AStarConfig:
     """Try the exhaustive A* (the optimum) up to this many agents."""
     exhaustive_max_nodes: int = 20_000
     """Expanded states after which the exhaustive search gives up for the bounded one."""
-    beam: int = 4
-    """Bounded search: states kept per depth."""
+    beam: int = 1
+    """Bounded search: states kept per depth. Measured at 300 agents (before the repair) a
+    beam of 16 instead of 1 takes the gap from 13.5 % to 9.9 % at 12x the time; the repair
+    gains more, so the default is 1."""
     extra: int = 1
     """Bounded search: a move picks r(w) of the activity's r(w) + extra quickest free candidates."""
-    knn: int = 6
+    knn: int = 10
     """Bounded search: candidate agents per capable group per activity."""
-    repair_passes: int = 30
+    repair_passes: int = 50
     """Bounded search: passes of the local repair after the search (0: none)."""
 
 

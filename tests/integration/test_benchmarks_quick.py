@@ -62,7 +62,7 @@ def test_assign_benchmark_quick_mode(tmp_path: Path) -> None:
     res = json.loads(out.read_text())
     assert [s["agents"] for s in res["sizes"]] == [25, 300] and res["cycles"] == 3
     for s in res["sizes"]:
-        assert {"exact", "lsap"} <= set(s["distributors"])
+        assert {"exact", "lsap", "astar", "rules"} <= set(s["distributors"])
         for name, d in s["distributors"].items():
             assert 0 < d["median_ms"] <= d["max_ms"], name
             assert d["violations"] == 0 and d["unstaffed_max"] <= 0, name
