@@ -8,8 +8,8 @@ min_group of SMALL/MEDIUM/LARGE (60/30/10 %), uniform over a square whose side g
 sqrt(n) (constant density). Then `--cycles` planning cycles: after each, every agent flies
 15 s towards its first activity and the activities drift, so cycle t+1 is cycle t moved
 on (same ids), as at the station; cycle 1 is cold, the others may use what a distributor
-kept (`exact` warm-starts from its last arcs). Every distributor in DISTRIBUTORS is run on
-the same cycles; every output must pass the independent checker. The objective is
+kept (`exact` warm-starts from its last arcs). Every distributor in DISTRIBUTORS (`exact`,
+`lsap`, `astar`, `rules`) is run on the same cycles; every output must pass the independent checker. The objective is
 `costs.staffing_objective`: `gap_pct` = (objective - exact objective) / exact cost_s, and
 `unstaffed` = slots the exact optimum staffs and the distributor does not.
 `--quick`: sizes 25 and 300, 3 cycles (seconds; CI checks the JSON).

@@ -92,8 +92,9 @@ class StationConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     kappa: int = 1
     """kappa(a): most activities one agent works on at a time."""
     distributor: str = "lsap"
-    """Phase-1 task distributor, a name in phase1.assign.DISTRIBUTORS: "lsap" (fast) or "exact"
-    (the proven optimum of the same objective)."""
+    """Phase-1 task distributor, a name in phase1.assign.DISTRIBUTORS: "lsap" (fast), "exact"
+    (the proven optimum of the same objective), "astar" (the danger-quotient A*) or "rules"
+    (the rule-based ablation)."""
     merge: str = "weighted"
     """Trajectory merge strategy: best | hybrid | weighted (Best-N, Hybrid-N, Weighted-N)."""
     merge_n: int | None = None
