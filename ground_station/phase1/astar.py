@@ -30,8 +30,11 @@ What is exact and what is bounded:
    bounds every agent outside those lists by the list's last cost (still admissible).
    Moves always staff as many seats as there are free capable agents (the fill reward
    dominates travel, and the danger order then staffs as many slots as possible when
-   kappa = 1). Nothing here proves optimality: the gap to `exact` is measured
-   (benchmarks/bench_assign.py, docs/benchmarks.md).
+   kappa = 1). Then a local repair (`_repair`: replace and swap moves that keep every
+   activity's seat count) undoes the worst early choices -- a stated post-pass, not A*.
+   Nothing here proves optimality: the gap to `exact` is measured (bench_assign.py,
+   docs/benchmarks.md: +3.1 % at 300 agents, +4.6 % at 3000 on a fresh instance; the
+   issue's 2 % is not met).
 
 kappa > 1 is supported like `lsap` and `exact`: an agent stays free while its load is
 below kappa, and it flies its activities nearest-next (`rules.flight_order`). Agents left
