@@ -29,7 +29,9 @@ from scipy import ndimage
 from shared.activities import Activity, ActivityType
 from shared.errors import ConfigError
 from shared.groups import Group
+from ground_station.phase1.edges import EdgeTracker, hotspot_factor, progression_edges
 from ground_station.phase1.fusion import FireMap
+from ground_station.phase1.terrain import Terrain
 
 log = logging.getLogger(__name__)
 
@@ -44,6 +46,9 @@ class AgentInfo:
     group: Group
     east_m: float
     north_m: float
+
+
+EDGE_MODES = ("contour", "progression")
 
 
 @dataclass(frozen=True)
@@ -68,8 +73,34 @@ class DecomposeConfig:
     medium_danger_mps: float = 1.0
     """Edge segments whose outward wind is at least this are candidates for MEDIUM."""
     max_points: int = 64
+    edges: str = "contour"
+    """How the boundary is cut: "contour" -- by angle about each component's current centroid,
+    afresh every cycle (the paper's contour ablation; the default, so every result so far
+    stands); "progression" -- tracked segments with their measured advance and what lies
+    ahead (`edges.py`; needs the caller's `EdgeTracker` to remember the last cycle)."""
+    track_radius_m: float = 300.0
+    """progression: a component with no overlap inherits an unclaimed fire whose last
+    centroid is this close."""
+    lookahead_m: float = 300.0
+    """progression: how far ahead of a segment (along its outward normal) the terrain is read."""
+    lookahead_samples: int = 6
+    complexity_per_speed_mps: float = 5.0
+    """progression: c(w) gains this x the measured spread speed in m/s (0.2 m/s doubles it)."""
+    inert_ahead_factor: float = 0.25
+    """progression: c(w) x this when only water/rock lies ahead (fuel fraction 0)."""
+    value_at_risk_weight: float = 2.0
+    """progression: c(w) x (1 + this x R), R the value at risk ahead (1 = a settlement at the edge)."""
+    medium_danger_factor: float = 1.5
+    """progression: segments whose c(w) / V is at least this are candidates for MEDIUM."""
 
     def __post_init__(self) -> None:
+        if self.edges not in EDGE_MODES:
+            raise ConfigError(f"edges must be one of {EDGE_MODES}, got {self.edges!r}")
+        if self.lookahead_samples < 1 or not self.lookahead_m > 0 or self.track_radius_m < 0:
+            raise ConfigError("need lookahead_samples >= 1, lookahead_m > 0, track_radius_m >= 0")
+        if min(self.complexity_per_speed_mps, self.value_at_risk_weight, self.medium_danger_factor) < 0 \
+                or not 0.0 <= self.inert_ahead_factor <= 1.0:
+            raise ConfigError("progression weights must be >= 0 and inert_ahead_factor in [0, 1]")
         if not 0.0 < self.burning_threshold <= self.hotspot_threshold <= 1.0:
             raise ConfigError("need 0 < burning_threshold <= hotspot_threshold <= 1")
         for name in ("min_hotspot_cells", "cells_per_agent", "max_agents_per_hotspot", "min_edge_cells_per_segment", "max_points"):
@@ -107,8 +138,14 @@ def decompose(
     wind_en_mps,
     now_s: float,
     cfg: DecomposeConfig = DecomposeConfig(),
+    tracker: EdgeTracker | None = None,
+    terrain: Terrain | None = None,
 ) -> list[Activity]:
     """Cut the current fire into activities sized to the fleet `agents`.
+
+    With `cfg.edges == "progression"` the edge segments are `tracker`'s (a fresh one if None:
+    no history, so no measured advance) and `terrain`, when given, says what lies ahead of
+    each segment and around each hotspot; "contour" ignores both.
 
     Guarantees: sum of r(w) <= len(agents); sum of r(w) over activities needing MEDIUM+ <=
     the number of MEDIUM and LARGE agents (so an assignment can staff every slot); ids match
@@ -128,14 +165,18 @@ def decompose(
     budget = _Budget(total=len(agents), medium=sum(1 for a in agents if a.group >= Group.MEDIUM))
 
     blab, n_comp = ndimage.label(burning, structure=_EIGHT)
-    hotspots = _hotspots(firemap, intensity, budget, cfg, n_edge_components=n_comp)
-    edges = _edges(firemap, intensity, burning, blab, n_comp, wind, budget, cfg)
+    progression = cfg.edges == "progression"
+    if progression and tracker is None:
+        tracker = EdgeTracker()
+    hotspots = _hotspots(firemap, intensity, budget, cfg, n_edge_components=n_comp, terrain=terrain if progression else None)
+    edges = _edges(firemap, intensity, burning, blab, n_comp, wind, budget, cfg, tracker if progression else None, terrain, now_s)
     log.debug("decomposed: %d hotspots, %d edge segments, %d agents", len(hotspots), len(edges), len(agents))
     return hotspots + edges
 
 
 # ---------------------------------------------------------------------------- hotspots
-def _hotspots(firemap: FireMap, intensity: np.ndarray, budget: _Budget, cfg: DecomposeConfig, n_edge_components: int) -> list[Activity]:
+def _hotspots(firemap: FireMap, intensity: np.ndarray, budget: _Budget, cfg: DecomposeConfig, n_edge_components: int,
+              terrain: Terrain | None = None) -> list[Activity]:
     hot = intensity >= np.float32(cfg.hotspot_threshold)
     lab, n = ndimage.label(hot, structure=_EIGHT)
     if n == 0:
@@ -149,6 +190,8 @@ def _hotspots(firemap: FireMap, intensity: np.ndarray, budget: _Budget, cfg: Dec
     r_mean = np.bincount(labels, weights=w * rows, minlength=n + 1)[1:] / wsum
     c_mean = np.bincount(labels, weights=w * cols, minlength=n + 1)[1:] / wsum
     complexity = wsum * firemap.cell_area_ha
+    if terrain is not None:  # progression: values at risk nearby make a hotspot more dangerous
+        complexity = complexity * hotspot_factor(terrain, *firemap.cell_centre(r_mean, c_mean), cfg)
     keep = np.flatnonzero(cells >= cfg.min_hotspot_cells)  # component index (label - 1)
     if keep.size == 0:
         return []
@@ -250,6 +293,9 @@ def _edges(
     wind: np.ndarray,
     budget: _Budget,
     cfg: DecomposeConfig,
+    tracker: EdgeTracker | None = None,
+    terrain: Terrain | None = None,
+    now_s: float = 0.0,
 ) -> list[Activity]:
     if n_comp == 0 or budget.total <= 0:
         return []
@@ -282,6 +328,12 @@ def _edges(
     k = _allocate_segments(n_edge, edge_fire, total, cfg.min_edge_cells_per_segment)
     if k.sum() == 0:
         return []
+    if tracker is not None:
+        acts, medium_used = progression_edges(firemap, intensity, blab, n_comp, k, cen_r, cen_c, (er, ec), (nrm_e, nrm_n),
+                                              wind, budget.medium, cfg, tracker, terrain, now_s)
+        budget.medium -= medium_used
+        budget.total -= len(acts)
+        return acts
 
     # Order each component's edge cells by angle around its centroid, starting due west
     # (-pi): segment j of a component then keeps roughly the same stretch round to round.
@@ -354,4 +406,4 @@ def _edges(
     return out
 
 
-__all__ = ["AgentInfo", "DecomposeConfig", "decompose"]
+__all__ = ["EDGE_MODES", "AgentInfo", "DecomposeConfig", "decompose"]
