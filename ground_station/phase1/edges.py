@@ -19,8 +19,9 @@ Matching across cycles
     split at its median (the two smallest neighbours are merged, the bigger keeping its id).
     A split keeps the id on the first half; the second half gets a fresh id.
 
-Advance: per bin, the outermost boundary cell's distance from the anchor; a segment's advance
-is the mean change of that radius over its bins since the last cycle (metres, + outward), its
+Advance: per bin, the outermost boundary cell's distance from the anchor; its change since the
+last cycle, projected on the bin's outward normal, is how far the boundary moved there; a
+segment's advance is the 75th percentile over its bins (metres, + outward: its leading part), its
 speed the advance over the time between the cycles, its direction the segment's outward
 normal (the direction it moves when the advance is positive).
 
@@ -286,7 +287,15 @@ def progression_edges(firemap: FireMap, intensity: np.ndarray, blab: np.ndarray,
         radius[counts == 0] = np.nan
         _layout(fire, counts, int(k[comp]))
         sob = _seg_of_bin(fire.cuts)
-        moved = radius - fire.radius_m  # NaN where a bin had no boundary now or last cycle
+        # Each bin's outermost point moved along its ray from the anchor; the boundary's own
+        # advance there is that times cos(ray, the bin's outward normal) -- exact for a locally
+        # straight boundary, so a flank seen obliquely from the anchor does not look like a head.
+        bne, bnn = np.bincount(b, weights=normals[0][mine], minlength=N_BINS), np.bincount(b, weights=normals[1][mine], minlength=N_BINS)
+        mid = (np.arange(N_BINS) + 0.5) * (2 * np.pi / N_BINS) - np.pi  # each bin's ray, as binned
+        bnorm = np.hypot(bne, bnn)
+        weak = bnorm < 1e-9  # no net normal (a spike): the ray itself
+        cos_rn = np.where(weak, 1.0, (np.cos(mid) * bne + np.sin(mid) * bnn) / np.where(weak, 1.0, bnorm))
+        moved = (radius - fire.radius_m) * cos_rn  # NaN where a bin had no boundary now or last cycle
         dt = now_s - fire.seen_s
         seg_cell = sob[b]
         # within a segment, cells in angular order from its first bin (the contour's ordering)
@@ -295,8 +304,7 @@ def progression_edges(firemap: FireMap, intensity: np.ndarray, blab: np.ndarray,
             in_seg = seg_cell == s
             sel = mine[in_seg]
             sel = sel[np.lexsort((ec[sel], er[sel], ang_key[in_seg]))]
-            rows.append(dict(id=fire.seg_ids[s], fire=fire.id, cells=sel, moved=moved[sob == s],
-                             bins=np.flatnonzero(sob == s), dt=dt, anchor=fire.anchor_rc))
+            rows.append(dict(id=fire.seg_ids[s], fire=fire.id, cells=sel, moved=moved[sob == s], dt=dt, anchor=fire.anchor_rc))
         fire.radius_m = radius
         fire.seen_s = now_s
     tracker.segments = {}
@@ -320,15 +328,14 @@ def progression_edges(firemap: FireMap, intensity: np.ndarray, blab: np.ndarray,
     norm = np.hypot(ne, nn)
     ue, un = np.where(norm > 1e-9, ne / np.where(norm > 1e-9, norm, 1.0), 0.0), np.where(norm > 1e-9, nn / np.where(norm > 1e-9, norm, 1.0), 0.0)
     downwind = np.maximum(0.0, ue * wind[0] + un * wind[1])
-    # A bin's radius moved along its ray from the anchor; the boundary's own advance is that
-    # times cos(ray, normal) (exact for a locally straight boundary; without it a flank seen
-    # obliquely from the anchor would look as fast as the head).
+    # The segment's advance is the 75th percentile of its bins' advances: the part of it that
+    # leads (a segment that straddles a corner onto a still flank is as fast as its front) but
+    # not one bin's rasterisation noise.
     advance = np.zeros(n)
     for i, r in enumerate(rows):
         ok = np.isfinite(r["moved"])
         if ok.any():
-            mid = (r["bins"][ok] + 0.5) * (2 * np.pi / N_BINS) - np.pi  # the bin's angle, as binned
-            advance[i] = float(np.mean(r["moved"][ok] * (np.cos(mid) * ue[i] + np.sin(mid) * un[i])))
+            advance[i] = float(np.percentile(r["moved"][ok], 75))
     speed = np.array([advance[i] / r["dt"] if r["dt"] > 0 else 0.0 for i, r in enumerate(rows)])
 
     # target: the segment's boundary cell nearest its mean (a real edge cell is where the work is)
