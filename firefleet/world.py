@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Protocol
 
 import numpy as np
@@ -32,8 +32,10 @@ import numpy as np
 from edge_agent.runtime import AgentRuntime, DecisionStep, RuntimeConfig
 from edge_agent.vehicle.simulated import SimulatedVehicleArray
 from ground_station.phase1.assign import Distributor, make_distributor
-from ground_station.phase1.decompose import DecomposeConfig
+from ground_station.phase1.decompose import EDGE_MODES, DecomposeConfig
+from ground_station.phase1.edges import EdgeTracker
 from ground_station.phase1.fusion import FireMap
+from ground_station.phase1.terrain import Terrain
 from ground_station.phase1.periodic import PeriodicConfig, PeriodicPlanner
 from ground_station.phase1.planner import plan_round
 from shared.activities import ActivityType
@@ -100,6 +102,9 @@ class WorldConfig:
     report_period_s: float = REPORT_PERIOD_S
     greedy: bool = False
     distributor: str = "lsap"
+    edges: str = "contour"
+    """How phase 1 cuts the edge (phase1.decompose.EDGE_MODES), as the station's `edges`; it sets
+    the decompose config's mode when that config is left at its default "contour"."""
     kappa: int = 1
     seed: int = 1
     """Seed of the agents' action sampling (the fire has the scenario's own seed)."""
@@ -133,6 +138,16 @@ class RunResult:
     """This run's samples at every report round and at its end (times and water from the run's start)."""
 
 
+def _scenario_terrain(sc: Scenario) -> Terrain:
+    fire = sc.fire
+    fuel = np.asarray(fire.fuel_fraction, dtype=np.float64) * np.asarray(fire.burnable, dtype=np.float64)
+    value = np.zeros_like(fuel)
+    landscape = getattr(fire, "landscape", None)  # the Rothermel fire's: its urban cells (code 91) are at risk
+    if landscape is not None:
+        value = (np.asarray(landscape.fuel_code) == 91).astype(np.float64)
+    return Terrain(float(fire.origin_en_m[0]), float(fire.origin_en_m[1]), sc.config.cell_m, fuel.copy(), value)
+
+
 class World:
     """One fire, one fleet, one policy source; `run` advances it, `end_episode` collects trajectories."""
 
@@ -159,7 +174,16 @@ class World:
                                  reward_fn=reward_fn, state_fn=CriticState(self.fire) if cfg.critic_state else None),
         )
         self.distributor = distributor or make_distributor(cfg.distributor)
+        if cfg.edges not in EDGE_MODES:
+            raise ValueError(f"world edges must be one of {list(EDGE_MODES)}, got {cfg.edges!r}")
+        if decompose_cfg.edges == "contour" and cfg.edges != "contour":
+            decompose_cfg = replace(decompose_cfg, edges=cfg.edges)
         self.decompose_cfg = decompose_cfg
+        self.edge_tracker = EdgeTracker()
+        # The station-side terrain layer, from what the simulator knows before the fire burns it:
+        # its fuel where the ground can burn (0 on the lake and rock); values at risk only where
+        # the landscape has urban cells (the Rothermel fire's; the grid fire has no settlements).
+        self.terrain = _scenario_terrain(self.sc) if decompose_cfg.edges == "progression" else None
         report_every = int(round(cfg.report_period_s / cfg.fire_dt_s))
         # the station's planner on the simulated clock; its period is the report interval as ticked
         self.planner = PeriodicPlanner(PeriodicConfig(period_s=report_every * cfg.fire_dt_s))
@@ -189,7 +213,7 @@ class World:
         if inp is None:  # the report interval is the planning period: every round is due at its tick
             raise RuntimeError(f"report round at {self.now_s} s was not due on the planning period")
         plan = plan_round(self.firemap, inp.reports, self.previous, self.distributor, inp.round_s, self.cfg.kappa,
-                          self.decompose_cfg)
+                          self.decompose_cfg, self.edge_tracker, self.terrain)
         self.violations += plan.violations.total
         self.previous = plan.previous()
         for a in plan.agents:

@@ -11,6 +11,7 @@ from pathlib import Path
 import msgspec
 
 from ground_station.phase1.assign import DISTRIBUTORS
+from ground_station.phase1.decompose import EDGE_MODES
 from shared.errors import ConfigError, ContractError
 from shared.ids import check_id
 
@@ -91,6 +92,10 @@ class StationConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     map_cell_m: float = 30.0
     kappa: int = 1
     """kappa(a): most activities one agent works on at a time."""
+    edges: str = "contour"
+    """How phase 1 cuts the fire's edge (phase1.decompose.EDGE_MODES): "contour" (by angle,
+    afresh each round: the ablation, and the default every published result used) or
+    "progression" (tracked segments with measured advance and a danger quotient, phase1.edges)."""
     distributor: str = "lsap"
     """Phase-1 task distributor, a name in phase1.assign.DISTRIBUTORS: "lsap" (fast) or "exact"
     (the proven optimum of the same objective)."""
@@ -199,6 +204,8 @@ def load_station_config(path: Path | None, overrides: dict | None = None) -> Sta
     if not (0.0 < cfg.rollout_share < 1.0) or cfg.rollout_min_steps < 1 or cfg.rollout_max_episodes < 1:
         raise ConfigError(f"station config {path or '(defaults)'}: need 0 < rollout_share < 1, rollout_min_steps >= 1 "
                           f"and rollout_max_episodes >= 1")
+    if cfg.edges not in EDGE_MODES:
+        raise ConfigError(f"station config {path or '(defaults)'}: `edges` must be one of {list(EDGE_MODES)}, got {cfg.edges!r}")
     if cfg.distributor not in DISTRIBUTORS:
         raise ConfigError(f"station config {path or '(defaults)'}: `distributor` must be one of {sorted(DISTRIBUTORS)}, "
                           f"got {cfg.distributor!r}")

@@ -77,6 +77,8 @@ from ground_station.episode_ledger import EpisodeLedger
 from ground_station.phase1.assign import make_distributor
 from ground_station.presence import HostPresence
 from ground_station.phase1.decompose import DecomposeConfig
+from ground_station.phase1.edges import EdgeTracker
+from ground_station.phase1.terrain import Terrain
 from ground_station.phase1.fusion import FireMap
 from ground_station.phase1.periodic import PeriodicConfig, PeriodicPlanner, PlanInput
 from ground_station.phase1.planner import plan_round
@@ -220,7 +222,11 @@ class Station:
         n_cells = int(round(cfg.map_size_m / cfg.map_cell_m))
         self.firemap = FireMap(cfg.map_origin_east_m, cfg.map_origin_north_m, cfg.map_cell_m, (n_cells, n_cells))
         self.distributor = make_distributor(cfg.distributor)
-        self.decompose_cfg = DecomposeConfig()
+        self.decompose_cfg = DecomposeConfig(edges=cfg.edges)
+        self.edge_tracker = EdgeTracker()
+        """The last round's edge segments (edges = "progression": ids and advance carry over)."""
+        self.terrain: Terrain | None = None
+        """What lies under the map (fuel, values at risk); the station has no such layer yet."""
         self.presence = HostPresence(cfg.agent_expiry_s)
         self.planner = PeriodicPlanner(PeriodicConfig(cfg.plan_period_s, cfg.report_fresh_s, cfg.round_timeout_s),
                                        members=self._host_members)
@@ -580,7 +586,7 @@ class Station:
         if inp.stale:
             log.debug("plan at %.2f: %d agent(s) left out as stale", inp.now_s, len(inp.stale))
         plan = plan_round(self.firemap, inp.reports, self.previous, self.distributor, inp.round_s,
-                          self.cfg.kappa, self.decompose_cfg)
+                          self.cfg.kappa, self.decompose_cfg, self.edge_tracker, self.terrain)
         self.stats.assignment_violations += plan.violations.total
         for kind in ("capability", "coverage", "kappa", "unknown"):
             self.stats.violations_by_kind[kind] += int(getattr(plan.violations, kind))

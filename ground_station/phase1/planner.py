@@ -16,7 +16,9 @@ import numpy as np
 from ground_station.phase1.assign import Distributor
 from ground_station.phase1.check import Violations, check_assignment
 from ground_station.phase1.decompose import AgentInfo, DecomposeConfig, decompose
+from ground_station.phase1.edges import EdgeTracker
 from ground_station.phase1.fusion import FireMap
+from ground_station.phase1.terrain import Terrain
 from shared.activities import Activity
 from shared.messages import SensorReport
 
@@ -50,10 +52,15 @@ def plan_round(
     round_s: float,
     kappa: int = 1,
     decompose_cfg: DecomposeConfig = DecomposeConfig(),
+    tracker: EdgeTracker | None = None,
+    terrain: Terrain | None = None,
 ) -> RoundPlan:
-    """Decompose the fused fire into activities and assign the reporting agents to them."""
+    """Decompose the fused fire into activities and assign the reporting agents to them.
+
+    `tracker` is the caller's memory of the last round's edge segments (edges = "progression";
+    keep one per fire map), `terrain` what lies under the map when the caller knows it."""
     agents = [AgentInfo(a, r.group, r.east_m, r.north_m) for a, r in sorted(reports.items())]
-    activities = decompose(firemap, agents, mean_wind(reports), round_s, decompose_cfg)
+    activities = decompose(firemap, agents, mean_wind(reports), round_s, decompose_cfg, tracker, terrain)
     assignment = distributor.assign(activities, agents, kappa=kappa, previous=previous)
     violations = check_assignment(activities, agents, assignment, kappa)
     return RoundPlan(agents, activities, dict(assignment), violations)
