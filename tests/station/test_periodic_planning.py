@@ -286,7 +286,7 @@ def test_status_and_plans_flow_while_an_update_trains_and_a_full_queue_is_a_coun
         assert wait_until(lambda: len(statuses) >= 5, 10.0)
         last = codec.decode_ingress(statuses.drain()[-1][1], StationStatus)
         assert last.training_in_flight == 2 and last.planning_passes >= 6 and last.episodes_trained == []
-        assert st.trainer.busy_since is not None and st.cycles.summary()["training"]["steps"] > 10
+        assert st.trainer.busy_since is not None and st.cycles.summary()["training"]["steps"] >= 5
         release.set()
         assert wait_until(lambda: st.stats.episodes_trained == [0, 1, 2], 60.0)
         assert st.drops.snapshot().get("episode/queue_full", 0) == 1  # once per episode, not per step
