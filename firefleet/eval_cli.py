@@ -28,7 +28,7 @@ if TYPE_CHECKING:  # annotations only: the report's types, without importing the
 def build_parser(prog: str) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=prog, description=(
         "Evaluate fleets on the held-out scenarios (fresh fire per episode, run until out or --cap-s). "
-        "Arms: none | teacher | bank:DIR[@VERSION], each optionally with :greedy. Deterministic for the seeds."))
+        "Arms: none | teacher | nearest (nearest-fire greedy baseline, no phase 1, no policy) | bank:DIR[@VERSION], each optionally with :greedy. Deterministic for the seeds."))
     p.add_argument("--arms", nargs="+", default=["none", "teacher"], help="arms to evaluate (default: none teacher)")
     p.add_argument("--sizes", nargs="+", default=list(FIRE_SIZES_FU), choices=list(FIRE_SIZES_FU), help="fire sizes (default all)")
     p.add_argument("--hotspots", nargs="+", type=int, default=list(HOTSPOT_COUNTS), help="hotspot counts (default 10 30)")

@@ -7,6 +7,9 @@ until no cell burns or the time cap. An arm is what flies:
 
     none              no drones (the fire alone)
     teacher           the scripted teacher (shared/heuristic.py) on every agent
+    nearest           the non-learning baseline fleet: nearest-fire greedy with fixed spraying,
+                      no phase 1, no policy (firefleet/baseline.py; the paper's firefighter
+                      records stand-in). Not called "greedy": that is the suffix below
     bank:DIR[@V]      a policy bank, frozen: its served versions (or every policy at version V)
     ...:greedy        suffix: act on the most probable action instead of sampling
 
@@ -26,6 +29,7 @@ import numpy as np
 from scipy import stats as sstats
 
 from edge_agent.policy.store import PolicyStore
+from firefleet.baseline import NearestFireController
 from firefleet.world import PolicySource, RunResult, TeacherPolicies, World, WorldConfig, returns_by_policy
 from ground_station.phase2.bank import PolicyBank
 from shared.activities import ActivityType
@@ -68,7 +72,7 @@ def held_out_set(sizes: Sequence[str] = tuple(FIRE_SIZES_FU), hotspots: Sequence
 class Arm:
     name: str
     kind: str
-    """"none" | "teacher" | "bank"."""
+    """"none" | "teacher" | "nearest" | "bank"."""
     bank_dir: str = ""
     version: int | None = None
     greedy: bool = False
@@ -76,7 +80,9 @@ class Arm:
     @classmethod
     def parse(cls, text: str) -> "Arm":
         spec, greedy = (text[: -len(":greedy")], True) if text.endswith(":greedy") else (text, False)
-        if spec in ("none", "teacher"):
+        if spec in ("none", "teacher", "nearest"):
+            if spec == "nearest" and greedy:
+                raise ValueError(f"arm {text!r}: the nearest-fire baseline samples nothing; :greedy does not apply")
             return cls(text, spec, greedy=greedy)
         if spec.startswith("bank:"):
             path, _, ver = spec[len("bank:"):].partition("@")
@@ -85,7 +91,7 @@ class Arm:
             if ver and not ver.isdigit():
                 raise ValueError(f"arm {text!r}: version after @ must be an integer")
             return cls(text, "bank", path, int(ver) if ver else None, greedy)
-        raise ValueError(f"unknown arm {text!r}; expected none, teacher or bank:DIR[@VERSION], optionally with :greedy")
+        raise ValueError(f"unknown arm {text!r}; expected none, teacher, nearest or bank:DIR[@VERSION], optionally with :greedy")
 
 
 def store_from_bank(bank: PolicyBank, version: int | None = None,
@@ -104,8 +110,8 @@ def store_from_bank(bank: PolicyBank, version: int | None = None,
 
 
 def policies_for(arm: Arm) -> PolicySource:
-    if arm.kind in ("none", "teacher"):
-        return TeacherPolicies()
+    if arm.kind in ("none", "teacher", "nearest"):
+        return TeacherPolicies()  # the nearest-fire controller never asks it for a policy
     root = Path(arm.bank_dir)
     if not root.is_dir():
         raise FileNotFoundError(f"arm {arm.name}: no policy bank at {root}")
@@ -153,7 +159,8 @@ def run_episode(arm: Arm, policies: PolicySource, sc: EvalScenario, agents: int,
     cfg = sc.config(grid_cells)
     if wind_shift_deg:
         cfg = replace(cfg, wind_to_deg=(cfg.wind_to_deg + wind_shift_deg) % 360.0)
-    world = World(cfg, policies, WorldConfig(agents=n, greedy=arm.greedy, seed=sc.seed))
+    controller = NearestFireController() if arm.kind == "nearest" else None
+    world = World(cfg, policies, WorldConfig(agents=n, greedy=arm.greedy, seed=sc.seed), controller=controller)
     initial_km2 = float(world.ever_burning.sum()) * world.fire.cell_area_m2 / 1e6
     res = world.run(cap_s, stop_when_contained=True)
     if on_episode is not None:

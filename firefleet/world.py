@@ -58,6 +58,13 @@ class Runner(Protocol):
     def sample(self, obs: np.ndarray, rng: np.random.Generator, greedy: bool = False) -> tuple[np.ndarray, np.ndarray]: ...
 
 
+class Controller(Protocol):
+    """Flies the whole fleet instead of phase 1 and the policies (a non-learning baseline,
+    e.g. firefleet.baseline.NearestFireController): called on every decision tick."""
+
+    def decide(self, world: "World", now_s: float) -> None: ...
+
+
 class PolicySource(Protocol):
     """What `AgentRuntime` asks of its policy store."""
 
@@ -137,7 +144,8 @@ class World:
     """One fire, one fleet, one policy source; `run` advances it, `end_episode` collects trajectories."""
 
     def __init__(self, scenario: Scenario | ScenarioConfig, policies: PolicySource, cfg: WorldConfig = WorldConfig(),
-                 distributor: Distributor | None = None, decompose_cfg: DecomposeConfig = DecomposeConfig()) -> None:
+                 distributor: Distributor | None = None, decompose_cfg: DecomposeConfig = DecomposeConfig(),
+                 controller: Controller | None = None) -> None:
         self.sc = build_scenario(scenario) if isinstance(scenario, ScenarioConfig) else scenario
         self.cfg = cfg
         self.fire = self.sc.fire
@@ -160,6 +168,9 @@ class World:
         )
         self.distributor = distributor or make_distributor(cfg.distributor)
         self.decompose_cfg = decompose_cfg
+        self.controller = controller
+        """None: the two-phase fleet. Otherwise it flies the drones, and no report round is
+        planned (the baseline has no station)."""
         report_every = int(round(cfg.report_period_s / cfg.fire_dt_s))
         # the station's planner on the simulated clock; its period is the report interval as ticked
         self.planner = PeriodicPlanner(PeriodicConfig(period_s=report_every * cfg.fire_dt_s))
@@ -209,7 +220,7 @@ class World:
         cfg = self.cfg
         report_due = self._tick % int(round(cfg.report_period_s / cfg.fire_dt_s)) == 0
         if report_due:
-            if cfg.agents > 0:
+            if cfg.agents > 0 and self.controller is None:
                 self._report_round()
             if curve is not None:
                 curve.append((self.now_s, m2_to_fire_units(self.fire.burning_area_m2())))
@@ -236,6 +247,8 @@ class World:
         reward of the step that closed, who acts). Fly it with `act`, then call again."""
         if self.cfg.agents == 0:
             raise ValueError("a world without agents has no decisions")
+        if self.controller is not None:
+            raise ValueError("a world flown by a controller has no decisions for an outside learner")
         if self._open_decision:
             self._tick_end()  # the rest of the previous deciding tick
         while not self._tick_start():
@@ -266,7 +279,10 @@ class World:
 
         for k in range(steps):
             if self._tick_start(curve, sample):
-                self.runtime.decide(self.now_s)
+                if self.controller is not None:
+                    self.controller.decide(self, self.now_s)
+                else:
+                    self.runtime.decide(self.now_s)
             self._tick_end()
             if progress is not None and k % 60 == 0:
                 progress((k + 1) / steps)
@@ -321,4 +337,4 @@ class StagedPolicies:
         return [(idx[~cand], self.incumbent.runner(group, activity)), (idx[cand], self.candidate.runner(group, activity))]
 
 
-__all__ = ["World", "WorldConfig", "RunResult", "TeacherPolicies", "PolicySource", "StagedPolicies", "returns_by_policy"]
+__all__ = ["World", "WorldConfig", "Controller", "RunResult", "TeacherPolicies", "PolicySource", "StagedPolicies", "returns_by_policy"]
