@@ -14,13 +14,14 @@ COMMANDS = {
     "train": ("firefleet.train", "train the policies with the two-phase loop in one process (TOML settings)"),
     "replay": ("ground_station.recording.replay", "play an MCAP recording back onto Zenoh (docs/recordings.md)"),
     "eval": ("firefleet.eval_cli", "evaluate fleets on the held-out scenarios (CSV + Markdown with 95 % CIs)"),
+    "experiment": ("firefleet.experiments.cli", "re-measure a result of the paper: CSV, PNGs, a docs/results.md section"),
     "deploy": ("firefleet.deploy", "deployment tools (e.g. `firefleet deploy wheelhouse`: wheels for an offline Pi install)"),
 }
 
 
 def usage() -> str:
     lines = ["usage: firefleet <command> [options]", "", "commands:"]
-    lines += [f"  {name:<8} {desc}" for name, (_, desc) in COMMANDS.items()]
+    lines += [f"  {name:<10} {desc}" for name, (_, desc) in COMMANDS.items()]
     lines += ["", "`firefleet <command> --help` explains each command's options."]
     return "\n".join(lines)
 
