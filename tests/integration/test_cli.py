@@ -24,6 +24,8 @@ ROOT = Path(__file__).resolve().parents[2]
     (["sim", "vehicle", "--help"], "--listen"),
     (["deploy", "--help"], "wheelhouse"),
     (["deploy", "wheelhouse", "--help"], "--platform"),
+    (["experiment", "--help"], "containment"),
+    (["experiment", "containment", "--help"], "--records"),
 ])
 def test_every_command_explains_itself(cmd: list[str], expect: str) -> None:
     r = subprocess.run([sys.executable, "-m", "firefleet", *cmd], capture_output=True, text=True, timeout=120, cwd=ROOT)
