@@ -229,6 +229,8 @@ def run(args: argparse.Namespace, out: Path) -> Section:
           "Means with 95 % CIs over seeds; improvements are paired (same fire and seed) reductions, positive = "
           "the two-phase fleet is better; an episode still burning at the cap counts with the cap.\n\n"
           + table(summary)
+          + "\nThe paper (Figure 3) reports containment more than 15 % faster than its firefighter records, more "
+          "than 40 % for many units and hotspots; the baseline here is a simulated greedy fleet, not those records.\n"
           + f"\n![bars]({NAME}_bars.png) ![distribution]({NAME}_distribution.png)\n\n"
           f"Wall time {wall:.0f} s on {m['host']} ({m['platform']}, {m['cpus']} CPUs, Python {m['python']}, "
           f"commit {m['commit']}). Command: `{args.command_line}`.\n")
