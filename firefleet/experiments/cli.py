@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 
 from firefleet.experiments import EXPERIMENTS, Missing
-from firefleet.experiments.output import replace_section
+from firefleet.experiments.output import publish_images, replace_section
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
@@ -55,7 +55,7 @@ def main(argv: list[str] | None = None, prog: str = "firefleet experiment") -> i
         md_path = args.out / f"{section.name}.md"
         md_path.write_text(section.markdown)
         if args.results_md is not None:
-            replace_section(args.results_md, section.name, section.markdown)
+            replace_section(args.results_md, section.name, publish_images(args.results_md, section))
     except ValueError as e:  # bad arguments or inputs (records.RecordsError is one)
         print(f"{prog} {args.experiment}: {e}", file=sys.stderr)
         return 2

@@ -31,6 +31,21 @@ def write_rows(path: Path, rows: Sequence[dict]) -> Path:
     return path
 
 
+def publish_images(results_md: Path, section: Section) -> str:
+    """Copy the section's PNGs to `img/` beside `results_md` and return its Markdown with the
+    image links pointing there: the section links its plots by bare file name (right beside
+    OUT/NAME.md), which inside docs/results.md would point at files that are not there."""
+    img = results_md.parent / "img"
+    body = section.markdown
+    for f in section.files:
+        if f.suffix.lower() != ".png":
+            continue
+        img.mkdir(parents=True, exist_ok=True)
+        (img / f.name).write_bytes(f.read_bytes())
+        body = body.replace(f"]({f.name})", f"](img/{f.name})")
+    return body
+
+
 def markers(name: str) -> tuple[str, str]:
     return f"<!-- experiment:{name} -->", f"<!-- /experiment:{name} -->"
 

@@ -43,6 +43,9 @@ def test_quick_containment_writes_well_formed_csv_png_and_section(tmp_path: Path
     assert "`nearest`" in md and "`two-phase`" in md and "`records`" in md and "Wall time" in md and "seed bank" in md
     text = results.read_text()
     assert text.startswith("# Results\n\nbefore\n") and "<!-- experiment:containment -->" in text
+    # the plots the section links are beside the results file, where its links point
+    for png in ("containment_bars.png", "containment_distribution.png"):
+        assert f"](img/{png})" in text and (tmp_path / "img" / png).read_bytes() == (out / png).read_bytes()
 
 
 def test_the_nearest_baseline_is_deterministic_and_contains_a_small_fire_sooner_than_no_drones() -> None:
