@@ -73,10 +73,12 @@ from pathlib import Path
 from ground_station.config import StationConfig
 from ground_station.detector.releases import DetectorRelease, DetectorReleases
 from ground_station.episode_ledger import EpisodeLedger
-from ground_station.phase1.assign import LsapDistributor
+from ground_station.phase1.assign import make_distributor
 from ground_station.ingest import ReportIngest
 from ground_station.presence import HostPresence
 from ground_station.phase1.decompose import DecomposeConfig
+from ground_station.phase1.edges import EdgeTracker
+from ground_station.phase1.terrain import Terrain
 from ground_station.phase1.fusion import FireMap
 from ground_station.phase1.periodic import PeriodicConfig, PeriodicPlanner, PlanInput
 from ground_station.phase1.planner import plan_round
@@ -222,8 +224,12 @@ class Station:
         self.recorder = self._start_recorder(cfg, transport)
         n_cells = int(round(cfg.map_size_m / cfg.map_cell_m))
         self.firemap = FireMap(cfg.map_origin_east_m, cfg.map_origin_north_m, cfg.map_cell_m, (n_cells, n_cells))
-        self.distributor = LsapDistributor()
-        self.decompose_cfg = DecomposeConfig()
+        self.distributor = make_distributor(cfg.distributor)
+        self.decompose_cfg = DecomposeConfig(edges=cfg.edges)
+        self.edge_tracker = EdgeTracker()
+        """The last round's edge segments (edges = "progression": ids and advance carry over)."""
+        self.terrain: Terrain | None = None
+        """What lies under the map (fuel, values at risk); the station has no such layer yet."""
         self.presence = HostPresence(cfg.agent_expiry_s)
         self.planner = PeriodicPlanner(PeriodicConfig(cfg.plan_period_s, cfg.report_fresh_s, cfg.round_timeout_s),
                                        members=self._host_members)
@@ -280,16 +286,17 @@ class Station:
 
     @staticmethod
     def _start_recorder(cfg: StationConfig, transport: ZenohTransport):
-        """The MCAP recorder tapping `transport`, or None when `recording.path` is empty.
-        Before the station's first put, so the recording holds every one of them."""
-        if not cfg.recording.enabled:
+        """The recorder tapping `transport` (to MCAP and/or the live view), or None when
+        `recording.path` is empty and `live` off. Before the station's first put, so the
+        recording holds every one of them."""
+        if not (cfg.recording.enabled or cfg.live.enabled):
             return None
         try:
             from ground_station.recording.recorder import StationRecorder  # foxglove-sdk only when recording
         except ImportError as e:
-            raise ConfigError(f"recording.path is set but {e.name} is not installed (pip install 'firefleet[ground]')") from None
+            raise ConfigError(f"recording.path or live is set but {e.name} is not installed (pip install 'firefleet[ground]')") from None
         try:
-            rec = StationRecorder(cfg.recording, cfg.station_id).start()
+            rec = StationRecorder.for_station(cfg).start()  # ConfigError if the live port is taken
         except OSError as e:
             raise ConfigError(f"recording.path {cfg.recording.path}: cannot write: {e.strerror or e}") from None
         rec.tap(transport)
@@ -555,7 +562,7 @@ class Station:
         if inp.stale:
             log.debug("plan at %.2f: %d agent(s) left out as stale", inp.now_s, len(inp.stale))
         plan = plan_round(self.firemap, inp.reports, self.previous, self.distributor, inp.round_s,
-                          self.cfg.kappa, self.decompose_cfg)
+                          self.cfg.kappa, self.decompose_cfg, self.edge_tracker, self.terrain)
         self.stats.assignment_violations += plan.violations.total
         for kind in ("capability", "coverage", "kappa", "unknown"):
             self.stats.violations_by_kind[kind] += int(getattr(plan.violations, kind))
