@@ -47,16 +47,14 @@ import heapq
 import itertools
 import logging
 from dataclasses import dataclass
-from typing import Mapping, Sequence
+from typing import Sequence
 
 import numpy as np
 from scipy.spatial import cKDTree
 
-from shared.activities import Activity
 from shared.groups import Group
-from ground_station.phase1.costs import AssignConfig, Problem, build_problem, finite_inputs, pair_cost, slot_start, slots
-from ground_station.phase1.decompose import AgentInfo
-from ground_station.phase1.rules import check_inputs, danger_order, finish
+from ground_station.phase1.costs import AssignConfig, Problem, pair_cost, slot_start, slots
+from ground_station.phase1.rules import StaffingDistributor, danger_order
 
 log = logging.getLogger(__name__)
 
@@ -134,7 +132,7 @@ def _best_alone(costs: Sequence[float], bonus: Sequence[float]) -> float:
     return best
 
 
-class AStarDistributor:
+class AStarDistributor(StaffingDistributor):
     """The heuristic A* distributor with the danger-quotient order (see the module docstring)."""
 
     name = "astar"
@@ -144,20 +142,6 @@ class AStarDistributor:
         self.astar = astar or AStarConfig()
         self.stats = AStarStats()
 
-    def assign(
-        self,
-        activities: Sequence[Activity],
-        agents: Sequence[AgentInfo],
-        kappa: int = 1,
-        previous: Mapping[str, str] | None = None,
-    ) -> dict[str, list[Activity]]:
-        check_inputs(activities, agents, kappa)
-        out: dict[str, list[Activity]] = {a.agent_id: [] for a in agents}
-        ag, acts = finite_inputs(activities, agents)
-        if not ag or not acts:
-            return out
-        p = build_problem(acts, ag, previous or {})
-        return finish(self.cfg, p, self.staff(p, kappa), ag, acts, out)
 
     def staff(self, p: Problem, kappa: int) -> list[list[int]]:
         """The staffing (agent index -> activity indices, extras not placed)."""

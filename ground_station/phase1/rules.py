@@ -80,13 +80,12 @@ def finish(cfg: AssignConfig, p: Problem, held: list[list[int]], ag: Sequence[Ag
     return out
 
 
-class RulesDistributor:
-    """The rule-based ablation (see the module docstring)."""
+class StaffingDistributor:
+    """What a distributor that only decides the staffing shares: the checks, the problem built
+    from the shared objective (phase1.costs), the extras and the flight order. A subclass sets
+    `cfg` and writes `staff(problem, kappa)` -> agent index -> activity indices."""
 
-    name = "rules"
-
-    def __init__(self, config: AssignConfig | None = None) -> None:
-        self.cfg = config or AssignConfig()
+    cfg: AssignConfig
 
     def assign(
         self,
@@ -102,6 +101,19 @@ class RulesDistributor:
             return out
         p = build_problem(acts, ag, previous or {})
         return finish(self.cfg, p, self.staff(p, kappa), ag, acts, out)
+
+    def staff(self, p: Problem, kappa: int) -> list[list[int]]:
+        raise NotImplementedError
+
+
+class RulesDistributor(StaffingDistributor):
+    """The rule-based ablation (see the module docstring)."""
+
+    name = "rules"
+
+    def __init__(self, config: AssignConfig | None = None) -> None:
+        self.cfg = config or AssignConfig()
+
 
     def staff(self, p: Problem, kappa: int) -> list[list[int]]:
         """Rules 1 and 2: agent index -> activity indices (extras not placed)."""
