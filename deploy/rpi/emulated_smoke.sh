@@ -49,6 +49,11 @@ while [[ $# -gt 0 ]]; do
     *) echo "emulated_smoke.sh: unknown argument $1 (see --help)" >&2; exit 2 ;;
   esac
 done
+# The script changes directory later: a relative interpreter path (.venv/bin/python) must be
+# made absolute now, and a bare name resolved on PATH.
+HOST_PY="$(command -v "$HOST_PY" 2>/dev/null || true)"
+[[ -n "$HOST_PY" ]] || { echo "emulated_smoke.sh: --host-python: no such interpreter" >&2; exit 2; }
+[[ "$HOST_PY" = /* ]] || HOST_PY="$PWD/$HOST_PY"
 CACHE="${FIREFLEET_ARM64_CACHE:-$HOME/.cache/firefleet-arm64}"
 case "$SUITE" in
   bookworm) PYV=3.11 ;;
