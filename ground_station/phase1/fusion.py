@@ -109,19 +109,7 @@ class FireMap:
         Raises BadMessage(bad_array) for a malformed patch, so the station's ingress counts
         and drops it like any other bad payload.
         """
-        img = unpack_array(patch.intensity, dtype="uint8", ndim=2)
-        pcell = float(patch.cell_m)
-        pe0, pn0 = float(patch.origin_east_m), float(patch.origin_north_m)
-        if not (math.isfinite(pcell) and pcell > 0 and math.isfinite(pe0) and math.isfinite(pn0)):
-            raise BadMessage(BAD_ARRAY, f"fire patch geometry cell_m={pcell!r} origin=({pe0!r}, {pn0!r})")
-        if not math.isfinite(time_s):
-            raise BadMessage(BAD_ARRAY, f"fire patch time {time_s!r}")
-        if img.size == 0:
-            return 0
-        if pcell >= self.cell_m * (1.0 - _SAME_CELL_RTOL):
-            block = self._sample_coarser(img, pe0, pn0, pcell)
-        else:
-            block = self._aggregate_finer(img, pe0, pn0, pcell)
+        block = self._block(patch, time_s)
         if block is None:
             return 0
         r0, c0, values = block
