@@ -37,7 +37,7 @@ from ground_station.phase1.edges import EdgeTracker
 from ground_station.phase1.fusion import FireMap
 from ground_station.phase1.terrain import Terrain
 from ground_station.phase1.periodic import PeriodicConfig, PeriodicPlanner
-from ground_station.phase1.planner import plan_round
+from ground_station.phase1.planner import HOTSPOT_MODES, plan_round
 from shared.activities import ActivityType
 from shared.groups import Group, fleet_groups
 from shared.heuristic import heuristic_actions
@@ -113,6 +113,10 @@ class WorldConfig:
     """How phase 1 cuts the edge (phase1.decompose.EDGE_MODES), as the station's `edges`; it sets
     the decompose config's mode when that config is left at its default "contour"."""
     kappa: int = 1
+    hotspots: str = "threshold"
+    """How phase 1 finds hotspots (phase1.planner.HOTSPOT_MODES), as the station's `hotspots`:
+    "forecast" needs `forecaster_dir` (a `train-forecaster` release)."""
+    forecaster_dir: str = ""
     seed: int = 1
     """Seed of the agents' action sampling (the fire has the scenario's own seed)."""
     id_prefix: str = "ev"
@@ -192,6 +196,17 @@ class World:
         # its fuel where the ground can burn (0 on the lake and rock); values at risk only where
         # the landscape has urban cells (the Rothermel fire's; the grid fire has no settlements).
         self.terrain = _scenario_terrain(self.sc) if decompose_cfg.edges == "progression" else None
+        self.forecaster = None
+        if cfg.hotspots not in HOTSPOT_MODES:
+            raise ValueError(f"world hotspots must be one of {list(HOTSPOT_MODES)}, got {cfg.hotspots!r}")
+        if cfg.hotspots == "forecast":
+            if not cfg.forecaster_dir:
+                raise ValueError('world hotspots = "forecast" needs forecaster_dir')
+            from ground_station.phase1.forecast import Forecaster
+
+            self.forecaster = Forecaster.load(cfg.forecaster_dir)
+            # the forecaster's fuel channel: the same terrain layer the progression edges read
+            self.terrain = self.terrain if self.terrain is not None else _scenario_terrain(self.sc)
         self.controller = controller
         """None: the two-phase fleet. Otherwise it flies the drones, and no report round is
         planned (the baseline has no station)."""
@@ -224,7 +239,7 @@ class World:
         if inp is None:  # the report interval is the planning period: every round is due at its tick
             raise RuntimeError(f"report round at {self.now_s} s was not due on the planning period")
         plan = plan_round(self.firemap, inp.reports, self.previous, self.distributor, inp.round_s, self.cfg.kappa,
-                          self.decompose_cfg, self.edge_tracker, self.terrain)
+                          self.decompose_cfg, self.edge_tracker, self.terrain, self.forecaster)
         self.violations += plan.violations.total
         self.previous = plan.previous()
         for a in plan.agents:

@@ -25,6 +25,7 @@ def build_parser(prog: str = "firefleet ground") -> argparse.ArgumentParser:
         "into edge and hotspot activities and assign drones (phase 1); merge their trajectories, "
         "update the shared policies with PPO, export ONNX and announce new versions (phase 2). "
         "`%(prog)s train-detector --help`: train the onboard fire detector CNN; "
+        "`%(prog)s train-forecaster --help`: train the station's hotspot forecaster; "
         "`%(prog)s keygen --out DIR`: make the station's signing key pair."))
     p.add_argument("--config", type=Path, help="station TOML (see deploy/ground/station.example.toml); unknown keys are errors")
     p.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
@@ -81,6 +82,14 @@ def main(argv: list[str] | None = None, prog: str = "firefleet ground") -> int:
                   "and opencv-python-headless", file=sys.stderr)
             return 2
         return cli_main(argv[1:], prog=f"{prog} train-detector")
+    if argv and argv[0] == "train-forecaster":
+        try:
+            from ground_station.forecast.train import cli_main as forecaster_main
+        except ImportError as e:
+            print(f"{prog} train-forecaster: missing dependency ({e.name}); it needs torch, onnx and onnxruntime",
+                  file=sys.stderr)
+            return 2
+        return forecaster_main(argv[1:], prog=f"{prog} train-forecaster")
     if argv and argv[0] == "bank":
         from ground_station.bank_cli import main as bank_main
 

@@ -12,6 +12,7 @@ import msgspec
 
 from ground_station.phase1.assign import DISTRIBUTORS
 from ground_station.phase1.decompose import EDGE_MODES
+from ground_station.phase1.planner import HOTSPOT_MODES
 from shared.errors import ConfigError, ContractError
 from shared.ids import check_id
 
@@ -121,6 +122,13 @@ class StationConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     """How phase 1 cuts the fire's edge (phase1.decompose.EDGE_MODES): "contour" (by angle,
     afresh each round: the ablation, and the default every published result used) or
     "progression" (tracked segments with measured advance and a danger quotient, phase1.edges)."""
+    hotspots: str = "threshold"
+    """How phase 1 finds hotspots (phase1.planner.HOTSPOT_MODES): "threshold" (blobs of the current
+    map; the default every published result used) or "forecast" (also the regions the forecaster in
+    `forecaster_dir` predicts will be hotspots within its horizon: activities before they flare)."""
+    forecaster_dir: str = ""
+    """Forecaster release directory (`firefleet ground train-forecaster --out`), needed by
+    hotspots = "forecast"; its newest valid version is loaded at start (ONNX Runtime, no torch)."""
     distributor: str = "lsap"
     """Phase-1 task distributor, a name in phase1.assign.DISTRIBUTORS: "lsap" (fast), "exact"
     (the proven optimum of the same objective), "astar" (the danger-quotient A*) or "rules"
@@ -239,6 +247,11 @@ def load_station_config(path: Path | None, overrides: dict | None = None) -> Sta
                           f"and rollout_max_episodes >= 1")
     if cfg.edges not in EDGE_MODES:
         raise ConfigError(f"station config {path or '(defaults)'}: `edges` must be one of {list(EDGE_MODES)}, got {cfg.edges!r}")
+    if cfg.hotspots not in HOTSPOT_MODES:
+        raise ConfigError(f"station config {path or '(defaults)'}: `hotspots` must be one of {list(HOTSPOT_MODES)}, "
+                          f"got {cfg.hotspots!r}")
+    if cfg.hotspots == "forecast" and not cfg.forecaster_dir:
+        raise ConfigError(f"station config {path or '(defaults)'}: hotspots = \"forecast\" needs `forecaster_dir`")
     if cfg.distributor not in DISTRIBUTORS:
         raise ConfigError(f"station config {path or '(defaults)'}: `distributor` must be one of {sorted(DISTRIBUTORS)}, "
                           f"got {cfg.distributor!r}")

@@ -230,6 +230,12 @@ class Station:
         """The last round's edge segments (edges = "progression": ids and advance carry over)."""
         self.terrain: Terrain | None = None
         """What lies under the map (fuel, values at risk); the station has no such layer yet."""
+        self.forecaster = None
+        """hotspots = "forecast": the hotspot forecaster (ONNX Runtime) over this map's history."""
+        if cfg.hotspots == "forecast":
+            from ground_station.phase1.forecast import Forecaster
+
+            self.forecaster = Forecaster.load(cfg.forecaster_dir)
         self.presence = HostPresence(cfg.agent_expiry_s)
         self.planner = PeriodicPlanner(PeriodicConfig(cfg.plan_period_s, cfg.report_fresh_s, cfg.round_timeout_s),
                                        members=self._host_members)
@@ -562,7 +568,7 @@ class Station:
         if inp.stale:
             log.debug("plan at %.2f: %d agent(s) left out as stale", inp.now_s, len(inp.stale))
         plan = plan_round(self.firemap, inp.reports, self.previous, self.distributor, inp.round_s,
-                          self.cfg.kappa, self.decompose_cfg, self.edge_tracker, self.terrain)
+                          self.cfg.kappa, self.decompose_cfg, self.edge_tracker, self.terrain, self.forecaster)
         self.stats.assignment_violations += plan.violations.total
         for kind in ("capability", "coverage", "kappa", "unknown"):
             self.stats.violations_by_kind[kind] += int(getattr(plan.violations, kind))

@@ -31,7 +31,9 @@ class Activity(msgspec.Struct, frozen=True, forbid_unknown_fields=False, gc=Fals
     `target_*` is where an agent should work (segment midpoint or hotspot centroid);
     `points_en_m` is the geometry (edge cells or hotspot cells, flattened e,n pairs, capped).
     `complexity` is c(w); `min_group` is C(w) expressed as the least capable group that may
-    take it; `required_agents` is r(w) >= 1.
+    take it; `required_agents` is r(w) >= 1. `predicted` marks a hotspot activity made from the
+    station's forecast (a region that is not a hotspot yet but is predicted to become one within
+    the forecast horizon: phase1.forecast); False for everything decomposed from the map as it is.
     """
 
     id: str
@@ -43,3 +45,4 @@ class Activity(msgspec.Struct, frozen=True, forbid_unknown_fields=False, gc=Fals
     min_group: Group
     required_agents: int = 1
     points_en_m: list[float] = []
+    predicted: bool = False

@@ -21,7 +21,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 from scipy import ndimage
@@ -32,6 +32,9 @@ from shared.groups import Group
 from ground_station.phase1.edges import EdgeTracker, hotspot_factor, progression_edges
 from ground_station.phase1.fusion import FireMap
 from ground_station.phase1.terrain import Terrain
+
+if TYPE_CHECKING:
+    from ground_station.phase1.forecast import Forecast
 
 log = logging.getLogger(__name__)
 
@@ -140,8 +143,14 @@ def decompose(
     cfg: DecomposeConfig = DecomposeConfig(),
     tracker: EdgeTracker | None = None,
     terrain: Terrain | None = None,
+    forecast: "Forecast | None" = None,
 ) -> list[Activity]:
     """Cut the current fire into activities sized to the fleet `agents`.
+
+    With a `forecast` (phase1.forecast, hotspots = "forecast"), the predicted hotspot regions
+    that touch no hotspot of the current map become hotspot activities too (`predicted=True`,
+    ids "p-ROW-COL"), staffed after the current hotspots and before the edge, sized like them
+    from the predicted intensity: drones get there before the region flares.
 
     With `cfg.edges == "progression"` the edge segments are `tracker`'s (a fresh one if None:
     no history, so no measured advance) and `terrain`, when given, says what lies ahead of
@@ -169,15 +178,38 @@ def decompose(
     if progression and tracker is None:
         tracker = EdgeTracker()
     hotspots = _hotspots(firemap, intensity, budget, cfg, n_edge_components=n_comp, terrain=terrain if progression else None)
+    if forecast is not None:
+        hotspots += _predicted_hotspots(firemap, intensity, forecast, budget, cfg, n_comp, terrain if progression else None)
     edges = _edges(firemap, intensity, burning, blab, n_comp, wind, budget, cfg, tracker if progression else None, terrain, now_s)
     log.debug("decomposed: %d hotspots, %d edge segments, %d agents", len(hotspots), len(edges), len(agents))
     return hotspots + edges
 
 
 # ---------------------------------------------------------------------------- hotspots
+def _predicted_hotspots(firemap: FireMap, intensity: np.ndarray, forecast: "Forecast", budget: _Budget,
+                        cfg: DecomposeConfig, n_edge_components: int, terrain: Terrain | None) -> list[Activity]:
+    """Hotspot activities for the forecast's hotspot regions that are not hotspots yet."""
+    if forecast.prob.shape != firemap.shape:
+        log.warning("forecast of shape %s for a map of %s: ignored", forecast.prob.shape, firemap.shape)
+        return []
+    pred = forecast.hotspot_mask
+    lab, n = ndimage.label(pred, structure=_EIGHT)
+    if n == 0:
+        return []
+    old = np.zeros(n + 1, dtype=bool)
+    old[np.unique(lab[intensity >= np.float32(cfg.hotspot_threshold)])] = True
+    old[0] = True
+    new = ~old[lab]
+    return _hotspots(firemap, np.where(new, np.maximum(forecast.intensity, np.float32(cfg.hotspot_threshold)), np.float32(0.0)),
+                     budget, cfg, n_edge_components, terrain, hot=new, predicted=True)
+
+
 def _hotspots(firemap: FireMap, intensity: np.ndarray, budget: _Budget, cfg: DecomposeConfig, n_edge_components: int,
-              terrain: Terrain | None = None) -> list[Activity]:
-    hot = intensity >= np.float32(cfg.hotspot_threshold)
+              terrain: Terrain | None = None, hot: np.ndarray | None = None, predicted: bool = False) -> list[Activity]:
+    """Hotspot activities for the blobs of `hot` (default: the map at or above the threshold),
+    weighted by `intensity`; `predicted` ones (from a forecast) get ids "p-..." and the flag."""
+    if hot is None:
+        hot = intensity >= np.float32(cfg.hotspot_threshold)
     lab, n = ndimage.label(hot, structure=_EIGHT)
     if n == 0:
         return []
@@ -199,7 +231,7 @@ def _hotspots(firemap: FireMap, intensity: np.ndarray, budget: _Budget, cfg: Dec
     c_cell = np.rint(c_mean).astype(np.int64)
     # Most complex first: with fewer agents than hotspots, the most complex are kept.
     keep = keep[np.lexsort((c_cell[keep], r_cell[keep], -complexity[keep]))]
-    keep = keep[: budget.total]
+    keep = keep[: max(0, budget.total)]
     want = np.clip(-(-cells[keep] // cfg.cells_per_agent), 1, cfg.max_agents_per_hotspot)
     heavy = complexity[keep] > cfg.heavy_hotspot_complexity
 
@@ -237,7 +269,7 @@ def _hotspots(firemap: FireMap, intensity: np.ndarray, budget: _Budget, cfg: Dec
         members = member_order[starts[comp] : starts[comp + 1]]
         east, north = firemap.cell_centre(rows[members], cols[members])
         ce, cn = firemap.cell_centre(r_mean[comp], c_mean[comp])
-        hid = f"h-{r_cell[comp]}-{c_cell[comp]}"
+        hid = f"{'p' if predicted else 'h'}-{r_cell[comp]}-{c_cell[comp]}"
         if hid in seen_ids:  # two blobs with centroids in one cell (a ring around a spot)
             seen_ids[hid] += 1
             hid = f"{hid}-{seen_ids[hid]}"
@@ -254,6 +286,7 @@ def _hotspots(firemap: FireMap, intensity: np.ndarray, budget: _Budget, cfg: Dec
                 min_group=Group.MEDIUM if medium[i] else Group.SMALL,
                 required_agents=int(req[i]),
                 points_en_m=_points(east, north, cfg.max_points),
+                predicted=predicted,
             )
         )
     return out
