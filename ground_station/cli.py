@@ -84,7 +84,7 @@ def main(argv: list[str] | None = None, prog: str = "firefleet ground") -> int:
         return cli_main(argv[1:], prog=f"{prog} train-detector")
     if argv and argv[0] == "train-forecaster":
         try:
-            from ground_station.forecast.train import cli_main as forecaster_main
+            from ground_station.forecast.cli import cli_main as forecaster_main
         except ImportError as e:
             print(f"{prog} train-forecaster: missing dependency ({e.name}); it needs torch, onnx and onnxruntime",
                   file=sys.stderr)

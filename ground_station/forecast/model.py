@@ -8,10 +8,10 @@ O(H W T^2 D) -- a 1024 x 1024 map is as valid as a 96 x 96 crop. Spatial context
 the encoder's receptive field (about 23 cells) and two 3 x 3 convolutions on the patch grid
 after the attention (about 16 patches more). The decoder upsamples the current frame's
 output and joins it with the current frame's full-resolution features, so the forecast can
-keep the cell-exact shape of what burns now; its output is a correction to persistence (the
-logits of "the future equals now" plus the network's, whose last layer starts at zero), so
-the net starts as persistence and learns where the fire will change -- it beats persistence
-after tens of steps instead of first having to learn to copy the map. Attention is written with plain matmuls so the
+keep the cell-exact shape of what burns now. (A persistence prior -- the current map's
+logits added to the output, the net learning a correction -- was tried and dropped: a steep
+prior saturated the loss on cold cells and the net learnt to call every cell near the fire a
+hotspot; a gentle one learnt the onset worse than the plain net in the same steps.) Attention is written with plain matmuls so the
 ONNX export (TorchScript exporter, opset 17) is exact and needs no fused kernels.
 """
 
@@ -26,10 +26,6 @@ from torch import nn
 from shared.forecast import CHANNELS
 
 DEFAULT_DIM = 32
-PERSIST_GAIN = 8.0
-"""Slope of the persistence prior in logits per unit intensity. A steep prior (50) saturated the
-loss on cold cells, so nothing pushed back when the net raised their logits: it learnt to call
-every cell near a fire a hotspot. At 8 a cold cell starts at p ~ 0.01 and still has a gradient."""
 STEM = 8
 """Channels of the full-resolution features (every frame pays for them)."""
 
@@ -74,10 +70,6 @@ class ForecastNet(nn.Module):
         # 1 x 1 first: the full-resolution 3 x 3 is the costliest layer, so it runs on 16 channels
         self.head = nn.Sequential(nn.Conv2d(dim + STEM + c, 16, 1), nn.ReLU(), nn.Conv2d(16, 16, 3, padding=1), nn.ReLU(),
                                   nn.Conv2d(16, 2, 1))
-        # The network learns a correction to persistence: its last layer starts at zero, so an
-        # untrained net forecasts exactly "the future equals now" (see `forward`).
-        nn.init.zeros_(self.head[-1].weight)
-        nn.init.zeros_(self.head[-1].bias)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         n, t, c, h, w = x.shape
@@ -92,13 +84,7 @@ class ForecastNet(nn.Module):
         now = self.spatial(now)
         up = F.interpolate(now, scale_factor=4.0, mode="bilinear", align_corners=False)
         cur_full = full.reshape(n, t, STEM, h, w)[:, -1]
-        out = self.head(torch.cat([up, cur_full, x[:, -1]], dim=1))
-        cur = x[:, -1, 0].clamp(0.0, 1.0)
-        # persistence as logits: a cell at the hotspot threshold now is even odds (just above 0.5),
-        # a cold one p ~ 0.01, a full-intensity one p ~ 0.96; the intensity keeps its current value
-        base_hot = PERSIST_GAIN * (cur - self.hotspot_threshold + 0.002)
-        base_int = torch.logit(cur.clamp(0.01, 0.99))
-        return out + torch.stack([base_hot, base_int], dim=1)
+        return self.head(torch.cat([up, cur_full, x[:, -1]], dim=1))
 
 
 class ExportWrapper(nn.Module):
