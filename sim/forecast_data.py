@@ -66,14 +66,15 @@ class RolloutSpec:
     fuel_moisture: float = 0.08
 
 
-def rollout_specs(n_train: int, n_heldout: int, seed: int = 0, fire_model: str = "grid") -> list[RolloutSpec]:
+def rollout_specs(n_train: int, n_heldout: int, seed: int = 0, fire_model: str = "grid",
+                  sizes: tuple[str, ...] | None = None) -> list[RolloutSpec]:
     """The rollouts, deterministic for `seed`: sizes and hotspot counts alternate, weather is drawn."""
     out: list[RolloutSpec] = []
     for split, n, base in (("train", n_train, 0), ("heldout", n_heldout, HELDOUT_SEED_BASE)):
         for i in range(n):
             s = base + i
             rng = np.random.default_rng([seed, s, 0xF0CA])
-            sizes = SIZES[fire_model]
+            sizes = sizes or SIZES[fire_model]
             size, hs = sizes[i % len(sizes)], (10, 30)[(i // len(sizes)) % 2]
             if fire_model == "grid":
                 out.append(RolloutSpec(len(out), split, s, size, hs, float(rng.uniform(1.0, 6.0)),
@@ -115,10 +116,11 @@ def run_rollout(spec: RolloutSpec, grid_cells: int, duration_s: float, frame_dt_
 
 
 def write_dataset(out: Path, n_train: int, n_heldout: int, grid_cells: int = 128, duration_s: float = 720.0,
-                  frame_dt_s: float = 30.0, seed: int = 0, progress: bool = True, fire_model: str = "grid") -> dict:
+                  frame_dt_s: float = 30.0, seed: int = 0, progress: bool = True, fire_model: str = "grid",
+                  sizes: tuple[str, ...] | None = None) -> dict:
     out = Path(out)
     (out / "rollouts").mkdir(parents=True, exist_ok=True)
-    specs = rollout_specs(n_train, n_heldout, seed, fire_model)
+    specs = rollout_specs(n_train, n_heldout, seed, fire_model, sizes)
     it = specs
     if progress:
         from tqdm import tqdm
@@ -148,6 +150,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--frame-dt-s", type=float, default=30.0)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--fire-model", choices=FIRE_MODELS, default="grid")
+    p.add_argument("--sizes", nargs="+", choices=("small", "medium", "large"),
+                   help="fire sizes to cycle through (default: all the fire model has)")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
     if a.train < 1 or a.heldout < 1 or a.grid_cells < 32 or a.frame_dt_s < FIRE_DT_S[a.fire_model] \
@@ -155,8 +159,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{p.prog}: need --train/--heldout >= 1, --grid-cells >= 32, --frame-dt-s >= {FIRE_DT_S[a.fire_model]}, "
               "--duration-s > --frame-dt-s", file=sys.stderr)
         return 2
+    if a.sizes and not set(a.sizes) <= set(SIZES[a.fire_model]):
+        print(f"{p.prog}: the {a.fire_model} fire has sizes {SIZES[a.fire_model]}", file=sys.stderr)
+        return 2
     write_dataset(a.out, a.train, a.heldout, a.grid_cells, a.duration_s, a.frame_dt_s, a.seed, not a.no_progress,
-                  a.fire_model)
+                  a.fire_model, tuple(a.sizes) if a.sizes else None)
     return 0
 
 

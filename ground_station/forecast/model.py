@@ -26,7 +26,7 @@ from torch import nn
 from shared.forecast import CHANNELS
 
 DEFAULT_DIM = 32
-STEM = 8
+STEM = 16
 """Channels of the full-resolution features (every frame pays for them)."""
 
 
@@ -61,15 +61,13 @@ class ForecastNet(nn.Module):
         c = len(CHANNELS)
         self.history, self.dim, self.layers = int(history), int(dim), int(layers)
         self.stem = nn.Sequential(nn.Conv2d(c, STEM, 3, padding=1), nn.ReLU())
-        self.down = nn.Sequential(nn.Conv2d(STEM, 16, 3, stride=2, padding=1), nn.ReLU(),
-                                  nn.Conv2d(16, dim, 3, stride=2, padding=1), nn.ReLU())
+        self.down = nn.Sequential(nn.Conv2d(STEM, 32, 3, stride=2, padding=1), nn.ReLU(),
+                                  nn.Conv2d(32, dim, 3, stride=2, padding=1), nn.ReLU())
         self.time_embed = nn.Parameter(torch.zeros(1, self.history, dim))
         self.blocks = nn.ModuleList([TemporalAttention(dim) for _ in range(layers)])
         self.spatial = nn.Sequential(nn.Conv2d(dim, dim, 3, padding=1), nn.ReLU(),
                                      nn.Conv2d(dim, dim, 3, padding=2, dilation=2), nn.ReLU())
-        # 1 x 1 first: the full-resolution 3 x 3 is the costliest layer, so it runs on 16 channels
-        self.head = nn.Sequential(nn.Conv2d(dim + STEM + c, 16, 1), nn.ReLU(), nn.Conv2d(16, 16, 3, padding=1), nn.ReLU(),
-                                  nn.Conv2d(16, 2, 1))
+        self.head = nn.Sequential(nn.Conv2d(dim + STEM + c, 24, 3, padding=1), nn.ReLU(), nn.Conv2d(24, 2, 1))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         n, t, c, h, w = x.shape

@@ -229,7 +229,7 @@ def calibrate_threshold(predict, rollouts: list[Rollout], history: int, ahead: i
     """The probability threshold with the best `all` F1 on (training) windows."""
     wins = windows(rollouts, history, ahead)
     pick = np.linspace(0, len(wins) - 1, min(max_windows, len(wins))).round().astype(int)
-    grid = np.round(np.arange(0.3, 0.71, 0.05), 2)
+    grid = np.round(np.arange(0.2, 0.91, 0.05), 2)
     counters = [Counter() for _ in grid]
     for j in pick:
         ri, k = wins[j]

@@ -14,8 +14,10 @@ less half an interval) there is no forecast (None): a forecast from a made-up hi
 be a guess, and planning then is what it was without a forecaster.
 
 The network runs on the smallest window of the map (multiples of 4 cells) holding every cell
-burning now or at the oldest slot, with `margin_cells` around it: a fire in a corner of a
-1024 x 1024 map costs what the fire's size costs.
+burning now or at the oldest slot, with `margin_cells` (24) around it: a fire in a corner of a
+1024 x 1024 map costs what the fire's size costs. The margin is wider than the network's
+receptive field (21 cells), so on every cell of the fire's box the window gives exactly what
+the whole map would (the window's zero border is out of its reach).
 """
 
 from __future__ import annotations
@@ -115,7 +117,7 @@ def latest_version_dir(root: Path) -> Path:
 class Forecaster:
     """ORT session + the bounded history of the map; one per fire map."""
 
-    def __init__(self, manifest: dict, graph: bytes, threads: int = 1, margin_cells: int = 16) -> None:
+    def __init__(self, manifest: dict, graph: bytes, threads: int = 1, margin_cells: int = 24) -> None:
         import onnxruntime as ort
 
         self.manifest = manifest
@@ -168,11 +170,12 @@ class Forecaster:
         hot = (frames[0] >= self.burning_threshold) | (frames[-1] >= self.burning_threshold)
         rows, cols = np.nonzero(hot)
         m, k = self.margin_cells, SPATIAL_MULTIPLE
-        r0, r1 = max(0, int(rows.min()) - m), min(shape[0], int(rows.max()) + 1 + m)
-        c0, c1 = max(0, int(cols.min()) - m), min(shape[1], int(cols.max()) + 1 + m)
-        # grow to multiples of 4, inside the map where it can (zero padding beyond)
+        # The origin on a multiple of 4 cells: the encoder's strides then fall on the same cells as
+        # on the whole map (a window shifted by 2 cells gave forecasts up to 0.19 apart). The size
+        # is rounded up to a multiple of 4; past the map's end the window is zero padding.
+        r0, r1 = max(0, int(rows.min()) - m) // k * k, min(shape[0], int(rows.max()) + 1 + m)
+        c0, c1 = max(0, int(cols.min()) - m) // k * k, min(shape[1], int(cols.max()) + 1 + m)
         h, w = -(-(r1 - r0) // k) * k, -(-(c1 - c0) // k) * k
-        r0, c0 = max(0, min(r0, shape[0] - h)), max(0, min(c0, shape[1] - w))
         return r0, r0 + h, c0, c0 + w
 
     def forecast(self, firemap: FireMap, now_s: float, terrain: Terrain | None = None) -> Forecast | None:

@@ -2,9 +2,11 @@
 release checked against torch -> the station's ONNX Runtime forecaster without torch ->
 predicted hotspots as activities before the threshold would make them.
 
-One small release is trained per module (`release`: 4 + 2 tiny grid-fire rollouts, a few
-training steps); what the trained weights are does not matter to the tests that use it, only
-that the export and the runtime compute what torch computes.
+One small release is trained once per module (`release`: 4 + 2 small grid fires on a 64 x 64
+grid, 40 steps, ~10 s on an idle 2-core machine) and used by every test here. The export tests
+only need it to be some trained network; `test_the_learned_model_beats_persistence_on_onset`
+is the CI-sized form of issue 9 item 7. The full-size comparison is the docs/results.md table
+(`firefleet ground train-forecaster --out runs/forecaster --results-md docs/results.md`).
 """
 
 from __future__ import annotations
@@ -67,14 +69,28 @@ def _env() -> dict:
 def dataset(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("fc-data")
     subprocess.run([sys.executable, "-m", "sim.forecast_data", "--out", str(out), "--train", "4", "--heldout", "2",
-                    "--grid-cells", "64", "--duration-s", "300", "--no-progress"], check=True, env=_env(), timeout=120)
+                    "--grid-cells", "64", "--duration-s", "300", "--sizes", "small", "--no-progress"], check=True,
+                   env=_env(), timeout=120)
     return out
 
 
 @pytest.fixture(scope="module")
 def release(dataset, tmp_path_factory):
     out = tmp_path_factory.mktemp("fc-release")
-    return train_forecaster(dataset, out, steps=8, batch_size=4, crop=32, history=3, horizon_s=90.0, progress=False)
+    return train_forecaster(dataset, out, steps=40, batch_size=8, crop=32, history=3, horizon_s=90.0, progress=False)
+
+
+def test_the_learned_model_beats_persistence_on_onset(release):
+    """Held-out fires (seeds disjoint from training): persistence and the threshold ablation predict
+    no cell that is not a hotspot now, so their new-cell and changed-cell F1 are 0; the learned
+    model must catch a real share of the cells that flare within the horizon, with a precision
+    well above chance (new cells are under 1 % of the grid's cells)."""
+    m = release.metrics
+    assert m["persistence"]["new_f1"] == 0.0 and m["threshold"]["new_f1"] == 0.0
+    assert m["model"]["new_cells"] > 50  # there is onset to catch in the held-out windows
+    assert m["model"]["new_recall"] > 0.2
+    assert m["model"]["new_precision"] > 0.03
+    assert m["model"]["changed_f1"] > m["persistence"]["changed_f1"] + 0.05
 
 
 # ---------------------------------------------------------------------------- dataset
@@ -160,8 +176,8 @@ def test_station_forecast_equals_torch_on_the_map_window(release):
     p, _ = predict_torch(ExportWrapper(net), x)
     burning = np.argwhere(big[2] >= 0.05)
     (r0, c0), (r1, c1) = burning.min(0), burning.max(0)
-    inner = (slice(r0 - 4, r1 + 5), slice(c0 - 4, c1 + 5))  # well inside the 16-cell margin
-    np.testing.assert_allclose(f.prob[inner], p[0][inner], atol=2e-3)
+    inner = (slice(r0 - 2, r1 + 3), slice(c0 - 2, c1 + 3))  # the margin (24) minus the receptive field (21)
+    np.testing.assert_allclose(f.prob[inner], p[0][inner], atol=1e-4)
 
 
 def test_forecaster_runs_without_torch(release):
