@@ -341,3 +341,19 @@ def test_cli_bad_flag_is_one_line():
                           "--steps", "0"], env=_env(), capture_output=True, text=True, timeout=60)
     assert out.returncode == 2
     assert len(out.stderr.strip().splitlines()) == 1 and "--steps" in out.stderr
+
+
+def test_world_plans_with_the_forecaster(tmp_path):
+    """WorldConfig(hotspots="forecast") wires the forecaster into every report round: once the
+    history spans the model's, rounds carry a forecast, and every plan passes the checker."""
+    from firefleet.world import TeacherPolicies, World, WorldConfig
+    from sim.scenario import training_scenario
+
+    with pytest.raises(ValueError, match="forecaster_dir"):
+        World(training_scenario(5, "small", 10, grid_cells=64), TeacherPolicies(), WorldConfig(agents=12, hotspots="forecast"))
+    w = World(training_scenario(5, "small", 10, grid_cells=64), TeacherPolicies(),
+              WorldConfig(agents=12, hotspots="forecast", forecaster_dir=str(_ember_release(tmp_path))))
+    assert w.forecaster is not None and w.terrain is not None
+    w.run(90.0, stop_when_contained=False)
+    assert w.rounds >= 6 and w.violations == 0
+    assert w.forecaster.ready(w.now_s)
