@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING, Sequence
 import numpy as np
 from scipy import ndimage
 
-from shared.activities import Activity, ActivityType
+from shared.activities import PREDICTED_PREFIX, Activity, ActivityType
 from shared.errors import ConfigError
 from shared.groups import Group
 from ground_station.phase1.edges import EdgeTracker, hotspot_factor, progression_edges
@@ -148,8 +148,8 @@ def decompose(
     """Cut the current fire into activities sized to the fleet `agents`.
 
     With a `forecast` (phase1.forecast, hotspots = "forecast"), the predicted hotspot regions
-    that touch no hotspot of the current map become hotspot activities too (`predicted=True`,
-    ids "p-ROW-COL"), staffed after the current hotspots and before the edge, sized like them
+    that touch no hotspot of the current map become hotspot activities too (ids "p-ROW-COL":
+    `Activity.predicted`), staffed after the current hotspots and before the edge, sized like them
     from the predicted intensity: drones get there before the region flares.
 
     With `cfg.edges == "progression"` the edge segments are `tracker`'s (a fresh one if None:
@@ -207,7 +207,7 @@ def _predicted_hotspots(firemap: FireMap, intensity: np.ndarray, forecast: "Fore
 def _hotspots(firemap: FireMap, intensity: np.ndarray, budget: _Budget, cfg: DecomposeConfig, n_edge_components: int,
               terrain: Terrain | None = None, hot: np.ndarray | None = None, predicted: bool = False) -> list[Activity]:
     """Hotspot activities for the blobs of `hot` (default: the map at or above the threshold),
-    weighted by `intensity`; `predicted` ones (from a forecast) get ids "p-..." and the flag."""
+    weighted by `intensity`; `predicted` ones (from a forecast) get ids "p-..." (Activity.predicted)."""
     if hot is None:
         hot = intensity >= np.float32(cfg.hotspot_threshold)
     lab, n = ndimage.label(hot, structure=_EIGHT)
@@ -269,7 +269,7 @@ def _hotspots(firemap: FireMap, intensity: np.ndarray, budget: _Budget, cfg: Dec
         members = member_order[starts[comp] : starts[comp + 1]]
         east, north = firemap.cell_centre(rows[members], cols[members])
         ce, cn = firemap.cell_centre(r_mean[comp], c_mean[comp])
-        hid = f"{'p' if predicted else 'h'}-{r_cell[comp]}-{c_cell[comp]}"
+        hid = f"{PREDICTED_PREFIX if predicted else 'h-'}{r_cell[comp]}-{c_cell[comp]}"
         if hid in seen_ids:  # two blobs with centroids in one cell (a ring around a spot)
             seen_ids[hid] += 1
             hid = f"{hid}-{seen_ids[hid]}"
@@ -286,7 +286,6 @@ def _hotspots(firemap: FireMap, intensity: np.ndarray, budget: _Budget, cfg: Dec
                 min_group=Group.MEDIUM if medium[i] else Group.SMALL,
                 required_agents=int(req[i]),
                 points_en_m=_points(east, north, cfg.max_points),
-                predicted=predicted,
             )
         )
     return out
