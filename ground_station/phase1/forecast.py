@@ -184,15 +184,16 @@ class Forecaster:
         if not self.ready(now_s):
             return None
         slots = self._slots(now_s)
-        frames = np.stack([self._ring[i][1] for i in slots])
-        frames[-1] = firemap.intensity
-        if not (frames[-1] >= self.burning_threshold).any():
+        current = firemap.intensity
+        if not (current >= self.burning_threshold).any():
             return None
-        r0, r1, c0, c1 = self._window(frames, firemap.shape)
+        r0, r1, c0, c1 = self._window(np.stack([self._ring[slots[0]][1], current]), firemap.shape)
         h, w = r1 - r0, c1 - c0
+        # only the window is copied: a 1024 x 1024 map's T frames are 24 MB
         win = np.zeros((len(slots), h, w), np.float32)
-        part = frames[:, r0:r1, c0:c1]
-        win[:, : part.shape[1], : part.shape[2]] = part
+        for j, i in enumerate(slots):
+            part = (current if j == len(slots) - 1 else self._ring[i][1])[r0:r1, c0:c1]
+            win[j, : part.shape[0], : part.shape[1]] = part
         fuel = None
         if terrain is not None:
             east, north = firemap.cell_centre(np.arange(r0, r0 + h)[:, None], np.arange(c0, c0 + w)[None, :])
@@ -201,7 +202,7 @@ class Forecaster:
         prob_w, inten_w = self.session.run(list(OUTPUT_NAMES), {INPUT_NAME: x[None]})
         prob = np.zeros(firemap.shape, np.float32)
         inten = np.zeros(firemap.shape, np.float32)
-        ph, pw = part.shape[1], part.shape[2]
+        ph, pw = part.shape
         prob[r0 : r0 + ph, c0 : c0 + pw] = prob_w[0, :ph, :pw]
         inten[r0 : r0 + ph, c0 : c0 + pw] = inten_w[0, :ph, :pw]
         return Forecast(float(now_s), self.horizon_s, prob, inten, self.prob_threshold)
