@@ -204,7 +204,7 @@ class World:
                 raise ValueError('world hotspots = "forecast" needs forecaster_dir')
             from ground_station.phase1.forecast import Forecaster
 
-            self.forecaster = Forecaster.load(cfg.forecaster_dir)
+            self.forecaster = Forecaster.load(cfg.forecaster_dir, cell_m=self.sc.config.cell_m)
             # the forecaster's fuel channel: the same terrain layer the progression edges read
             self.terrain = self.terrain if self.terrain is not None else _scenario_terrain(self.sc)
         self.controller = controller

@@ -235,7 +235,7 @@ class Station:
         if cfg.hotspots == "forecast":
             from ground_station.phase1.forecast import Forecaster
 
-            self.forecaster = Forecaster.load(cfg.forecaster_dir)
+            self.forecaster = Forecaster.load(cfg.forecaster_dir, cell_m=cfg.map_cell_m)
         self.presence = HostPresence(cfg.agent_expiry_s)
         self.planner = PeriodicPlanner(PeriodicConfig(cfg.plan_period_s, cfg.report_fresh_s, cfg.round_timeout_s),
                                        members=self._host_members)

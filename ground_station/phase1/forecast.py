@@ -139,8 +139,14 @@ class Forecaster:
         self._ring: deque[tuple[float, np.ndarray, np.ndarray, float]] = deque(maxlen=2 * self.history + 2)
 
     @classmethod
-    def load(cls, release_dir: str | Path, threads: int = 1) -> "Forecaster":
-        manifest, graph = read_manifest(latest_version_dir(Path(release_dir)))
+    def load(cls, release_dir: str | Path, threads: int = 1, cell_m: float | None = None) -> "Forecaster":
+        """The newest valid release under `release_dir`; with `cell_m`, refused unless it was trained
+        on maps of that cell size (the network's spread speeds are in cells per frame)."""
+        vdir = latest_version_dir(Path(release_dir))
+        manifest, graph = read_manifest(vdir)
+        if cell_m is not None and abs(float(manifest["cell_m"]) - float(cell_m)) > 1e-6 * float(cell_m):
+            raise ForecasterInvalid(f"forecaster release {vdir} was trained on {manifest['cell_m']} m cells, "
+                                    f"the map has {cell_m} m cells")
         return cls(manifest, graph, threads=threads)
 
     # ------------------------------------------------------------------ history

@@ -135,6 +135,8 @@ def test_a_tampered_release_is_refused(release, tmp_path):
         Forecaster.load(bad)
     with pytest.raises(ForecasterInvalid, match="no valid version"):
         Forecaster.load(tmp_path)
+    with pytest.raises(ForecasterInvalid, match="20.0 m cells"):
+        Forecaster.load(release.path, cell_m=20.0)
 
 
 def test_verify_catches_a_graph_that_differs(release):
