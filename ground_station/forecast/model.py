@@ -5,8 +5,8 @@ Tokens: the encoder cuts each frame into 4 x 4-cell patches (120 m on the 30 m m
 describes each by a D-vector; the transformer attends over the T frames of one patch (T
 tokens, a learned time embedding each), so the graph is the same for any map size and costs
 O(H W T^2 D) -- a 1024 x 1024 map is as valid as a 96 x 96 crop. Spatial context comes from
-the encoder's receptive field (about 23 cells) and two 3 x 3 convolutions on the patch grid
-after the attention (about 16 patches more). The decoder upsamples the current frame's
+the encoder and two 3 x 3 convolutions (one dilated) on the patch grid after the attention:
+an output cell sees 21 cells (630 m) each way, which `phase1.forecast`'s window margin exceeds. The decoder upsamples the current frame's
 output and joins it with the current frame's full-resolution features, so the forecast can
 keep the cell-exact shape of what burns now. (A persistence prior -- the current map's
 logits added to the output, the net learning a correction -- was tried and dropped: a steep
