@@ -24,6 +24,10 @@ from shared.messages import (
     Assignment,
     AssignmentBatch,
     DetectorBlob,
+    HostJoin,
+    MergedDrops,
+    WaterDrops,
+    WorldAnnouncement,
     Message,
     PolicyBlob,
     ReportBatch,
@@ -224,6 +228,47 @@ def check_bounds(msg: Message) -> None:
         n = len(_batch_items(msg))
         if n > limits.MAX_BATCH_ITEMS:
             raise BadMessage(TOO_LARGE, f"{n} items in one batch (at most {limits.MAX_BATCH_ITEMS})")
+
+
+    elif isinstance(msg, (WorldAnnouncement, HostJoin, WaterDrops, MergedDrops)):
+        _check_world(msg)
+
+
+def _check_world(msg: "WorldAnnouncement | HostJoin | WaterDrops | MergedDrops") -> None:
+    """Bounds of the simulation world's lockstep messages (schema 1.9); the drop arrays' shapes
+    and values are checked where they are unpacked (`sim.lockstep.unpack_drops`)."""
+    ids = [msg.host_id] if isinstance(msg, (HostJoin, WaterDrops)) else list(getattr(msg, "hosts", []))
+    ids += list(getattr(msg, "gone", []))
+    for h in ids:
+        try:
+            check_id(h, "host id")
+        except ContractError as e:
+            raise BadMessage(BAD_ID, str(e)) from None
+    if len(ids) > 2 * limits.MAX_WORLD_HOSTS:
+        raise BadMessage(TOO_LARGE, f"{len(ids)} hosts")
+    for what in ("world_id", "digest"):
+        _text(what, getattr(msg, what, None))
+    if isinstance(msg, WorldAnnouncement):
+        sc = msg.scenario
+        _finite("world", msg.fire_dt_s, msg.episode_s, sc.cell_m, sc.fire_units, sc.wind_speed_mps, sc.wind_to_deg,
+                sc.base_moisture, sc.staging_ring_m)
+        if (msg.fire_dt_s <= 0 or msg.steps < 0 or msg.iterations < 1 or msg.digest_every < 1
+                or not 1 <= sc.grid_cells <= 8192 or sc.cell_m <= 0 or sc.hotspots < 0):
+            raise BadMessage(BAD_VALUE, "world announcement out of range")
+        _text("fire_model", sc.fire_model)
+    elif isinstance(msg, HostJoin):
+        if msg.agents < 0:
+            raise BadMessage(BAD_VALUE, f"agents {msg.agents}")
+    elif isinstance(msg, (WaterDrops, MergedDrops)):
+        if msg.step < 0:
+            raise BadMessage(BAD_VALUE, f"step {msg.step}")
+        arrays = [msg.pos_en_m, msg.litres] + ([msg.agent_index] if isinstance(msg, WaterDrops) else [])
+        for a in arrays:
+            if _cells(a) > 2 * limits.MAX_WATER_DROPS:
+                raise BadMessage(TOO_LARGE, f"drop array {a.shape}")
+        if isinstance(msg, MergedDrops):
+            if len(msg.counts) != len(msg.hosts) or any(c < 0 for c in msg.counts):
+                raise BadMessage(BAD_VALUE, "merged drops: counts do not match hosts")
 
 
 def _batch_items(msg: ReportBatch | StatusBatch | AssignmentBatch) -> list:

@@ -139,11 +139,50 @@ ALL_STATION_STATUS = f"{ROOT}/station/*/status"
 
 # --- simulation ground truth (never readable with station credentials) --------------------
 def sim_truth(name: str) -> str:
-    return f"{ROOT}/sim/{check_id(name, 'sim topic')}"
+    """A ground-truth topic of the simulation world (only the world writes it, swarm hosts read it)."""
+    return f"{ROOT}/sim/world/truth/{check_id(name, 'sim topic')}"
 
 
 SIM_TREE = f"{ROOT}/sim/**"
 """Everything the simulator publishes (only simulator credentials may write or read it)."""
+
+QOS_SIM_STEP = QoS(reliable_block=True, priority="DATA_HIGH", express=True)
+"""A lockstep fire step's drops: every replica waits on them, so they go out at once (express)."""
+
+# One fire, many hosts (schema 1.9, issue 10 item 4): the world authority's and the hosts' keys.
+SIM_WORLD_TREE = f"{ROOT}/sim/world/**"
+SIM_WORLD_ANNOUNCE = f"{ROOT}/sim/world/announce"
+"""The world's `WorldAnnouncement` (scenario, run length, hosts joined, started)."""
+SIM_WORLD_DROPS = f"{ROOT}/sim/world/drops"
+"""The world's `MergedDrops`, one per fire step."""
+SIM_WORLD_ALIVE = f"{ROOT}/sim/world/alive"
+"""The world's liveliness token: a host whose world is gone stops at once instead of waiting."""
+
+
+def sim_host_tree(host_id: str) -> str:
+    return f"{ROOT}/sim/host/{check_id(host_id, 'host id')}/**"
+
+
+def sim_host_join(host_id: str) -> str:
+    """A host's `HostJoin`."""
+    return f"{ROOT}/sim/host/{check_id(host_id, 'host id')}/join"
+
+
+def sim_host_drops(host_id: str) -> str:
+    """A host's `WaterDrops`, one per fire step."""
+    return f"{ROOT}/sim/host/{check_id(host_id, 'host id')}/drops"
+
+
+def sim_host_alive(host_id: str) -> str:
+    """A host's liveliness token towards the world (the world gives up on it when it goes)."""
+    return f"{ROOT}/sim/host/{check_id(host_id, 'host id')}/alive"
+
+
+ALL_SIM_HOST_JOIN = f"{ROOT}/sim/host/*/join"
+ALL_SIM_HOST_DROPS = f"{ROOT}/sim/host/*/drops"
+ALL_SIM_HOST_ALIVE = f"{ROOT}/sim/host/*/alive"
+SIM_HOST_ID_CHUNK = 4
+"""Index of the host id in `sim/host/{id}/...`: firefleet/v1/sim/host/{id}."""
 
 
 # --- subtrees, for access control (deploy/zenoh, shared.zenoh_acl) ------------------------

@@ -46,6 +46,13 @@ MAX_BATCH_ITEMS = 4096
 agents splits its round into several batches (`shared.batch.chunks`). One batch is one
 Zenoh put: 3000 reports in one took ~0.6 ms against ~0.6 s as singles (issue 10)."""
 
+MAX_WATER_DROPS = 65_536
+"""Drops in one host's `WaterDrops` or the world's `MergedDrops` for one fire step (schema 1.9):
+at most one per spraying vehicle, so 16 hosts of 4096 drones."""
+
+MAX_WORLD_HOSTS = 64
+"""Swarm hosts one simulation world takes (`sim.world_server`)."""
+
 MAX_PAYLOAD_BYTES: dict[str, int] = {
     "report": 256 * 1024,
     "trajectory": 4 * 1024 * 1024,
@@ -60,6 +67,10 @@ MAX_PAYLOAD_BYTES: dict[str, int] = {
     "report_batch": 32 * 1024 * 1024,
     "status_batch": 8 * 1024 * 1024,
     "assignment_batch": 32 * 1024 * 1024,
+    "world_announcement": 64 * 1024,
+    "host_join": 4 * 1024,
+    "water_drops": 4 * 1024 * 1024,
+    "merged_drops": 4 * 1024 * 1024,
 }
 """Encoded bytes per message kind (the `kind` tag), checked before any decoding."""
 

@@ -337,9 +337,94 @@ class AssignmentBatch(_Msg, frozen=True, tag="assignment_batch"):
     signature: str = ""
 
 
+# --- one fire, many hosts (schema 1.9, issue 10 item 4): the simulation world's lockstep ---------
+class WorldScenario(msgspec.Struct, frozen=True, gc=False):
+    """The scenario every replica builds (`sim.scenario.ScenarioConfig`'s fields): the same
+    config and seed give the same fire, bit for bit, on every host of one build."""
+
+    seed: int
+    grid_cells: int
+    cell_m: float
+    fire_units: float
+    hotspots: int
+    wind_speed_mps: float
+    wind_to_deg: float
+    base_moisture: float
+    staging_ring_m: float
+    fire_model: str
+
+
+class WorldAnnouncement(_Msg, frozen=True, tag="world_announcement"):
+    """The simulation world (`firefleet sim world`, `sim.world_server`) on `keys.SIM_WORLD_ANNOUNCE`:
+    the scenario, the fire step and the run's length, the hosts joined so far; `started` once
+    the lockstep has begun with exactly `hosts` (a host not listed then cannot join)."""
+
+    world_id: str
+    """This world process's run (random at start): drops of another run are refused."""
+    scenario: WorldScenario
+    fire_dt_s: float
+    steps: int
+    """Fire steps of the whole run (iterations x episode_s / fire_dt_s)."""
+    iterations: int
+    episode_s: float
+    digest_every: int
+    """Steps between replica digests (a report round): at steps k with k % digest_every == 0."""
+    hosts: list[str]
+    started: bool = False
+    realtime: bool = False
+    """The world paces its steps to wall time (a real drone flies in the run)."""
+
+
+class HostJoin(_Msg, frozen=True, tag="host_join"):
+    """A swarm host (or a real drone's host) asks to join, on `keys.sim_host_join(host_id)`."""
+
+    host_id: str
+    agents: int
+
+
+class WaterDrops(_Msg, frozen=True, tag="water_drops"):
+    """One host's water for fire step `step`, on `keys.sim_host_drops(host_id)`: where each of
+    its spraying vehicles was at the end of the tick and the litres it let go (what
+    `sim.threat_reward.fly_and_spray` drops on the fire in a single-host run). Sent every step,
+    empty when nobody sprayed: it is also the host's "I am at step k"."""
+
+    host_id: str
+    world_id: str
+    step: int
+    agent_index: Array
+    """int32[n]: the host's vehicle index of each drop, ascending (the canonical order)."""
+    pos_en_m: Array
+    """float64[n, 2]: east, north."""
+    litres: Array
+    """float64[n], > 0."""
+    digest: str = ""
+    """At a digest step: `sim.lockstep.fire_digest` of this host's replica before the step."""
+
+
+class MergedDrops(_Msg, frozen=True, tag="merged_drops"):
+    """The world's merge of every host's drops for fire step `step` on `keys.SIM_WORLD_DROPS`:
+    hosts in sorted order, each host's drops in its own order; every replica (the world's own
+    included) applies exactly these, then steps its fire."""
+
+    world_id: str
+    step: int
+    hosts: list[str]
+    """The hosts whose drops are in, sorted; `counts[i]` drops of `hosts[i]` follow in order."""
+    counts: list[int]
+    pos_en_m: Array
+    litres: Array
+    digest: str = ""
+    """At a digest step: the world's own replica digest before the step."""
+    gone: list[str] = []
+    """Hosts the world has given up on (vanished or silent past its host timeout), cumulative."""
+    final: bool = False
+    """The run's last step."""
+
+
 Message = (
     SensorReport | Assignment | TrajectoryBatch | PolicyAnnouncement | PolicyBlob | AgentStatus | AgentCommand | StationStatus
-    | DetectorAnnouncement | DetectorBlob | ReportBatch | StatusBatch | AssignmentBatch
+    | DetectorAnnouncement | DetectorBlob | ReportBatch | StatusBatch | AssignmentBatch | WorldAnnouncement | HostJoin
+    | WaterDrops | MergedDrops
 )
 
 MESSAGE_TYPES: tuple[type, ...] = (
@@ -356,6 +441,10 @@ MESSAGE_TYPES: tuple[type, ...] = (
     ReportBatch,
     StatusBatch,
     AssignmentBatch,
+    WorldAnnouncement,
+    HostJoin,
+    WaterDrops,
+    MergedDrops,
 )
 
 BATCH_SINCE: tuple[int, int] = (1, 8)

@@ -14,6 +14,11 @@ from shared.messages import (
     AgentStatus,
     Assignment,
     AssignmentBatch,
+    HostJoin,
+    MergedDrops,
+    WaterDrops,
+    WorldAnnouncement,
+    WorldScenario,
     CommandKind,
     Detection,
     DetectorAnnouncement,
@@ -98,6 +103,19 @@ def example_messages() -> dict[str, object]:
                                               assignments=[out["assignment"],
                                                            msgspec.structs.replace(out["assignment"], agent_id="sw1-00002",
                                                                                    activities=[])])
+    scenario = WorldScenario(seed=1, grid_cells=200, cell_m=30.0, fire_units=1.0, hotspots=10, wind_speed_mps=3.0,
+                             wind_to_deg=45.0, base_moisture=0.08, staging_ring_m=250.0, fire_model="grid")
+    out["world_announcement"] = WorldAnnouncement(**header("world", 1, 0.0), world_id="5eed", scenario=scenario,
+                                                  fire_dt_s=1.0, steps=300, iterations=1, episode_s=300.0,
+                                                  digest_every=15, hosts=["ha", "hb"], started=True)
+    out["host_join"] = HostJoin(**header("ha", 1, 0.0), host_id="ha", agents=150)
+    drops_xy = pack_array(np.array([[3000.0, 2990.0], [3010.5, 3100.0]]))
+    drops_l = pack_array(np.array([2.5, 20.0]))
+    out["water_drops"] = WaterDrops(**header("ha", 2, 15.0), host_id="ha", world_id="5eed", step=15,
+                                    agent_index=pack_array(np.array([3, 7], np.int32)), pos_en_m=drops_xy,
+                                    litres=drops_l, digest="00ff")
+    out["merged_drops"] = MergedDrops(**header("world", 2, 15.0), world_id="5eed", step=15, hosts=["ha", "hb"],
+                                      counts=[2, 0], pos_en_m=drops_xy, litres=drops_l, digest="00ff")
     assert {type(m) for m in out.values()} == set(MESSAGE_TYPES), "every message kind needs an example"
     return out
 

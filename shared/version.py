@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-SCHEMA_VERSION: tuple[int, int] = (1, 8)
+SCHEMA_VERSION: tuple[int, int] = (1, 9)
 """1.1 added AgentCommand (operator HOLD/RTL/LAND/RESUME); 1.2 added DetectorAnnouncement and
 DetectorBlob (the onboard fire detector shipped like policies); 1.3 appended `signature` (the
 station's Ed25519 signature) to Assignment, AgentCommand, PolicyAnnouncement,
@@ -17,7 +17,9 @@ agent: one liveliness token per swarm host or drone, `keys.host_alive`; issue 10
 StationStatus (planning on the station's clock, issue 10 item 3); 1.8 added ReportBatch,
 StatusBatch and AssignmentBatch (a host that speaks for many agents sends one message per
 report round and gets one signed batch of assignments back, on `host/{id}/...` keys; a drone
-keeps the single kinds; issue 10 item 2)."""
+keeps the single kinds; issue 10 item 2); 1.9 added WorldAnnouncement, HostJoin, WaterDrops and
+MergedDrops on `sim/...` keys (one fire, many hosts: the simulation world's lockstep replicas,
+issue 10 item 4; simulator traffic only, never a station's or a drone's)."""
 """(major, minor) of the wire messages; the major is also the `v1` in every key."""
 
 OBS_LAYOUT_VERSION = 1

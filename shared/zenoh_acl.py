@@ -10,7 +10,8 @@ Who may do what (`default_permission: deny`; everything not listed is refused by
 | subject | writes | reads |
 | --- | --- | --- |
 | agent `{id}` | `agent/{id}/report`, `/status`, `/trajectory/**`, its host token `host/{id}/alive` | its own `assignment` and `command`, `policy/**`, `detector/**`, `station/*/status`, station tokens |
-| swarm host (simulator) `{prefix}` | the same for every `agent/{prefix}$*/...`, one host token `host/{prefix}/alive`, its batches `host/{prefix}/reports` and `/statuses`, plus `sim/**` | the same for its agents, its `host/{prefix}/assignments`, plus `sim/**` |
+| swarm host (simulator) `{prefix}` | the same for every `agent/{prefix}$*/...`, one host token `host/{prefix}/alive`, its batches `host/{prefix}/reports` and `/statuses`, plus its own `sim/host/{prefix}/**` (join, water drops; token `sim/host/{prefix}/alive`) | the same for its agents, its `host/{prefix}/assignments`, plus the world's `sim/world/**` and its token |
+| simulation world `{wid}` (schema 1.9) | `sim/world/**` (announcement, merged drops, ground truth), its token `sim/world/alive` | every host's `sim/host/*/join` and `/drops`, their `sim/host/*/alive` tokens; nothing of the agent, host, policy or station trees |
 | station `{sid}` | `agent/*/assignment`, `host/*/assignments`, `agent/*/command`, `agent/*/report` (the radio bridge), `policy/**`, `detector/**`, `station/{sid}/**` | `agent/**`, `station/**`, `host/*/reports`, `host/*/statuses`, host tokens `host/**`; never `sim/**` |
 
 Presence is one liveliness token per host process (issue 10): a drone's is `host/{its id}/alive`,
@@ -45,16 +46,17 @@ class Principal:
     """One Zenoh identity: a user name (and optionally a certificate CN) with its role."""
 
     role: str
-    """agent | swarm | station"""
+    """agent | swarm | station | world"""
     name: str
-    """agent id (agent), id prefix (swarm) or station id (station)."""
+    """agent id (agent), id prefix (swarm), station id (station) or the world's id (world; the
+    world's messages name `sim.world_server.WORLD_SENDER` as their sender)."""
     user: str = ""
     """Zenoh user name; default `name`."""
     cert_common_name: str = ""
     """If set, the subject also requires this client-certificate CN (mTLS)."""
 
     def __post_init__(self) -> None:
-        if self.role not in ("agent", "swarm", "station"):
+        if self.role not in ("agent", "swarm", "station", "world"):
             raise ValueError(f"unknown role {self.role!r}")
         check_id(self.name, f"{self.role} name")
 
@@ -79,17 +81,36 @@ def _agent_rules(p: Principal) -> list[dict[str, Any]]:
         own_out += [keys.host_reports(p.name), keys.host_statuses(p.name)]
         own_in += [keys.host_assignments(p.name)]
     shared_in = [keys.POLICY_TREE, keys.DETECTOR_TREE, keys.ALL_STATION_STATUS]
-    sim = [keys.SIM_TREE] if p.role == "swarm" else []
+    # A swarm host is the simulator's other side (schema 1.9): it writes only its own sim keys and
+    # reads only the world's, so no host can forge the world's merge or another host's water.
+    sim_out = [keys.sim_host_tree(p.name)] if p.role == "swarm" else []
+    sim_in = [keys.SIM_WORLD_TREE] if p.role == "swarm" else []
+    tokens = [keys.host_alive(p.name)] + ([keys.sim_host_alive(p.name)] if p.role == "swarm" else [])
+    watched = [keys.ALL_STATION_ALIVE] + ([keys.SIM_WORLD_ALIVE] if p.role == "swarm" else [])
     i = p.ident
     return [
-        _rule(f"{i}-put", ["put"], "ingress", own_out + sim),
-        _rule(f"{i}-token", ["liveliness_token"], "ingress", [keys.host_alive(p.name)]),
-        _rule(f"{i}-sub", _SUBSCRIBE, "ingress", own_in + shared_in + sim),
+        _rule(f"{i}-put", ["put"], "ingress", own_out + sim_out),
+        _rule(f"{i}-token", ["liveliness_token"], "ingress", tokens),
+        _rule(f"{i}-sub", _SUBSCRIBE, "ingress", own_in + shared_in + sim_in),
         _rule(f"{i}-query", ["query"], "ingress", shared_in),
-        _rule(f"{i}-watch", _LIVELINESS_WATCH, "ingress", [keys.ALL_STATION_ALIVE]),
-        _rule(f"{i}-recv", ["put"], "egress", own_in + shared_in + sim),
+        _rule(f"{i}-watch", _LIVELINESS_WATCH, "ingress", watched),
+        _rule(f"{i}-recv", ["put"], "egress", own_in + shared_in + sim_in),
         _rule(f"{i}-replies", ["reply"], "egress", shared_in),
-        _rule(f"{i}-tokens", ["liveliness_token"], "egress", [keys.ALL_STATION_ALIVE]),
+        _rule(f"{i}-tokens", ["liveliness_token"], "egress", watched),
+    ]
+
+
+def _world_rules(p: Principal) -> list[dict[str, Any]]:
+    """The simulation world (schema 1.9): its own `sim/world/**`, every host's join and drops."""
+    hosts_in = [keys.ALL_SIM_HOST_JOIN, keys.ALL_SIM_HOST_DROPS]
+    i = p.ident
+    return [
+        _rule(f"{i}-put", ["put"], "ingress", [keys.SIM_WORLD_TREE]),
+        _rule(f"{i}-token", ["liveliness_token"], "ingress", [keys.SIM_WORLD_ALIVE]),
+        _rule(f"{i}-sub", _SUBSCRIBE, "ingress", hosts_in),
+        _rule(f"{i}-watch", _LIVELINESS_WATCH, "ingress", [keys.ALL_SIM_HOST_ALIVE]),
+        _rule(f"{i}-recv", ["put"], "egress", hosts_in),
+        _rule(f"{i}-tokens", ["liveliness_token"], "egress", [keys.ALL_SIM_HOST_ALIVE]),
     ]
 
 
@@ -123,7 +144,8 @@ def access_control(principals: list[Principal]) -> dict[str, Any]:
         if p.ident in seen:
             raise ValueError(f"{p.role} {p.name!r} given twice")
         seen.add(p.ident)
-        mine = _station_rules(p) if p.role == "station" else _agent_rules(p)
+        mine = (_station_rules(p) if p.role == "station" else _world_rules(p) if p.role == "world"
+                else _agent_rules(p))
         rules += mine
         subject: dict[str, Any] = {"id": p.ident, "usernames": [p.username]}
         if p.cert_common_name:
@@ -205,10 +227,11 @@ class Example:
     station: str = "gs1"
     agents: list[str] = field(default_factory=lambda: ["d1", "d2"])
     swarms: list[str] = field(default_factory=lambda: ["sw1"])
+    worlds: list[str] = field(default_factory=lambda: ["world"])
 
     def principals(self) -> list[Principal]:
         return ([Principal("station", self.station)] + [Principal("agent", a) for a in self.agents]
-                + [Principal("swarm", s) for s in self.swarms])
+                + [Principal("swarm", s) for s in self.swarms] + [Principal("world", w) for w in self.worlds])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -220,6 +243,7 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--station", action="append", default=[], help="station id (user name = id; repeatable)")
     r.add_argument("--agent", action="append", default=[], help="agent id (user name = id; repeatable)")
     r.add_argument("--swarm", action="append", default=[], help="swarm host id prefix (user name = prefix; repeatable)")
+    r.add_argument("--world", action="append", default=[], help="simulation world id (user name = id; repeatable)")
     r.add_argument("--listen", action="append", default=None, help="endpoint (default tls/0.0.0.0:7447)")
     r.add_argument("--certs", default="/etc/firefleet/zenoh", help="directory of make-certs.sh output")
     r.add_argument("--passwords", default="/etc/firefleet/zenoh/passwords.txt", help="user:password file")
@@ -236,7 +260,7 @@ def main(argv: list[str] | None = None) -> int:
     if a.what == "router":
         tls = TlsFiles(a.certs, a.mtls)
         ps = ([Principal("station", s) for s in a.station] + [Principal("agent", x) for x in a.agent]
-              + [Principal("swarm", s) for s in a.swarm])
+              + [Principal("swarm", s) for s in a.swarm] + [Principal("world", w) for w in a.world])
         if a.cn:
             ps = [Principal(p.role, p.name, cert_common_name=p.username) for p in ps]
         cfg = router_config(ps, a.listen or ["tls/0.0.0.0:7447"], tls, a.passwords)

@@ -17,7 +17,9 @@ from shared.ids import check_id
 from shared.signing import StationTrust
 from shared.transport import TransportConfig, ZenohTransport
 from sim.scenario import ScenarioConfig, build_scenario
+from sim.lockstep import scenario_config
 from sim.swarm import SwarmConfig, SwarmHost
+from sim.world_link import WorldLink, WorldLost
 
 DEFAULT_STATION_PUB = "runs/bank/keys/station.pub"
 
@@ -59,6 +61,18 @@ def transport_config_from_args(args: argparse.Namespace) -> TransportConfig:
                            config_file=str(args.zenoh_config) if args.zenoh_config else None)
 
 
+def _join_world(t: ZenohTransport, scfg: SwarmConfig, timeout_s: float):
+    """Join the simulation world on `t`; (the link, the world's scenario), the swarm config set to
+    the world's run (iterations, episode length, fire step)."""
+    link = WorldLink(t, scfg.id_prefix, scfg.agents, join_timeout_s=timeout_s,
+                     world_timeout_s=max(900.0, scfg.training_timeout_s + 300.0))
+    ann = link.join()
+    scfg.iterations, scfg.episode_s, scfg.fire_dt_s = ann.iterations, ann.episode_s, ann.fire_dt_s
+    if scfg.reward == "threat" and ann.scenario.fire_model != "grid":
+        raise ValueError("--reward threat needs the grid fire; the world runs the rothermel one")
+    return link, build_scenario(scenario_config(ann.scenario))
+
+
 def main(argv: list[str] | None = None, prog: str = "firefleet swarm") -> int:
     p = OneLineParser(prog=prog, description=(
         "Run a swarm of virtual drones against a running ground station. Each drone is the real "
@@ -75,6 +89,12 @@ def main(argv: list[str] | None = None, prog: str = "firefleet swarm") -> int:
                    help="the station's Ed25519 public key, 64 hex characters or a station.pub file; the agents "
                         f"accept only what it signed (default {DEFAULT_STATION_PUB}, where `firefleet ground` "
                         "with the default bank keeps it)")
+    p.add_argument("--world", action="store_true",
+                   help="fly over the simulation world's fire (`firefleet sim world` on the same router): the scenario, "
+                        "--iterations and --episode-s come from the world and the scenario flags are ignored; this host's "
+                        "fire is a lockstep replica of the world's (docs/multi-host.md)")
+    p.add_argument("--world-timeout-s", type=positive_float, default=120.0,
+                   help="with --world: give up if no world starts with this host within this many seconds (default 120)")
     p.add_argument("--station-timeout-s", type=positive_float, default=30.0,
                    help="give up if no ground station answers within this many seconds (default 30)")
     p.add_argument("--log-level", default="WARNING", type=str.upper, choices=LOG_LEVELS, help="logging level (default WARNING)")
@@ -89,7 +109,7 @@ def main(argv: list[str] | None = None, prog: str = "firefleet swarm") -> int:
                 raise ConfigError(f"--station-public-key: {DEFAULT_STATION_PUB} not found; give the station's station.pub "
                                   "(written by `firefleet ground keygen`, or under BANK/keys/ at the station's first start)") from None
             raise ConfigError(f"--station-public-key: {e}") from None
-        scenario = scenario_from_args(args)
+        scenario = None if args.world else scenario_from_args(args)
     except ConfigError as e:
         return fail(prog, e)
     except ContractError as e:
@@ -103,11 +123,17 @@ def main(argv: list[str] | None = None, prog: str = "firefleet swarm") -> int:
     except TransportError as e:
         return fail(prog, e)
     with t:
+        world = None
         try:
+            if args.world:
+                world, scenario = _join_world(t, scfg, args.world_timeout_s)
             res = SwarmHost(scenario, scfg, t,
-                            progress=lambda label, f: print(f"\r{label}: {100 * f:5.1f} %", end="", file=sys.stderr)).run()
-        except TimeoutError as e:
+                            progress=lambda label, f: print(f"\r{label}: {100 * f:5.1f} %", end="", file=sys.stderr),
+                            world=world).run()
+        except (TimeoutError, WorldLost) as e:
             return fail(prog, f"{e} (connect {', '.join(tcfg.connect)})", code=1)
+        except (ValueError, ContractError) as e:
+            return fail(prog, f"the world's scenario: {e}", code=1)
     print(file=sys.stderr)
     print(json.dumps(res.__dict__, indent=2))
     return 0

@@ -11,6 +11,11 @@ Crash and restart (docs/reliability.md): episodes are numbered from the station'
 waiting for training, a new station incarnation (`boot_id`) gets the agents' unacknowledged
 uploads re-sent by the link and a fresh `training_timeout_s`; an episode the station marks
 lost counts as done.
+
+One fire, many hosts (issue 10 item 4): given a `sim.world_link.WorldLink`, the host's fire is a
+replica of the simulation world's (`sim.world_server`): every fire step its drones' water goes to
+the world and the world's merge of every host's water is what lands on the replica before it
+steps. Without one (the default) the host owns its fire, exactly as before.
 """
 
 from __future__ import annotations
@@ -37,8 +42,10 @@ from shared.transport import ZenohTransport
 from shared.units import REPORT_PERIOD_S, m2_to_fire_units
 from sim.scenario import Scenario
 from sim.sensors import SimulatedEnvironmentSensor, SimulatedFireSensor
+from sim.lockstep import Drops
 from sim.threat_reward import ThreatReward, fly_and_spray
 from sim.timeline import Timeline, returns_by_policy
+from sim.world_link import WorldLink
 
 log = logging.getLogger(__name__)
 
@@ -96,8 +103,18 @@ Progress = Callable[[str, float], None]
 
 class SwarmHost:
     def __init__(self, scenario: Scenario, cfg: SwarmConfig, transport: ZenohTransport,
-                 progress: Progress | None = None) -> None:
+                 progress: Progress | None = None, world: WorldLink | None = None) -> None:
         self.sc = scenario
+        self.world = world
+        """The simulation world this host's fire replicates (None: the host owns its fire)."""
+        if world is not None:
+            ann = world.announcement
+            if ann is None or not ann.started:
+                raise ValueError("join the simulation world (WorldLink.join) before building its swarm host")
+            steps = int(round(cfg.episode_s / cfg.fire_dt_s)) * cfg.iterations
+            if abs(ann.fire_dt_s - cfg.fire_dt_s) > 1e-9 or steps != ann.steps:
+                raise ValueError(f"swarm host: {cfg.iterations} x {cfg.episode_s} s at {cfg.fire_dt_s} s steps does not "
+                                 f"match the world's {ann.steps} steps of {ann.fire_dt_s} s")
         self.cfg = cfg
         self.t = transport
         self.progress = progress or (lambda label, frac: None)
@@ -221,6 +238,20 @@ class SwarmHost:
     def _sample(self, now_s: float, result: SwarmResult) -> None:
         result.timeline.sample(now_s, self.sc.fire, result.water_used_l, self.runtime.activity_id, self.store.versions())
 
+    def _world_step(self, step: int, now: float, decide: bool, result: SwarmResult) -> None:
+        """`fly_and_spray` + `fire.step` of a world's replica: our water goes to the world, the
+        world's merge of every host's water lands on the replica (sim.lockstep)."""
+        assert self.world is not None
+        own = Drops.empty()
+        if self.link is not None:
+            if decide:
+                self.runtime.decide(now)
+            sprayed = self.vehicles.step(self.cfg.fire_dt_s)
+            own = Drops.of_vehicles(self.vehicles.pos_en, sprayed)
+            result.water_used_l += float(sprayed.sum())
+        self.world.step(step, self.sc.fire, own, self.credit, self.cfg.agents,
+                        poll=self.link.poll if self.link is not None else None)
+
     # -- the run ---------------------------------------------------------------------------------
     def run(self) -> SwarmResult:
         cfg, fire = self.cfg, self.sc.fire
@@ -239,12 +270,15 @@ class SwarmHost:
                     self._report_round(now, result)
                 if k % report_every == 0:
                     self._sample(now, result)
-                if self.link is not None:
-                    if k % decide_every == 0:
-                        self.runtime.decide(now)
-                    sprayed = fly_and_spray(self.vehicles, fire, cfg.fire_dt_s, self.credit)
-                    result.water_used_l += float(sprayed.sum())
-                fire.step(cfg.fire_dt_s)
+                if self.world is not None:
+                    self._world_step(it * steps_per_episode + k, now, k % decide_every == 0, result)
+                else:
+                    if self.link is not None:
+                        if k % decide_every == 0:
+                            self.runtime.decide(now)
+                        sprayed = fly_and_spray(self.vehicles, fire, cfg.fire_dt_s, self.credit)
+                        result.water_used_l += float(sprayed.sum())
+                    fire.step(cfg.fire_dt_s)
                 self.clock.advance(cfg.fire_dt_s)
                 done = it * steps_per_episode + k + 1
                 if done % 30 == 0:

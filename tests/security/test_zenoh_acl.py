@@ -22,9 +22,9 @@ from shared.zenoh_acl import Example, client_config, render, router_config, TlsF
 
 ROOT = Path(__file__).resolve().parents[2]
 DEPLOY = ROOT / "deploy" / "zenoh"
-PASSWORDS = {"gs1": "pw-gs1", "d1": "pw-d1", "d2": "pw-d2", "sw1": "pw-sw1"}
+PASSWORDS = {"gs1": "pw-gs1", "d1": "pw-d1", "d2": "pw-d2", "sw1": "pw-sw1", "world": "pw-world"}
 CLIENT_FILE = {"gs1": "station-client.json5", "d1": "agent-client.json5", "d2": "agent-client.json5",
-               "sw1": "swarm-client.json5"}
+               "sw1": "swarm-client.json5", "world": "world-client.json5"}
 SETTLE_S = 0.3
 WAIT_S = 5.0
 pytestmark = pytest.mark.timeout(120)
@@ -93,12 +93,14 @@ class Net:
     sw: ZenohTransport
     sw_b: ZenohTransport
     """A second session with the swarm host's credentials (the simulator's other side)."""
+    world: ZenohTransport
+    """The simulation world (schema 1.9)."""
 
 
 @pytest.fixture(scope="module")
 def net(certs: Path) -> Iterator[Net]:
     router, ep = _router(certs)
-    ts = [_client(certs, ep, u) for u in ("gs1", "d1", "d2", "sw1", "sw1")]
+    ts = [_client(certs, ep, u) for u in ("gs1", "d1", "d2", "sw1", "sw1", "world")]
     try:
         yield Net(*ts)
     finally:
@@ -113,7 +115,8 @@ def test_committed_configs_are_what_the_generator_writes() -> None:
     ex = Example()
     assert router["access_control"] == access_control(ex.principals())
     assert router == router_config(ex.principals(), ["tls/0.0.0.0:7447"], TlsFiles())
-    for user, name in (("gs1", "station-client.json5"), ("d1", "agent-client.json5"), ("sw1", "swarm-client.json5")):
+    for user, name in (("gs1", "station-client.json5"), ("d1", "agent-client.json5"), ("sw1", "swarm-client.json5"),
+                       ("world", "world-client.json5")):
         got = json.loads(_strip_comments((DEPLOY / name).read_text()))
         assert got == client_config(user, f"CHANGE-ME-{user}", ["tls/router.local:7447"], TlsFiles())
     assert render(router, "x").startswith("//")
@@ -234,18 +237,50 @@ def test_presence_tokens(net: Net) -> None:
 
 
 def test_only_the_simulator_writes_and_reads_sim(net: Net) -> None:
-    truth = net.sw_b.inbox(keys.SIM_TREE)
+    """Schema 1.9: only the world writes `sim/world/**` (its merge, its ground truth), which the swarm
+    host reads; a swarm host writes only its own `sim/host/{prefix}/**`, which the world reads; the
+    station and the agents neither write nor read any of it."""
+    truth = net.sw_b.inbox(keys.SIM_WORLD_TREE)
     station_snoop = net.gs.inbox(keys.SIM_TREE)
+    world_in = net.world.inbox(keys.ALL_SIM_HOST_DROPS)
     time.sleep(SETTLE_S)
-    net.gs.put(keys.sim_truth("fire"), b"station", keys.QOS_STATUS)
-    net.d1.put(keys.sim_truth("fire"), b"agent", keys.QOS_STATUS)
-    net.sw.put(keys.sim_truth("fire"), b"sim", keys.QOS_STATUS)
+    for who, t in (("station", net.gs), ("agent", net.d1), ("swarm", net.sw)):
+        t.put(keys.sim_truth("fire"), who.encode(), keys.QOS_STATUS)
+        t.put(keys.SIM_WORLD_DROPS, who.encode(), keys.QOS_SIM_STEP)   # forging the world's merge
+    net.world.put(keys.sim_truth("fire"), b"world", keys.QOS_STATUS)
+    net.world.put(keys.SIM_WORLD_DROPS, b"world", keys.QOS_SIM_STEP)
+    net.d1.put(keys.sim_host_drops("sw1"), b"agent", keys.QOS_SIM_STEP)  # an agent posing as the host
+    net.sw.put(keys.sim_host_drops("d1"), b"other", keys.QOS_SIM_STEP)   # another host's key
+    net.sw.put(keys.sim_host_drops("sw1"), b"own", keys.QOS_SIM_STEP)
     got: list[bytes] = []
-    assert wait_for(lambda: got.extend(p for _, p in truth.drain()) or got == [b"sim"])
+    assert wait_for(lambda: got.extend(p for _, p in truth.drain()) or len(got) >= 2)
+    w_got: list[bytes] = []
+    assert wait_for(lambda: w_got.extend(p for _, p in world_in.drain()) or w_got == [b"own"])
     time.sleep(SETTLE_S)
     got += [p for _, p in truth.drain()]
-    assert got == [b"sim"]
-    assert [p for _, p in station_snoop.drain()] == [b"station"]  # its own put, delivered in-session
+    w_got += [p for _, p in world_in.drain()]
+    assert got == [b"world", b"world"] and w_got == [b"own"]
+    # the station's own puts are delivered in-session (refused by the router); nothing from outside
+    assert sorted(p for _, p in station_snoop.drain()) == [b"station", b"station"]
+
+
+def test_world_and_host_tokens_only_under_their_own_keys(net: Net) -> None:
+    """The world watches the hosts' `sim/host/*/alive` (and gives up on one whose token goes); a host
+    watches `sim/world/alive`. Nobody else can declare either."""
+    world_sees: list[tuple[str, bool]] = []
+    host_sees: list[tuple[str, bool]] = []
+    net.world.watch_alive(keys.ALL_SIM_HOST_ALIVE, lambda k, a: world_sees.append((k, a)))
+    net.sw_b.watch_alive(keys.SIM_WORLD_ALIVE, lambda k, a: host_sees.append((k, a)))
+    time.sleep(SETTLE_S)
+    net.d1.declare_alive(keys.sim_host_alive("d1"))      # an agent is no sim host
+    net.sw.declare_alive(keys.sim_host_alive("sw2"))     # another host's token
+    net.gs.declare_alive(keys.SIM_WORLD_ALIVE)           # the station posing as the world
+    net.sw.declare_alive(keys.sim_host_alive("sw1"))     # allowed (control)
+    net.world.declare_alive(keys.SIM_WORLD_ALIVE)
+    assert wait_for(lambda: (keys.sim_host_alive("sw1"), True) in world_sees and (keys.SIM_WORLD_ALIVE, True) in host_sees)
+    time.sleep(SETTLE_S)
+    assert {k for k, _ in world_sees} == {keys.sim_host_alive("sw1")}
+    assert host_sees.count((keys.SIM_WORLD_ALIVE, True)) == 1
 
 
 def test_credentials_are_required(certs: Path, net: Net) -> None:

@@ -1,0 +1,234 @@
+"""One fire, many hosts (issue 10 item 4), over a real Zenoh router on 127.0.0.1: a simulation world
+(`sim.world_server`) and swarm hosts (`sim.world_link`, `sim.swarm.SwarmHost`) as clients of it.
+Replicas must stay bit-identical (digests every round, the arrays at the end), water one host drops
+must land on every other host's replica, a vanished host must not stop the others, and a whole run
+with a station and two swarm hosts must fly both hosts' agents over the same fire."""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+from collections.abc import Callable, Iterator
+
+import numpy as np
+import pytest
+
+from firefleet.router import router_config
+from shared.transport import TransportConfig, ZenohTransport, free_tcp_port
+from sim.lockstep import Drops, fire_digest, scenario_config
+from sim.scenario import ScenarioConfig, build_scenario
+from sim.sensors import SimulatedFireSensor
+from sim.swarm import SwarmConfig, SwarmHost, SwarmResult
+from sim.world_link import WorldLink, WorldLost
+from sim.world_server import WorldResult, WorldServer, WorldServerConfig
+
+pytestmark = pytest.mark.timeout(180)
+
+SCENARIO = ScenarioConfig(seed=5, grid_cells=60, fire_units=0.2, hotspots=3)
+
+
+class _Net:
+    """A router on a free loopback port and client sessions of it."""
+
+    def __init__(self) -> None:
+        self.ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+        self.router = ZenohTransport(router_config([self.ep])).open()
+        self.sessions: list[ZenohTransport] = []
+
+    def client(self) -> ZenohTransport:
+        t = ZenohTransport(TransportConfig(mode="client", connect=[self.ep])).open()
+        self.sessions.append(t)
+        return t
+
+    def close(self) -> None:
+        for t in reversed(self.sessions):
+            t.close()
+        self.router.close()
+
+
+@pytest.fixture
+def net() -> Iterator[_Net]:
+    n = _Net()
+    yield n
+    n.close()
+
+
+class _Thread(threading.Thread):
+    """A thread that keeps what its target returned or raised."""
+
+    def __init__(self, target: Callable[[], object], name: str) -> None:
+        super().__init__(name=name, daemon=True)
+        self._target_fn = target
+        self.value: object = None
+        self.error: BaseException | None = None
+
+    def run(self) -> None:
+        try:
+            self.value = self._target_fn()
+        except BaseException as e:  # handed to the test's thread
+            self.error = e
+
+    def result(self, timeout_s: float = 120.0) -> object:
+        self.join(timeout_s)
+        assert not self.is_alive(), f"{self.name} did not finish in {timeout_s} s"
+        if self.error is not None:
+            raise self.error
+        return self.value
+
+
+def _world(net: _Net, hosts: int, episode_s: float, report_period_s: float = 5.0, scenario_cfg: ScenarioConfig = SCENARIO,
+           **kw) -> tuple[WorldServer, _Thread, threading.Event]:
+    scenario = build_scenario(scenario_cfg)
+    cfg = WorldServerConfig(hosts=hosts, iterations=1, episode_s=episode_s, report_period_s=report_period_s,
+                            join_timeout_s=30.0, **kw)
+    server = WorldServer(scenario, cfg, net.client())
+    stop = threading.Event()
+    th = _Thread(lambda: server.run(stop), "world")
+    th.start()
+    return server, th, stop
+
+
+def _burning_cells_en(fire, n: int) -> np.ndarray:
+    r, c = np.nonzero(fire.intensity > 0.3)
+    order = np.argsort(r * 1000 + c)[:n]
+    return np.stack([(c[order] + 0.5) * fire.cell_m, (r[order] + 0.5) * fire.cell_m], axis=1)
+
+
+def test_water_from_one_host_lands_on_every_replica_and_the_replicas_stay_identical(net: _Net) -> None:
+    server, world_t, _ = _world(net, hosts=2, episode_s=20.0)
+    targets = _burning_cells_en(build_scenario(SCENARIO).fire, 3)
+
+    def host(hid: str, sprays: bool) -> tuple[object, WorldLink]:
+        link = WorldLink(net.client(), hid, agents=3, join_timeout_s=30.0, world_timeout_s=30.0)
+        ann = link.join()
+        fire = build_scenario(scenario_config(ann.scenario)).fire
+        for k in range(ann.steps):
+            litres = np.full(3, 20.0) if sprays and k < 5 else np.zeros(3)
+            link.step(k, fire, Drops.of_vehicles(targets, litres))
+        return fire, link
+
+    ta = _Thread(lambda: host("ha", True), "host-a")
+    tb = _Thread(lambda: host("hb", False), "host-b")
+    ta.start()
+    tb.start()
+    fire_a, link_a = ta.result()
+    fire_b, link_b = tb.result()
+    res = world_t.result()
+    assert isinstance(res, WorldResult)
+    assert res.hosts == ["ha", "hb"] and res.gone == [] and res.steps == 20
+    # digests compared every report round (steps 0, 5, 10, 15), every host equal to the world
+    assert sorted(res.digests) == [0, 5, 10, 15]
+    for step, row in res.digests.items():
+        assert set(row) == {"world", "ha", "hb"} and len(set(row.values())) == 1, (step, row)
+    assert res.divergences == 0 and link_a.divergences == 0 and link_b.divergences == 0
+    # the replicas are the world's fire, bit for bit, and every drone senses the same patch on each
+    world_fire = server.sc.fire
+    for f in (fire_a, fire_b):
+        assert fire_digest(f) == fire_digest(world_fire)
+        for name, arr in world_fire.snapshot().items():
+            np.testing.assert_array_equal(f.snapshot()[name], arr, err_msg=name)
+    probe = np.concatenate([targets, targets + 200.0])
+    a_sees = SimulatedFireSensor(fire_a).sense(probe).patch
+    np.testing.assert_array_equal(a_sees, SimulatedFireSensor(fire_b).sense(probe).patch)
+    np.testing.assert_array_equal(a_sees, SimulatedFireSensor(world_fire).sense(probe).patch)
+    # host A's water reduced the intensity on host B's replica where it fell (B sprayed nothing),
+    # against the same fire stepped without any water
+    alone = build_scenario(SCENARIO).fire
+    for _ in range(20):
+        alone.step(1.0)
+    rows, cols = fire_b.cells_of(targets)
+    assert res.water_l == pytest.approx(5 * 3 * 20.0)
+    assert (fire_b.intensity[rows, cols] < alone.intensity[rows, cols]).all(), (
+        fire_b.intensity[rows, cols], alone.intensity[rows, cols])
+
+
+def test_the_world_goes_on_without_a_host_that_vanishes_and_refuses_a_late_joiner(net: _Net) -> None:
+    server, world_t, _ = _world(net, hosts=2, episode_s=12.0, host_timeout_s=60.0)
+
+    def host(hid: str, quit_after: int | None) -> int:
+        t = net.client()
+        link = WorldLink(t, hid, agents=1, join_timeout_s=30.0, world_timeout_s=30.0)
+        ann = link.join()
+        fire = build_scenario(SCENARIO).fire
+        for k in range(ann.steps):
+            if quit_after is not None and k == quit_after:
+                t.close()  # the process dies: its liveliness token goes
+                return k
+            link.step(k, fire, Drops.empty())
+        return ann.steps
+
+    ta = _Thread(lambda: host("ha", None), "host-a")
+    tb = _Thread(lambda: host("hb", 4), "host-b")
+    ta.start()
+    tb.start()
+    assert tb.result() == 4
+    assert ta.result() == 12  # host A flew the whole run without B
+    res = world_t.result()
+    assert res.gone == ["hb"] and res.steps == 12 and res.divergences == 0
+    # a host that comes after the start is told so in one line, not left waiting
+    late = WorldLink(net.client(), "hc", agents=1, join_timeout_s=10.0)
+    _, th, _ = _world(net, hosts=1, episode_s=30.0)
+    early = WorldLink(net.client(), "hd", agents=1, join_timeout_s=30.0)
+    early.join()
+    with pytest.raises(WorldLost, match="started without host hc"):
+        late.join()
+    fire = build_scenario(SCENARIO).fire
+    for k in range(early.announcement.steps):
+        early.step(k, fire, Drops.empty())
+    assert th.result().steps == 30
+
+
+def test_a_station_a_world_and_two_swarm_hosts_fly_over_one_fire(net: _Net, seeded_bank, station_signer) -> None:
+    """The whole run through the router: each host's agents sense the world's fire, both hosts'
+    water lands on it, and the station plans and trains both hosts' agents as one fleet."""
+    from ground_station.config import StationConfig
+    from ground_station.station import Station
+    from shared.clock import WallClock
+
+    station = Station(StationConfig(bank_dir=str(seeded_bank), map_size_m=SCENARIO.grid_cells * SCENARIO.cell_m,
+                                    map_cell_m=SCENARIO.cell_m, plan_period_s=0.1, seed=1), net.client(), WallClock())
+    stop = threading.Event()
+    st_thread = threading.Thread(target=station.run, args=(stop,), name="station", daemon=True)
+    st_thread.start()
+    try:
+        # drones staged on the fire's edge, so they spray within the short episode
+        server, world_t, _ = _world(net, hosts=2, episode_s=30.0, report_period_s=15.0,
+                                    scenario_cfg=dataclasses.replace(SCENARIO, staging_ring_m=0.0))
+
+        def host(hid: str, seed: int) -> tuple[SwarmHost, SwarmResult]:
+            t = net.client()
+            link = WorldLink(t, hid, agents=4, join_timeout_s=30.0, world_timeout_s=60.0)
+            ann = link.join()
+            cfg = SwarmConfig(agents=4, id_prefix=hid, iterations=ann.iterations, episode_s=ann.episode_s, seed=seed,
+                              station_public_key=station_signer.public_hex, training_timeout_s=60.0)
+            h = SwarmHost(build_scenario(scenario_config(ann.scenario)), cfg, t, world=link)
+            return h, h.run()
+
+        ta = _Thread(lambda: host("ha", 1), "host-a")
+        tb = _Thread(lambda: host("hb", 2), "host-b")
+        ta.start()
+        tb.start()
+        host_a, res_a = ta.result(150.0)
+        host_b, res_b = tb.result(150.0)
+        res = world_t.result()
+    finally:
+        stop.set()
+        st_thread.join(timeout=30)
+    assert res.hosts == ["ha", "hb"] and res.gone == [] and res.divergences == 0
+    assert sorted(res.digests) == [0, 15]
+    for step, row in res.digests.items():
+        assert set(row) == {"world", "ha", "hb"} and len(set(row.values())) == 1, (step, row)
+    world_fire = server.sc.fire
+    assert fire_digest(host_a.sc.fire) == fire_digest(host_b.sc.fire) == fire_digest(world_fire)
+    # each host's agents sense, where they are, exactly the world's fire there
+    for h in (host_a, host_b):
+        pos = h.vehicles.pos_en
+        np.testing.assert_array_equal(SimulatedFireSensor(h.sc.fire).sense(pos).patch,
+                                      SimulatedFireSensor(world_fire).sense(pos).patch)
+    # every litre both hosts sprayed reached the world (and so every replica)
+    assert res_a.water_used_l + res_b.water_used_l > 0
+    assert res.water_l == pytest.approx(res_a.water_used_l + res_b.water_used_l)
+    # the station planned both hosts' agents and trained their shared episode
+    for r in (res_a, res_b):
+        assert r.assignments_received > 0 and r.late_trainings == 0 and r.sim_seconds == 30.0
+    assert station.stats.episodes_trained == [host_a.episodes[0]] and host_a.episodes == host_b.episodes
