@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared import codec, limits
+from shared import codec, keys, limits
 from shared.errors import BadMessage
 from shared.messages import MergedDrops, WaterDrops, WorldScenario
 from sim.scenario import ScenarioConfig
@@ -104,6 +104,26 @@ def _unpack_xy_l(pos, litres) -> tuple[np.ndarray, np.ndarray]:
     if not (np.isfinite(p).all() and np.isfinite(w).all()) or (w < 0).any():
         raise BadMessage(codec.BAD_VALUE, "drop positions or litres not finite, or litres < 0")
     return p, w
+
+
+WORLD_SENDER = "world"
+"""The `sender` of the world's messages (one world per key space)."""
+
+
+def decode_drops(key: str, payload: bytes) -> WaterDrops:
+    """A host's `WaterDrops` as the world takes it from `sim/host/{id}/drops`: ingress checks,
+    the sender and `host_id` both the key's host (arrays: `unpack_drops`)."""
+    host = keys.chunk(key, keys.SIM_HOST_ID_CHUNK)
+    msg = codec.decode_ingress(payload, WaterDrops, sender_in_key=host)
+    if msg.host_id != host:
+        raise BadMessage(codec.SENDER_MISMATCH, f"host {msg.host_id!r} on the key of {host!r}")
+    return msg
+
+
+def decode_merged(payload: bytes) -> tuple[MergedDrops, Drops]:
+    """The world's `MergedDrops` as a host takes it: ingress checks, the world's sender, the arrays."""
+    msg = codec.decode_ingress(payload, MergedDrops, sender_in_key=WORLD_SENDER)
+    return msg, unpack_merged(msg)
 
 
 def unpack_drops(msg: WaterDrops) -> Drops:

@@ -19,8 +19,7 @@ from shared.errors import BadMessage
 from shared.messages import HostJoin, MergedDrops, WaterDrops, WorldAnnouncement, header
 from shared.transport import Inbox, ZenohTransport
 from sim import lockstep
-from sim.lockstep import Drops
-from sim.world_server import WORLD_SENDER
+from sim.lockstep import WORLD_SENDER, Drops
 
 log = logging.getLogger(__name__)
 
@@ -141,10 +140,9 @@ class WorldLink:
             item = self._merged_in.get(timeout_s=0.002)
             if item is not None:
                 try:
-                    msg = codec.decode_ingress(item[1], MergedDrops, sender_in_key=WORLD_SENDER)
+                    msg, drops = lockstep.decode_merged(item[1])
                     if msg.world_id != self.announcement.world_id:
                         raise BadMessage(codec.STALE, f"world {msg.world_id}")
-                    drops = lockstep.unpack_merged(msg)
                 except BadMessage as e:
                     self.drops.drop("merged_drops", e.reason, e.detail)
                     continue

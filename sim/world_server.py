@@ -36,17 +36,15 @@ from dataclasses import dataclass, field
 from shared import codec, keys, limits
 from shared.codec import DropCounter
 from shared.errors import BadMessage
-from shared.messages import HostJoin, MergedDrops, WaterDrops, WorldAnnouncement, header
+from shared.messages import HostJoin, MergedDrops, WorldAnnouncement, header
 from shared.transport import Inbox, ZenohTransport
 from shared.units import REPORT_PERIOD_S, m2_to_fire_units
 from sim import lockstep
-from sim.lockstep import Drops
+from sim.lockstep import WORLD_SENDER, Drops
 from sim.scenario import Scenario
 
 log = logging.getLogger(__name__)
 
-WORLD_SENDER = "world"
-"""The `sender` of the world's messages (one world per key space)."""
 
 
 @dataclass
@@ -219,11 +217,9 @@ class WorldServer:
     # -- one step --------------------------------------------------------------------------------
     def _take_drops(self, step: int, first: tuple[str, bytes] | None = None) -> None:
         for key, payload in ([first] if first is not None else []) + self._drops_in.drain():
-            host = keys.chunk(key, keys.SIM_HOST_ID_CHUNK)
             try:
-                msg = codec.decode_ingress(payload, WaterDrops, sender_in_key=host)
-                if msg.host_id != host:
-                    raise BadMessage(codec.SENDER_MISMATCH, f"host {msg.host_id!r} on the key of {host!r}")
+                msg = lockstep.decode_drops(key, payload)
+                host = msg.host_id
                 if msg.world_id != self.world_id:
                     raise BadMessage(codec.STALE, f"world {msg.world_id!r}, not this run's")
                 if host not in self.active:

@@ -32,6 +32,8 @@ from shared.messages import (
     AssignmentBatch,
     DetectorAnnouncement,
     DetectorBlob,
+    HostJoin,
+    MergedDrops,
     PolicyAnnouncement,
     PolicyBlob,
     ReportBatch,
@@ -39,6 +41,8 @@ from shared.messages import (
     StationStatus,
     StatusBatch,
     TrajectoryBatch,
+    WaterDrops,
+    WorldAnnouncement,
 )
 from shared.radio_codec import (
     CompactReport,
@@ -169,6 +173,28 @@ def decode_radio_chunk(key: str, payload: bytes) -> bytes | None:
     return Reassembler().add((1, 191), payload, 0.0)
 
 
+def _sim_host_key(leaf: str) -> Callable[[str], str]:
+    """A host's `sim/host/{id}/...` key (schema 1.9): the example host "ha", else the fuzzed id."""
+    tmpl = keys.sim_host_drops("idx").replace("/idx/drops", "/{id}/" + leaf)
+    return lambda aid: _raw_key(tmpl, "ha" if aid == AGENT else aid)
+
+
+def decode_water_drops(key: str, payload: bytes):
+    """What `WorldServer._take_drops` runs on a host's drops, then `_collect` on its arrays."""
+    from sim import lockstep
+
+    msg = lockstep.decode_drops(key, payload)
+    lockstep.unpack_drops(msg)
+    return msg
+
+
+def decode_merged_drops(key: str, payload: bytes):
+    """What `WorldLink._wait_merged` runs on the world's merge."""
+    from sim import lockstep
+
+    return lockstep.decode_merged(payload)[0]
+
+
 def targets() -> list[Target]:
     ex = example_messages()
     enc = {k: codec.encode(v) for k, v in ex.items()}  # type: ignore[arg-type]
@@ -192,6 +218,14 @@ def targets() -> list[Target]:
         Target("station/status_batch", StatusBatch, decode_status_batch, _host_key("statuses"), [enc["status_batch"]]),
         Target("agent/assignment_batch", AssignmentBatch, decode_assignment_batch, _host_key("assignments"),
                [enc["assignment_batch"]]),
+        Target("world/water_drops", WaterDrops, decode_water_drops, _sim_host_key("drops"), [enc["water_drops"]]),
+        Target("world/host_join", HostJoin,
+               lambda key, p: codec.decode_ingress(p, HostJoin, sender_in_key=keys.chunk(key, keys.SIM_HOST_ID_CHUNK)),
+               _sim_host_key("join"), [enc["host_join"]]),
+        Target("host/merged_drops", MergedDrops, decode_merged_drops, fixed(keys.SIM_WORLD_DROPS), [enc["merged_drops"]]),
+        Target("host/world_announcement", WorldAnnouncement,
+               lambda key, p: codec.decode_ingress(p, WorldAnnouncement, sender_in_key="world"),
+               fixed(keys.SIM_WORLD_ANNOUNCE), [enc["world_announcement"]]),
         Target("radio/compact_report", SensorReport, decode_radio_body, fixed("radio"), [radio_body],
                fixup=reseal_radio_body),
         Target("radio/chunk", bytes, decode_radio_chunk, fixed("radio"),

@@ -232,3 +232,32 @@ def test_a_station_a_world_and_two_swarm_hosts_fly_over_one_fire(net: _Net, seed
     for r in (res_a, res_b):
         assert r.assignments_received > 0 and r.late_trainings == 0 and r.sim_seconds == 30.0
     assert station.stats.episodes_trained == [host_a.episodes[0]] and host_a.episodes == host_b.episodes
+
+
+def _cli(args: list[str], timeout: float = 60.0):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")])}
+    return subprocess.run([sys.executable, "-m", "firefleet", *args], capture_output=True, text=True, timeout=timeout,
+                          env=env)
+
+
+def test_the_commands_stop_with_one_line_when_nobody_comes(net: _Net, tmp_path) -> None:
+    """`firefleet sim world` with no host, `firefleet swarm --world` with no world, `firefleet router`
+    on a taken endpoint: one line each, no traceback, bounded."""
+    from shared.signing import StationSigner
+
+    world = _cli(["sim", "world", "--connect", net.ep, "--hosts", "2", "--join-timeout-s", "1", "--grid-cells", "40"])
+    swarm = _cli(["swarm", "--world", "--connect", net.ep, "--prefix", "ha", "--agents", "2", "--world-timeout-s", "1",
+                  "--station-public-key", StationSigner.generate().public_hex])
+    router = _cli(["router", "--listen", net.ep])
+    for r, code, needle in ((world, 1, "0 of 2 swarm hosts joined within 1 s"),
+                            (swarm, 1, "no simulation world started with host ha within 1 s"),
+                            (router, 2, "cannot open the Zenoh session")):
+        err = r.stderr.strip().splitlines()
+        assert r.returncode == code and "Traceback" not in r.stderr, (r.returncode, r.stderr[-1500:])
+        assert len([line for line in err if needle in line]) == 1 and needle in err[-1], err
