@@ -135,5 +135,6 @@ def main(argv: list[str] | None = None, prog: str = "firefleet swarm") -> int:
         except (ValueError, ContractError) as e:
             return fail(prog, f"the world's scenario: {e}", code=1)
     print(file=sys.stderr)
-    print(json.dumps(res.__dict__, indent=2))
+    # the timeline (ground truth every round) as its own dict: the result's only non-JSON field
+    print(json.dumps({**res.__dict__, "timeline": res.timeline.as_dict()}, indent=2))
     return 0

@@ -1,0 +1,155 @@
+"""One fire, many hosts (issue 10 item 4): a run split over several swarm hosts sharing the world's
+fire through a router, against the same agents on one host, each as real processes.
+
+    python benchmarks/bench_multi_host.py [--agents-per-host 150] [--hosts 2] [--episode-s 150]
+                                          [--iterations 1] [--grid-cells 200] [--seed 1]
+                                          [--out benchmarks/results/multi_host.json]
+
+What runs, each a `python -m firefleet` subprocess on 127.0.0.1: `firefleet router`, one
+`firefleet ground` (client of the router; a fresh bank whose seeding finishes before the clock
+starts; `plan_period_s = 0.1`, the demo's), then
+- multi-host: `firefleet sim world --hosts H` and H × `firefleet swarm --world --agents N`;
+- one host: `firefleet swarm --agents H*N` (its own fire, through the same router and station).
+Wall time is from the swarm processes' start to the last one's exit (connecting, flying, waiting
+for the plans and for training included). Per run: wall s, simulated s per wall s, agent decisions
+per wall s (agents × simulated s / 5 s decision period / wall), late rounds, assignments received,
+and for the world its digest rounds and divergences. Prints and writes JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+DECISION_PERIOD_S = 5.0
+
+
+def _spawn(args: list[str], log: Path) -> subprocess.Popen:
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]),
+           "OMP_NUM_THREADS": "1"}
+    return subprocess.Popen([sys.executable, "-m", "firefleet", *args], stdout=subprocess.PIPE,
+                            stderr=log.open("w"), text=True, env=env, cwd=ROOT)
+
+
+def _wait_seeded(ep: str, timeout_s: float) -> None:
+    """Until the station's status lists every policy line (its seeding is done)."""
+    from shared import codec, keys
+    from shared.messages import StationStatus
+    from shared.transport import TransportConfig, ZenohTransport
+
+    deadline = time.monotonic() + timeout_s
+    with ZenohTransport(TransportConfig(mode="client", connect=[ep])) as t:
+        while time.monotonic() < deadline:
+            for _, payload in t.get(keys.station_status("gs1"), timeout_s=2.0):
+                st = codec.decode_ingress(payload, StationStatus)
+                if len(st.policy_versions) >= 6:
+                    return
+            time.sleep(0.5)
+    raise TimeoutError(f"the station did not finish seeding within {timeout_s:.0f} s")
+
+
+def _finish(procs: list[tuple[str, subprocess.Popen]], timeout_s: float) -> dict[str, dict]:
+    out = {}
+    for name, p in procs:
+        stdout, _ = p.communicate(timeout=timeout_s)
+        if p.returncode != 0:
+            raise RuntimeError(f"{name} exited {p.returncode} (see its log)")
+        out[name] = json.loads(stdout[stdout.index("{"):])
+    return out
+
+
+def run(args: argparse.Namespace, tmp: Path) -> dict:
+    from shared.transport import free_tcp_port
+
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    bank = tmp / "bank"
+    (tmp / "station.toml").write_text(f'bank_dir = "{bank}"\nplan_period_s = 0.1\nmap_size_m = {args.grid_cells * 30.0}\n')
+    subprocess.run([sys.executable, "-m", "firefleet", "ground", "keygen", "--out", str(bank / "keys")], check=True,
+                   cwd=ROOT, capture_output=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    pub = str(bank / "keys" / "station.pub")
+    router = _spawn(["router", "--listen", ep], tmp / "router.log")
+    deadline = time.monotonic() + 60.0
+    while "router listening" not in (tmp / "router.log").read_text():
+        if time.monotonic() > deadline or router.poll() is not None:
+            raise RuntimeError("the router did not start: " + (tmp / "router.log").read_text()[-500:])
+        time.sleep(0.1)
+    station = _spawn(["ground", "--config", str(tmp / "station.toml"), "--listen", f"tcp/127.0.0.1:{free_tcp_port()}",
+                      "--connect", ep, "--log-level", "WARNING"], tmp / "station.log")
+    scen = ["--seed", str(args.seed), "--grid-cells", str(args.grid_cells), "--iterations", str(args.iterations),
+            "--episode-s", str(args.episode_s)]
+    swarm_common = ["--connect", ep, "--station-public-key", pub, "--station-timeout-s", "120"]
+    result: dict = {}
+    try:
+        _wait_seeded(ep, 600.0)
+        n, h = args.agents_per_host, args.hosts
+        # multi-host: a world and H hosts
+        t0 = time.monotonic()
+        world = _spawn(["sim", "world", "--connect", ep, "--hosts", str(h), *scen], tmp / "world.log")
+        hosts = [(f"host{i}", _spawn(["swarm", "--world", "--prefix", f"h{chr(97 + i)}", "--agents", str(n), *swarm_common],
+                                     tmp / f"host{i}.log")) for i in range(h)]
+        got = _finish(hosts, 3600.0)
+        wall = time.monotonic() - t0
+        w = _finish([("world", world)], 120.0)["world"]
+        sim_s = args.episode_s * args.iterations
+        result["multi_host"] = {
+            "hosts": h, "agents_per_host": n, "agents": n * h, "wall_s": wall, "sim_s_per_wall_s": sim_s / wall,
+            "agent_decisions_per_s": n * h * sim_s / DECISION_PERIOD_S / wall,
+            "late_rounds": sum(r["late_rounds"] for r in got.values()),
+            "assignments_received": sum(r["assignments_received"] for r in got.values()),
+            "world": {k: w[k] for k in ("steps", "digest_rounds", "divergences", "gone", "water_l", "wall_seconds")},
+        }
+        # one host with all the agents, its own fire
+        t0 = time.monotonic()
+        single = _finish([("single", _spawn(["swarm", "--prefix", "s1", "--agents", str(n * h), *swarm_common, *scen],
+                                            tmp / "single.log"))], 3600.0)["single"]
+        wall = time.monotonic() - t0
+        result["one_host"] = {"hosts": 1, "agents": n * h, "wall_s": wall, "sim_s_per_wall_s": sim_s / wall,
+                              "agent_decisions_per_s": n * h * sim_s / DECISION_PERIOD_S / wall,
+                              "late_rounds": single["late_rounds"], "assignments_received": single["assignments_received"]}
+    finally:
+        for p in (station, router):
+            p.terminate()
+            try:
+                p.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+    return result
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--agents-per-host", type=int, default=150)
+    ap.add_argument("--hosts", type=int, default=2)
+    ap.add_argument("--episode-s", type=float, default=150.0)
+    ap.add_argument("--iterations", type=int, default=1)
+    ap.add_argument("--grid-cells", type=int, default=200)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "multi_host.json")
+    ap.add_argument("--workdir", type=Path, default=None, help="keep the bank and every process's log here")
+    args = ap.parse_args()
+    if args.workdir is not None:
+        args.workdir.mkdir(parents=True, exist_ok=True)
+        res = run(args, args.workdir)
+    else:
+        with tempfile.TemporaryDirectory(prefix="bench-multi-host-") as d:
+            res = run(args, Path(d))
+    res["machine"] = {"platform": platform.platform(), "cpus": os.cpu_count(), "load_1min": os.getloadavg()[0]}
+    res["args"] = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(res, indent=2))
+    print(json.dumps(res, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
