@@ -91,12 +91,16 @@ def _world(net: _Net, hosts: int, episode_s: float, report_period_s: float = 5.0
 def _burning_cells_en(fire, n: int) -> np.ndarray:
     r, c = np.nonzero(fire.intensity > 0.3)
     order = np.argsort(r * 1000 + c)[:n]
-    return np.stack([(c[order] + 0.5) * fire.cell_m, (r[order] + 0.5) * fire.cell_m], axis=1)
+    return fire.origin_en_m + np.stack([(c[order] + 0.5) * fire.cell_m, (r[order] + 0.5) * fire.cell_m], axis=1)
 
 
-def test_water_from_one_host_lands_on_every_replica_and_the_replicas_stay_identical(net: _Net) -> None:
-    server, world_t, _ = _world(net, hosts=2, episode_s=20.0)
-    targets = _burning_cells_en(build_scenario(SCENARIO).fire, 3)
+@pytest.mark.parametrize("fire_model", ["grid", "rothermel"])
+def test_water_from_one_host_lands_on_every_replica_and_the_replicas_stay_identical(net: _Net, fire_model: str) -> None:
+    """The grid fire draws random numbers every step (same seed, same state: same draws); the
+    Rothermel fire spreads deterministically and wets a disc: both must stay identical."""
+    sc = dataclasses.replace(SCENARIO, fire_model=fire_model, grid_cells=48 if fire_model == "rothermel" else 60)
+    server, world_t, _ = _world(net, hosts=2, episode_s=20.0, scenario_cfg=sc)
+    targets = _burning_cells_en(build_scenario(sc).fire, 3)
 
     def host(hid: str, sprays: bool) -> tuple[object, WorldLink]:
         link = WorldLink(net.client(), hid, agents=3, join_timeout_s=30.0, world_timeout_s=30.0)
@@ -133,7 +137,7 @@ def test_water_from_one_host_lands_on_every_replica_and_the_replicas_stay_identi
     np.testing.assert_array_equal(a_sees, SimulatedFireSensor(world_fire).sense(probe).patch)
     # host A's water reduced the intensity on host B's replica where it fell (B sprayed nothing),
     # against the same fire stepped without any water
-    alone = build_scenario(SCENARIO).fire
+    alone = build_scenario(sc).fire
     for _ in range(20):
         alone.step(1.0)
     rows, cols = fire_b.cells_of(targets)
@@ -195,17 +199,17 @@ def test_a_station_a_world_and_two_swarm_hosts_fly_over_one_fire(net: _Net, seed
         server, world_t, _ = _world(net, hosts=2, episode_s=30.0, report_period_s=15.0,
                                     scenario_cfg=dataclasses.replace(SCENARIO, staging_ring_m=0.0))
 
-        def host(hid: str, seed: int) -> tuple[SwarmHost, SwarmResult]:
+        def host(hid: str, seed: int, reward: str) -> tuple[SwarmHost, SwarmResult]:
             t = net.client()
             link = WorldLink(t, hid, agents=4, join_timeout_s=30.0, world_timeout_s=60.0)
             ann = link.join()
-            cfg = SwarmConfig(agents=4, id_prefix=hid, iterations=ann.iterations, episode_s=ann.episode_s, seed=seed,
+            cfg = SwarmConfig(agents=4, id_prefix=hid, iterations=ann.iterations, episode_s=ann.episode_s, seed=seed, reward=reward,
                               station_public_key=station_signer.public_hex, training_timeout_s=60.0)
             h = SwarmHost(build_scenario(scenario_config(ann.scenario)), cfg, t, world=link)
             return h, h.run()
 
-        ta = _Thread(lambda: host("ha", 1), "host-a")
-        tb = _Thread(lambda: host("hb", 2), "host-b")
+        ta = _Thread(lambda: host("ha", 1, "onboard"), "host-a")
+        tb = _Thread(lambda: host("hb", 2, "threat"), "host-b")  # the simulator's credit works on a replica too
         ta.start()
         tb.start()
         host_a, res_a = ta.result(150.0)
