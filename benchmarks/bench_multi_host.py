@@ -13,7 +13,8 @@ starts; `plan_period_s = 0.1`, the demo's), then
 Wall time is from the swarm processes' start to the last one's exit (connecting, flying, waiting
 for the plans and for training included). Per run: wall s, simulated s per wall s, agent decisions
 per wall s (agents × simulated s / 5 s decision period / wall), late rounds, assignments received,
-and for the world its digest rounds and divergences. Prints and writes JSON.
+the station's planning passes and host rounds planned, and for the world its digest rounds and
+divergences. Prints and writes JSON.
 """
 
 from __future__ import annotations
@@ -41,8 +42,8 @@ def _spawn(args: list[str], log: Path) -> subprocess.Popen:
                             stderr=log.open("w"), text=True, env=env, cwd=ROOT)
 
 
-def _wait_seeded(ep: str, timeout_s: float) -> None:
-    """Until the station's status lists every policy line (its seeding is done)."""
+def _status(ep: str, until=lambda st: True, timeout_s: float = 30.0):
+    """The station's status (queried through the router) once `until(status)` holds."""
     from shared import codec, keys
     from shared.messages import StationStatus
     from shared.transport import TransportConfig, ZenohTransport
@@ -52,10 +53,21 @@ def _wait_seeded(ep: str, timeout_s: float) -> None:
         while time.monotonic() < deadline:
             for _, payload in t.get(keys.station_status("gs1"), timeout_s=2.0):
                 st = codec.decode_ingress(payload, StationStatus)
-                if len(st.policy_versions) >= 6:
-                    return
+                if until(st):
+                    return st
             time.sleep(0.5)
-    raise TimeoutError(f"the station did not finish seeding within {timeout_s:.0f} s")
+    raise TimeoutError(f"the station's status did not come within {timeout_s:.0f} s")
+
+
+def _wait_seeded(ep: str, timeout_s: float) -> None:
+    """Until the station's status lists every policy line (its seeding is done)."""
+    _status(ep, lambda st: len(st.policy_versions) >= 6, timeout_s)
+
+
+def _passes(ep: str, before) -> dict:
+    st = _status(ep)
+    return {"planning_passes": st.planning_passes - before.planning_passes,
+            "rounds_planned": st.rounds_planned - before.rounds_planned}
 
 
 def _finish(procs: list[tuple[str, subprocess.Popen]], timeout_s: float) -> dict[str, dict]:
@@ -93,6 +105,7 @@ def run(args: argparse.Namespace, tmp: Path) -> dict:
         _wait_seeded(ep, 600.0)
         n, h = args.agents_per_host, args.hosts
         # multi-host: a world and H hosts
+        before = _status(ep)
         t0 = time.monotonic()
         world = _spawn(["sim", "world", "--connect", ep, "--hosts", str(h), *scen], tmp / "world.log")
         hosts = [(f"host{i}", _spawn(["swarm", "--world", "--prefix", f"h{chr(97 + i)}", "--agents", str(n), *swarm_common],
@@ -107,7 +120,9 @@ def run(args: argparse.Namespace, tmp: Path) -> dict:
             "late_rounds": sum(r["late_rounds"] for r in got.values()),
             "assignments_received": sum(r["assignments_received"] for r in got.values()),
             "world": {k: w[k] for k in ("steps", "digest_rounds", "divergences", "gone", "water_l", "wall_seconds")},
+            **_passes(ep, before),
         }
+        before = _status(ep)
         # one host with all the agents, its own fire
         t0 = time.monotonic()
         single = _finish([("single", _spawn(["swarm", "--prefix", "s1", "--agents", str(n * h), *swarm_common, *scen],
@@ -115,7 +130,8 @@ def run(args: argparse.Namespace, tmp: Path) -> dict:
         wall = time.monotonic() - t0
         result["one_host"] = {"hosts": 1, "agents": n * h, "wall_s": wall, "sim_s_per_wall_s": sim_s / wall,
                               "agent_decisions_per_s": n * h * sim_s / DECISION_PERIOD_S / wall,
-                              "late_rounds": single["late_rounds"], "assignments_received": single["assignments_received"]}
+                              "late_rounds": single["late_rounds"], "assignments_received": single["assignments_received"],
+                              **_passes(ep, before)}
     finally:
         for p in (station, router):
             p.terminate()

@@ -146,6 +146,34 @@ def test_water_from_one_host_lands_on_every_replica_and_the_replicas_stay_identi
         fire_b.intensity[rows, cols], alone.intensity[rows, cols])
 
 
+def test_a_replica_that_drifts_is_caught_by_the_next_digest(net: _Net, caplog: pytest.LogCaptureFixture) -> None:
+    """A host whose replica differs from the world's (here: one cell changed behind the lockstep's
+    back) is counted as diverged at the next report round, by the world and by the host, loudly."""
+    server, world_t, _ = _world(net, hosts=2, episode_s=12.0)
+
+    def host(hid: str, drift_at: int | None) -> WorldLink:
+        link = WorldLink(net.client(), hid, agents=1, join_timeout_s=30.0, world_timeout_s=30.0)
+        ann = link.join()
+        fire = build_scenario(SCENARIO).fire
+        for k in range(ann.steps):
+            if k == drift_at:
+                fire.s.intensity[0, 0] += 0.5
+            link.step(k, fire, Drops.empty())
+        return link
+
+    ta = _Thread(lambda: host("ha", None), "host-a")
+    tb = _Thread(lambda: host("hb", 7), "host-b")
+    ta.start()
+    tb.start()
+    link_a, link_b = ta.result(), tb.result()
+    res = world_t.result()
+    # digest steps 0, 5, 10: hb drifted at 7, so only step 10 differs, for hb only
+    assert [s for s, row in sorted(res.digests.items()) if row["hb"] != row["world"]] == [10]
+    assert all(row["ha"] == row["world"] for row in res.digests.values())
+    assert res.divergences == 1 and link_b.divergences == 1 and link_a.divergences == 0
+    assert any("DIVERGENCE at step 10" in r.getMessage() and r.levelname == "ERROR" for r in caplog.records)
+
+
 def test_the_world_goes_on_without_a_host_that_vanishes_and_refuses_a_late_joiner(net: _Net) -> None:
     server, world_t, _ = _world(net, hosts=2, episode_s=12.0, host_timeout_s=60.0)
 
