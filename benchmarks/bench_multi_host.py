@@ -11,7 +11,8 @@ starts; `plan_period_s = 0.1`, the demo's), then
 - multi-host: `firefleet sim world --hosts H` and H × `firefleet swarm --world --agents N`;
 - one host: `firefleet swarm --agents H*N` (its own fire, through the same router and station).
 Wall time is from the swarm processes' start to the last one's exit (connecting, flying, waiting
-for the plans and for training included). Per run: wall s, simulated s per wall s, agent decisions
+for the plans and for training included); `host_run_wall_s` is each host's own `SwarmHost.run`
+(from connecting to the station to the end, so without process start and imports). Per run: wall s, simulated s per wall s, agent decisions
 per wall s (agents × simulated s / 5 s decision period / wall), late rounds, assignments received,
 the station's planning passes and host rounds planned, and for the world its digest rounds and
 divergences. Prints and writes JSON.
@@ -117,6 +118,7 @@ def run(args: argparse.Namespace, tmp: Path) -> dict:
         result["multi_host"] = {
             "hosts": h, "agents_per_host": n, "agents": n * h, "wall_s": wall, "sim_s_per_wall_s": sim_s / wall,
             "agent_decisions_per_s": n * h * sim_s / DECISION_PERIOD_S / wall,
+            "host_run_wall_s": [r["wall_seconds"] for r in got.values()],
             "late_rounds": sum(r["late_rounds"] for r in got.values()),
             "assignments_received": sum(r["assignments_received"] for r in got.values()),
             "world": {k: w[k] for k in ("steps", "digest_rounds", "divergences", "gone", "water_l", "wall_seconds")},
@@ -130,6 +132,7 @@ def run(args: argparse.Namespace, tmp: Path) -> dict:
         wall = time.monotonic() - t0
         result["one_host"] = {"hosts": 1, "agents": n * h, "wall_s": wall, "sim_s_per_wall_s": sim_s / wall,
                               "agent_decisions_per_s": n * h * sim_s / DECISION_PERIOD_S / wall,
+                              "host_run_wall_s": [single["wall_seconds"]],
                               "late_rounds": single["late_rounds"], "assignments_received": single["assignments_received"],
                               **_passes(ep, before)}
     finally:

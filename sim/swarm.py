@@ -238,19 +238,39 @@ class SwarmHost:
     def _sample(self, now_s: float, result: SwarmResult) -> None:
         result.timeline.sample(now_s, self.sc.fire, result.water_used_l, self.runtime.activity_id, self.store.versions())
 
-    def _world_step(self, step: int, now: float, decide: bool, result: SwarmResult) -> None:
-        """`fly_and_spray` + `fire.step` of a world's replica: our water goes to the world, the
-        world's merge of every host's water lands on the replica (sim.lockstep)."""
+    def _world_block_steps(self, decide_every: int, report_every: int) -> int:
+        """Fire steps sent to the world at once: a decision period when every report round and
+        digest step starts one. Between two decisions nothing a host does reads the fire (the
+        vehicles fly the commanded velocities, the pumps run), so its water for the whole period is
+        known at the decision: the world's round trips are paid once per period, not per second,
+        and the replicas still take every step's water in order (identical to stepping one by one)."""
+        if self.world is None or self.world.announcement is None:
+            return 1
+        digest_every = self.world.announcement.digest_every
+        ok = decide_every > 0 and report_every % decide_every == 0 and digest_every % decide_every == 0
+        return decide_every if ok else 1
+
+    def _world_block(self, step0: int, k0: int, n: int, now: float, decide_every: int, result: SwarmResult) -> None:
+        """Fire steps step0 .. step0+n-1 (k0.. of this episode) on the world's replica: our vehicles
+        fly them and their water goes to the world, then the world's merge of every host's water
+        lands on the replica step by step (sim.lockstep). Only k0 may be a decision step."""
         assert self.world is not None
-        own = Drops.empty()
-        if self.link is not None:
-            if decide:
-                self.runtime.decide(now)
-            sprayed = self.vehicles.step(self.cfg.fire_dt_s)
-            own = Drops.of_vehicles(self.vehicles.pos_en, sprayed)
-            result.water_used_l += float(sprayed.sum())
-        self.world.step(step, self.sc.fire, own, self.credit, self.cfg.agents,
-                        poll=self.link.poll if self.link is not None else None)
+        dt = self.cfg.fire_dt_s
+        owns: list[Drops] = []
+        for j in range(n):
+            own = Drops.empty()
+            if self.link is not None:
+                if (k0 + j) % decide_every == 0:
+                    assert j == 0, "a decision inside a block would read a stale replica"
+                    self.runtime.decide(now)
+                sprayed = self.vehicles.step(dt)
+                own = Drops.of_vehicles(self.vehicles.pos_en, sprayed)
+                result.water_used_l += float(sprayed.sum())
+            self.world.send(step0 + j, self.sc.fire, own)
+            owns.append(own)
+        poll = self.link.poll if self.link is not None else None
+        for j, own in enumerate(owns):
+            self.world.receive(step0 + j, self.sc.fire, own, self.credit, self.cfg.agents, poll=poll)
 
     # -- the run ---------------------------------------------------------------------------------
     def run(self) -> SwarmResult:
@@ -263,6 +283,7 @@ class SwarmHost:
         report_every = int(round(cfg.report_period_s / cfg.fire_dt_s))
         decide_every = int(round(cfg.decision_period_s / cfg.fire_dt_s))
         total = steps_per_episode * cfg.iterations
+        block = self._world_block_steps(decide_every, report_every)
         for it in range(cfg.iterations):
             for k in range(steps_per_episode):
                 now = self.clock.now()
@@ -271,7 +292,9 @@ class SwarmHost:
                 if k % report_every == 0:
                     self._sample(now, result)
                 if self.world is not None:
-                    self._world_step(it * steps_per_episode + k, now, k % decide_every == 0, result)
+                    if k % block == 0:
+                        self._world_block(it * steps_per_episode + k, k, min(block, steps_per_episode - k), now,
+                                          decide_every, result)
                 else:
                     if self.link is not None:
                         if k % decide_every == 0:

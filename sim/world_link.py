@@ -48,6 +48,8 @@ class WorldLink:
         self._announce_in = Inbox(max_messages=1000)
         self._merged_in = Inbox(max_messages=100_000, max_bytes=512 * 1024 * 1024, policy="drop_newest")
         self._world_alive: bool | None = None
+        self._digests: dict[int, str] = {}
+        """Our digests of steps sent and not yet received (the world's comes with its merge)."""
         self._opened = False
 
     def _open(self) -> None:
@@ -114,16 +116,36 @@ class WorldLink:
              poll: Callable[[], None] | None = None) -> MergedDrops:
         """Fire step k on this host's replica: send our water, wait for the world's merge, apply
         it (with the threat credit of our agents, if any) and step the fire."""
+        self.send(k, fire, own)
+        return self.receive(k, fire, own, credit, n_own, poll)
+
+    def send(self, k: int, fire, own: Drops) -> None:
+        """Our water for step k (with the replica's digest at a digest step: the replica must then
+        be at step k, i.e. every earlier step received)."""
         ann = self.announcement
         if ann is None or not ann.started:
             raise RuntimeError("join the world before stepping")
-        digest = lockstep.fire_digest(fire) if k % ann.digest_every == 0 else ""
+        digest = ""
+        if k % ann.digest_every == 0:
+            if self.steps != k:
+                raise RuntimeError(f"digest of step {k} asked with the replica at step {self.steps}")
+            digest = lockstep.fire_digest(fire)
+            self._digests[k] = digest
         msg = WaterDrops(**self._header(fire.time_s), host_id=self.host_id, world_id=ann.world_id, step=k,
                          agent_index=codec.pack_array(own.index.astype("int32")),
                          pos_en_m=codec.pack_array(own.pos_en_m.astype("float64").reshape(-1, 2)),
                          litres=codec.pack_array(own.litres.astype("float64")), digest=digest)
         self.t.put(keys.sim_host_drops(self.host_id), codec.encode(msg), keys.QOS_SIM_STEP)
+
+    def receive(self, k: int, fire, own: Drops, credit=None, n_own: int = 0,
+                poll: Callable[[], None] | None = None) -> MergedDrops:
+        """Wait for the world's merge of step k (already sent), apply it and step the replica."""
+        ann = self.announcement
+        assert ann is not None
+        if self.steps != k:
+            raise RuntimeError(f"step {k} received with the replica at step {self.steps}")
         merged, drops = self._wait_merged(k, poll)
+        digest = self._digests.pop(k, "")
         if digest and merged.digest and merged.digest != digest:
             self.divergences += 1
             log.error("DIVERGENCE at step %d: this host's (%s) fire digest %s != the world's %s",
@@ -149,6 +171,7 @@ class WorldLink:
                 if self.host_id in msg.gone:
                     raise WorldLost(f"the simulation world gave up on host {self.host_id} at step {msg.step}")
                 if msg.step > k:
+                    # merges come in order on one key (reliable): a later one means step k was lost
                     raise WorldLost(f"host {self.host_id} missed the world's step {k} (got {msg.step}): its replica cannot follow")
                 if msg.step == k:
                     return msg, drops
