@@ -5,11 +5,11 @@ fire through a router, against the same agents on one host, each as real process
                                           [--iterations 1] [--grid-cells 200] [--seed 1]
                                           [--out benchmarks/results/multi_host.json]
 
-What runs, each a `python -m firefleet` subprocess on 127.0.0.1: `firefleet router`, one
-`firefleet ground` (client of the router; a fresh bank whose seeding finishes before the clock
-starts; `plan_period_s = 0.1`, the demo's), then
-- multi-host: `firefleet sim world --hosts H` and H × `firefleet swarm --world --agents N`;
-- one host: `firefleet swarm --agents H*N` (its own fire, through the same router and station).
+What runs, each a `python -m firefleet` subprocess on 127.0.0.1: `firefleet router`; a bank is
+seeded once by a first `firefleet ground`; then for each configuration a fresh `firefleet ground`
+(client of the router, `plan_period_s = 0.1` as in the demo) on its own copy of that bank, and
+- one host: `firefleet swarm --agents H*N` (its own fire);
+- multi-host: `firefleet sim world --hosts H` and H × `firefleet swarm --world --agents N`.
 Wall time is from the swarm processes' start to the last one's exit (connecting, flying, waiting
 for the plans and for training included); `host_run_wall_s` is each host's own `SwarmHost.run`
 (from connecting to the station to the end, so without process start and imports). Per run: wall s, simulated s per wall s, agent decisions
@@ -81,67 +81,90 @@ def _finish(procs: list[tuple[str, subprocess.Popen]], timeout_s: float) -> dict
     return out
 
 
+def _station(tmp: Path, name: str, bank: Path, ep: str, grid_cells: int) -> subprocess.Popen:
+    from shared.transport import free_tcp_port
+
+    toml = tmp / f"{name}.toml"
+    toml.write_text(f'bank_dir = "{bank}"\nplan_period_s = 0.1\nmap_size_m = {grid_cells * 30.0}\n')
+    return _spawn(["ground", "--config", str(toml), "--listen", f"tcp/127.0.0.1:{free_tcp_port()}", "--connect", ep,
+                   "--log-level", "INFO"], tmp / f"{name}.log")
+
+
+def _stop(*procs: subprocess.Popen) -> None:
+    for p in procs:
+        p.terminate()
+        try:
+            p.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            p.kill()
+
+
 def run(args: argparse.Namespace, tmp: Path) -> dict:
+    """Both configurations, each with a fresh station on its own copy of one seeded bank (a
+    station that has just served one run plans the next one differently: see docs/benchmarks.md)."""
+    import shutil
+
     from shared.transport import free_tcp_port
 
     ep = f"tcp/127.0.0.1:{free_tcp_port()}"
-    bank = tmp / "bank"
-    (tmp / "station.toml").write_text(f'bank_dir = "{bank}"\nplan_period_s = 0.1\nmap_size_m = {args.grid_cells * 30.0}\n')
-    subprocess.run([sys.executable, "-m", "firefleet", "ground", "keygen", "--out", str(bank / "keys")], check=True,
+    seeded = tmp / "bank-seeded"
+    subprocess.run([sys.executable, "-m", "firefleet", "ground", "keygen", "--out", str(seeded / "keys")], check=True,
                    cwd=ROOT, capture_output=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
-    pub = str(bank / "keys" / "station.pub")
     router = _spawn(["router", "--listen", ep], tmp / "router.log")
     deadline = time.monotonic() + 60.0
     while "router listening" not in (tmp / "router.log").read_text():
         if time.monotonic() > deadline or router.poll() is not None:
             raise RuntimeError("the router did not start: " + (tmp / "router.log").read_text()[-500:])
         time.sleep(0.1)
-    station = _spawn(["ground", "--config", str(tmp / "station.toml"), "--listen", f"tcp/127.0.0.1:{free_tcp_port()}",
-                      "--connect", ep, "--log-level", "WARNING"], tmp / "station.log")
     scen = ["--seed", str(args.seed), "--grid-cells", str(args.grid_cells), "--iterations", str(args.iterations),
             "--episode-s", str(args.episode_s)]
-    swarm_common = ["--connect", ep, "--station-public-key", pub, "--station-timeout-s", "120"]
+    n, h = args.agents_per_host, args.hosts
+    sim_s = args.episode_s * args.iterations
     result: dict = {}
     try:
-        _wait_seeded(ep, 600.0)
-        n, h = args.agents_per_host, args.hosts
-        # multi-host: a world and H hosts
-        before = _status(ep)
-        t0 = time.monotonic()
-        world = _spawn(["sim", "world", "--connect", ep, "--hosts", str(h), *scen], tmp / "world.log")
-        hosts = [(f"host{i}", _spawn(["swarm", "--world", "--prefix", f"h{chr(97 + i)}", "--agents", str(n), *swarm_common],
-                                     tmp / f"host{i}.log")) for i in range(h)]
-        got = _finish(hosts, 3600.0)
-        wall = time.monotonic() - t0
-        w = _finish([("world", world)], 120.0)["world"]
-        sim_s = args.episode_s * args.iterations
-        result["multi_host"] = {
-            "hosts": h, "agents_per_host": n, "agents": n * h, "wall_s": wall, "sim_s_per_wall_s": sim_s / wall,
-            "agent_decisions_per_s": n * h * sim_s / DECISION_PERIOD_S / wall,
-            "host_run_wall_s": [r["wall_seconds"] for r in got.values()],
-            "late_rounds": sum(r["late_rounds"] for r in got.values()),
-            "assignments_received": sum(r["assignments_received"] for r in got.values()),
-            "world": {k: w[k] for k in ("steps", "digest_rounds", "divergences", "gone", "water_l", "wall_seconds")},
-            **_passes(ep, before),
-        }
-        before = _status(ep)
-        # one host with all the agents, its own fire
-        t0 = time.monotonic()
-        single = _finish([("single", _spawn(["swarm", "--prefix", "s1", "--agents", str(n * h), *swarm_common, *scen],
-                                            tmp / "single.log"))], 3600.0)["single"]
-        wall = time.monotonic() - t0
-        result["one_host"] = {"hosts": 1, "agents": n * h, "wall_s": wall, "sim_s_per_wall_s": sim_s / wall,
-                              "agent_decisions_per_s": n * h * sim_s / DECISION_PERIOD_S / wall,
-                              "host_run_wall_s": [single["wall_seconds"]],
-                              "late_rounds": single["late_rounds"], "assignments_received": single["assignments_received"],
-                              **_passes(ep, before)}
-    finally:
-        for p in (station, router):
-            p.terminate()
+        st = _station(tmp, "station-seed", seeded, ep, args.grid_cells)
+        try:
+            _wait_seeded(ep, 600.0)
+        finally:
+            _stop(st)
+        for config in ("one_host", "multi_host"):
+            bank = tmp / f"bank-{config}"
+            shutil.copytree(seeded, bank)
+            pub = str(bank / "keys" / "station.pub")
+            swarm_common = ["--connect", ep, "--station-public-key", pub, "--station-timeout-s", "120"]
+            st = _station(tmp, f"station-{config}", bank, ep, args.grid_cells)
             try:
-                p.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                p.kill()
+                before = _status(ep, lambda s: len(s.policy_versions) >= 6, 120.0)
+                t0 = time.monotonic()
+                if config == "multi_host":
+                    world = _spawn(["sim", "world", "--connect", ep, "--hosts", str(h), *scen], tmp / "world.log")
+                    got = _finish([(f"host{i}", _spawn(["swarm", "--world", "--prefix", f"h{chr(97 + i)}", "--agents", str(n),
+                                                         *swarm_common], tmp / f"host{i}.log")) for i in range(h)], 3600.0)
+                    wall = time.monotonic() - t0
+                    w = _finish([("world", world)], 120.0)["world"]
+                    extra = {"hosts": h, "agents_per_host": n,
+                             "world": {k: w[k] for k in ("steps", "digest_rounds", "divergences", "gone", "water_l",
+                                                         "wall_seconds")}}
+                else:
+                    got = _finish([("single", _spawn(["swarm", "--prefix", "s1", "--agents", str(n * h), *swarm_common,
+                                                      *scen], tmp / "single.log"))], 3600.0)
+                    wall = time.monotonic() - t0
+                    extra = {"hosts": 1}
+                result[config] = {
+                    **extra, "agents": n * h, "wall_s": wall, "sim_s_per_wall_s": sim_s / wall,
+                    "agent_decisions_per_s": n * h * sim_s / DECISION_PERIOD_S / wall,
+                    "host_run_wall_s": [r["wall_seconds"] for r in got.values()],
+                    "transitions": sum(r["transitions"] for r in got.values()),
+                    "water_used_l": sum(r["water_used_l"] for r in got.values()),
+                    "late_rounds": sum(r["late_rounds"] for r in got.values()),
+                    "late_trainings": sum(r["late_trainings"] for r in got.values()),
+                    "assignments_received": sum(r["assignments_received"] for r in got.values()),
+                    **_passes(ep, before),
+                }
+            finally:
+                _stop(st)
+    finally:
+        _stop(router)
     return result
 
 
