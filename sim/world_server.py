@@ -34,6 +34,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from shared import codec, keys, limits
+from shared.clock import Clock, WallClock
 from shared.codec import DropCounter
 from shared.errors import BadMessage
 from shared.messages import HostJoin, MergedDrops, WorldAnnouncement, header
@@ -115,8 +116,11 @@ class WorldError(RuntimeError):
 
 class WorldServer:
     def __init__(self, scenario: Scenario, cfg: WorldServerConfig, transport: ZenohTransport,
-                 progress: Callable[[str, float], None] | None = None) -> None:
+                 progress: Callable[[str, float], None] | None = None, pace_clock: Clock | None = None) -> None:
+        """`pace_clock` paces a `realtime` world (default: the wall clock); the bounded waits for
+        hosts are wall time."""
         self.sc = scenario
+        self.pace_clock: Clock = pace_clock or WallClock()
         self.cfg = cfg
         self.t = transport
         self.world_id = secrets.token_hex(8)
@@ -294,7 +298,7 @@ class WorldServer:
         self.t.inbox(keys.ALL_SIM_HOST_JOIN, self._joins)
         self.t.inbox(keys.ALL_SIM_HOST_DROPS, self._drops_in)
         self._wait_for_hosts(stop)
-        paced0 = time.monotonic()
+        paced0 = self.pace_clock.now()
         for k in range(cfg.steps):
             got = self._collect(k, stop)
             own = lockstep.fire_digest(fire) if k % cfg.digest_every == 0 else ""
@@ -314,10 +318,10 @@ class WorldServer:
                 res.fire_intensity.append(fire.total_intensity())
             if (k + 1) % 30 == 0:
                 self.progress("world", (k + 1) / cfg.steps)
-            if cfg.realtime:
-                ahead = paced0 + (k + 1) * cfg.fire_dt_s - time.monotonic()
-                if ahead > 0:
-                    stop.wait(ahead)
+            if cfg.realtime:  # step k+1 starts no earlier than (k+1) fire steps after the first
+                ahead = paced0 + (k + 1) * cfg.fire_dt_s - self.pace_clock.now()
+                if ahead > 0 and not stop.is_set():
+                    self.pace_clock.sleep(ahead)
         res.steps = cfg.steps
         res.sim_seconds = fire.time_s
         res.drops = self.drops.snapshot()

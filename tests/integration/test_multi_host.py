@@ -77,11 +77,11 @@ class _Thread(threading.Thread):
 
 
 def _world(net: _Net, hosts: int, episode_s: float, report_period_s: float = 5.0, scenario_cfg: ScenarioConfig = SCENARIO,
-           **kw) -> tuple[WorldServer, _Thread, threading.Event]:
+           pace_clock=None, **kw) -> tuple[WorldServer, _Thread, threading.Event]:
     scenario = build_scenario(scenario_cfg)
     cfg = WorldServerConfig(hosts=hosts, iterations=1, episode_s=episode_s, report_period_s=report_period_s,
                             join_timeout_s=30.0, **kw)
-    server = WorldServer(scenario, cfg, net.client())
+    server = WorldServer(scenario, cfg, net.client(), pace_clock=pace_clock)
     stop = threading.Event()
     th = _Thread(lambda: server.run(stop), "world")
     th.start()
@@ -172,6 +172,37 @@ def test_a_replica_that_drifts_is_caught_by_the_next_digest(net: _Net, caplog: p
     assert all(row["ha"] == row["world"] for row in res.digests.values())
     assert res.divergences == 1 and link_b.divergences == 1 and link_a.divergences == 0
     assert any("DIVERGENCE at step 10" in r.getMessage() and r.levelname == "ERROR" for r in caplog.records)
+
+
+class _PaceClock:
+    """A clock that moves only when the world sleeps on it (what a realtime world waits for)."""
+
+    def __init__(self) -> None:
+        self.t = 100.0
+        self.sleeps: list[float] = []
+
+    def now(self) -> float:
+        return self.t
+
+    def sleep(self, seconds: float) -> None:
+        self.sleeps.append(seconds)
+        self.t += seconds
+
+
+def test_a_realtime_world_paces_every_step_to_its_clock(net: _Net) -> None:
+    """`--realtime` (a real drone in the run): step k+1 starts no earlier than k+1 fire steps after the
+    first on the pace clock; here the clock moves only by the world's own waits, so it waits one
+    whole fire step after every step."""
+    clock = _PaceClock()
+    server, world_t, _ = _world(net, hosts=1, episode_s=6.0, realtime=True, pace_clock=clock)
+    link = WorldLink(net.client(), "ha", agents=1, join_timeout_s=30.0, world_timeout_s=30.0)
+    ann = link.join()
+    assert ann.realtime
+    fire = build_scenario(SCENARIO).fire
+    for k in range(ann.steps):
+        link.step(k, fire, Drops.empty())
+    assert world_t.result().steps == 6
+    assert clock.sleeps == pytest.approx([1.0] * 6) and clock.t == pytest.approx(106.0)
 
 
 def test_the_world_goes_on_without_a_host_that_vanishes_and_refuses_a_late_joiner(net: _Net) -> None:
