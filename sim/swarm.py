@@ -40,9 +40,9 @@ from shared.messages import TrajectoryBatch
 from shared.signing import StationTrust
 from shared.transport import ZenohTransport
 from shared.units import REPORT_PERIOD_S, m2_to_fire_units
+from sim.lockstep import Drops
 from sim.scenario import Scenario
 from sim.sensors import SimulatedEnvironmentSensor, SimulatedFireSensor
-from sim.lockstep import Drops
 from sim.threat_reward import ThreatReward, fly_and_spray
 from sim.timeline import Timeline, returns_by_policy
 from sim.world_link import WorldLink
