@@ -11,6 +11,11 @@ Crash and restart (docs/reliability.md): episodes are numbered from the station'
 waiting for training, a new station incarnation (`boot_id`) gets the agents' unacknowledged
 uploads re-sent by the link and a fresh `training_timeout_s`; an episode the station marks
 lost counts as done.
+
+One fire, many hosts (issue 10 item 4): given a `sim.world_link.WorldLink`, the host's fire is a
+replica of the simulation world's (`sim.world_server`): every fire step its drones' water goes to
+the world and the world's merge of every host's water is what lands on the replica before it
+steps. Without one (the default) the host owns its fire, exactly as before.
 """
 
 from __future__ import annotations
@@ -35,10 +40,12 @@ from shared.messages import TrajectoryBatch
 from shared.signing import StationTrust
 from shared.transport import ZenohTransport
 from shared.units import REPORT_PERIOD_S, m2_to_fire_units
+from sim.lockstep import Drops
 from sim.scenario import Scenario
 from sim.sensors import SimulatedEnvironmentSensor, SimulatedFireSensor
 from sim.threat_reward import ThreatReward, fly_and_spray
 from sim.timeline import Timeline, returns_by_policy
+from sim.world_link import WorldLink
 
 log = logging.getLogger(__name__)
 
@@ -96,8 +103,18 @@ Progress = Callable[[str, float], None]
 
 class SwarmHost:
     def __init__(self, scenario: Scenario, cfg: SwarmConfig, transport: ZenohTransport,
-                 progress: Progress | None = None) -> None:
+                 progress: Progress | None = None, world: WorldLink | None = None) -> None:
         self.sc = scenario
+        self.world = world
+        """The simulation world this host's fire replicates (None: the host owns its fire)."""
+        if world is not None:
+            ann = world.announcement
+            if ann is None or not ann.started:
+                raise ValueError("join the simulation world (WorldLink.join) before building its swarm host")
+            steps = int(round(cfg.episode_s / cfg.fire_dt_s)) * cfg.iterations
+            if abs(ann.fire_dt_s - cfg.fire_dt_s) > 1e-9 or steps != ann.steps:
+                raise ValueError(f"swarm host: {cfg.iterations} x {cfg.episode_s} s at {cfg.fire_dt_s} s steps does not "
+                                 f"match the world's {ann.steps} steps of {ann.fire_dt_s} s")
         self.cfg = cfg
         self.t = transport
         self.progress = progress or (lambda label, frac: None)
@@ -221,6 +238,40 @@ class SwarmHost:
     def _sample(self, now_s: float, result: SwarmResult) -> None:
         result.timeline.sample(now_s, self.sc.fire, result.water_used_l, self.runtime.activity_id, self.store.versions())
 
+    def _world_block_steps(self, decide_every: int, report_every: int) -> int:
+        """Fire steps sent to the world at once: a decision period when every report round and
+        digest step starts one. Between two decisions nothing a host does reads the fire (the
+        vehicles fly the commanded velocities, the pumps run), so its water for the whole period is
+        known at the decision: the world's round trips are paid once per period, not per second,
+        and the replicas still take every step's water in order (identical to stepping one by one)."""
+        if self.world is None or self.world.announcement is None:
+            return 1
+        digest_every = self.world.announcement.digest_every
+        ok = decide_every > 0 and report_every % decide_every == 0 and digest_every % decide_every == 0
+        return decide_every if ok else 1
+
+    def _world_block(self, step0: int, k0: int, n: int, now: float, decide_every: int, result: SwarmResult) -> None:
+        """Fire steps step0 .. step0+n-1 (k0.. of this episode) on the world's replica: our vehicles
+        fly them and their water goes to the world, then the world's merge of every host's water
+        lands on the replica step by step (sim.lockstep). Only k0 may be a decision step."""
+        assert self.world is not None
+        dt = self.cfg.fire_dt_s
+        owns: list[Drops] = []
+        for j in range(n):
+            own = Drops.empty()
+            if self.link is not None:
+                if (k0 + j) % decide_every == 0:
+                    assert j == 0, "a decision inside a block would read a stale replica"
+                    self.runtime.decide(now)
+                sprayed = self.vehicles.step(dt)
+                own = Drops.of_vehicles(self.vehicles.pos_en, sprayed)
+                result.water_used_l += float(sprayed.sum())
+            self.world.send(step0 + j, self.sc.fire, own)
+            owns.append(own)
+        poll = self.link.poll if self.link is not None else None
+        for j, own in enumerate(owns):
+            self.world.receive(step0 + j, self.sc.fire, own, self.credit, self.cfg.agents, poll=poll)
+
     # -- the run ---------------------------------------------------------------------------------
     def run(self) -> SwarmResult:
         cfg, fire = self.cfg, self.sc.fire
@@ -232,6 +283,7 @@ class SwarmHost:
         report_every = int(round(cfg.report_period_s / cfg.fire_dt_s))
         decide_every = int(round(cfg.decision_period_s / cfg.fire_dt_s))
         total = steps_per_episode * cfg.iterations
+        block = self._world_block_steps(decide_every, report_every)
         for it in range(cfg.iterations):
             for k in range(steps_per_episode):
                 now = self.clock.now()
@@ -239,12 +291,17 @@ class SwarmHost:
                     self._report_round(now, result)
                 if k % report_every == 0:
                     self._sample(now, result)
-                if self.link is not None:
-                    if k % decide_every == 0:
-                        self.runtime.decide(now)
-                    sprayed = fly_and_spray(self.vehicles, fire, cfg.fire_dt_s, self.credit)
-                    result.water_used_l += float(sprayed.sum())
-                fire.step(cfg.fire_dt_s)
+                if self.world is not None:
+                    if k % block == 0:
+                        self._world_block(it * steps_per_episode + k, k, min(block, steps_per_episode - k), now,
+                                          decide_every, result)
+                else:
+                    if self.link is not None:
+                        if k % decide_every == 0:
+                            self.runtime.decide(now)
+                        sprayed = fly_and_spray(self.vehicles, fire, cfg.fire_dt_s, self.credit)
+                        result.water_used_l += float(sprayed.sum())
+                    fire.step(cfg.fire_dt_s)
                 self.clock.advance(cfg.fire_dt_s)
                 done = it * steps_per_episode + k + 1
                 if done % 30 == 0:

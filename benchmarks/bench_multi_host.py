@@ -1,0 +1,197 @@
+"""One fire, many hosts (issue 10 item 4): a run split over several swarm hosts sharing the world's
+fire through a router, against the same agents on one host, each as real processes.
+
+    python benchmarks/bench_multi_host.py [--agents-per-host 150] [--hosts 2] [--episode-s 150]
+                                          [--iterations 1] [--grid-cells 200] [--seed 1]
+                                          [--out benchmarks/results/multi_host.json]
+
+What runs, each a `python -m firefleet` subprocess on 127.0.0.1: `firefleet router`; a bank is
+seeded once by a first `firefleet ground`; then for each configuration a fresh `firefleet ground`
+(client of the router, `plan_period_s = 0.1` as in the demo) on its own copy of that bank, and
+- one host: `firefleet swarm --agents H*N` (its own fire);
+- multi-host: `firefleet sim world --hosts H` and H × `firefleet swarm --world --agents N`.
+Wall time is from the swarm processes' start to the last one's exit (connecting, flying, waiting
+for the plans and for training included); `host_run_wall_s` is each host's own `SwarmHost.run`
+(from connecting to the station to the end, so without process start and imports). Per run: wall s, simulated s per wall s, agent decisions
+per wall s (agents × simulated s / 5 s decision period / wall), late rounds, assignments received,
+the station's planning passes and host rounds planned, and for the world its digest rounds and
+divergences. Prints and writes JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+DECISION_PERIOD_S = 5.0
+
+
+def _spawn(args: list[str], log: Path) -> subprocess.Popen:
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]),
+           "OMP_NUM_THREADS": "1"}
+    return subprocess.Popen([sys.executable, "-m", "firefleet", *args], stdout=subprocess.PIPE,
+                            stderr=log.open("w"), text=True, env=env, cwd=ROOT)
+
+
+def _status(ep: str, until=lambda st: True, timeout_s: float = 30.0):
+    """The station's status (queried through the router) once `until(status)` holds."""
+    from shared import codec, keys
+    from shared.messages import StationStatus
+    from shared.transport import TransportConfig, ZenohTransport
+
+    deadline = time.monotonic() + timeout_s
+    with ZenohTransport(TransportConfig(mode="client", connect=[ep])) as t:
+        while time.monotonic() < deadline:
+            for _, payload in t.get(keys.station_status("gs1"), timeout_s=2.0):
+                st = codec.decode_ingress(payload, StationStatus)
+                if until(st):
+                    return st
+            time.sleep(0.5)
+    raise TimeoutError(f"the station's status did not come within {timeout_s:.0f} s")
+
+
+def _wait_seeded(ep: str, timeout_s: float) -> None:
+    """Until the station's status lists every policy line (its seeding is done)."""
+    _status(ep, lambda st: len(st.policy_versions) >= 6, timeout_s)
+
+
+def _passes(ep: str, before) -> dict:
+    st = _status(ep)
+    return {"planning_passes": st.planning_passes - before.planning_passes,
+            "rounds_planned": st.rounds_planned - before.rounds_planned}
+
+
+def _finish(procs: list[tuple[str, subprocess.Popen]], timeout_s: float) -> dict[str, dict]:
+    out = {}
+    for name, p in procs:
+        stdout, _ = p.communicate(timeout=timeout_s)
+        if p.returncode != 0:
+            raise RuntimeError(f"{name} exited {p.returncode} (see its log)")
+        out[name] = json.loads(stdout[stdout.index("{"):])
+    return out
+
+
+def _station(tmp: Path, name: str, bank: Path, ep: str, grid_cells: int) -> subprocess.Popen:
+    from shared.transport import free_tcp_port
+
+    toml = tmp / f"{name}.toml"
+    toml.write_text(f'bank_dir = "{bank}"\nplan_period_s = 0.1\nmap_size_m = {grid_cells * 30.0}\n')
+    return _spawn(["ground", "--config", str(toml), "--listen", f"tcp/127.0.0.1:{free_tcp_port()}", "--connect", ep,
+                   "--log-level", "INFO"], tmp / f"{name}.log")
+
+
+def _stop(*procs: subprocess.Popen) -> None:
+    for p in procs:
+        p.terminate()
+        try:
+            p.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            p.kill()
+
+
+def run(args: argparse.Namespace, tmp: Path) -> dict:
+    """Both configurations, each with a fresh station on its own copy of one seeded bank (a
+    station that has just served one run plans the next one differently: see docs/benchmarks.md)."""
+    import shutil
+
+    from shared.transport import free_tcp_port
+
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    seeded = tmp / "bank-seeded"
+    subprocess.run([sys.executable, "-m", "firefleet", "ground", "keygen", "--out", str(seeded / "keys")], check=True,
+                   cwd=ROOT, capture_output=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    router = _spawn(["router", "--listen", ep], tmp / "router.log")
+    deadline = time.monotonic() + 60.0
+    while "router listening" not in (tmp / "router.log").read_text():
+        if time.monotonic() > deadline or router.poll() is not None:
+            raise RuntimeError("the router did not start: " + (tmp / "router.log").read_text()[-500:])
+        time.sleep(0.1)
+    scen = ["--seed", str(args.seed), "--grid-cells", str(args.grid_cells), "--iterations", str(args.iterations),
+            "--episode-s", str(args.episode_s)]
+    n, h = args.agents_per_host, args.hosts
+    sim_s = args.episode_s * args.iterations
+    result: dict = {}
+    try:
+        st = _station(tmp, "station-seed", seeded, ep, args.grid_cells)
+        try:
+            _wait_seeded(ep, 600.0)
+        finally:
+            _stop(st)
+        for config in ("one_host", "multi_host"):
+            bank = tmp / f"bank-{config}"
+            shutil.copytree(seeded, bank)
+            pub = str(bank / "keys" / "station.pub")
+            swarm_common = ["--connect", ep, "--station-public-key", pub, "--station-timeout-s", "120"]
+            st = _station(tmp, f"station-{config}", bank, ep, args.grid_cells)
+            try:
+                before = _status(ep, lambda s: len(s.policy_versions) >= 6, 120.0)
+                t0 = time.monotonic()
+                if config == "multi_host":
+                    world = _spawn(["sim", "world", "--connect", ep, "--hosts", str(h), *scen], tmp / "world.log")
+                    got = _finish([(f"host{i}", _spawn(["swarm", "--world", "--prefix", f"h{chr(97 + i)}", "--agents", str(n),
+                                                         *swarm_common], tmp / f"host{i}.log")) for i in range(h)], 3600.0)
+                    wall = time.monotonic() - t0
+                    w = _finish([("world", world)], 120.0)["world"]
+                    extra = {"hosts": h, "agents_per_host": n,
+                             "world": {k: w[k] for k in ("steps", "digest_rounds", "divergences", "gone", "water_l",
+                                                         "wall_seconds")}}
+                else:
+                    got = _finish([("single", _spawn(["swarm", "--prefix", "s1", "--agents", str(n * h), *swarm_common,
+                                                      *scen], tmp / "single.log"))], 3600.0)
+                    wall = time.monotonic() - t0
+                    extra = {"hosts": 1}
+                result[config] = {
+                    **extra, "agents": n * h, "wall_s": wall, "sim_s_per_wall_s": sim_s / wall,
+                    "agent_decisions_per_s": n * h * sim_s / DECISION_PERIOD_S / wall,
+                    "host_run_wall_s": [r["wall_seconds"] for r in got.values()],
+                    "transitions": sum(r["transitions"] for r in got.values()),
+                    "water_used_l": sum(r["water_used_l"] for r in got.values()),
+                    "late_rounds": sum(r["late_rounds"] for r in got.values()),
+                    "late_trainings": sum(r["late_trainings"] for r in got.values()),
+                    "assignments_received": sum(r["assignments_received"] for r in got.values()),
+                    **_passes(ep, before),
+                }
+            finally:
+                _stop(st)
+    finally:
+        _stop(router)
+    return result
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--agents-per-host", type=int, default=150)
+    ap.add_argument("--hosts", type=int, default=2)
+    ap.add_argument("--episode-s", type=float, default=150.0)
+    ap.add_argument("--iterations", type=int, default=1)
+    ap.add_argument("--grid-cells", type=int, default=200)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "multi_host.json")
+    ap.add_argument("--workdir", type=Path, default=None, help="keep the bank and every process's log here")
+    args = ap.parse_args()
+    if args.workdir is not None:
+        args.workdir.mkdir(parents=True, exist_ok=True)
+        res = run(args, args.workdir)
+    else:
+        with tempfile.TemporaryDirectory(prefix="bench-multi-host-") as d:
+            res = run(args, Path(d))
+    res["machine"] = {"platform": platform.platform(), "cpus": os.cpu_count(), "load_1min": os.getloadavg()[0]}
+    res["args"] = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(res, indent=2))
+    print(json.dumps(res, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
