@@ -21,6 +21,7 @@ step is outside the objective and shared by the distributors, so it is the same 
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 from typing import Mapping, Protocol, Sequence
 
@@ -94,26 +95,39 @@ class Problem:
 
 def finite_inputs(activities: Sequence[Activity], agents: Sequence[AgentInfo]) -> tuple[list[AgentInfo], list[Activity]]:
     """The agents and activities with finite positions (the others are logged and left out)."""
-    ag = [a for a in agents if np.isfinite(a.east_m) and np.isfinite(a.north_m)]
-    acts = [w for w in activities if np.isfinite(w.target_east_m) and np.isfinite(w.target_north_m)]
+    fin = math.isfinite  # per record: math's is ~20x numpy's on a Python float
+    ag = [a for a in agents if fin(a.east_m) and fin(a.north_m)]
+    acts = [w for w in activities if fin(w.target_east_m) and fin(w.target_north_m)]
     if len(ag) < len(agents) or len(acts) < len(activities):
         log.warning("ignoring %d agents and %d activities with non-finite positions", len(agents) - len(ag), len(activities) - len(acts))
     return ag, acts
 
 
+_SPEED = np.array([CAPABILITIES[g].max_speed_mps for g in sorted(Group)], dtype=np.float64)
+"""Max speed by group value (groups are 0..len-1)."""
+
+
 def build_problem(acts: Sequence[Activity], agents: Sequence[AgentInfo], previous: Mapping[str, str]) -> Problem:
+    # Built column by column with fromiter: at 3000 agents the per-record Python is most of
+    # the cost of a call that the solver itself makes in milliseconds.
     index: dict[str, int] = {}
     for j, w in enumerate(acts):
         index.setdefault(w.id, j)
+    n, m = len(agents), len(acts)
+    f64, i64 = np.float64, np.int64
+    group = np.fromiter((int(a.group) for a in agents), dtype=i64, count=n)
+    if n and (group.min() < 0 or group.max() >= _SPEED.size):
+        raise ValueError(f"unknown agent group {int(group.min() if group.min() < 0 else group.max())}")
     return Problem(
-        pos=np.array([[a.east_m, a.north_m] for a in agents], dtype=np.float64).reshape(-1, 2),
-        group=np.array([int(a.group) for a in agents], dtype=np.int64),
-        speed=np.array([CAPABILITIES[Group(a.group)].max_speed_mps for a in agents], dtype=np.float64),
-        prev=np.array([index.get(previous.get(a.agent_id, ""), -1) for a in agents], dtype=np.int64),
-        act_pos=np.array([[w.target_east_m, w.target_north_m] for w in acts], dtype=np.float64).reshape(-1, 2),
-        act_min=np.array([int(w.min_group) for w in acts], dtype=np.int64),
-        req=np.array([max(1, int(w.required_agents)) for w in acts], dtype=np.int64),
-        complexity=np.array([max(0.0, float(w.complexity)) for w in acts], dtype=np.float64),
+        pos=np.column_stack([np.fromiter((a.east_m for a in agents), f64, n), np.fromiter((a.north_m for a in agents), f64, n)]).reshape(-1, 2),
+        group=group,
+        speed=_SPEED[group],
+        prev=np.fromiter((index.get(previous.get(a.agent_id, ""), -1) for a in agents), dtype=i64, count=n),
+        act_pos=np.column_stack([np.fromiter((w.target_east_m for w in acts), f64, m),
+                                 np.fromiter((w.target_north_m for w in acts), f64, m)]).reshape(-1, 2),
+        act_min=np.fromiter((int(w.min_group) for w in acts), dtype=i64, count=m),
+        req=np.fromiter((max(1, int(w.required_agents)) for w in acts), dtype=i64, count=m),
+        complexity=np.fromiter((max(0.0, float(w.complexity)) for w in acts), dtype=f64, count=m),
     )
 
 
@@ -179,7 +193,6 @@ def place_extras(cfg: CostParams, p: Problem, held: list[list[int]]) -> None:
     idle = np.array([i for i, h in enumerate(held) if not h], dtype=np.int64)
     if idle.size == 0:
         return
-    extras = np.zeros(len(p.req), dtype=np.float64)
     cand_list: list[np.ndarray] = []
     base_list: list[np.ndarray] = []
     who: list[np.ndarray] = []
@@ -199,11 +212,16 @@ def place_extras(cfg: CostParams, p: Problem, held: list[list[int]]) -> None:
     agents = np.concatenate(who)
     nearest = np.array([b.min() for b in base_list])
     # Closest agents choose first: they are the ones an activity benefits from soonest.
+    # Plain Python on short lists (8 candidates): numpy per agent costs more than it saves.
+    count = [0] * len(p.req)
+    bal = cfg.extra_balance_s
+    owner = agents.tolist()
     for t in np.lexsort((agents, nearest)).tolist():
-        cj, base = cand_list[t], base_list[t]
-        choice = int(cj[np.argmin(base + cfg.extra_balance_s * extras[cj])])
-        held[int(agents[t])].append(choice)
-        extras[choice] += 1
+        cj, base = cand_list[t].tolist(), base_list[t].tolist()
+        vals = [b + bal * count[j] for j, b in zip(cj, base)]
+        choice = cj[vals.index(min(vals))]  # the first of equal values, as argmin
+        held[owner[t]].append(choice)
+        count[choice] += 1
 
 
 def backbone_matching(p: Problem, origin: np.ndarray, rows: np.ndarray, slots: np.ndarray, slot_act: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

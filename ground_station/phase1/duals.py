@@ -7,23 +7,25 @@ The staffing problem (see `costs`) is the min-cost circulation on
     activity j -> SNK       one arc per slot rank k, capacity 1, cost -bonus(j, k)
     SNK -> SRC              unbounded, cost 0
 
-A flow that is optimal on a subset of the agent -> activity arcs is optimal on all of them
-iff node potentials pi exist with reduced cost c + pi(tail) - pi(head) >= 0 on every residual
-arc of the full network. `potentials` computes pi as shortest-path distances from SRC in
-the residual network of the subset (Bellman-Ford, vectorised per round; no negative cycle
-exists because the subset's flow is optimal); `price` then evaluates C(i, j) + pi_i - pi_j
-for every capable pair outside the subset and returns those below -tolerance: the arcs
-that could still improve the flow. None left means the flow is optimal on the full network.
+A flow is optimal on the full network iff node potentials pi exist with reduced cost
+c + pi(tail) - pi(head) >= 0 on every residual arc. `potentials` finds such pi for the
+residual network of the candidate subset by label-correcting (Bellman-Ford) rounds,
+vectorised, that stop at the first round that changes nothing: the fixed point is exactly
+"every residual arc has reduced cost >= -tol". It starts from infinity (shortest paths from
+SRC) or from a guess -- last cycle's potentials: the instance changes little between cycles,
+so a few rounds repair them. Every round only lowers labels, so a start needs no care; a
+negative cycle (the flow is not optimal on the subset) never settles, and `max_rounds`
+bounds the attempt (`NotOptimalError`). `price` then evaluates C(i, j) + pi_i - pi_j for
+every capable pair outside the subset and returns those below -tolerance: the arcs that
+could still improve the flow. None left means the flow is optimal on the full network.
 
-Why our own shortest paths: scipy's sparse LSAP and OR-Tools' min-cost flow return no
+Why our own label-correcting: scipy's sparse LSAP and OR-Tools' min-cost flow return no
 potentials through Python, HiGHS does (LP duals) but solving the LP costs several times the
-LSAP; scipy's Bellman-Ford always runs |V| rounds (seconds here), while the vectorised
-rounds below stop at the first round that changes nothing (~20-30 at 3000 agents).
+LSAP; scipy's Bellman-Ford always runs |V| rounds and takes no start.
 """
 
 from __future__ import annotations
 
-import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,7 +37,8 @@ _INF = np.inf
 
 
 class NotOptimalError(RuntimeError):
-    """The residual network has a negative cycle: the flow handed in was not optimal."""
+    """The residual network has a negative cycle (or did not settle in the rounds allowed):
+    the flow handed in is not (proven) optimal on its arcs."""
 
 
 @dataclass
@@ -56,66 +59,205 @@ class Flow:
 
 @dataclass
 class Potentials:
-    agent: np.ndarray  # (n,) pi_i; inf where unreachable from SRC
+    agent: np.ndarray  # (n,) pi_i relative to pi_SRC = 0; inf where unreachable
     activity: np.ndarray  # (m,) pi_j
     rounds: int
+    snk: float = _INF
 
 
-@dataclass
-class _Segments:
-    """Values grouped by a sorted key, prepared once: `min(values)` per key each round."""
-
-    heads: np.ndarray
-    starts: np.ndarray
-    size: int
-
-    @classmethod
-    def of(cls, keys_sorted: np.ndarray, size: int) -> "_Segments":
-        heads, starts = np.unique(keys_sorted, return_index=True)
-        return cls(heads, starts, size)
-
-    def min(self, values: np.ndarray) -> np.ndarray:
-        out = np.full(self.size, _INF)
-        if self.heads.size:
-            out[self.heads] = np.minimum.reduceat(values, self.starts)
-        return out
-
-
-def potentials(p: Problem, flow: Flow, kappa: int, tol: float = 1e-6, max_rounds: int | None = None) -> Potentials:
-    """Shortest-path distances from SRC in the residual network of `flow` (pi_SRC = 0)."""
+def residual_arcs(p: Problem, flow: Flow, kappa: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The residual network of `flow` as arc arrays (tail, head, cost, flow arc): nodes are
+    agents 0..n-1, activities n..n+m-1, SRC = n+m, SNK = n+m+1; `flow arc` is the index of
+    the agent -> activity arc a residual arc stands for (-1 for the SRC and SNK arcs, whose
+    flow follows from the seats)."""
     n, m = p.n, p.m
+    src, snk = n + m, n + m + 1
     _, bonus = slots(p)
     first = slot_start(p)
     f = flow.staffed(m)
     load = flow.load(n)
-    nxt = np.where(f < p.req, -bonus[np.minimum(first + f, bonus.size - 1)], _INF)  # j -> SNK, next rank
-    back = np.where(f > 0, bonus[np.maximum(first + f - 1, 0)], _INF)  # SNK -> j, last rank used
-    # forward residual arcs i -> j (no flow), grouped by j; backward j -> i (flow), grouped by i
-    free = ~flow.x
-    o = np.argsort(flow.aj[free], kind="stable")
-    fi, fj, fc = flow.ai[free][o], flow.aj[free][o], flow.c[free][o]
-    o = np.argsort(flow.ai[flow.x], kind="stable")
-    bi, bj, bc = flow.ai[flow.x][o], flow.aj[flow.x][o], flow.c[flow.x][o]
+    free, held = ~flow.x, flow.x
+    agents, acts = np.arange(n), np.arange(m)
+    can_take, carries = load < kappa, load > 0
+    nxt, last = f < p.req, f > 0
+    top = max(bonus.size - 1, 0)
+    parts = [
+        (flow.ai[free], n + flow.aj[free], flow.c[free]),  # i -> j, no flow yet
+        (n + flow.aj[held], flow.ai[held], -flow.c[held]),  # j -> i, undo a seat
+        (np.full(int(can_take.sum()), src), agents[can_take], np.zeros(int(can_take.sum()))),
+        (agents[carries], np.full(int(carries.sum()), src), np.zeros(int(carries.sum()))),
+        (n + acts[nxt], np.full(int(nxt.sum()), snk), -bonus[np.minimum(first[nxt] + f[nxt], top)]),  # next rank
+        (np.full(int(last.sum()), snk), n + acts[last], bonus[np.maximum(first[last] + f[last] - 1, 0)]),  # last rank used
+        (np.array([snk]), np.array([src]), np.zeros(1)),
+    ]
+    if load.sum() > 0:
+        parts.append((np.array([src]), np.array([snk]), np.zeros(1)))
+    u = np.concatenate([q[0] for q in parts]).astype(np.int64)
+    v = np.concatenate([q[1] for q in parts]).astype(np.int64)
+    c = np.concatenate([q[2] for q in parts]).astype(np.float64)
+    fa = np.full(u.size, -1, dtype=np.int64)
+    nf = int(free.sum())
+    fa[:nf] = np.flatnonzero(free)
+    fa[nf : flow.x.size] = np.flatnonzero(held)
+    return u, v, c, fa
 
-    into_w, into_a = _Segments.of(fj, m), _Segments.of(bi, n)
-    pa = np.where(load < kappa, 0.0, _INF)  # SRC -> i while i has capacity left
-    pw = np.full(m, _INF)
-    psnk = 0.0 if load.sum() > 0 else _INF  # SRC -> SNK, the reverse of the circulation's flow
-    limit = max_rounds or (n + m + 3)
+
+def potentials(
+    p: Problem,
+    flow: Flow,
+    kappa: int,
+    tol: float = 1e-6,
+    max_rounds: int | None = None,
+    start: Potentials | None = None,
+) -> Potentials:
+    """Potentials with every residual arc's reduced cost >= -tol (`NotOptimalError` if the
+    rounds do not settle: a negative cycle, or `max_rounds` too few for this start).
+
+    Without `start`: shortest-path distances from SRC (nodes SRC cannot reach stay inf).
+    With `start`: label-correcting from those values (inf entries from SRC's paths)."""
+    pi, rounds, cycles = _label_correct(p, residual_arcs(p, flow, kappa), _initial(p, start), tol, max_rounds or (p.n + p.m + 3), False)
+    if pi is None:
+        raise NotOptimalError(f"potentials did not settle in {rounds} rounds (negative cycle, or too few rounds)")
+    return _normal(p, pi, rounds)
+
+
+@dataclass
+class Settled:
+    """What `settle` did: the seats it ended with, their potentials, the work."""
+
+    x: np.ndarray
+    pot: Potentials
+    rounds: int
+    cancelled: int
+    """Negative cycles cancelled (each one strictly lowers the objective)."""
+
+
+def settle(
+    p: Problem,
+    flow: Flow,
+    kappa: int,
+    tol: float = 1e-6,
+    max_rounds: int = 400,
+    start: Potentials | None = None,
+) -> Settled | None:
+    """Make `flow` optimal on its arcs and return it with its potentials, or None when
+    `max_rounds` label-correcting rounds (all attempts together) did not get there.
+
+    Label-correcting as in `potentials`, remembering which arc last lowered each label: a
+    cycle of those predecessor arcs is a negative cycle of the residual network (the
+    classical Bellman-Ford lemma), so it is cancelled at once -- its seats flipped, which
+    strictly improves the staffing -- and the labels go on from where they are. Cancelling
+    every such cycle found (they are node-disjoint) repairs a staffing that changed a
+    little, e.g. last cycle's optimum on this cycle's costs, in a few rounds, where a
+    solver would start again from nothing."""
+    x = flow.x.copy()
+    pi = _initial(p, start)
+    used = cancelled = 0
+    while used < max_rounds:
+        arcs = residual_arcs(p, Flow(flow.ai, flow.aj, flow.c, x), kappa)
+        got, rounds, cycles = _label_correct(p, arcs, pi, tol, max_rounds - used, True)
+        used += rounds
+        if got is not None:
+            return Settled(x, _normal(p, got, used), used, cancelled)
+        if not cycles:
+            return None
+        pi = cycles.pop()  # the labels when the cycles were found (a start like any other)
+        for ring in cycles:
+            x[ring] = ~x[ring]
+        cancelled += len(cycles)
+    return None
+
+
+def _initial(p: Problem, start: Potentials | None) -> np.ndarray:
+    n, m = p.n, p.m
+    pi = np.full(n + m + 2, _INF)
+    if start is not None:
+        pi[:n], pi[n : n + m], pi[n + m + 1] = start.agent, start.activity, start.snk
+    pi[n + m] = 0.0
+    return pi
+
+
+def _normal(p: Problem, pi: np.ndarray, rounds: int) -> Potentials:
+    n, m = p.n, p.m
+    pi = pi - pi[n + m]
+    return Potentials(pi[:n], pi[n : n + m], rounds, float(pi[n + m + 1]))
+
+
+def _label_correct(p: Problem, arcs: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray], pi: np.ndarray, tol: float,
+                   limit: int, detect: bool) -> tuple[np.ndarray | None, int, list]:
+    """Rounds of relaxation from labels `pi` (copied). Returns (labels, rounds, []) when no
+    arc improves any label by more than tol; (None, rounds, cycles) otherwise: with
+    `detect`, `cycles` holds the flow-arc indices of each negative cycle found in the
+    predecessor graph, then the labels at that round; empty when `limit` ran out."""
+    u, v, c, fa = arcs
+    nodes = pi.size
+    # Out-arcs by tail (CSR): after the first round only the nodes whose label fell relax
+    # their arcs again, so a start that needs a few repairs costs a few small rounds.
+    o = np.argsort(u, kind="stable")
+    u, v, c, fa = u[o], v[o], c[o], fa[o]
+    indptr = np.searchsorted(u, np.arange(nodes + 1))
+    pi = pi.copy()
+    pred = np.full(nodes, -1, dtype=np.int64)
+    active = np.flatnonzero(np.isfinite(pi))
+    depth = max(1, int(np.ceil(np.log2(nodes + 1))))
     for rounds in range(1, limit + 1):
-        new_w = np.minimum(np.minimum(pw, into_w.min(pa[fi] + fc)), psnk + back)
-        new_s = min(psnk, float(np.min(new_w + nxt, initial=_INF)))
-        new_a = np.minimum(pa, into_a.min(new_w[bj] - bc))
-        changed = bool(np.any(new_w < pw - tol) or np.any(new_a < pa - tol) or new_s < psnk - tol)
-        pw, pa, psnk = new_w, new_a, new_s
-        if not changed:
-            break
-    else:
-        raise NotOptimalError(f"potentials did not settle in {limit} rounds (negative cycle)")
-    # Arcs into SRC (i -> SRC while i carries flow, SNK -> SRC) need pi >= pi_SRC = 0.
-    if psnk < -tol or (np.any(load > 0) and float(pa[load > 0].min()) < -tol):
-        raise NotOptimalError("negative cycle through SRC: the flow is not optimal")
-    return Potentials(pa, pw, rounds)
+        lo, hi = indptr[active], indptr[active + 1]
+        size = hi - lo
+        total = int(size.sum())
+        if total == 0:
+            return pi, rounds, []
+        arc = np.repeat(lo - np.cumsum(size) + size, size) + np.arange(total)
+        head = v[arc]
+        cand = pi[u[arc]] + c[arc]
+        better = cand < pi[head] - tol
+        if not better.any():
+            return pi, rounds, []
+        arc, head, cand = arc[better], head[better], cand[better]
+        np.minimum.at(pi, head, cand)
+        hit = cand == pi[head]
+        active, first = np.unique(head[hit], return_index=True)
+        pred[active] = arc[hit][first]
+        if detect and rounds >= 2:
+            found = _cycles(u, c, fa, pred, depth, tol)
+            if found:
+                return None, rounds, found + [pi]
+    return None, limit, []
+
+
+def _cycles(u: np.ndarray, c: np.ndarray, fa: np.ndarray, pred: np.ndarray, depth: int, tol: float) -> list[np.ndarray]:
+    """Negative cycles of the predecessor graph, as flow-arc indices (each of negative cost)."""
+    nodes = pred.size
+    parent = np.append(np.where(pred >= 0, u[np.maximum(pred, 0)], nodes), nodes)  # sentinel: no predecessor
+    jump = parent
+    for _ in range(depth):  # 2^depth >= nodes steps: every walk that never ends is on a cycle
+        jump = jump[jump]
+    reps = np.unique(jump[:nodes][jump[:nodes] < nodes])
+    out: list[np.ndarray] = []
+    seen: set[int] = set()
+    par = parent.tolist()
+    for r in reps.tolist():
+        if r in seen:
+            continue
+        ring = [r]
+        k = par[r]
+        while k != r:
+            ring.append(k)
+            k = par[k]
+        seen.update(ring)
+        arcs = pred[np.array(ring)]
+        if float(c[arcs].sum()) < -tol:
+            flip = fa[arcs]
+            out.append(flip[flip >= 0])
+    return out
+
+
+def min_reduced_cost(p: Problem, flow: Flow, kappa: int, pot: Potentials) -> float:
+    """The smallest reduced cost over the residual arcs whose ends have finite potentials:
+    >= -tol means `pot` certifies the flow on its arcs (what `potentials` settles on)."""
+    u, v, c, _ = residual_arcs(p, flow, kappa)
+    pi = np.concatenate([pot.agent, pot.activity, [0.0, pot.snk]])
+    ok = np.isfinite(pi[u]) & np.isfinite(pi[v])
+    return float(np.min(c[ok] + pi[u[ok]] - pi[v[ok]], initial=_INF))
 
 
 def price(
@@ -123,49 +265,78 @@ def price(
     p: Problem,
     pot: Potentials,
     have: np.ndarray,
-    trees: dict[int, tuple[np.ndarray, cKDTree]],
+    trees: dict[int, tuple[np.ndarray, cKDTree]] | None = None,
     tol: float = 1e-6,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Capable pairs outside `have` (sorted keys i * m + j) with reduced cost < -tol.
 
-    C(i, j) + pi_i - pi_j < 0 needs distance(i, j) < speed_g * (pi_j - penalty - pi_i)
-    (stickiness pairs are always candidates, so never priced), so for every group g each
-    activity's ball of radius speed_g * (pi_j - penalty_gj - min pi over g) in g's agent tree
-    holds every pair that can enter; the balls are small because pi_j is about the cost of
-    the marginal agent near j. The pairs found are then priced exactly.
+    C(i, j) + pi_i - pi_j < 0 needs distance(i, j) + w_i < R_j with, for group g,
+    w_i = speed_g * (pi_i - min pi over g) >= 0 and R_j = speed_g * (pi_j - penalty_gj -
+    min pi over g) (stickiness pairs are always candidates, so never priced). As
+    sqrt(d^2 + w^2) <= d + w, every such pair lies in the ball of radius R_j about
+    (x_j, y_j, 0) among the points (x_i, y_i, w_i): one 3-d KD-tree query per group finds a
+    small superset (agents whose potential is high drop out), which is then priced exactly.
+    `trees` is accepted for compatibility and unused.
     """
+    del trees
     m = p.m
     found_i: list[np.ndarray] = []
     found_j: list[np.ndarray] = []
-    for g, (members, tree) in trees.items():
+    for g in np.unique(p.group).tolist():
+        members = np.flatnonzero(p.group == g)
         pa = pot.agent[members]
         reach = np.isfinite(pa)
         if not reach.any():
             continue  # no agent of g is reachable: arcs out of them cannot be negative
+        members, pa = members[reach], pa[reach]
         aj = np.flatnonzero(p.act_min <= g)
-        slack = pot.activity[aj] - cfg.overcapability_penalty_s * (g - p.act_min[aj]) - float(pa[reach].min())
-        live = slack > 0
+        base = float(pa.min())
+        speed = float(p.speed[members[0]])
+        slack = pot.activity[aj] - cfg.overcapability_penalty_s * (g - p.act_min[aj]) - base
+        live = slack > tol
         if not live.any():
             continue
-        aj = aj[live]
-        speed = float(p.speed[members[0]])
-        radius = np.minimum(speed * slack[live] * (1.0 + 1e-9) + 1e-3, 1e12)  # inf -> every agent
-        balls = tree.query_ball_point(p.act_pos[aj], radius, return_sorted=False)
+        aj, slack = aj[live], slack[live]
+        wide = ~np.isfinite(slack)  # unreachable activity: every capable agent may enter
+        if wide.any():
+            found_i.append(np.tile(members, int(wide.sum())))
+            found_j.append(np.repeat(aj[wide], members.size))
+            aj, slack = aj[~wide], slack[~wide]
+            if aj.size == 0:
+                continue
+        pts = np.column_stack([p.pos[members], speed * (pa - base)])
+        tree = cKDTree(pts)
+        q = np.column_stack([p.act_pos[aj], np.zeros(aj.size)])
+        radius = speed * slack * (1.0 + 1e-9) + 1e-3
+        balls = tree.query_ball_point(q, radius, return_sorted=False)
         sizes = np.fromiter(map(len, balls), dtype=np.int64, count=len(balls))
-        if sizes.sum() == 0:
+        total = int(sizes.sum())
+        if total == 0:
             continue
-        local = np.fromiter(itertools.chain.from_iterable(balls), dtype=np.int64, count=int(sizes.sum()))
+        local = np.concatenate([np.asarray(b, dtype=np.int64) for b in balls if b]) if total else np.zeros(0, np.int64)
         found_i.append(members[local])
         found_j.append(np.repeat(aj, sizes))
     if not found_i:
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
     ci, cj = np.concatenate(found_i), np.concatenate(found_j)
-    key = ci * m + cj
-    new = ~np.isin(key, have, assume_unique=False)
-    ci, cj = ci[new], cj[new]
     red = pair_cost(cfg, p, p.pos, ci, cj) + pot.agent[ci] - pot.activity[cj]
     neg = red < -tol
-    return ci[neg], cj[neg]
+    ci, cj = ci[neg], cj[neg]
+    if ci.size and have.size:
+        key = ci * m + cj
+        at = np.minimum(np.searchsorted(have, key), have.size - 1)
+        new = have[at] != key
+        ci, cj = ci[new], cj[new]
+    return ci, cj
 
 
-__all__ = ["Flow", "Potentials", "NotOptimalError", "potentials", "price"]
+def unique_keys(keys: np.ndarray) -> np.ndarray:
+    """Sorted unique int64 keys (sort + mask: numpy's hash-based `unique` is several times
+    slower on these arrays)."""
+    k = np.sort(keys.astype(np.int64, copy=False))
+    if k.size < 2:
+        return k
+    return k[np.r_[True, k[1:] != k[:-1]]]
+
+
+__all__ = ["Flow", "Potentials", "NotOptimalError", "Settled", "settle", "potentials", "price", "residual_arcs", "min_reduced_cost", "unique_keys"]

@@ -48,30 +48,39 @@ from ground_station.phase1.costs import (
     slots,
 )
 from ground_station.phase1.decompose import AgentInfo
-from ground_station.phase1.duals import Flow, potentials, price
+from ground_station.phase1.duals import Flow, Potentials, potentials, price, settle, unique_keys
 
 log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
 class ExactConfig:
-    knn: int = 8
+    knn: int = 6
     """Initial candidates: nearest capable activities per agent, nearest agents per group per activity."""
     warm_start: bool = True
-    """Seed the candidates with the arcs that mattered in the previous call (by agent and activity id)."""
+    """Start from the previous call (by agent and activity id): its staffing, its potentials
+    and the arcs that mattered. Needs no equal instance: whatever changed, the proof decides."""
     tolerance_s: float = 1e-6
     """Reduced cost below -tolerance_s (seconds) makes a pair enter."""
     max_rounds: int = 50
-    """Solve/price rounds before giving up; in practice 1-3."""
+    """Proof rounds (potentials + pricing) before giving up; in practice 1-3."""
+    repair_rounds: int = 400
+    """Label-correcting rounds (`duals.settle`, with negative-cycle cancelling) allowed to
+    make a staffing optimal that was not solved on its current arcs -- the previous call's,
+    or one that pricing just gave new arcs; past them the solver runs (always safe)."""
 
 
 @dataclass
 class ExactStats:
-    """What the last `assign` did: rounds of solve + price, arcs, where the time went."""
+    """What the last `assign` did: rounds of proof, solver calls, arcs, where the time went."""
 
     rounds: int = 0
+    solves: int = 0
+    """Solver (LAPJVsp / flow LP) calls; 0 when the previous staffing was proven optimal as it is."""
     arcs: int = 0
     added: int = 0
+    cancelled: int = 0
+    """Negative cycles cancelled while repairing a warm or extended staffing."""
     bf_rounds: int = 0
     seconds: dict[str, float] = field(default_factory=dict)
 
@@ -79,6 +88,31 @@ class ExactStats:
         t1 = time.perf_counter()
         self.seconds[part] = self.seconds.get(part, 0.0) + t1 - t0
         return t1
+
+
+@dataclass
+class Warm:
+    """The previous call, mapped onto this call's indices (agents i, activities j)."""
+
+    flow_i: np.ndarray
+    flow_j: np.ndarray
+    """The previous staffing's seats."""
+    arc_i: np.ndarray
+    arc_j: np.ndarray
+    """Arcs no nearest-neighbour list gives but the last proof needed."""
+    start: Potentials | None
+    """The previous potentials (inf for agents and activities that are new)."""
+
+
+@dataclass
+class _Memory:
+    agent_ids: list[str]
+    act_ids: list[str]
+    flow_i: np.ndarray
+    flow_j: np.ndarray
+    arc_i: np.ndarray
+    arc_j: np.ndarray
+    pot: Potentials
 
 
 class ExactDistributor:
@@ -90,9 +124,9 @@ class ExactDistributor:
         self.cfg = config or AssignConfig()
         self.exact = exact or ExactConfig()
         self.stats = ExactStats()
-        self._warm: set[tuple[str, str]] = set()
-        self._priced: np.ndarray = np.zeros(0, dtype=np.int64)
-        """Keys i * m + j of the arcs pricing added in the last `staff` call."""
+        self._memory: _Memory | None = None
+        self._kept = (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64))
+        self._pot: Potentials | None = None
 
     def assign(
         self,
@@ -111,57 +145,88 @@ class ExactDistributor:
         if not ag or not acts:
             return out
         p = build_problem(acts, ag, previous or {})
-        warm = self._warm_arcs(ag, acts) if self.exact.warm_start else None
+        warm = self._warm(ag, acts) if self.exact.warm_start else None
         held, flow = self.staff(p, kappa, warm)
         if self.exact.warm_start:
-            self._remember(flow, self._priced, ag, acts)
+            self._remember(flow, ag, acts)
         place_extras(self.cfg, p, held)
         for i, js in enumerate(held):
-            out[ag[i].agent_id] = [acts[j] for j in js]
+            if js:
+                out[ag[i].agent_id] = [acts[j] for j in js]
         return out
 
     # ------------------------------------------------------------------ solve
-    def staff(self, p: Problem, kappa: int, warm: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[list[list[int]], Flow]:
+    def staff(self, p: Problem, kappa: int, warm: Warm | None = None) -> tuple[list[list[int]], Flow]:
         """The optimal staffing (agent index -> activity indices, extras not placed)."""
+        X = self.exact
         st = self.stats = ExactStats()
-        priced: list[np.ndarray] = []
+        m = p.m
         t = time.perf_counter()
         trees = _group_trees(p)
-        ai, aj = self._candidates(p, trees, warm)
+        keys = self._candidates(p, trees, warm)
+        ai, aj = keys // m, keys % m
+        c = pair_cost(self.cfg, p, p.pos, ai, aj)
+        x = _seats(p, keys, warm.flow_i, warm.flow_j, kappa) if warm is not None else None
+        start = warm.start if warm is not None else None
+        solved = False
+        priced: list[np.ndarray] = []
         t = st.tick("candidates", t)
-        for st.rounds in range(1, self.exact.max_rounds + 1):
-            c = pair_cost(self.cfg, p, p.pos, ai, aj)
-            x = _solve_lsap(p, ai, aj, c) if kappa == 1 else _solve_flow_lp(p, ai, aj, c, kappa)
+        pot: Potentials | None = None
+        for st.rounds in range(1, X.max_rounds + 1):
+            if x is None:
+                keys, c = self._with_backbone(p, keys, c)
+                ai, aj = keys // m, keys % m
+                x = _solve_lsap(p, ai, aj, c) if kappa == 1 else _solve_flow_lp(p, ai, aj, c, kappa)
+                st.solves += 1
+                solved = True
+                t = st.tick("solve", t)
             flow = Flow(ai, aj, c, x)
-            t = st.tick("solve", t)
-            pot = potentials(p, flow, kappa, tol=self.exact.tolerance_s)
+            if solved:  # optimal on these arcs: its potentials must settle
+                pot = potentials(p, flow, kappa, tol=X.tolerance_s, start=start)
+            else:  # warm, or with new arcs: repair it (cancel negative cycles) or solve afresh
+                done = settle(p, flow, kappa, tol=X.tolerance_s, max_rounds=X.repair_rounds, start=start)
+                if done is None:
+                    st.bf_rounds += X.repair_rounds
+                    x = None
+                    t = st.tick("potentials", t)
+                    continue
+                x, pot = done.x, done.pot
+                flow = Flow(ai, aj, c, x)
+                st.cancelled += done.cancelled
             st.bf_rounds += pot.rounds
+            start = pot
             t = st.tick("potentials", t)
-            ni, nj = price(self.cfg, p, pot, ai * p.m + aj, trees, tol=self.exact.tolerance_s)
+            ni, nj = price(self.cfg, p, pot, keys, tol=X.tolerance_s)
             t = st.tick("pricing", t)
             if ni.size == 0:
                 break
             st.added += ni.size
-            priced.append(ni * p.m + nj)
-            key = np.union1d(ai * p.m + aj, priced[-1])
-            ai, aj = key // p.m, key % p.m
+            new = ni * m + nj
+            priced.append(new)
+            keys, c, x = _merge(keys, c, x, new, pair_cost(self.cfg, p, p.pos, ni, nj))
+            ai, aj = keys // m, keys % m
+            solved = False  # the staffing may no longer be optimal on the larger set
         else:
-            log.warning("exact distributor: still improving after %d rounds; returning the last staffing", self.exact.max_rounds)
-        st.arcs = ai.size
+            raise RuntimeError(f"exact distributor: not proven optimal after {X.max_rounds} rounds")
+        assert pot is not None
+        st.arcs = keys.size
         # Remember for the next call the arcs no nearest-neighbour list would give: those
         # priced in now, and the remembered ones still near tight (reduced cost < 1 s).
         keep = np.concatenate(priced) if priced else np.zeros(0, dtype=np.int64)
-        if warm is not None and warm[0].size:
-            wi, wj = warm
+        if warm is not None and warm.arc_i.size:
+            wi, wj = warm.arc_i, warm.arc_j
             red = pair_cost(self.cfg, p, p.pos, wi, wj) + pot.agent[wi] - pot.activity[wj]
-            keep = np.union1d(keep, (wi * p.m + wj)[red < 1.0])
-        self._priced = keep
+            keep = np.concatenate([keep, (wi * m + wj)[red < 1.0]])
+        keep = unique_keys(keep)
+        self._kept = (keep // m, keep % m)
+        self._pot = pot
         held: list[list[int]] = [[] for _ in range(p.n)]
         for i, j in zip(flow.ai[flow.x].tolist(), flow.aj[flow.x].tolist()):
             held[i].append(j)
         return held, flow
 
-    def _candidates(self, p: Problem, trees: dict[int, tuple[np.ndarray, cKDTree]], warm: tuple[np.ndarray, np.ndarray] | None) -> tuple[np.ndarray, np.ndarray]:
+    def _candidates(self, p: Problem, trees: dict[int, tuple[np.ndarray, cKDTree]], warm: Warm | None) -> np.ndarray:
+        """Sorted keys i * m + j of the initial candidate arcs (capable pairs only)."""
         k = self.exact.knn
         ci: list[np.ndarray] = []
         cj: list[np.ndarray] = []
@@ -170,45 +235,96 @@ class ExactDistributor:
             if aj.size == 0:
                 continue
             ka, kw = min(k, aj.size), min(k, members.size)
-            _, nn = cKDTree(p.act_pos[aj]).query(p.pos[members], k=list(range(1, ka + 1)))
+            _, nn = cKDTree(p.act_pos[aj]).query(p.pos[members], k=ka)
             ci.append(np.repeat(members, ka))
-            cj.append(aj[nn.ravel()])
-            _, nn = tree.query(p.act_pos[aj], k=list(range(1, kw + 1)))
-            ci.append(members[nn.ravel()])
+            cj.append(aj[np.asarray(nn).reshape(-1)])
+            _, nn = tree.query(p.act_pos[aj], k=kw)
+            ci.append(members[np.asarray(nn).reshape(-1)])
             cj.append(np.repeat(aj, kw))
         has_prev = np.flatnonzero(p.prev >= 0)
         ci.append(has_prev)
         cj.append(p.prev[has_prev])
-        slot_act, _ = slots(p)
-        bi, bs = backbone_matching(p, p.pos, np.arange(p.n), np.arange(slot_act.size), slot_act)
-        ci.append(bi)
-        cj.append(slot_act[bs])
         if warm is not None:
-            ci.append(warm[0])
-            cj.append(warm[1])
+            ci += [warm.flow_i, warm.arc_i]
+            cj += [warm.flow_j, warm.arc_j]
         i, j = np.concatenate(ci).astype(np.int64), np.concatenate(cj).astype(np.int64)
         ok = p.group[i] >= p.act_min[j]
-        key = np.unique(i[ok] * p.m + j[ok])
-        return key // p.m, key % p.m
+        return unique_keys(i[ok] * p.m + j[ok])
+
+    def _with_backbone(self, p: Problem, keys: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Add a maximum-cardinality matching's arcs, so that the solver on the subset can
+        staff as many slots as the full problem (only needed when the solver runs)."""
+        slot_act, _ = slots(p)
+        bi, bs = backbone_matching(p, p.pos, np.arange(p.n), np.arange(slot_act.size), slot_act)
+        bk = unique_keys(bi * p.m + slot_act[bs])
+        at = np.minimum(np.searchsorted(keys, bk), max(keys.size - 1, 0))
+        bk = bk[keys[at] != bk] if keys.size else bk
+        if bk.size == 0:
+            return keys, c
+        keys2, c2, _ = _merge(keys, c, np.zeros(keys.size, dtype=bool), bk, pair_cost(self.cfg, p, p.pos, bk // p.m, bk % p.m))
+        return keys2, c2
 
     # ------------------------------------------------------------------ warm start
-    def _remember(self, flow: Flow, priced: np.ndarray, ag: Sequence[AgentInfo], acts: Sequence[Activity]) -> None:
-        """Keep the arcs that carried flow or had to be priced in (the ones no nearest-
-        neighbour list finds); arcs the candidate lists give anyway need no memory."""
-        m = len(acts)
-        keys = np.union1d(flow.ai[flow.x] * m + flow.aj[flow.x], priced)
-        self._warm = {(ag[i].agent_id, acts[j].id) for i, j in zip((keys // m).tolist(), (keys % m).tolist())}
+    def _remember(self, flow: Flow, ag: Sequence[AgentInfo], acts: Sequence[Activity]) -> None:
+        """Keep (by index into this call's id lists) the staffing, its potentials and the
+        arcs that had to be priced in (the ones no nearest-neighbour list finds)."""
+        assert self._pot is not None
+        self._memory = _Memory(
+            agent_ids=[a.agent_id for a in ag], act_ids=[w.id for w in acts],
+            flow_i=flow.ai[flow.x].copy(), flow_j=flow.aj[flow.x].copy(),
+            arc_i=self._kept[0], arc_j=self._kept[1], pot=self._pot,
+        )
 
-    def _warm_arcs(self, ag: Sequence[AgentInfo], acts: Sequence[Activity]) -> tuple[np.ndarray, np.ndarray] | None:
-        if not self._warm:
+    def _warm(self, ag: Sequence[AgentInfo], acts: Sequence[Activity]) -> Warm | None:
+        mem = self._memory
+        if mem is None:
             return None
         a_index = {a.agent_id: i for i, a in enumerate(ag)}
         w_index = {w.id: j for j, w in enumerate(acts)}
-        pairs = [(a_index[a], w_index[w]) for a, w in self._warm if a in a_index and w in w_index]
-        if not pairs:
-            return None
-        arr = np.array(pairs, dtype=np.int64)
-        return arr[:, 0], arr[:, 1]
+        a_map = np.array([a_index.get(x, -1) for x in mem.agent_ids], dtype=np.int64)
+        w_map = np.array([w_index.get(x, -1) for x in mem.act_ids], dtype=np.int64)
+
+        def pairs(i: np.ndarray, j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            ni, nj = a_map[i], w_map[j]
+            ok = (ni >= 0) & (nj >= 0)
+            return ni[ok], nj[ok]
+
+        fi, fj = pairs(mem.flow_i, mem.flow_j)
+        wi, wj = pairs(mem.arc_i, mem.arc_j)
+        agent = np.full(len(ag), np.inf)
+        act = np.full(len(acts), np.inf)
+        agent[a_map[a_map >= 0]] = mem.pot.agent[a_map >= 0]
+        act[w_map[w_map >= 0]] = mem.pot.activity[w_map >= 0]
+        return Warm(fi, fj, wi, wj, Potentials(agent, act, 0, mem.pot.snk))
+
+
+def _seats(p: Problem, keys: np.ndarray, fi: np.ndarray, fj: np.ndarray, kappa: int) -> np.ndarray | None:
+    """The previous seats as a flow on `keys`, trimmed to today's r(w) and kappa (None if
+    there are none): a feasible staffing whose optimality the proof then decides."""
+    if fi.size == 0:
+        return None
+    ok = p.group[fi] >= p.act_min[fj]
+    fi, fj = fi[ok], fj[ok]
+    o = np.lexsort((fi, fj))
+    fi, fj = fi[o], fj[o]
+    rank_j = np.arange(fj.size) - np.searchsorted(fj, fj)
+    keep = rank_j < p.req[fj]
+    fi, fj = fi[keep], fj[keep]
+    o = np.lexsort((fj, fi))
+    fi, fj = fi[o], fj[o]
+    keep = (np.arange(fi.size) - np.searchsorted(fi, fi)) < kappa
+    fk = unique_keys(fi[keep] * p.m + fj[keep])
+    at = np.minimum(np.searchsorted(keys, fk), keys.size - 1)
+    x = np.zeros(keys.size, dtype=bool)
+    x[at[keys[at] == fk]] = True
+    return x
+
+
+def _merge(keys: np.ndarray, c: np.ndarray, x: np.ndarray, new: np.ndarray, new_c: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Sorted keys with `new` (not present) added, their costs, and the flow (new arcs empty)."""
+    k = np.concatenate([keys, new])
+    o = np.argsort(k, kind="stable")
+    return k[o], np.concatenate([c, new_c])[o], np.concatenate([x, np.zeros(new.size, dtype=bool)])[o]
 
 
 def _group_trees(p: Problem) -> dict[int, tuple[np.ndarray, cKDTree]]:
@@ -292,4 +408,4 @@ def _solve_flow_lp(p: Problem, ai: np.ndarray, aj: np.ndarray, c: np.ndarray, ka
     return x > 0.5
 
 
-__all__ = ["ExactConfig", "ExactStats", "ExactDistributor"]
+__all__ = ["ExactConfig", "ExactStats", "ExactDistributor", "Warm"]
