@@ -115,10 +115,13 @@ def potentials(
 
     Without `start`: shortest-path distances from SRC (nodes SRC cannot reach stay inf).
     With `start`: label-correcting from those values (inf entries from SRC's paths)."""
-    pi, rounds, cycles = _label_correct(p, residual_arcs(p, flow, kappa), _initial(p, start), tol, max_rounds or (p.n + p.m + 3), False)
-    if pi is None:
+    net = _Network(p, flow, kappa)
+    net.update(flow.x)
+    pi = _initial(p, start)
+    got, rounds, _ = net.relax(pi, np.flatnonzero(np.isfinite(pi)), tol, max_rounds or (p.n + p.m + 3), detect=False)
+    if got is None:
         raise NotOptimalError(f"potentials did not settle in {rounds} rounds (negative cycle, or too few rounds)")
-    return _normal(p, pi, rounds)
+    return _normal(p, got, rounds)
 
 
 @dataclass
@@ -146,25 +149,29 @@ def settle(
     Label-correcting as in `potentials`, remembering which arc last lowered each label: a
     cycle of those predecessor arcs is a negative cycle of the residual network (the
     classical Bellman-Ford lemma), so it is cancelled at once -- its seats flipped, which
-    strictly improves the staffing -- and the labels go on from where they are. Cancelling
-    every such cycle found (they are node-disjoint) repairs a staffing that changed a
-    little, e.g. last cycle's optimum on this cycle's costs, in a few rounds, where a
-    solver would start again from nothing."""
+    strictly improves the staffing -- and the labels go on from where they are (only the
+    nodes whose arcs changed, and those still falling, relax again). Cancelling every such
+    cycle found (they are node-disjoint) repairs a staffing that changed a little, e.g. last
+    cycle's optimum on this cycle's costs, in a few rounds, where a solver would start
+    again from nothing. Each cancelled cycle lowers the objective, so this terminates."""
     x = flow.x.copy()
+    net = _Network(p, flow, kappa)
+    net.update(x)
     pi = _initial(p, start)
+    active = np.flatnonzero(np.isfinite(pi))
     used = cancelled = 0
     while used < max_rounds:
-        arcs = residual_arcs(p, Flow(flow.ai, flow.aj, flow.c, x), kappa)
-        got, rounds, cycles = _label_correct(p, arcs, pi, tol, max_rounds - used, True)
+        got, rounds, found = net.relax(pi, active, tol, max_rounds - used, detect=True)
         used += rounds
         if got is not None:
             return Settled(x, _normal(p, got, used), used, cancelled)
-        if not cycles:
+        if found is None:
             return None
-        pi = cycles.pop()  # the labels when the cycles were found (a start like any other)
-        for ring in cycles:
+        pi, active, rings = found
+        for ring in rings:
             x[ring] = ~x[ring]
-        cancelled += len(cycles)
+        cancelled += len(rings)
+        net.update(x)
     return None
 
 
@@ -183,72 +190,107 @@ def _normal(p: Problem, pi: np.ndarray, rounds: int) -> Potentials:
     return Potentials(pi[:n], pi[n : n + m], rounds, float(pi[n + m + 1]))
 
 
-def _label_correct(p: Problem, arcs: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray], pi: np.ndarray, tol: float,
-                   limit: int, detect: bool) -> tuple[np.ndarray | None, int, list]:
-    """Rounds of relaxation from labels `pi` (copied). Returns (labels, rounds, []) when no
-    arc improves any label by more than tol; (None, rounds, cycles) otherwise: with
-    `detect`, `cycles` holds the flow-arc indices of each negative cycle found in the
-    predecessor graph, then the labels at that round; empty when `limit` ran out."""
-    u, v, c, fa = arcs
-    nodes = pi.size
-    # Out-arcs by tail (CSR): after the first round only the nodes whose label fell relax
-    # their arcs again, so a start that needs a few repairs costs a few small rounds.
-    o = np.argsort(u, kind="stable")
-    u, v, c, fa = u[o], v[o], c[o], fa[o]
-    indptr = np.searchsorted(u, np.arange(nodes + 1))
-    pi = pi.copy()
-    pred = np.full(nodes, -1, dtype=np.int64)
-    active = np.flatnonzero(np.isfinite(pi))
-    depth = max(1, int(np.ceil(np.log2(nodes + 1))))
-    for rounds in range(1, limit + 1):
-        lo, hi = indptr[active], indptr[active + 1]
-        size = hi - lo
-        total = int(size.sum())
-        if total == 0:
-            return pi, rounds, []
-        arc = np.repeat(lo - np.cumsum(size) + size, size) + np.arange(total)
-        head = v[arc]
-        cand = pi[u[arc]] + c[arc]
-        better = cand < pi[head] - tol
-        if not better.any():
-            return pi, rounds, []
-        arc, head, cand = arc[better], head[better], cand[better]
-        np.minimum.at(pi, head, cand)
-        hit = cand == pi[head]
-        active, first = np.unique(head[hit], return_index=True)
-        pred[active] = arc[hit][first]
-        if detect and rounds >= 2:
-            found = _cycles(u, c, fa, pred, depth, tol)
-            if found:
-                return None, rounds, found + [pi]
-    return None, limit, []
+class _Network:
+    """Every arc the residual network of a staffing on these candidate arcs can have, sorted
+    by tail once; `update(x)` says which exist for seats x and what the SNK arcs cost (the
+    slot bonuses follow an activity's staffed count), so cancelling a cycle needs no rebuild."""
 
+    def __init__(self, p: Problem, flow: Flow, kappa: int) -> None:
+        n, m = p.n, p.m
+        self.p, self.kappa, self.flow = p, kappa, flow
+        src, snk = n + m, n + m + 1
+        e = flow.ai.size
+        agents, acts = np.arange(n), np.arange(m)
+        self.nodes = n + m + 2
+        u = np.concatenate([flow.ai, n + flow.aj, np.full(n, src), agents, n + acts, np.full(m, snk), [snk, src]]).astype(np.int64)
+        v = np.concatenate([n + flow.aj, flow.ai, agents, np.full(n, src), np.full(m, snk), n + acts, [src, snk]]).astype(np.int64)
+        self.fa_orig = np.concatenate([np.arange(e), np.arange(e), np.full(2 * n + 2 * m + 2, -1)]).astype(np.int64)
+        self.cut = np.cumsum([0, e, e, n, n, m, m, 1, 1])
+        o = np.argsort(u, kind="stable")
+        self.order = o
+        self.u, self.v, self.fa = u[o], v[o], self.fa_orig[o]
+        self.indptr = np.searchsorted(self.u, np.arange(self.nodes + 1))
+        _, self.bonus = slots(p)
+        self.first = slot_start(p)
+        self.depth = max(1, int(np.ceil(np.log2(self.nodes + 1))))
 
-def _cycles(u: np.ndarray, c: np.ndarray, fa: np.ndarray, pred: np.ndarray, depth: int, tol: float) -> list[np.ndarray]:
-    """Negative cycles of the predecessor graph, as flow-arc indices (each of negative cost)."""
-    nodes = pred.size
-    parent = np.append(np.where(pred >= 0, u[np.maximum(pred, 0)], nodes), nodes)  # sentinel: no predecessor
-    jump = parent
-    for _ in range(depth):  # 2^depth >= nodes steps: every walk that never ends is on a cycle
-        jump = jump[jump]
-    reps = np.unique(jump[:nodes][jump[:nodes] < nodes])
-    out: list[np.ndarray] = []
-    seen: set[int] = set()
-    par = parent.tolist()
-    for r in reps.tolist():
-        if r in seen:
-            continue
-        ring = [r]
-        k = par[r]
-        while k != r:
-            ring.append(k)
-            k = par[k]
-        seen.update(ring)
-        arcs = pred[np.array(ring)]
-        if float(c[arcs].sum()) < -tol:
-            flip = fa[arcs]
-            out.append(flip[flip >= 0])
-    return out
+    def update(self, x: np.ndarray) -> None:
+        p, flow, k = self.p, self.flow, self.cut
+        f = np.bincount(flow.aj[x], minlength=p.m)
+        load = np.bincount(flow.ai[x], minlength=p.n)
+        top = max(self.bonus.size - 1, 0)
+        alive = np.concatenate([~x, x, load < self.kappa, load > 0, f < p.req, f > 0, [True, bool(load.sum() > 0)]])
+        cost = np.concatenate([
+            flow.c, -flow.c, np.zeros(2 * p.n),
+            -self.bonus[np.minimum(self.first + f, top)],  # j -> SNK: the next slot's reward
+            self.bonus[np.maximum(self.first + f - 1, 0)],  # SNK -> j: give back the last slot's
+            [0.0, 0.0],
+        ])
+        self.alive, self.c = alive[self.order], cost[self.order]
+
+    def relax(self, pi: np.ndarray, active: np.ndarray, tol: float, limit: int, detect: bool):
+        """Rounds of relaxation from labels `pi` (copied), `active` the nodes whose out-arcs
+        may be violated. Returns (labels, rounds, None) when no arc improves any label by more
+        than tol; otherwise (None, rounds, found): with `detect`, `found` = (labels, nodes to
+        relax next, the flow arcs of each negative cycle) at the round the predecessor graph
+        first holds a cycle; None when `limit` ran out."""
+        u, v, c, alive, indptr = self.u, self.v, self.c, self.alive, self.indptr
+        pi = pi.copy()
+        pred = np.full(self.nodes, -1, dtype=np.int64)
+        for rounds in range(1, limit + 1):
+            lo, hi = indptr[active], indptr[active + 1]
+            size = hi - lo
+            total = int(size.sum())
+            if total == 0:
+                return pi, rounds, None
+            arc = np.repeat(lo - np.cumsum(size) + size, size) + np.arange(total)
+            arc = arc[alive[arc]]
+            head = v[arc]
+            cand = pi[u[arc]] + c[arc]
+            better = cand < pi[head] - tol
+            if not better.any():
+                return pi, rounds, None
+            arc, head, cand = arc[better], head[better], cand[better]
+            np.minimum.at(pi, head, cand)
+            hit = cand == pi[head]
+            active, first = np.unique(head[hit], return_index=True)
+            pred[active] = arc[hit][first]
+            if detect and rounds >= 2:
+                rings = self._cycles(pred, tol)
+                if rings:
+                    nodes = np.concatenate([active, np.concatenate([r[1] for r in rings]), [self.p.n + self.p.m, self.p.n + self.p.m + 1]])
+                    return None, rounds, (pi, np.unique(nodes), [r[0] for r in rings])
+        return None, limit, None
+
+    def _cycles(self, pred: np.ndarray, tol: float) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Negative cycles of the predecessor graph: (flow arcs to flip, nodes) each."""
+        nodes = self.nodes
+        parent = np.append(np.where(pred >= 0, self.u[np.maximum(pred, 0)], nodes), nodes)  # sentinel: none
+        jump = parent
+        for _ in range(self.depth):  # 2^depth >= nodes steps: a walk that never ends is on a cycle
+            jump = jump[jump]
+        on = jump[:nodes]
+        reps = np.unique(on[on < nodes])
+        if reps.size == 0:
+            return []
+        out: list[tuple[np.ndarray, np.ndarray]] = []
+        seen: set[int] = set()
+        par = parent.tolist()
+        for r in reps.tolist():
+            if r in seen:
+                continue
+            ring = [r]
+            k = par[r]
+            while k != r:
+                ring.append(k)
+                k = par[k]
+            seen.update(ring)
+            ring_a = np.array(ring)
+            arcs = pred[ring_a]
+            if float(self.c[arcs].sum()) < -tol:
+                flip = self.fa[arcs]
+                out.append((flip[flip >= 0], ring_a))
+        return out
 
 
 def min_reduced_cost(p: Problem, flow: Flow, kappa: int, pot: Potentials) -> float:
@@ -267,8 +309,11 @@ def price(
     have: np.ndarray,
     trees: dict[int, tuple[np.ndarray, cKDTree]] | None = None,
     tol: float = 1e-6,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Capable pairs outside `have` (sorted keys i * m + j) with reduced cost < -tol.
+    near_s: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Capable pairs outside `have` (sorted keys i * m + j) with reduced cost < -tol, as
+    (agents, activities), and the keys of those with reduced cost < near_s (a superset:
+    the pairs worth offering the next, slightly changed, instance).
 
     C(i, j) + pi_i - pi_j < 0 needs distance(i, j) + w_i < R_j with, for group g,
     w_i = speed_g * (pi_i - min pi over g) >= 0 and R_j = speed_g * (pi_j - penalty_gj -
@@ -292,7 +337,7 @@ def price(
         aj = np.flatnonzero(p.act_min <= g)
         base = float(pa.min())
         speed = float(p.speed[members[0]])
-        slack = pot.activity[aj] - cfg.overcapability_penalty_s * (g - p.act_min[aj]) - base
+        slack = pot.activity[aj] - cfg.overcapability_penalty_s * (g - p.act_min[aj]) - base + max(near_s, 0.0)
         live = slack > tol
         if not live.any():
             continue
@@ -316,18 +361,20 @@ def price(
         local = np.concatenate([np.asarray(b, dtype=np.int64) for b in balls if b]) if total else np.zeros(0, np.int64)
         found_i.append(members[local])
         found_j.append(np.repeat(aj, sizes))
+    none = np.zeros(0, dtype=np.int64)
     if not found_i:
-        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+        return none, none, none
     ci, cj = np.concatenate(found_i), np.concatenate(found_j)
     red = pair_cost(cfg, p, p.pos, ci, cj) + pot.agent[ci] - pot.activity[cj]
-    neg = red < -tol
-    ci, cj = ci[neg], cj[neg]
-    if ci.size and have.size:
-        key = ci * m + cj
+    near = red < max(near_s, -tol)
+    ci, cj, red = ci[near], cj[near], red[near]
+    key = ci * m + cj
+    if key.size and have.size:
         at = np.minimum(np.searchsorted(have, key), have.size - 1)
         new = have[at] != key
-        ci, cj = ci[new], cj[new]
-    return ci, cj
+        ci, cj, red, key = ci[new], cj[new], red[new], key[new]
+    neg = red < -tol
+    return ci[neg], cj[neg], key
 
 
 def unique_keys(keys: np.ndarray) -> np.ndarray:

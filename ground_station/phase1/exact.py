@@ -57,13 +57,21 @@ log = logging.getLogger(__name__)
 class ExactConfig:
     knn: int = 6
     """Initial candidates: nearest capable activities per agent, nearest agents per group per activity."""
+    warm_knn: int = 0
+    """Nearest-neighbour candidates when warm: last call's near-tight pairs stand in for them."""
     warm_start: bool = True
     """Start from the previous call (by agent and activity id): its staffing, its potentials
     and the arcs that mattered. Needs no equal instance: whatever changed, the proof decides."""
     tolerance_s: float = 1e-6
     """Reduced cost below -tolerance_s (seconds) makes a pair enter."""
+    near_s: float = 10.0
+    """Pairs within this reduced cost (seconds) of entering are offered to the next call
+    (warm start): the instance moves a little, and a proof that needs no new pair saves a
+    round of pricing."""
     max_rounds: int = 50
     """Proof rounds (potentials + pricing) before giving up; in practice 1-3."""
+    resolve_above: int = 1000
+    """A pricing round that adds more pairs than this re-solves instead of repairing."""
     repair_rounds: int = 400
     """Label-correcting rounds (`duals.settle`, with negative-cycle cancelling) allowed to
     make a staffing optimal that was not solved on its current arcs -- the previous call's,
@@ -162,8 +170,7 @@ class ExactDistributor:
         st = self.stats = ExactStats()
         m = p.m
         t = time.perf_counter()
-        trees = _group_trees(p)
-        keys = self._candidates(p, trees, warm)
+        keys = self._candidates(p, warm)
         ai, aj = keys // m, keys % m
         c = pair_cost(self.cfg, p, p.pos, ai, aj)
         x = _seats(p, keys, warm.flow_i, warm.flow_j, kappa) if warm is not None else None
@@ -196,27 +203,33 @@ class ExactDistributor:
             st.bf_rounds += pot.rounds
             start = pot
             t = st.tick("potentials", t)
-            ni, nj = price(self.cfg, p, pot, keys, tol=X.tolerance_s)
+            ni, nj, near = price(self.cfg, p, pot, keys, tol=X.tolerance_s, near_s=X.near_s)
             t = st.tick("pricing", t)
             if ni.size == 0:
                 break
-            st.added += ni.size
-            new = ni * m + nj
-            priced.append(new)
-            keys, c, x = _merge(keys, c, x, new, pair_cost(self.cfg, p, p.pos, ni, nj))
+            # Enter the negative pairs and those close to it: the repaired potentials move,
+            # and a pair just above zero now is often the next round's negative one.
+            st.added += near.size
+            priced.append(near)
+            keys, c, x = _merge(keys, c, x, near, pair_cost(self.cfg, p, p.pos, near // m, near % m))
             ai, aj = keys // m, keys % m
-            solved = False  # the staffing may no longer be optimal on the larger set
+            # The staffing may no longer be optimal on the larger set: repair it, or -- when
+            # many pairs entered (a cold start) -- solve again, which is then quicker.
+            solved = False
+            if ni.size > X.resolve_above:
+                x = None
         else:
             raise RuntimeError(f"exact distributor: not proven optimal after {X.max_rounds} rounds")
         assert pot is not None
         st.arcs = keys.size
         # Remember for the next call the arcs no nearest-neighbour list would give: those
         # priced in now, and the remembered ones still near tight (reduced cost < 1 s).
-        keep = np.concatenate(priced) if priced else np.zeros(0, dtype=np.int64)
+        # and the pairs outside the candidates that came within near_s of entering.
+        keep = np.concatenate(priced + [near]) if priced else near
         if warm is not None and warm.arc_i.size:
             wi, wj = warm.arc_i, warm.arc_j
             red = pair_cost(self.cfg, p, p.pos, wi, wj) + pot.agent[wi] - pot.activity[wj]
-            keep = np.concatenate([keep, (wi * m + wj)[red < 1.0]])
+            keep = np.concatenate([keep, (wi * m + wj)[red < X.near_s]])
         keep = unique_keys(keep)
         self._kept = (keep // m, keep % m)
         self._pot = pot
@@ -225,12 +238,13 @@ class ExactDistributor:
             held[i].append(j)
         return held, flow
 
-    def _candidates(self, p: Problem, trees: dict[int, tuple[np.ndarray, cKDTree]], warm: Warm | None) -> np.ndarray:
+    def _candidates(self, p: Problem, warm: Warm | None) -> np.ndarray:
         """Sorted keys i * m + j of the initial candidate arcs (capable pairs only)."""
-        k = self.exact.knn
+        # Warm, last call's near-tight pairs stand in for the nearest-neighbour lists.
+        k = self.exact.knn if warm is None or warm.arc_i.size == 0 else self.exact.warm_knn
         ci: list[np.ndarray] = []
         cj: list[np.ndarray] = []
-        for g, (members, tree) in trees.items():
+        for g, (members, tree) in _group_trees(p).items() if k > 0 else ():
             aj = np.flatnonzero(p.act_min <= g)
             if aj.size == 0:
                 continue

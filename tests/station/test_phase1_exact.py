@@ -183,3 +183,52 @@ def test_the_station_plans_with_the_distributor_its_config_names(seeded_bank):
             assert isinstance(st_.distributor, cls)
         finally:
             st_.close()
+
+
+def _moved(acts, agents, rng, shift_m: float):
+    """The instance a cycle later: every agent and activity moved by up to shift_m, same ids."""
+    agents2 = [AgentInfo(a.agent_id, a.group, a.east_m + float(rng.normal(0, shift_m)), a.north_m + float(rng.normal(0, shift_m)))
+               for a in agents]
+    acts2 = [act(w.id, w.target_east_m + float(rng.normal(0, shift_m)), w.target_north_m + float(rng.normal(0, shift_m)),
+                 w.min_group, w.required_agents, w.complexity) for w in acts]
+    return acts2, agents2
+
+
+@pytest.mark.parametrize("kappa", [1, 2])
+def test_warm_start_on_a_perturbed_instance_gives_the_cold_optimum(kappa):
+    # The warm path repairs last call's staffing (negative-cycle cancelling from last call's
+    # potentials) instead of solving; whatever it did, its result must equal a cold solve's.
+    rng = np.random.default_rng(11 + kappa)
+    acts, agents, previous = random_instance(rng, 240, 110, side=4000.0)
+    warm = ExactDistributor(exact=ExactConfig(knn=3))
+    warm.assign(acts, agents, kappa=kappa, previous=previous)
+    repaired = 0
+    for shift in (40.0, 150.0, 400.0):
+        acts, agents = _moved(acts, agents, rng, shift)
+        agents = agents[:-3] + [AgentInfo(f"new{shift}", Group.LARGE, 100.0, 100.0)]  # one leaves, one joins
+        acts = acts[1:]  # an activity ends
+        got = warm.assign(acts, agents, kappa=kappa, previous=previous)
+        repaired += warm.stats.solves == 0
+        cold = ExactDistributor(exact=ExactConfig(warm_start=False, knn=8)).assign(acts, agents, kappa=kappa, previous=previous)
+        assert value(acts, agents, previous, got) == pytest.approx(value(acts, agents, previous, cold), rel=1e-12, abs=1e-6)
+        assert check_assignment(acts, agents, got, kappa=kappa).total == 0
+    assert repaired >= 1  # the repair path (no solver call) was taken at least once
+
+
+def test_settle_cancels_the_negative_cycle_of_a_swapped_staffing():
+    from ground_station.phase1.costs import pair_cost
+    from ground_station.phase1.duals import min_reduced_cost, settle
+
+    # Two agents, two activities, staffed crosswise: one cycle (swap) makes it optimal.
+    acts = [act("w0", 0.0, 0.0), act("w1", 1000.0, 0.0)]
+    agents = [AgentInfo("a0", Group.SMALL, 10.0, 0.0), AgentInfo("a1", Group.SMALL, 990.0, 0.0)]
+    p = build_problem(acts, agents, {})
+    ai, aj = np.array([0, 0, 1, 1]), np.array([0, 1, 0, 1])
+    flow = Flow(ai, aj, pair_cost(CFG, p, p.pos, ai, aj), np.array([False, True, True, False]))
+    with pytest.raises(NotOptimalError):
+        potentials(p, flow, kappa=1)
+    done = settle(p, flow, kappa=1)
+    assert done is not None and done.cancelled == 1
+    assert done.x.tolist() == [True, False, False, True]
+    fixed = Flow(ai, aj, flow.c, done.x)
+    assert min_reduced_cost(p, fixed, 1, done.pot) >= -1e-6
