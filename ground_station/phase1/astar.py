@@ -30,11 +30,24 @@ What is exact and what is bounded:
    bounds every agent outside those lists by the list's last cost (still admissible).
    Moves always staff as many seats as there are free capable agents (the fill reward
    dominates travel, and the danger order then staffs as many slots as possible when
-   kappa = 1). Then a local repair (`_repair`: replace and swap moves that keep every
-   activity's seat count) undoes the worst early choices -- a stated post-pass, not A*.
-   Nothing here proves optimality: the gap to `exact` is measured (bench_assign.py,
-   docs/benchmarks.md: +3.1 % at 300 agents, +4.6 % at 3000 on a fresh instance; the
-   issue's 2 % is not met).
+   kappa = 1).
+
+What is added to the paper's search (stated post-passes, not A*; measured in
+bench_assign.py, docs/benchmarks.md): the sequential search fixes the most dangerous
+activities first and cannot see what its early choices cost later ones (alone it is
++14-17 % above the optimum at 300-3000 agents). Two repairs keep every agent on the search's
+own candidate lists:
+
+* `_chain_repair` (default): the staffing as a flow on the (activity, listed agent) arcs,
+  every negative cycle of its residual network cancelled (`duals.settle`): ejection chains
+  (a takes b's seat, b takes c's, ... or a free agent starts the chain), which undo the
+  early choices that cost most. It ends at the best staffing on those lists -- not the
+  exact optimum, which prices every capable pair: +0.2-0.5 % above it at 300 and 3000
+  agents on a fresh instance (the issue's 2 % is met);
+* `_repair` (off by default): replace and swap moves (2-chains and 2-cycles), the earlier
+  post-pass: +3.1 % at 300, +4.6 % at 3000.
+
+Nothing here proves optimality: the gap to `exact` is measured.
 
 kappa > 1 is supported like `lsap` and `exact`: an agent stays free while its load is
 below kappa, and it flies its activities nearest-next (`rules.flight_order`). Agents left
@@ -54,6 +67,7 @@ from scipy.spatial import cKDTree
 
 from shared.groups import Group
 from ground_station.phase1.costs import AssignConfig, Problem, pair_cost, slot_start, slots
+from ground_station.phase1.duals import Flow, settle, unique_keys
 from ground_station.phase1.rules import StaffingDistributor, danger_order
 
 log = logging.getLogger(__name__)
@@ -73,8 +87,12 @@ class AStarConfig:
     """Bounded search: a move picks r(w) of the activity's r(w) + extra quickest free candidates."""
     knn: int = 10
     """Bounded search: candidate agents per capable group per activity."""
-    repair_passes: int = 50
-    """Bounded search: passes of the local repair after the search (0: none)."""
+    repair_passes: int = 0
+    """Bounded search: passes of the replace/swap repair after the search (0: none). The
+    chain repair below subsumes it (measured, cold 3000 x 1500: search + swaps +4.6 % in
+    1.2 s; search + chains +0.47 % in 1.35 s; all three +0.32 % in 1.8 s), so it is off."""
+    chain_rounds: int = 2000
+    """Bounded search: label-correcting rounds for the chain repair (`_chain_repair`, 0: none)."""
 
 
 @dataclass
@@ -83,6 +101,8 @@ class AStarStats:
     """True when the exhaustive A* finished: the staffing is the optimum of the objective."""
     expanded: int = 0
     """States expanded (both searches together)."""
+    chains: int = 0
+    """Chains (negative cycles) the chain repair cancelled; -1 when it ran out of rounds."""
 
 
 @dataclass
@@ -158,6 +178,8 @@ class AStarDistributor(StaffingDistributor):
             held = self._bounded(p, kappa)
             if self.astar.repair_passes:
                 self._repair(p, kappa, held)
+            if self.astar.chain_rounds:
+                held = self._chain_repair(p, kappa, held)
         return held
 
     # ------------------------------------------------------------------ exhaustive A*
@@ -353,6 +375,42 @@ class AStarDistributor(StaffingDistributor):
                         break
             if not improved:
                 break
+
+    def _chain_repair(self, p: Problem, kappa: int, held: list[list[int]]) -> list[list[int]]:
+        """Exchanges along chains of seats on the search's own candidate lists (and each
+        agent's `knn` nearest capable activities): the staffing as a flow on those arcs,
+        every negative cycle of its residual
+        network cancelled (`duals.settle`) -- a cycle is an ejection chain (agent a takes b's
+        seat, b takes c's, ..., or a free agent starts it), the generalisation of `_repair`'s
+        replace (a 2-chain) and swap (a 2-cycle). Ends at the best staffing on those lists or
+        after `chain_rounds` rounds (then the staffing stays as it was). Not part of A*: a
+        stated post-pass; it never looks at a pair outside the search's candidate lists, so it
+        is not the exact optimum (which prices every capable pair)."""
+        m = p.m
+        ci = [np.asarray(c, dtype=np.int64) for c in self._cands] + [np.array([i for i, js in enumerate(held) for _ in js], dtype=np.int64)]
+        cj = [np.full(len(c), j, dtype=np.int64) for j, c in enumerate(self._cands)] + [np.array([j for js in held for j in js], dtype=np.int64)]
+        for g in np.unique(p.group).tolist():  # and each agent's nearest capable activities
+            members, aj = np.flatnonzero(p.group == g), np.flatnonzero(p.act_min <= g)
+            k = min(self.astar.knn, aj.size)
+            if k == 0:
+                continue
+            _, nn = cKDTree(p.act_pos[aj]).query(p.pos[members], k=k)
+            ci.append(np.repeat(members, k))
+            cj.append(aj[np.asarray(nn).reshape(-1)])
+        keys = unique_keys(np.concatenate(ci) * m + np.concatenate(cj))
+        ai, aj = keys // m, keys % m
+        seat = unique_keys(np.array([i * m + j for i, js in enumerate(held) for j in js], dtype=np.int64))
+        x = np.zeros(keys.size, dtype=bool)
+        x[np.searchsorted(keys, seat)] = True
+        flow = Flow(ai, aj, pair_cost(self.cfg, p, p.pos, ai, aj), x)
+        done = settle(p, flow, kappa, max_rounds=self.astar.chain_rounds)
+        self.stats.chains = done.cancelled if done is not None else -1
+        if done is None:
+            return held
+        out: list[list[int]] = [[] for _ in range(p.n)]
+        for i, j in zip(ai[done.x].tolist(), aj[done.x].tolist()):
+            out[i].append(j)
+        return out
 
     def _scan(self, p: Problem, j: int, L: _Loads, load: int, k: int) -> list[tuple[float, int]]:
         """Every free capable agent's cost for activity j, the k quickest (the slow path)."""

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from ground_station.phase1.assign import DISTRIBUTORS, make_distributor
-from ground_station.phase1.astar import AStarDistributor
+from ground_station.phase1.astar import AStarConfig, AStarDistributor
 from ground_station.phase1.check import check_assignment
 from ground_station.phase1.costs import build_problem
 from ground_station.phase1.decompose import AgentInfo
@@ -39,9 +39,9 @@ def test_astar_equals_the_exact_optimum_where_its_search_is_exhaustive(kappa):
 
 
 def test_astar_within_the_stated_gap_at_300_agents():
-    """Bounded search + repair at 300 agents x 150 activities (297 slots: tight): within the
-    stated 10 % of the optimum's travel cost (measured 2-7 %; docs/benchmarks.md; the issue's
-    2 % is not met), every slot the optimum staffs staffed."""
+    """Bounded search + chain repair at 300 agents x 150 activities (297 slots: tight): within
+    the issue's 2 % of the optimum's travel cost (docs/benchmarks.md), every slot the optimum
+    staffs staffed; the search alone is far off (what the repair is for)."""
     rng = np.random.default_rng(3)
     agents = [AgentInfo(f"a{i}", g, *map(float, rng.uniform(0, 2000, 2))) for i, g in enumerate(fleet_groups(300))]
     acts = [act(f"w{j}", *rng.uniform(0, 2000, 2), Group(int(rng.choice(3, p=[0.6, 0.3, 0.1]))), int(rng.integers(1, 4)),
@@ -57,7 +57,12 @@ def test_astar_within_the_stated_gap_at_300_agents():
     o_best = staffing_objective(CFG, p, [[index[w.id] for w in best[a.agent_id]] for a in agents])
     o_got = staffing_objective(CFG, p, [[index[w.id] for w in got[a.agent_id]] for a in agents])
     assert o_got.staffed == o_best.staffed
-    assert 0 <= (o_got.total - o_best.total) / o_best.cost_s < 0.10
+    assert 0 <= (o_got.total - o_best.total) / o_best.cost_s < 0.02
+    assert d.stats.chains > 0  # the repair cancelled chains: the search alone left them
+    bare = AStarDistributor(astar=AStarConfig(chain_rounds=0)).assign(acts, agents)
+    o_bare = staffing_objective(CFG, p, [[index[w.id] for w in bare[a.agent_id]] for a in agents])
+    assert (o_bare.total - o_best.total) / o_best.cost_s > 0.02
+    assert check_assignment(acts, agents, bare).total == 0
 
 
 def test_rules_is_deterministic():
