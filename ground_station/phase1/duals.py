@@ -26,6 +26,7 @@ LSAP; scipy's Bellman-Ford always runs |V| rounds and takes no start.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -255,7 +256,7 @@ class _Network:
             hit = cand == pi[head]
             active, first = np.unique(head[hit], return_index=True)
             pred[active] = arc[hit][first]
-            if detect and rounds >= 2:
+            if detect and rounds % 4 == 0:  # cycles are rare when warm: look every few rounds
                 rings = self._cycles(pred, tol)
                 if rings:
                     nodes = np.concatenate([active, np.concatenate([r[1] for r in rings]), [self.p.n + self.p.m, self.p.n + self.p.m + 1]])
@@ -358,7 +359,7 @@ def price(
         total = int(sizes.sum())
         if total == 0:
             continue
-        local = np.concatenate([np.asarray(b, dtype=np.int64) for b in balls if b]) if total else np.zeros(0, np.int64)
+        local = np.fromiter(itertools.chain.from_iterable(balls), dtype=np.int64, count=total)
         found_i.append(members[local])
         found_j.append(np.repeat(aj, sizes))
     none = np.zeros(0, dtype=np.int64)

@@ -158,9 +158,9 @@ class ExactDistributor:
         if self.exact.warm_start:
             self._remember(flow, ag, acts)
         place_extras(self.cfg, p, held)
-        for i, js in enumerate(held):
+        for a, js in zip(ag, held):
             if js:
-                out[ag[i].agent_id] = [acts[j] for j in js]
+                out[a.agent_id] = [acts[js[0]]] if len(js) == 1 else [acts[j] for j in js]
         return out
 
     # ------------------------------------------------------------------ solve
@@ -284,7 +284,7 @@ class ExactDistributor:
         arcs that had to be priced in (the ones no nearest-neighbour list finds)."""
         assert self._pot is not None
         self._memory = _Memory(
-            agent_ids=[a.agent_id for a in ag], act_ids=[w.id for w in acts],
+            agent_ids=[a.agent_id for a in ag], act_ids=[w.id for w in acts],  # for `_warm`
             flow_i=flow.ai[flow.x].copy(), flow_j=flow.aj[flow.x].copy(),
             arc_i=self._kept[0], arc_j=self._kept[1], pot=self._pot,
         )
@@ -293,10 +293,9 @@ class ExactDistributor:
         mem = self._memory
         if mem is None:
             return None
-        a_index = {a.agent_id: i for i, a in enumerate(ag)}
-        w_index = {w.id: j for j, w in enumerate(acts)}
-        a_map = np.array([a_index.get(x, -1) for x in mem.agent_ids], dtype=np.int64)
-        w_map = np.array([w_index.get(x, -1) for x in mem.act_ids], dtype=np.int64)
+        agent_ids, act_ids = [a.agent_id for a in ag], [w.id for w in acts]
+        a_map = _index_map(mem.agent_ids, agent_ids)
+        w_map = _index_map(mem.act_ids, act_ids)
 
         def pairs(i: np.ndarray, j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             ni, nj = a_map[i], w_map[j]
@@ -310,6 +309,15 @@ class ExactDistributor:
         agent[a_map[a_map >= 0]] = mem.pot.agent[a_map >= 0]
         act[w_map[w_map >= 0]] = mem.pot.activity[w_map >= 0]
         return Warm(fi, fj, wi, wj, Potentials(agent, act, 0, mem.pot.snk))
+
+
+def _index_map(old: list[str], new: list[str]) -> np.ndarray:
+    """Old index -> new index of the same id (-1 if gone); the same list (the usual case
+    between cycles) maps to itself without a dictionary."""
+    if old == new:
+        return np.arange(len(new), dtype=np.int64)
+    where = {x: i for i, x in enumerate(new)}
+    return np.array([where.get(x, -1) for x in old], dtype=np.int64)
 
 
 def _seats(p: Problem, keys: np.ndarray, fi: np.ndarray, fj: np.ndarray, kappa: int) -> np.ndarray | None:
