@@ -13,12 +13,20 @@ kept (`exact` warm-starts from its last arcs). Every distributor in DISTRIBUTORS
 `costs.staffing_objective`: `gap_pct` = (objective - exact objective) / exact cost_s, and
 `unstaffed` = slots the exact optimum staffs and the distributor does not.
 `--quick`: sizes 25 and 300, 3 cycles (seconds; CI checks the JSON).
+
+Times: `ms` is wall time per call, `cpu_ms` the process CPU time of the same call (on a
+machine shared with other jobs wall time grows with the load, CPU time much less: both are
+printed, with the load average before and after the run, so runs compare honestly).
+`exact parts` are the exact distributor's own phases (wall) and its `rounds` (proofs),
+`solves` (solver calls: 0 when last cycle's staffing was repaired) and `cancelled`
+(negative cycles cancelled by the repair), medians over the warm cycles.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import statistics
 import sys
@@ -89,16 +97,19 @@ def run_size(n: int, cycles: int, seed: int) -> dict:
     acts, agents = instance(n, seed)
     rng = np.random.default_rng(seed + 1)
     previous: dict[str, str] = {}
-    rows = {k: {"ms": [], "gap_pct": [], "unstaffed": [], "violations": 0} for k in names}
+    rows = {k: {"ms": [], "cpu_ms": [], "gap_pct": [], "unstaffed": [], "violations": 0} for k in names}
     exact_parts: list[dict[str, float]] = []
     for _ in range(cycles):
         outs = {}
         for k in names:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             outs[k] = dists[k].assign(acts, agents, kappa=1, previous=previous)
             rows[k]["ms"].append(1000.0 * (time.perf_counter() - t0))
+            rows[k]["cpu_ms"].append(1000.0 * (time.process_time() - c0))
             rows[k]["violations"] += check_assignment(acts, agents, outs[k]).total
-        exact_parts.append({part: 1000.0 * s for part, s in dists["exact"].stats.seconds.items()} | {"rounds": dists["exact"].stats.rounds})
+        es = dists["exact"].stats
+        exact_parts.append({part: 1000.0 * s for part, s in es.seconds.items()}
+                           | {"rounds": es.rounds, "solves": getattr(es, "solves", 1), "cancelled": getattr(es, "cancelled", 0)})
         best = objective(acts, agents, outs["exact"], previous)
         for k in names:
             o = objective(acts, agents, outs[k], previous)
@@ -110,13 +121,16 @@ def run_size(n: int, cycles: int, seed: int) -> dict:
                  "distributors": {}}
     for k, r in rows.items():
         warm = r["ms"][1:] or r["ms"]
+        warm_cpu = r["cpu_ms"][1:] or r["cpu_ms"]
         out["distributors"][k] = {
             "cold_ms": r["ms"][0], "median_ms": statistics.median(warm), "max_ms": max(warm),
+            "cold_cpu_ms": r["cpu_ms"][0], "median_cpu_ms": statistics.median(warm_cpu),
             "gap_pct_median": statistics.median(r["gap_pct"]), "gap_pct_max": max(r["gap_pct"]),
             "unstaffed_max": max(r["unstaffed"]), "violations": r["violations"],
         }
     parts = exact_parts[1:] or exact_parts
-    out["exact_parts_ms_median"] = {part: statistics.median(d.get(part, 0.0) for d in parts) for part in parts[0]}
+    keys = sorted({part for d in parts for part in d})
+    out["exact_parts_ms_median"] = {part: statistics.median(d.get(part, 0.0) for d in parts) for part in keys}
     return out
 
 
@@ -130,15 +144,19 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     sizes = [25, 300] if args.quick else [int(s) for s in args.sizes.split(",")]
     cycles = 3 if args.quick else args.cycles
-    res = {"machine": f"{platform.machine()}, {platform.python_version()}", "cycles": cycles,
+    load_before = os.getloadavg()
+    res = {"machine": f"{platform.machine()}, {os.cpu_count()} cores, {platform.python_version()}", "cycles": cycles,
            "sizes": [run_size(n, cycles, args.seed) for n in sizes]}
+    res["load_average_1min"] = {"before": load_before[0], "after": os.getloadavg()[0]}
     for s in res["sizes"]:
         print(f"{s['agents']} agents x {s['activities']} activities ({s['slots']} slots), {cycles} cycles:")
         for k, d in s["distributors"].items():
-            print(f"  {k:8s} cold {d['cold_ms']:8.1f} ms  warm median {d['median_ms']:8.1f} ms  max {d['max_ms']:8.1f} ms  "
+            print(f"  {k:8s} cold {d['cold_ms']:8.1f} ms  warm median {d['median_ms']:8.1f} ms (cpu {d['median_cpu_ms']:7.1f})  "
+                  f"max {d['max_ms']:8.1f} ms  "
                   f"gap median {d['gap_pct_median']:+.3f} %  max {d['gap_pct_max']:+.3f} %  unstaffed {d['unstaffed_max']}  "
                   f"violations {d['violations']}")
         print("  exact parts (median ms): " + ", ".join(f"{k} {v:.1f}" for k, v in s["exact_parts_ms_median"].items()))
+    print(f"load average (1 min): {res['load_average_1min']['before']:.2f} before, {res['load_average_1min']['after']:.2f} after")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(res, indent=1))
     return 0

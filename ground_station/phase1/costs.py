@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import logging
 import math
+from itertools import chain
 from dataclasses import dataclass
 from typing import Mapping, Protocol, Sequence
 
@@ -119,12 +120,11 @@ def build_problem(acts: Sequence[Activity], agents: Sequence[AgentInfo], previou
     if n and (group.min() < 0 or group.max() >= _SPEED.size):
         raise ValueError(f"unknown agent group {int(group.min() if group.min() < 0 else group.max())}")
     return Problem(
-        pos=np.column_stack([np.fromiter((a.east_m for a in agents), f64, n), np.fromiter((a.north_m for a in agents), f64, n)]).reshape(-1, 2),
+        pos=np.fromiter(chain.from_iterable((a.east_m, a.north_m) for a in agents), f64, 2 * n).reshape(-1, 2),
         group=group,
         speed=_SPEED[group],
         prev=np.fromiter((index.get(previous.get(a.agent_id, ""), -1) for a in agents), dtype=i64, count=n),
-        act_pos=np.column_stack([np.fromiter((w.target_east_m for w in acts), f64, m),
-                                 np.fromiter((w.target_north_m for w in acts), f64, m)]).reshape(-1, 2),
+        act_pos=np.fromiter(chain.from_iterable((w.target_east_m, w.target_north_m) for w in acts), f64, 2 * m).reshape(-1, 2),
         act_min=np.fromiter((int(w.min_group) for w in acts), dtype=i64, count=m),
         req=np.fromiter((max(1, int(w.required_agents)) for w in acts), dtype=i64, count=m),
         complexity=np.fromiter((max(0.0, float(w.complexity)) for w in acts), dtype=f64, count=m),

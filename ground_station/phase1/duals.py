@@ -64,6 +64,9 @@ class Potentials:
     activity: np.ndarray  # (m,) pi_j
     rounds: int
     snk: float = _INF
+    shift: float = 0.0
+    """The label of SRC before the potentials were shifted to pi_SRC = 0: raw label = value +
+    shift. Labels only fall from their start, so raw - start <= 0 per node (`price`'s `since`)."""
 
 
 def residual_arcs(p: Problem, flow: Flow, kappa: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -187,8 +190,9 @@ def _initial(p: Problem, start: Potentials | None) -> np.ndarray:
 
 def _normal(p: Problem, pi: np.ndarray, rounds: int) -> Potentials:
     n, m = p.n, p.m
-    pi = pi - pi[n + m]
-    return Potentials(pi[:n], pi[n : n + m], rounds, float(pi[n + m + 1]))
+    shift = float(pi[n + m])
+    pi = pi - shift
+    return Potentials(pi[:n], pi[n : n + m], rounds, float(pi[n + m + 1]), shift)
 
 
 class _Network:
@@ -311,6 +315,7 @@ def price(
     trees: dict[int, tuple[np.ndarray, cKDTree]] | None = None,
     tol: float = 1e-6,
     near_s: float = 0.0,
+    since: Potentials | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Capable pairs outside `have` (sorted keys i * m + j) with reduced cost < -tol, as
     (agents, activities), and the keys of those with reduced cost < near_s (a superset:
@@ -323,13 +328,27 @@ def price(
     (x_j, y_j, 0) among the points (x_i, y_i, w_i): one 3-d KD-tree query per group finds a
     small superset (agents whose potential is high drop out), which is then priced exactly.
     `trees` is accepted for compatibility and unused.
+
+    `since`: potentials under which every pair outside `have` was already priced >= -tol,
+    and from which `pot` was computed by label-correcting (labels only fall). A pair's
+    reduced cost then changed by (fall of pi_i) - (fall of pi_j) >= (fall of pi_i), so only
+    agents whose label fell can have a pair turn negative: only they are priced.
     """
     del trees
     m = p.m
+    changed = None
+    if since is not None:
+        with np.errstate(invalid="ignore"):
+            changed = (pot.agent + pot.shift) - since.agent < 0  # inf - inf (never reached): unchanged
+        changed |= np.isfinite(pot.agent) & ~np.isfinite(since.agent)
     found_i: list[np.ndarray] = []
     found_j: list[np.ndarray] = []
     for g in np.unique(p.group).tolist():
         members = np.flatnonzero(p.group == g)
+        if changed is not None:
+            members = members[changed[members]]
+            if members.size == 0:
+                continue
         pa = pot.agent[members]
         reach = np.isfinite(pa)
         if not reach.any():

@@ -135,6 +135,8 @@ class ExactDistributor:
         self._memory: _Memory | None = None
         self._kept = (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64))
         self._pot: Potentials | None = None
+        self.last_proof: tuple[Flow, Potentials] | None = None
+        """The last staffing (on its arcs) and the potentials that prove it optimal: for checks."""
 
     def assign(
         self,
@@ -153,10 +155,11 @@ class ExactDistributor:
         if not ag or not acts:
             return out
         p = build_problem(acts, ag, previous or {})
-        warm = self._warm(ag, acts) if self.exact.warm_start else None
+        agent_ids, act_ids = [a.agent_id for a in ag], [w.id for w in acts]
+        warm = self._warm(agent_ids, act_ids) if self.exact.warm_start else None
         held, flow = self.staff(p, kappa, warm)
         if self.exact.warm_start:
-            self._remember(flow, ag, acts)
+            self._remember(flow, agent_ids, act_ids)
         place_extras(self.cfg, p, held)
         for a, js in zip(ag, held):
             if js:
@@ -179,6 +182,7 @@ class ExactDistributor:
         priced: list[np.ndarray] = []
         t = st.tick("candidates", t)
         pot: Potentials | None = None
+        priced_pot: Potentials | None = None  # the last potentials every outside pair was priced under
         for st.rounds in range(1, X.max_rounds + 1):
             if x is None:
                 keys, c = self._with_backbone(p, keys, c)
@@ -203,7 +207,10 @@ class ExactDistributor:
             st.bf_rounds += pot.rounds
             start = pot
             t = st.tick("potentials", t)
-            ni, nj, near = price(self.cfg, p, pot, keys, tol=X.tolerance_s, near_s=X.near_s)
+            # Priced in full once; after that only the agents whose potential fell since
+            # (the rest cannot have a pair turn negative: see `duals.price`).
+            ni, nj, near = price(self.cfg, p, pot, keys, tol=X.tolerance_s, near_s=X.near_s, since=priced_pot)
+            priced_pot = pot
             t = st.tick("pricing", t)
             if ni.size == 0:
                 break
@@ -233,6 +240,7 @@ class ExactDistributor:
         keep = unique_keys(keep)
         self._kept = (keep // m, keep % m)
         self._pot = pot
+        self.last_proof = (flow, pot)
         held: list[list[int]] = [[] for _ in range(p.n)]
         for i, j in zip(flow.ai[flow.x].tolist(), flow.aj[flow.x].tolist()):
             held[i].append(j)
@@ -279,21 +287,20 @@ class ExactDistributor:
         return keys2, c2
 
     # ------------------------------------------------------------------ warm start
-    def _remember(self, flow: Flow, ag: Sequence[AgentInfo], acts: Sequence[Activity]) -> None:
+    def _remember(self, flow: Flow, agent_ids: list[str], act_ids: list[str]) -> None:
         """Keep (by index into this call's id lists) the staffing, its potentials and the
         arcs that had to be priced in (the ones no nearest-neighbour list finds)."""
         assert self._pot is not None
         self._memory = _Memory(
-            agent_ids=[a.agent_id for a in ag], act_ids=[w.id for w in acts],  # for `_warm`
+            agent_ids=agent_ids, act_ids=act_ids,  # for `_warm`
             flow_i=flow.ai[flow.x].copy(), flow_j=flow.aj[flow.x].copy(),
             arc_i=self._kept[0], arc_j=self._kept[1], pot=self._pot,
         )
 
-    def _warm(self, ag: Sequence[AgentInfo], acts: Sequence[Activity]) -> Warm | None:
+    def _warm(self, agent_ids: list[str], act_ids: list[str]) -> Warm | None:
         mem = self._memory
         if mem is None:
             return None
-        agent_ids, act_ids = [a.agent_id for a in ag], [w.id for w in acts]
         a_map = _index_map(mem.agent_ids, agent_ids)
         w_map = _index_map(mem.act_ids, act_ids)
 
@@ -304,8 +311,8 @@ class ExactDistributor:
 
         fi, fj = pairs(mem.flow_i, mem.flow_j)
         wi, wj = pairs(mem.arc_i, mem.arc_j)
-        agent = np.full(len(ag), np.inf)
-        act = np.full(len(acts), np.inf)
+        agent = np.full(len(agent_ids), np.inf)
+        act = np.full(len(act_ids), np.inf)
         agent[a_map[a_map >= 0]] = mem.pot.agent[a_map >= 0]
         act[w_map[w_map >= 0]] = mem.pot.activity[w_map >= 0]
         return Warm(fi, fj, wi, wj, Potentials(agent, act, 0, mem.pot.snk))

@@ -14,7 +14,7 @@ from ground_station.phase1.assign import DISTRIBUTORS, AssignConfig, LsapDistrib
 from ground_station.phase1.check import check_assignment
 from ground_station.phase1.costs import build_problem, staffing_objective
 from ground_station.phase1.decompose import AgentInfo
-from ground_station.phase1.duals import Flow, NotOptimalError, potentials
+from ground_station.phase1.duals import Flow, NotOptimalError, min_reduced_cost, potentials, price
 from ground_station.phase1.exact import ExactConfig, ExactDistributor
 from shared.activities import Activity, ActivityType
 from shared.groups import Group, fleet_groups
@@ -212,6 +212,12 @@ def test_warm_start_on_a_perturbed_instance_gives_the_cold_optimum(kappa):
         cold = ExactDistributor(exact=ExactConfig(warm_start=False, knn=8)).assign(acts, agents, kappa=kappa, previous=previous)
         assert value(acts, agents, previous, got) == pytest.approx(value(acts, agents, previous, cold), rel=1e-12, abs=1e-6)
         assert check_assignment(acts, agents, got, kappa=kappa).total == 0
+        # The proof itself, priced afresh on every capable pair (no shortcut since the last call).
+        flow, pot = warm.last_proof
+        p = build_problem(acts, agents, previous)
+        assert min_reduced_cost(p, flow, kappa, pot) >= -1e-6
+        ni, _, _ = price(CFG, p, pot, np.sort(flow.ai * p.m + flow.aj))
+        assert ni.size == 0
     assert repaired >= 1  # the repair path (no solver call) was taken at least once
 
 
