@@ -403,7 +403,7 @@ class AStarDistributor(StaffingDistributor):
         x = np.zeros(keys.size, dtype=bool)
         x[np.searchsorted(keys, seat)] = True
         flow = Flow(ai, aj, pair_cost(self.cfg, p, p.pos, ai, aj), x)
-        done = settle(p, flow, kappa, max_rounds=self.astar.chain_rounds)
+        done = settle(p, flow, kappa, max_rounds=self.astar.chain_rounds, check_every=1)
         self.stats.chains = done.cancelled if done is not None else -1
         if done is None:
             return held

@@ -122,7 +122,7 @@ def potentials(
     net = _Network(p, flow, kappa)
     net.update(flow.x)
     pi = _initial(p, start)
-    got, rounds, _ = net.relax(pi, np.flatnonzero(np.isfinite(pi)), tol, max_rounds or (p.n + p.m + 3), detect=False)
+    got, rounds, _ = net.relax(pi, np.flatnonzero(np.isfinite(pi)), tol, max_rounds or (p.n + p.m + 3), detect=0)
     if got is None:
         raise NotOptimalError(f"potentials did not settle in {rounds} rounds (negative cycle, or too few rounds)")
     return _normal(p, got, rounds)
@@ -146,6 +146,7 @@ def settle(
     tol: float = 1e-6,
     max_rounds: int = 400,
     start: Potentials | None = None,
+    check_every: int = 4,
 ) -> Settled | None:
     """Make `flow` optimal on its arcs and return it with its potentials, or None when
     `max_rounds` label-correcting rounds (all attempts together) did not get there.
@@ -157,7 +158,9 @@ def settle(
     nodes whose arcs changed, and those still falling, relax again). Cancelling every such
     cycle found (they are node-disjoint) repairs a staffing that changed a little, e.g. last
     cycle's optimum on this cycle's costs, in a few rounds, where a solver would start
-    again from nothing. Each cancelled cycle lowers the objective, so this terminates."""
+    again from nothing. Each cancelled cycle lowers the objective, so this terminates.
+    `check_every`: rounds between looks for cycles (each look costs a round's work; a
+    staffing with many cycles -- a heuristic's, cold -- wants 1, a warm one rarely has any)."""
     x = flow.x.copy()
     net = _Network(p, flow, kappa)
     net.update(x)
@@ -165,7 +168,7 @@ def settle(
     active = np.flatnonzero(np.isfinite(pi))
     used = cancelled = 0
     while used < max_rounds:
-        got, rounds, found = net.relax(pi, active, tol, max_rounds - used, detect=True)
+        got, rounds, found = net.relax(pi, active, tol, max_rounds - used, detect=max(1, check_every))
         used += rounds
         if got is not None:
             return Settled(x, _normal(p, got, used), used, cancelled)
@@ -233,10 +236,11 @@ class _Network:
         ])
         self.alive, self.c = alive[self.order], cost[self.order]
 
-    def relax(self, pi: np.ndarray, active: np.ndarray, tol: float, limit: int, detect: bool):
+    def relax(self, pi: np.ndarray, active: np.ndarray, tol: float, limit: int, detect: int):
         """Rounds of relaxation from labels `pi` (copied), `active` the nodes whose out-arcs
         may be violated. Returns (labels, rounds, None) when no arc improves any label by more
-        than tol; otherwise (None, rounds, found): with `detect`, `found` = (labels, nodes to
+        than tol; otherwise (None, rounds, found): with `detect` (> 0: look every `detect`
+        rounds), `found` = (labels, nodes to
         relax next, the flow arcs of each negative cycle) at the round the predecessor graph
         first holds a cycle; None when `limit` ran out."""
         u, v, c, alive, indptr = self.u, self.v, self.c, self.alive, self.indptr
@@ -260,7 +264,7 @@ class _Network:
             hit = cand == pi[head]
             active, first = np.unique(head[hit], return_index=True)
             pred[active] = arc[hit][first]
-            if detect and rounds % 4 == 0:  # cycles are rare when warm: look every few rounds
+            if detect and rounds % detect == 0:
                 rings = self._cycles(pred, tol)
                 if rings:
                     nodes = np.concatenate([active, np.concatenate([r[1] for r in rings]), [self.p.n + self.p.m, self.p.n + self.p.m + 1]])

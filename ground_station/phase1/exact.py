@@ -3,19 +3,28 @@ yardstick every other distributor is measured against (issue 9, item 4(b)).
 
 Same objective and constraints as `lsap` (capability, r(w), kappa(a), travel time by the
 group's speed, over-capability penalty, stickiness as the switching cost, the slots' fill
-rewards), solved exactly by column generation:
+rewards), solved exactly by column generation on the min-cost flow of `duals`:
 
-1. Candidate arcs: each agent's `knn` nearest capable activities, each activity's `knn`
-   nearest agents of every capable group, the previous pairs, a maximum-cardinality
-   backbone (so the subset can staff as many slots as the full problem), and the arcs that
-   mattered in the previous call (warm start: last flow + arcs added by pricing).
-2. Solve on the candidates with a maintained solver: kappa = 1 is an LSAP over agents x
-   slots, scipy's sparse LAPJVsp (`min_weight_full_bipartite_matching`); kappa > 1 is the
-   min-cost flow LP for HiGHS (a network matrix: the simplex vertex is integral).
-3. Prove it on every capable pair: node potentials from the residual network
-   (`duals.potentials`), reduced costs of all pairs outside the subset (`duals.price`).
-   Pairs with negative reduced cost join the candidates and step 2 runs again; when none is
-   left the staffing is optimal for the full problem (to `tolerance_s` per arc).
+1. Candidate arcs. Cold: each agent's `knn` nearest capable activities, each activity's
+   `knn` nearest agents of every capable group, the previous pairs. Warm (the previous
+   call's memory, by agent and activity id): its staffing, the pairs its proof found
+   within `near_s` of entering, the previous pairs -- the instance moves a little between
+   cycles, so these stand in for the nearest-neighbour lists (`warm_knn` = 0).
+2. A staffing optimal on the candidates. Warm: last call's staffing (trimmed to today's
+   r(w) and kappa) repaired by `duals.settle` -- label-correcting from last call's
+   potentials, every negative cycle cancelled as it shows -- which needs no solver when
+   little changed. Cold, or when the repair does not settle in `repair_rounds`: the solver,
+   kappa = 1 an LSAP over agents x slots (scipy's sparse LAPJVsp), kappa > 1 the min-cost
+   flow LP for HiGHS (a network matrix: the simplex vertex is integral), on the candidates
+   plus a maximum-cardinality backbone (so the subset can staff as many slots as the
+   full problem).
+3. Prove it on every capable pair: node potentials of the residual network (from
+   `potentials` or `settle`), reduced costs of all pairs outside the subset (`duals.price`).
+   Pairs below -tolerance_s (and those within `near_s`) join the candidates, the staffing
+   is repaired (or re-solved when more than `resolve_above` entered) and priced again --
+   then only for the agents whose potential fell, the only ones that can have a pair turn
+   negative. When no pair is left the staffing is optimal for the full problem (to
+   `tolerance_s` per arc): `last_proof` keeps the flow and the potentials that show it.
 4. Agents left idle join as extras exactly as in `lsap` (`costs.place_extras`).
 """
 
