@@ -1,6 +1,7 @@
 """Phase-1 distributors side by side: time per cycle and objective relative to the exact optimum.
 
     python benchmarks/bench_assign.py [--sizes 25,300,3000] [--cycles 7] [--quick]
+                                      [--only exact,astar] [--repeat K]
                                       [--out benchmarks/results/assign.json]
 
 Per size n: n agents of the 3 groups (the fleet mix), n/2 activities with r(w) 1-3 and a
@@ -12,7 +13,10 @@ kept (`exact` warm-starts from its last arcs). Every distributor in DISTRIBUTORS
 `lsap`, `astar`, `rules`) is run on the same cycles; every output must pass the independent checker. The objective is
 `costs.staffing_objective`: `gap_pct` = (objective - exact objective) / exact cost_s, and
 `unstaffed` = slots the exact optimum staffs and the distributor does not.
-`--quick`: sizes 25 and 300, 3 cycles (seconds; CI checks the JSON).
+`--quick`: sizes 25 and 300, 3 cycles (seconds; CI checks the JSON). `--only`: these
+distributors (and `exact`, the yardstick). `--repeat K`: each call made K times on copies of
+the distributor's state, the fastest kept (a distributor alone, its caches warm: what the
+process would see without the others between its calls).
 
 Times: `ms` is wall time per call, `cpu_ms` the process CPU time of the same call (on a
 machine shared with other jobs wall time grows with the load, CPU time much less: both are
@@ -25,6 +29,7 @@ printed, with the load average before and after the run, so runs compare honestl
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import os
 import platform
@@ -91,8 +96,9 @@ def objective(acts: list[Activity], agents: list[AgentInfo], asg: dict[str, list
     return staffing_objective(AssignConfig(), p, held)
 
 
-def run_size(n: int, cycles: int, seed: int) -> dict:
-    names = sorted(DISTRIBUTORS, key=lambda k: (k != "exact", k))  # exact first: the yardstick
+def run_size(n: int, cycles: int, seed: int, only: set[str] | None = None, repeat: int = 1) -> dict:
+    names = sorted((k for k in DISTRIBUTORS if only is None or k in only or k == "exact"),
+                   key=lambda k: (k != "exact", k))  # exact first: the yardstick
     dists = {k: make_distributor(k) for k in names}
     acts, agents = instance(n, seed)
     rng = np.random.default_rng(seed + 1)
@@ -102,10 +108,17 @@ def run_size(n: int, cycles: int, seed: int) -> dict:
     for _ in range(cycles):
         outs = {}
         for k in names:
-            t0, c0 = time.perf_counter(), time.process_time()
-            outs[k] = dists[k].assign(acts, agents, kappa=1, previous=previous)
-            rows[k]["ms"].append(1000.0 * (time.perf_counter() - t0))
-            rows[k]["cpu_ms"].append(1000.0 * (time.process_time() - c0))
+            best = None
+            for _ in range(max(1, repeat)):
+                d = copy.deepcopy(dists[k]) if repeat > 1 else dists[k]
+                t0, c0 = time.perf_counter(), time.process_time()
+                got = d.assign(acts, agents, kappa=1, previous=previous)
+                ms, cpu = 1000.0 * (time.perf_counter() - t0), 1000.0 * (time.process_time() - c0)
+                if best is None or cpu < best[1]:
+                    best = (ms, cpu)
+            dists[k], outs[k] = d, got
+            rows[k]["ms"].append(best[0])
+            rows[k]["cpu_ms"].append(best[1])
             rows[k]["violations"] += check_assignment(acts, agents, outs[k]).total
         es = dists["exact"].stats
         exact_parts.append({part: 1000.0 * s for part, s in es.seconds.items()}
@@ -140,13 +153,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cycles", type=int, default=7)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--quick", action="store_true", help="sizes 25 and 300, 3 cycles")
+    ap.add_argument("--only", default="", help="comma-separated distributors (exact is always run)")
+    ap.add_argument("--repeat", type=int, default=1, help="time each call K times on copies, keep the fastest")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "assign.json")
     args = ap.parse_args(argv)
     sizes = [25, 300] if args.quick else [int(s) for s in args.sizes.split(",")]
     cycles = 3 if args.quick else args.cycles
+    only = {x for x in args.only.split(",") if x} or None
+    if only and not only <= set(DISTRIBUTORS):
+        print(f"bench_assign: unknown distributor in --only: {sorted(only - set(DISTRIBUTORS))}", file=sys.stderr)
+        return 2
     load_before = os.getloadavg()
     res = {"machine": f"{platform.machine()}, {os.cpu_count()} cores, {platform.python_version()}", "cycles": cycles,
-           "sizes": [run_size(n, cycles, args.seed) for n in sizes]}
+           "repeat": args.repeat, "sizes": [run_size(n, cycles, args.seed, only, args.repeat) for n in sizes]}
     res["load_average_1min"] = {"before": load_before[0], "after": os.getloadavg()[0]}
     for s in res["sizes"]:
         print(f"{s['agents']} agents x {s['activities']} activities ({s['slots']} slots), {cycles} cycles:")
