@@ -238,3 +238,25 @@ def test_settle_cancels_the_negative_cycle_of_a_swapped_staffing():
     assert done.x.tolist() == [True, False, False, True]
     fixed = Flow(ai, aj, flow.c, done.x)
     assert min_reduced_cost(p, fixed, 1, done.pot) >= -1e-6
+
+
+@settings(max_examples=40, deadline=None)
+@given(first=instances, second=instances, kappa1=st.integers(1, 3), kappa2=st.integers(1, 3))
+def test_warm_start_from_any_previous_call_gives_the_cold_optimum(first, second, kappa1, kappa2):
+    """Property: whatever the previous call was (other agents and activities under the same
+    ids, other r(w), fewer agents than slots, another kappa), the warm call's staffing is the
+    proven optimum: the value of a cold solve, checker-clean."""
+    def build(inst):
+        acts = [act(f"w-{j}", e, n, g, r, c) for j, (e, n, g, r, c) in enumerate(inst["acts"])]
+        agents = [AgentInfo(f"a-{i}", g, e, n) for i, (e, n, g) in enumerate(inst["agents"])]
+        previous = {f"a-{i}": f"w-{j}" for i, j in enumerate(inst["prev"]) if j >= 0 and i < len(agents)}
+        return acts, agents, previous
+
+    d = ExactDistributor(exact=ExactConfig(knn=1))
+    d.assign(*build(first)[:2], kappa=kappa1, previous=build(first)[2])
+    acts, agents, previous = build(second)
+    got = d.assign(acts, agents, kappa=kappa2, previous=previous)
+    cold = ExactDistributor(exact=ExactConfig(warm_start=False, knn=30)).assign(acts, agents, kappa=kappa2, previous=previous)
+    assert value(acts, agents, previous, got) == pytest.approx(value(acts, agents, previous, cold), rel=1e-12, abs=1e-6)
+    v = check_assignment(acts, agents, got, kappa=kappa2)
+    assert v.capability == 0 and v.kappa == 0 and v.unknown == 0 and v.coverage == 0, v.details
