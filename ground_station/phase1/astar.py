@@ -42,8 +42,8 @@ own candidate lists:
   every negative cycle of its residual network cancelled (`duals.settle`): ejection chains
   (a takes b's seat, b takes c's, ... or a free agent starts the chain), which undo the
   early choices that cost most. It ends at the best staffing on those lists -- not the
-  exact optimum, which prices every capable pair: +0.2-0.5 % above it at 300 and 3000
-  agents on a fresh instance (the issue's 2 % is met);
+  exact optimum, which prices every capable pair: +0.06 % above it at 300 and +0.23 % at
+  3000 agents on a fresh instance (the issue's 2 % is met);
 * `_repair` (off by default): replace and swap moves (2-chains and 2-cycles), the earlier
   post-pass: +3.1 % at 300, +4.6 % at 3000.
 
@@ -89,8 +89,8 @@ class AStarConfig:
     """Bounded search: candidate agents per capable group per activity."""
     repair_passes: int = 0
     """Bounded search: passes of the replace/swap repair after the search (0: none). The
-    chain repair below subsumes it (measured, cold 3000 x 1500: search + swaps +4.6 % in
-    1.2 s; search + chains +0.47 % in 1.35 s; all three +0.32 % in 1.8 s), so it is off."""
+    chain repair below subsumes it (bench_assign's cold 3000 x 1500: search + swaps +4.6 %,
+    search + chains +0.23 % above the optimum), so it is off."""
     chain_rounds: int = 2000
     """Bounded search: label-correcting rounds for the chain repair (`_chain_repair`, 0: none)."""
 
