@@ -35,6 +35,8 @@ from scipy.spatial import cKDTree
 from ground_station.phase1.costs import CostParams, Problem, pair_cost, slot_start, slots
 
 _INF = np.inf
+_PRICE_K = 8
+"""Nearest agents fetched per activity and group by `price` before it falls back to a ball query."""
 
 
 class NotOptimalError(RuntimeError):
@@ -377,14 +379,24 @@ def price(
         tree = cKDTree(pts)
         q = np.column_stack([p.act_pos[aj], np.zeros(aj.size)])
         radius = speed * slack * (1.0 + 1e-9) + 1e-3
-        balls = tree.query_ball_point(q, radius, return_sorted=False)
-        sizes = np.fromiter(map(len, balls), dtype=np.int64, count=len(balls))
-        total = int(sizes.sum())
-        if total == 0:
-            continue
-        local = np.fromiter(itertools.chain.from_iterable(balls), dtype=np.int64, count=total)
-        found_i.append(members[local])
-        found_j.append(np.repeat(aj, sizes))
+        # The k nearest within the largest radius, as arrays (ball queries return a Python
+        # list per activity: thousands of objects per call for the garbage collector); the
+        # activities whose k-th neighbour is still inside their ball get a ball query.
+        k = min(_PRICE_K, members.size)
+        dist, idx = tree.query(q, k=k, distance_upper_bound=float(radius.max()))
+        dist, idx = dist.reshape(aj.size, k), idx.reshape(aj.size, k)
+        inside = dist <= radius[:, None]
+        full = inside[:, -1].copy() if members.size > k else np.zeros(aj.size, dtype=bool)  # not a view: rows are cleared next
+        inside[full] = False
+        rows, cols = np.nonzero(inside)
+        found_i.append(members[idx[rows, cols]])
+        found_j.append(aj[rows])
+        if full.any():
+            balls = tree.query_ball_point(q[full], radius[full], return_sorted=False)
+            sizes = np.fromiter(map(len, balls), dtype=np.int64, count=len(balls))
+            local = np.fromiter(itertools.chain.from_iterable(balls), dtype=np.int64, count=int(sizes.sum()))
+            found_i.append(members[local])
+            found_j.append(np.repeat(aj[full], sizes))
     none = np.zeros(0, dtype=np.int64)
     if not found_i:
         return none, none, none

@@ -260,3 +260,33 @@ def test_warm_start_from_any_previous_call_gives_the_cold_optimum(first, second,
     assert value(acts, agents, previous, got) == pytest.approx(value(acts, agents, previous, cold), rel=1e-12, abs=1e-6)
     v = check_assignment(acts, agents, got, kappa=kappa2)
     assert v.capability == 0 and v.kappa == 0 and v.unknown == 0 and v.coverage == 0, v.details
+
+
+@pytest.mark.parametrize("near_s", [0.0, 10.0])
+def test_pricing_finds_exactly_the_pairs_a_dense_scan_finds(near_s):
+    # price's KD-tree search (k nearest, ball queries where k ran out) against every
+    # capable pair priced densely: the same set, and only agents that changed when `since`.
+    from ground_station.phase1.costs import pair_cost
+    from ground_station.phase1.duals import Potentials
+
+    rng = np.random.default_rng(21)
+    acts, agents, previous = random_instance(rng, 400, 150, side=3000.0)
+    p = build_problem(acts, agents, previous)
+    pot = Potentials(rng.uniform(-60, 60, p.n), rng.uniform(0, 200, p.m), 0)
+    ii, jj = np.meshgrid(np.arange(p.n), np.arange(p.m), indexing="ij")
+    ii, jj = ii.ravel(), jj.ravel()
+    ok = p.group[ii] >= p.act_min[jj]
+    ii, jj = ii[ok], jj[ok]
+    have = np.sort(np.unique(np.r_[rng.choice(ii * p.m + jj, 2000, replace=False), np.flatnonzero(p.prev >= 0) * p.m + p.prev[p.prev >= 0]]))
+    red = pair_cost(CFG, p, p.pos, ii, jj) + pot.agent[ii] - pot.activity[jj]
+    key = ii * p.m + jj
+    outside = ~np.isin(key, have)
+    ni, nj, near = price(CFG, p, pot, have, near_s=near_s)
+    assert set(near.tolist()) == set(key[outside & (red < max(near_s, -1e-6))].tolist())
+    assert set((ni * p.m + nj).tolist()) == set(key[outside & (red < -1e-6)].tolist())
+    # since: potentials that only fell for agents 0..49 -> only their pairs are looked at
+    since = Potentials(pot.agent.copy(), pot.activity.copy(), 0)
+    since.agent[50:] = pot.agent[50:]
+    since.agent[:50] = pot.agent[:50] + 5.0
+    _, _, near2 = price(CFG, p, pot, have, near_s=near_s, since=since)
+    assert set(near2.tolist()) == set(key[outside & (red < max(near_s, -1e-6)) & (ii < 50)].tolist())
