@@ -14,7 +14,7 @@ from ground_station.phase1.assign import DISTRIBUTORS, AssignConfig, LsapDistrib
 from ground_station.phase1.check import check_assignment
 from ground_station.phase1.costs import build_problem, staffing_objective
 from ground_station.phase1.decompose import AgentInfo
-from ground_station.phase1.duals import Flow, NotOptimalError, potentials
+from ground_station.phase1.duals import Flow, NotOptimalError, min_reduced_cost, potentials, price
 from ground_station.phase1.exact import ExactConfig, ExactDistributor
 from shared.activities import Activity, ActivityType
 from shared.groups import Group, fleet_groups
@@ -183,3 +183,110 @@ def test_the_station_plans_with_the_distributor_its_config_names(seeded_bank):
             assert isinstance(st_.distributor, cls)
         finally:
             st_.close()
+
+
+def _moved(acts, agents, rng, shift_m: float):
+    """The instance a cycle later: every agent and activity moved by up to shift_m, same ids."""
+    agents2 = [AgentInfo(a.agent_id, a.group, a.east_m + float(rng.normal(0, shift_m)), a.north_m + float(rng.normal(0, shift_m)))
+               for a in agents]
+    acts2 = [act(w.id, w.target_east_m + float(rng.normal(0, shift_m)), w.target_north_m + float(rng.normal(0, shift_m)),
+                 w.min_group, w.required_agents, w.complexity) for w in acts]
+    return acts2, agents2
+
+
+@pytest.mark.parametrize("kappa", [1, 2])
+def test_warm_start_on_a_perturbed_instance_gives_the_cold_optimum(kappa):
+    # The warm path repairs last call's staffing (negative-cycle cancelling from last call's
+    # potentials) instead of solving; whatever it did, its result must equal a cold solve's.
+    rng = np.random.default_rng(11 + kappa)
+    acts, agents, previous = random_instance(rng, 240, 110, side=4000.0)
+    warm = ExactDistributor(exact=ExactConfig(knn=3))
+    warm.assign(acts, agents, kappa=kappa, previous=previous)
+    repaired = 0
+    for shift in (40.0, 150.0, 400.0):
+        acts, agents = _moved(acts, agents, rng, shift)
+        agents = agents[:-3] + [AgentInfo(f"new{shift}", Group.LARGE, 100.0, 100.0)]  # one leaves, one joins
+        acts = acts[1:]  # an activity ends
+        got = warm.assign(acts, agents, kappa=kappa, previous=previous)
+        repaired += warm.stats.solves == 0
+        cold = ExactDistributor(exact=ExactConfig(warm_start=False, knn=8)).assign(acts, agents, kappa=kappa, previous=previous)
+        assert value(acts, agents, previous, got) == pytest.approx(value(acts, agents, previous, cold), rel=1e-12, abs=1e-6)
+        assert check_assignment(acts, agents, got, kappa=kappa).total == 0
+        # The proof itself, priced afresh on every capable pair (no shortcut since the last call).
+        flow, pot = warm.last_proof
+        p = build_problem(acts, agents, previous)
+        assert min_reduced_cost(p, flow, kappa, pot) >= -1e-6
+        ni, _, _ = price(CFG, p, pot, np.sort(flow.ai * p.m + flow.aj))
+        assert ni.size == 0
+    assert repaired >= 1  # the repair path (no solver call) was taken at least once
+
+
+def test_settle_cancels_the_negative_cycle_of_a_swapped_staffing():
+    from ground_station.phase1.costs import pair_cost
+    from ground_station.phase1.duals import min_reduced_cost, settle
+
+    # Two agents, two activities, staffed crosswise: one cycle (swap) makes it optimal.
+    acts = [act("w0", 0.0, 0.0), act("w1", 1000.0, 0.0)]
+    agents = [AgentInfo("a0", Group.SMALL, 10.0, 0.0), AgentInfo("a1", Group.SMALL, 990.0, 0.0)]
+    p = build_problem(acts, agents, {})
+    ai, aj = np.array([0, 0, 1, 1]), np.array([0, 1, 0, 1])
+    flow = Flow(ai, aj, pair_cost(CFG, p, p.pos, ai, aj), np.array([False, True, True, False]))
+    with pytest.raises(NotOptimalError):
+        potentials(p, flow, kappa=1)
+    done = settle(p, flow, kappa=1)
+    assert done is not None and done.cancelled == 1
+    assert done.x.tolist() == [True, False, False, True]
+    fixed = Flow(ai, aj, flow.c, done.x)
+    assert min_reduced_cost(p, fixed, 1, done.pot) >= -1e-6
+
+
+@settings(max_examples=40, deadline=None)
+@given(first=instances, second=instances, kappa1=st.integers(1, 3), kappa2=st.integers(1, 3))
+def test_warm_start_from_any_previous_call_gives_the_cold_optimum(first, second, kappa1, kappa2):
+    """Property: whatever the previous call was (other agents and activities under the same
+    ids, other r(w), fewer agents than slots, another kappa), the warm call's staffing is the
+    proven optimum: the value of a cold solve, checker-clean."""
+    def build(inst):
+        acts = [act(f"w-{j}", e, n, g, r, c) for j, (e, n, g, r, c) in enumerate(inst["acts"])]
+        agents = [AgentInfo(f"a-{i}", g, e, n) for i, (e, n, g) in enumerate(inst["agents"])]
+        previous = {f"a-{i}": f"w-{j}" for i, j in enumerate(inst["prev"]) if j >= 0 and i < len(agents)}
+        return acts, agents, previous
+
+    d = ExactDistributor(exact=ExactConfig(knn=1))
+    d.assign(*build(first)[:2], kappa=kappa1, previous=build(first)[2])
+    acts, agents, previous = build(second)
+    got = d.assign(acts, agents, kappa=kappa2, previous=previous)
+    cold = ExactDistributor(exact=ExactConfig(warm_start=False, knn=30)).assign(acts, agents, kappa=kappa2, previous=previous)
+    assert value(acts, agents, previous, got) == pytest.approx(value(acts, agents, previous, cold), rel=1e-12, abs=1e-6)
+    v = check_assignment(acts, agents, got, kappa=kappa2)
+    assert v.capability == 0 and v.kappa == 0 and v.unknown == 0 and v.coverage == 0, v.details
+
+
+@pytest.mark.parametrize("near_s", [0.0, 10.0])
+def test_pricing_finds_exactly_the_pairs_a_dense_scan_finds(near_s):
+    # price's KD-tree search (k nearest, ball queries where k ran out) against every
+    # capable pair priced densely: the same set, and only agents that changed when `since`.
+    from ground_station.phase1.costs import pair_cost
+    from ground_station.phase1.duals import Potentials
+
+    rng = np.random.default_rng(21)
+    acts, agents, previous = random_instance(rng, 400, 150, side=3000.0)
+    p = build_problem(acts, agents, previous)
+    pot = Potentials(rng.uniform(-60, 60, p.n), rng.uniform(0, 200, p.m), 0)
+    ii, jj = np.meshgrid(np.arange(p.n), np.arange(p.m), indexing="ij")
+    ii, jj = ii.ravel(), jj.ravel()
+    ok = p.group[ii] >= p.act_min[jj]
+    ii, jj = ii[ok], jj[ok]
+    have = np.sort(np.unique(np.r_[rng.choice(ii * p.m + jj, 2000, replace=False), np.flatnonzero(p.prev >= 0) * p.m + p.prev[p.prev >= 0]]))
+    red = pair_cost(CFG, p, p.pos, ii, jj) + pot.agent[ii] - pot.activity[jj]
+    key = ii * p.m + jj
+    outside = ~np.isin(key, have)
+    ni, nj, near = price(CFG, p, pot, have, near_s=near_s)
+    assert set(near.tolist()) == set(key[outside & (red < max(near_s, -1e-6))].tolist())
+    assert set((ni * p.m + nj).tolist()) == set(key[outside & (red < -1e-6)].tolist())
+    # since: potentials that only fell for agents 0..49 -> only their pairs are looked at
+    since = Potentials(pot.agent.copy(), pot.activity.copy(), 0)
+    since.agent[50:] = pot.agent[50:]
+    since.agent[:50] = pot.agent[:50] + 5.0
+    _, _, near2 = price(CFG, p, pot, have, near_s=near_s, since=since)
+    assert set(near2.tolist()) == set(key[outside & (red < max(near_s, -1e-6)) & (ii < 50)].tolist())
