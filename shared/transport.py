@@ -107,6 +107,11 @@ class Inbox:
         self.policy = policy
         self.on_drop = on_drop
         self.dropped = 0
+        self.received = 0
+        """Samples pushed (kept or dropped): the inbox's message count, for rates."""
+        self.high_water = 0
+        self.high_water_bytes = 0
+        """The most samples / bytes ever queued at once (what a soak reports: bounded or not)."""
         self._q: deque[tuple[str, bytes]] = deque()
         self._bytes = 0
         self._cv = threading.Condition()
@@ -130,7 +135,10 @@ class Inbox:
                     dropped.append(old_key)
                 self._q.append((key, payload))
                 self._bytes += n
+                self.high_water = max(self.high_water, len(self._q))
+                self.high_water_bytes = max(self.high_water_bytes, self._bytes)
                 self._cv.notify()
+            self.received += 1
             self.dropped += len(dropped)
         if self.on_drop is not None:
             for k in dropped:
@@ -165,6 +173,19 @@ class Inbox:
             return len(self._q)
 
 
+@dataclass
+class TransportCounters:
+    """What one session put and what its subscribers received (messages and payload bytes), for
+    rates in benchmarks and soaks. Incremented without a lock from the putting thread and from
+    Zenoh's callback threads: an int `+=` under the GIL may, rarely, lose a count between two
+    threads; these are figures, never a protocol's state."""
+
+    puts: int = 0
+    put_bytes: int = 0
+    received: int = 0
+    received_bytes: int = 0
+
+
 @dataclass(frozen=True)
 class _SessionPut:
     """A key without a declared publisher: `put(payload)` through the session, same QoS."""
@@ -196,6 +217,7 @@ class ZenohTransport:
         self._puts_seen: dict[str, int] = {}
         """Puts per key not yet hot (`HOT_AFTER`), bounded."""
         self._declare_publishers = True
+        self.counters = TransportCounters()
         """Puts may come from several threads (a replay, the recorder's tap): one declaration per key."""
 
     # -- lifetime ------------------------------------------------------------------------
@@ -264,6 +286,8 @@ class ZenohTransport:
         the hot keys are a host's batch keys, the station's per-host assignment keys and its
         status; docs/benchmarks.md, "Batched traffic", for what a put costs either way). A
         client session puts through the session (`TransportConfig.declared_publishers`)."""
+        self.counters.puts += 1
+        self.counters.put_bytes += len(payload)
         if not self._declare_publishers:
             self.session.put(key, payload, **self._qos_args(qos))
             return
@@ -307,7 +331,10 @@ class ZenohTransport:
             if sample.kind != zenoh.SampleKind.PUT:
                 return
             try:
-                callback(str(sample.key_expr), sample.payload.to_bytes())
+                payload = sample.payload.to_bytes()
+                self.counters.received += 1
+                self.counters.received_bytes += len(payload)
+                callback(str(sample.key_expr), payload)
             except Exception:  # a handler bug must not kill Zenoh's thread; it is logged with its trace
                 log.exception("subscriber callback for %s failed", key_expr)
 

@@ -1,0 +1,374 @@
+"""A whole swarm against a live station, faster than real time: how fast, and where the time goes.
+
+    python benchmarks/bench_swarm.py [--quick] [--agents 300 1000 3000] [--hosts 1]
+                                     [--iterations 2] [--episode-s 150] [--grid-cells 1024]
+                                     [--out benchmarks/results/swarm.json]
+    python benchmarks/bench_swarm.py --soak [--soak-sim-s 3600] [--episode-s 300] [--agents 3000]
+
+The `firefleet demo` shape (firefleet/demo.py): a real `Station` (its loop on a thread) and
+`--hosts` swarm hosts (`SwarmHost`, the unmodified edge-agent runtime over simulated
+vehicles), every message between them over Zenoh on 127.0.0.1. Each agent count runs in a
+fresh child process of this script (`--one`), so peak RSS and one-time costs (torch's lazy
+imports at the first update) are that run's own. The bank is seeded (from the seed cache)
+before the swarm starts; the figures are the swarm's run only.
+
+Per run: simulated seconds per wall second; decision steps/s (agents x decision calls) and
+policy decisions/s (agents that flew a policy); messages/s put and received by the station's
+and the hosts' Zenoh sessions (`TransportCounters`) and logical items/s (reports in,
+assignments out); the station loop's step times (`Station.cycles`: idle and while training,
+p50/p99/max) and the largest `cycle_max_ms` a status carried; planning passes per report round
+and host rounds planned; after each training, the share of active agents (those with an
+activity) that report the latest served version of their line, taken from the status of the
+first plan after it; peak RSS (`ru_maxrss`) and RSS sampled every second; where the host's
+wall time went (waiting for plans, waiting for training, deciding, flying and spraying, the
+fire, the rest); drops and inbox high-water marks.
+
+`--soak`: one long run (default 3000 agents, 3600 simulated s in episodes of `--episode-s`)
+that also reports RSS growth from the end of the first training to the end, every counted
+drop and every queue's high-water mark (Zenoh inboxes, the training queue).
+
+Two hosts (issue 10 item 4) need a world process that owns the fire and simulated time and
+hosts that only fly agents against it (branch `world`): `start_hosts` is the seam where
+`--hosts 2` starts them; until then it exits 2 saying so.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import resource
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+QUICK_AGENTS = [60]
+QUICK_EPISODE_S = 60.0
+QUICK_GRID = 200
+
+
+def rss_mb() -> float:
+    """This process's resident set now (MiB), from /proc (no psutil needed)."""
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
+
+
+@dataclass
+class Timers:
+    """Wall seconds the host spent in each part of its run (wrapped calls, `timed`)."""
+
+    seconds: dict[str, float] = field(default_factory=dict)
+    calls: dict[str, int] = field(default_factory=dict)
+
+    def timed(self, name: str, fn):
+        def wrapper(*a, **k):
+            t0 = time.perf_counter()
+            try:
+                return fn(*a, **k)
+            finally:
+                self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - t0
+                self.calls[name] = self.calls.get(name, 0) + 1
+        return wrapper
+
+
+class Sampler(threading.Thread):
+    """Every `period_s`: RSS, simulated time and the training queue's depth (a daemon thread)."""
+
+    def __init__(self, sim_now, train_depth, period_s: float = 1.0) -> None:
+        super().__init__(name="bench-sampler", daemon=True)
+        self.sim_now, self.train_depth, self.period_s = sim_now, train_depth, period_s
+        self.samples: list[dict] = []
+        self.train_queue_max = 0
+        self._stop_ev = threading.Event()
+        self.t0 = time.monotonic()
+
+    def run(self) -> None:
+        while not self._stop_ev.wait(self.period_s):
+            self.sample()
+
+    def sample(self) -> None:
+        depth = self.train_depth()
+        self.train_queue_max = max(self.train_queue_max, depth)
+        self.samples.append({"wall_s": round(time.monotonic() - self.t0, 2), "sim_s": self.sim_now(),
+                             "rss_mb": round(rss_mb(), 1), "train_queue": depth})
+
+    def stop(self) -> None:
+        self._stop_ev.set()
+        self.join(5)
+        self.sample()
+
+
+@dataclass
+class RunSpec:
+    agents: int
+    iterations: int
+    episode_s: float
+    grid_cells: int
+    seed: int
+    hosts: int
+    bank_dir: str
+
+
+def start_hosts(spec: RunSpec, args, scenario, signer_pub: str, transport_cfgs: list):
+    """The swarm hosts of a run (the seam for issue 10 item 4).
+
+    One host: a `SwarmHost` owning the fire in-process, on the swarm side of the loopback pair.
+    Several hosts need what branch `world` adds: a world process owning the fire and
+    simulated time, hosts that fly only their agents against it, all through a router (a
+    `TransportConfig` per host connecting to it). That is the only part missing here: the
+    metrics below read each host's `SwarmHost`/`SwarmResult` and its transport's counters."""
+    from sim.cli import swarm_config_from_args
+    from sim.swarm import SwarmHost
+    from shared.transport import ZenohTransport
+
+    if spec.hosts != 1:
+        raise SystemExit("bench_swarm: --hosts 2 needs the multi-host world (issue 10 item 4, branch `world`): "
+                         "a world process owning the fire and swarm hosts that fly agents against it")
+    sw_cfg = swarm_config_from_args(args)
+    sw_cfg.station_public_key = signer_pub
+    t = ZenohTransport(transport_cfgs[0]).open()
+    return [(SwarmHost(scenario, sw_cfg, t), t)]
+
+
+def run_one(spec: RunSpec, soak: bool) -> dict:
+    """One run in this process: station thread + host(s); returns its figures."""
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    import numpy as np
+
+    import sim.swarm as swarm_mod
+    from firefleet.demo import DEMO_PLAN_PERIOD_S, _query_status, build_parser
+    from ground_station.config import StationConfig
+    from ground_station.station import Station
+    from shared.clock import WallClock
+    from shared.signing import StationSigner
+    from shared.transport import ZenohTransport, loopback_pair_configs
+    from sim.cli import scenario_from_args
+
+    t_setup = time.monotonic()
+    args = build_parser("bench").parse_args([
+        "--agents", str(spec.agents), "--iterations", str(spec.iterations), "--episode-s", str(spec.episode_s),
+        "--seed", str(spec.seed), "--grid-cells", str(spec.grid_cells), "--no-progress", "--no-record"])
+    scenario = scenario_from_args(args)
+    scfg = StationConfig(bank_dir=spec.bank_dir, map_size_m=scenario.extent_m, map_cell_m=scenario.config.cell_m,
+                         seed=spec.seed, plan_period_s=DEMO_PLAN_PERIOD_S)
+    signer = StationSigner.generate()
+    st_c, sw_c = loopback_pair_configs()
+    st_t = ZenohTransport(st_c).open()
+    station = Station(scfg, st_t, WallClock(), signer=signer)
+    stop = threading.Event()
+    loop = threading.Thread(target=station.run, args=(stop,), name="station", daemon=True)
+    loop.start()
+    hosts = start_hosts(spec, args, scenario, signer.public_hex, [sw_c])
+    host, sw_t = hosts[0]
+    setup_s = time.monotonic() - t_setup
+
+    timers = Timers()
+    rounds = {"sent": 0}
+    latest_share: list[dict] = []
+    after_training = {"pending": False}
+    report_round = timers.timed("round_wait", host._report_round)
+
+    def counted_round(now_s, result) -> None:
+        rounds["sent"] += 1
+        report_round(now_s, result)
+        if after_training["pending"]:  # the first plan after a training: who flies the latest version?
+            after_training["pending"] = False
+            active = int(np.sum(host.runtime.has_activity))
+            try:
+                st = _query_status(sw_t, scfg.station_id, now_s, timeout_s=10.0)
+                latest_share.append({"sim_s": now_s, "active": active, "on_latest": st.agents_on_latest_policy,
+                                     "share": round(st.agents_on_latest_policy / active, 4) if active else None})
+            except TimeoutError:
+                latest_share.append({"sim_s": now_s, "active": active, "on_latest": None, "share": None})
+
+    train_round = timers.timed("train_wait", host._train_round)
+
+    def counted_train(now_s, result) -> None:
+        train_round(now_s, result)
+        after_training["pending"] = True
+
+    host._report_round = counted_round  # type: ignore[method-assign]
+    host._train_round = counted_train  # type: ignore[method-assign]
+    rt = host.runtime
+    acting = {"n": 0}
+    prepare = rt.prepare
+
+    def counted_prepare(now_s):
+        step = prepare(now_s)
+        acting["n"] += int(np.sum(step.acting))
+        return step
+
+    rt.prepare = counted_prepare  # type: ignore[method-assign]
+    rt.decide = timers.timed("decide", rt.decide)  # type: ignore[method-assign]
+    scenario.fire.step = timers.timed("fire_step", scenario.fire.step)  # type: ignore[method-assign]
+    fly = swarm_mod.fly_and_spray
+    swarm_mod.fly_and_spray = timers.timed("fly_and_spray", fly)
+    sampler = Sampler(lambda: host.clock.now(), lambda: len(station.trainer.in_flight))
+    cycle_max_ms = {"v": 0.0}
+    status = station.status
+
+    def watched_status():
+        st = status()
+        cycle_max_ms["v"] = max(cycle_max_ms["v"], st.cycle_max_ms)
+        return st
+
+    station.status = watched_status  # type: ignore[method-assign]
+    station.cycles.reset()
+    c0 = (st_t.counters.puts, st_t.counters.received, sw_t.counters.puts, sw_t.counters.received)
+    sampler.start()
+    try:
+        res = host.run()
+    finally:
+        swarm_mod.fly_and_spray = fly
+        sampler.stop()
+        stop.set()
+        loop.join(30)
+    wall = res.wall_seconds
+    c = st_t.counters, sw_t.counters
+    steps_per_ep = int(round(spec.episode_s / host.cfg.fire_dt_s))
+    decide_calls = timers.calls.get("decide", 0)
+    parts = {k: round(v, 2) for k, v in timers.seconds.items()}
+    parts["other"] = round(wall - sum(timers.seconds.values()), 2)
+    inboxes = {name: {"received": box.received, "dropped": box.dropped, "high_water": box.high_water,
+                      "high_water_mb": round(box.high_water_bytes / 2**20, 2), "max_messages": box.max_messages}
+               for name, box in (("station/reports", station.reports_in), ("station/report_batches", station.report_batches_in),
+                                 ("station/trajectories", station.traj_in), ("station/statuses", station.status_in),
+                                 ("station/status_batches", station.status_batches_in),
+                                 ("host/assignment_batches", host.link.assignment_batches_in),
+                                 ("host/station_status", host.link.station_in), ("host/policy", host.link.policy_in))}
+    samples = sampler.samples
+    out = {
+        "agents": spec.agents, "hosts": spec.hosts, "iterations": spec.iterations, "episode_s": spec.episode_s,
+        "grid_cells": spec.grid_cells, "cell_m": scenario.config.cell_m, "decision_period_s": host.cfg.decision_period_s,
+        "setup_s": round(setup_s, 1), "wall_s": round(wall, 2), "sim_s": res.sim_seconds,
+        "sim_s_per_wall_s": round(res.sim_seconds / wall, 2),
+        "wall_s_per_sim_s_ms": round(1000 * wall / res.sim_seconds, 2),
+        "decision_steps_per_s": round(spec.agents * decide_calls / wall),
+        "policy_decisions_per_s": round(acting["n"] / wall),
+        "agent_steps_per_s": round(spec.agents * res.sim_seconds / wall),
+        "station_msgs_per_s": {"put": round((c[0].puts - c0[0]) / wall), "received": round((c[0].received - c0[1]) / wall)},
+        "host_msgs_per_s": {"put": round((c[1].puts - c0[2]) / wall), "received": round((c[1].received - c0[3]) / wall)},
+        "reports_per_s": round(spec.agents * rounds["sent"] / wall),
+        "assignments_per_s": round(station.stats.assignments_sent / wall),
+        "report_rounds": rounds["sent"], "planning_passes": station.planner.counters.planning_passes,
+        "rounds_planned": station.planner.counters.rounds_planned, "late_reports": station.planner.counters.late_reports,
+        "passes_per_round": round(station.planner.counters.planning_passes / rounds["sent"], 3) if rounds["sent"] else None,
+        "swarm_late_rounds": res.late_rounds, "swarm_late_trainings": res.late_trainings,
+        "episodes_trained": len(station.stats.episodes_trained), "updates": len(station.stats.updates),
+        "cycle_ms": {k: {m: round(v, 2) if isinstance(v, float) else v for m, v in d.items()}
+                     for k, d in station.cycles.summary().items()},
+        "status_cycle_max_ms": round(cycle_max_ms["v"], 1),
+        "on_latest_after_training": latest_share,
+        "host_wall_s": parts, "host_calls": dict(timers.calls),
+        "peak_rss_mb": round(peak_rss_mb(), 1),
+        "rss_mb_start": samples[0]["rss_mb"] if samples else None, "rss_mb_end": samples[-1]["rss_mb"] if samples else None,
+        "drops": {"station": station.drops.snapshot(), "host_link": host.link.drops.total,
+                  "swarm_messages_dropped": res.messages_dropped},
+        "inboxes": inboxes, "train_queue_max": sampler.train_queue_max, "train_queue_cap": station.cfg.train_queue_max,
+    }
+    if soak:
+        # growth from the end of the first training (one-time imports, caches and buffers are in
+        # by then) to the end of the run
+        first_train_end = next((s for s in samples if s["sim_s"] > spec.episode_s), samples[0] if samples else None)
+        if first_train_end is not None and samples:
+            base, end = first_train_end["rss_mb"], samples[-1]["rss_mb"]
+            out["rss_growth_pct"] = round(100 * (end - base) / base, 2)
+            out["rss_growth_from"] = first_train_end
+        out["rss_samples"] = samples[:: max(1, len(samples) // 200)]
+    for _, t in hosts:
+        t.close()
+    st_t.close()
+    return out
+
+
+def child(spec: RunSpec, soak: bool, timeout_s: float) -> dict:
+    """`run_one` in a fresh process of this script (its own peak RSS and one-time costs)."""
+    cmd = [sys.executable, __file__, "--one", json.dumps(asdict(spec))] + (["--soak"] if soak else [])
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s, cwd=ROOT,
+                       env={**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")})
+    if p.returncode != 0:
+        sys.stderr.write(p.stderr[-4000:])
+        raise SystemExit(f"bench_swarm: the {spec.agents}-agent run failed (exit {p.returncode})")
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+def summary_line(r: dict) -> str:
+    share = [s["share"] for s in r["on_latest_after_training"]]
+    return (f"{r['agents']:5d} agents x{r['hosts']} host: {r['sim_s']:.0f} sim s in {r['wall_s']:.1f} s = "
+            f"{r['sim_s_per_wall_s']:.1f}x real time; {r['decision_steps_per_s']} decision steps/s, "
+            f"{r['agent_steps_per_s']} agent-s/s; station msgs/s put {r['station_msgs_per_s']['put']} "
+            f"recv {r['station_msgs_per_s']['received']}; passes/round {r['passes_per_round']}; "
+            f"cycle p50 {r['cycle_ms']['idle'].get('p50_ms')} ms max {r['status_cycle_max_ms']} ms; "
+            f"on latest after training {share}; peak RSS {r['peak_rss_mb']:.0f} MiB; host wall {r['host_wall_s']}")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--quick", action="store_true", help=f"{QUICK_AGENTS[0]} agents, 2 episodes of {QUICK_EPISODE_S:.0f} s, "
+                                                         f"{QUICK_GRID}^2 fire (CI)")
+    p.add_argument("--agents", type=int, nargs="+", default=[300, 1000, 3000])
+    p.add_argument("--hosts", type=int, default=1, help="swarm hosts (1; 2 needs the multi-host world)")
+    p.add_argument("--iterations", type=int, default=2)
+    p.add_argument("--episode-s", type=float, default=150.0)
+    p.add_argument("--grid-cells", type=int, default=1024, help="fire grid side in 30 m cells (default 1024)")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--soak", action="store_true", help="one long run: --agents (default 3000) for --soak-sim-s")
+    p.add_argument("--soak-sim-s", type=float, default=3600.0)
+    p.add_argument("--bank", type=Path, default=None,
+                   help="policy bank directory to reuse (default: a fresh one per agent count in a temporary directory)")
+    p.add_argument("--timeout-s", type=float, default=3600.0, help="wall limit per run")
+    p.add_argument("--out", type=Path, default=None, help="default benchmarks/results/swarm.json (swarm_soak.json)")
+    p.add_argument("--one", help=argparse.SUPPRESS)
+    a = p.parse_args()
+    if a.one:
+        print(json.dumps(run_one(RunSpec(**json.loads(a.one)), a.soak)), flush=True)
+        return
+    if a.hosts < 1:
+        raise SystemExit("bench_swarm: --hosts must be >= 1")
+    if a.hosts != 1:
+        raise SystemExit("bench_swarm: --hosts 2 needs the multi-host world (issue 10 item 4, branch `world`)")
+    if a.quick:
+        a.agents, a.episode_s, a.grid_cells, a.iterations = QUICK_AGENTS, QUICK_EPISODE_S, QUICK_GRID, 2
+    if a.soak:
+        if a.agents == [300, 1000, 3000]:
+            a.agents = [3000]
+        a.iterations = max(1, math.ceil(a.soak_sim_s / a.episode_s))
+    out_path = a.out or ROOT / "benchmarks" / "results" / ("swarm_soak.json" if a.soak else "swarm.json")
+    runs = []
+    t0 = time.monotonic()
+    with tempfile.TemporaryDirectory(prefix="bench-swarm-") as tmp:
+        for n in a.agents:
+            bank = str(a.bank) if a.bank else str(Path(tmp) / f"bank{n}")
+            r = child(RunSpec(n, a.iterations, a.episode_s, a.grid_cells, a.seed, a.hosts, bank), a.soak, a.timeout_s)
+            print(summary_line(r), flush=True)
+            runs.append(r)
+    scaling = None
+    if len(runs) >= 2:
+        lo, hi = runs[0], runs[-1]
+        # cost per simulated second grows as N^k between the smallest and the largest fleet
+        k = math.log(hi["wall_s_per_sim_s_ms"] / lo["wall_s_per_sim_s_ms"]) / math.log(hi["agents"] / lo["agents"])
+        scaling = {"from": lo["agents"], "to": hi["agents"], "exponent": round(k, 2)}
+        print(f"cost per simulated second ~ N^{k:.2f} from {lo['agents']} to {hi['agents']} agents", flush=True)
+    out = {"machine": {"platform": platform.platform(), "python": platform.python_version(), "cpus": os.cpu_count(),
+                       "load_avg_end": os.getloadavg()},
+           "command": " ".join(sys.argv), "wall_s": round(time.monotonic() - t0, 1), "scaling": scaling, "runs": runs}
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    out_path.write_text(json.dumps(out, indent=2))
+    print(f"written to {out_path}", file=sys.stderr)
+
+
+if __name__ == "__main__":
+    main()
