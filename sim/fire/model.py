@@ -119,38 +119,83 @@ class FireModel:
 
     # -- dynamics ----------------------------------------------------------------------------
     def step(self, dt_s: float) -> None:
+        """Advance `dt_s`. Only the window about the burning cells (one cell of margin: spread
+        reaches the 8 neighbours) and the bounding box of wet cells are computed: elsewhere
+        nothing can ignite, grow, burn out or dry, so the result is the full-raster update's,
+        bit for bit, and the generator draws what the full raster's draw would
+        (`_uniforms_rows`). On a 1024^2 raster that is ~100x less work for a 1 km^2 fire."""
         s, p = self.s, self.p
-        burning = self.burning()
-        dry = np.clip(1.0 - s.moisture / p.moisture_of_extinction, 0.0, 1.0)
-        receptive = s.burnable & ~s.burnt & ~burning & (s.fuel > 0.05) & (dry > 0)
-        if burning.any() and receptive.any():
-            hazard = np.zeros(self.shape, dtype=np.float64)
-            src = np.where(burning, s.intensity, 0.0)
-            wind = self.wind_en_mps
-            for dr, dc in _OFFSETS:
-                dist = np.hypot(dr, dc)
-                direction = np.array([dc, dr]) / dist  # east, north of the spread
-                w = np.exp(p.wind_coupling_s_per_m * float(direction @ wind))
-                shifted = _shift(src, dr, dc)
-                hazard += shifted * (w / dist)
-            hazard *= p.spread_rate_per_s * s.fuel * dry
-            prob = 1.0 - np.exp(-hazard * dt_s)
-            ignite = receptive & (self.rng.random(self.shape) < prob)
-            s.intensity[ignite] = IGNITION_INTENSITY
-            burning = burning | ignite
-        # growth towards a peak set by fuel and dryness, then consumption and burn-out
-        peak = np.clip(s.fuel * 1.6, 0.0, 1.0) * dry
-        grow = burning & (s.intensity < peak)
-        s.intensity[grow] = np.minimum(peak[grow], s.intensity[grow] + p.growth_per_s * dt_s)
-        s.fuel[burning] = np.maximum(0.0, s.fuel[burning] - p.burn_rate_per_s * s.intensity[burning] * dt_s)
-        out = burning & (s.fuel <= 0.02)
-        s.intensity[out] = 0.0
-        s.burnt |= out
-        # applied water evaporates and the fuel dries back towards its ambient moisture
-        evaporated = s.water_on_cell_l * min(1.0, p.drying_per_s * dt_s)
-        s.water_on_cell_l -= evaporated
-        s.moisture = np.maximum(self._ambient_moisture, s.moisture - evaporated / p.wetting_l_per_moisture)
+        H, W = self.shape
+        burning_all = self.burning()
+        live_rows = np.flatnonzero(burning_all.any(axis=1))
+        if live_rows.size:
+            live_cols = np.flatnonzero(burning_all.any(axis=0))
+            r0, r1 = max(int(live_rows[0]) - 1, 0), min(int(live_rows[-1]) + 2, H)
+            c0, c1 = max(int(live_cols[0]) - 1, 0), min(int(live_cols[-1]) + 2, W)
+            win = (slice(r0, r1), slice(c0, c1))
+            intensity, fuel = s.intensity[win], s.fuel[win]  # views: written through
+            burning = burning_all[win]
+            dry = np.clip(1.0 - s.moisture[win] / p.moisture_of_extinction, 0.0, 1.0)
+            receptive = s.burnable[win] & ~s.burnt[win] & ~burning & (fuel > 0.05) & (dry > 0)
+            if receptive.any() or self._receptive_anywhere(burning_all):
+                hazard = np.zeros(intensity.shape, dtype=np.float64)
+                src = np.where(burning, intensity, 0.0)
+                wind = self.wind_en_mps
+                for dr, dc in _OFFSETS:
+                    dist = np.hypot(dr, dc)
+                    direction = np.array([dc, dr]) / dist  # east, north of the spread
+                    w = np.exp(p.wind_coupling_s_per_m * float(direction @ wind))
+                    shifted = _shift(src, dr, dc)
+                    hazard += shifted * (w / dist)
+                hazard *= p.spread_rate_per_s * fuel * dry
+                prob = 1.0 - np.exp(-hazard * dt_s)
+                ignite = receptive & (self._uniform_rows(r0, r1)[:, c0:c1] < prob)
+                intensity[ignite] = IGNITION_INTENSITY
+                burning = burning | ignite
+            # growth towards a peak set by fuel and dryness, then consumption and burn-out
+            peak = np.clip(fuel * 1.6, 0.0, 1.0) * dry
+            grow = burning & (intensity < peak)
+            intensity[grow] = np.minimum(peak[grow], intensity[grow] + p.growth_per_s * dt_s)
+            fuel[burning] = np.maximum(0.0, fuel[burning] - p.burn_rate_per_s * intensity[burning] * dt_s)
+            out = burning & (fuel <= 0.02)
+            intensity[out] = 0.0
+            s.burnt[win] |= out
+        # applied water evaporates and the fuel dries back towards its ambient moisture (a dry
+        # cell's moisture is at its ambient already: only the wet box changes)
+        ambient = self._ambient_moisture
+        wet_rows = np.flatnonzero(s.water_on_cell_l.any(axis=1))
+        if wet_rows.size:
+            wet_cols = np.flatnonzero(s.water_on_cell_l.any(axis=0))
+            box = (slice(int(wet_rows[0]), int(wet_rows[-1]) + 1), slice(int(wet_cols[0]), int(wet_cols[-1]) + 1))
+            water = s.water_on_cell_l[box]
+            evaporated = water * min(1.0, p.drying_per_s * dt_s)
+            water -= evaporated
+            s.moisture[box] = np.maximum(ambient[box], s.moisture[box] - evaporated / p.wetting_l_per_moisture)
         self.time_s += dt_s
+
+    def _receptive_anywhere(self, burning: np.ndarray) -> bool:
+        """Whether any cell of the raster could ignite (the full-raster test the draw hangs on)."""
+        s, p = self.s, self.p
+        dry = np.clip(1.0 - s.moisture / p.moisture_of_extinction, 0.0, 1.0)
+        return bool((s.burnable & ~s.burnt & ~burning & (s.fuel > 0.05) & (dry > 0)).any())
+
+    def _uniform_rows(self, r0: int, r1: int) -> np.ndarray:
+        """Rows r0:r1 of `self.rng.random(self.shape)`, leaving the generator where that full
+        draw leaves it. PCG64 (`default_rng`) draws one 64-bit output per double, row-major, so
+        the rows before and after are skipped with `advance` (its buffered 32-bit half is kept,
+        as a float draw keeps it); any other generator draws the full raster."""
+        H, W = self.shape
+        bg = self.rng.bit_generator
+        if type(bg) is not np.random.PCG64:
+            return self.rng.random(self.shape)[r0:r1]
+        buffered = bg.state
+        bg.advance(r0 * W)
+        out = self.rng.random((r1 - r0, W))
+        bg.advance((H - r1) * W)
+        state = bg.state
+        state["has_uint32"], state["uinteger"] = buffered["has_uint32"], buffered["uinteger"]
+        bg.state = state
+        return out
 
     @property
     def _ambient_moisture(self) -> np.ndarray:
@@ -167,15 +212,19 @@ class FireModel:
         if not ok.any():
             return 0.0
         s, p = self.s, self.p
-        water = np.zeros(self.shape, dtype=np.float64)
-        np.add.at(water, (rows[ok], cols[ok]), liters[ok])
-        hit = water > 0
+        # per hit cell, summed in drop order as a raster-wide np.add.at would (same bits), but
+        # touching only the hit cells
+        cells, inverse = np.unique(rows[ok] * self.shape[1] + cols[ok], return_inverse=True)
+        water = np.zeros(cells.size, dtype=np.float64)
+        np.add.at(water, inverse, liters[ok])
+        hit = np.divmod(cells, self.shape[1])
         # Energy balance in spirit: a fuller, hotter cell needs more water for the same effect.
         need = p.water_to_extinguish_l * np.maximum(s.fuel[hit], 0.2)
-        s.intensity[hit] = np.maximum(0.0, s.intensity[hit] - water[hit] / need)
-        s.intensity[hit & (s.intensity < EXTINCT_INTENSITY)] = 0.0
-        s.water_on_cell_l[hit] += water[hit]
-        s.moisture[hit] += water[hit] / p.wetting_l_per_moisture
+        left = np.maximum(0.0, s.intensity[hit] - water / need)
+        left[left < EXTINCT_INTENSITY] = 0.0
+        s.intensity[hit] = left
+        s.water_on_cell_l[hit] += water
+        s.moisture[hit] += water / p.wetting_l_per_moisture
         total = float(liters[ok].sum())
         self.water_applied_l += total
         return total
