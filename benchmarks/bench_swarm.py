@@ -117,6 +117,8 @@ class RunSpec:
     iterations: int
     episode_s: float
     grid_cells: int
+    fire_units: float
+    hotspots: int
     seed: int
     hosts: int
     bank_dir: str
@@ -160,7 +162,8 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
     t_setup = time.monotonic()
     args = build_parser("bench").parse_args([
         "--agents", str(spec.agents), "--iterations", str(spec.iterations), "--episode-s", str(spec.episode_s),
-        "--seed", str(spec.seed), "--grid-cells", str(spec.grid_cells), "--no-progress", "--no-record"])
+        "--seed", str(spec.seed), "--grid-cells", str(spec.grid_cells), "--fire-units", str(spec.fire_units),
+        "--hotspots", str(spec.hotspots), "--no-progress", "--no-record"])
     scenario = scenario_from_args(args)
     scfg = StationConfig(bank_dir=spec.bank_dir, map_size_m=scenario.extent_m, map_cell_m=scenario.config.cell_m,
                          seed=spec.seed, plan_period_s=DEMO_PLAN_PERIOD_S)
@@ -183,10 +186,10 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
 
     def counted_round(now_s, result) -> None:
         rounds["sent"] += 1
+        active = int(np.sum(host.runtime.has_activity))  # what this round's reports say they fly
         report_round(now_s, result)
         if after_training["pending"]:  # the first plan after a training: who flies the latest version?
             after_training["pending"] = False
-            active = int(np.sum(host.runtime.has_activity))
             try:
                 st = _query_status(sw_t, scfg.station_id, now_s, timeout_s=10.0)
                 latest_share.append({"sim_s": now_s, "active": active, "on_latest": st.agents_on_latest_policy,
@@ -195,10 +198,20 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
                 latest_share.append({"sim_s": now_s, "active": active, "on_latest": None, "share": None})
 
     train_round = timers.timed("train_wait", host._train_round)
+    per_iteration: list[dict] = []
+    mark = {"wall": time.monotonic(), "round_wait": 0.0}
 
     def counted_train(now_s, result) -> None:
+        t0 = time.monotonic()
         train_round(now_s, result)
         after_training["pending"] = True
+        now = time.monotonic()
+        rw = timers.seconds.get("round_wait", 0.0)
+        per_iteration.append({"wall_s": round(now - mark["wall"], 2), "train_wait_s": round(now - t0, 2),
+                              "round_wait_s": round(rw - mark["round_wait"], 2),
+                              "fire_area_km2": round(host.sc.fire.burning_area_m2() / 1e6, 3),
+                              "active_agents": int(np.sum(host.runtime.has_activity))})
+        mark["wall"], mark["round_wait"] = now, rw
 
     host._report_round = counted_round  # type: ignore[method-assign]
     host._train_round = counted_train  # type: ignore[method-assign]
@@ -229,6 +242,8 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
     station.cycles.reset()
     c0 = (st_t.counters.puts, st_t.counters.received, sw_t.counters.puts, sw_t.counters.received)
     sampler.start()
+    mark["wall"] = time.monotonic()
+    ru0 = resource.getrusage(resource.RUSAGE_SELF)
     try:
         res = host.run()
     finally:
@@ -237,6 +252,8 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
         stop.set()
         loop.join(30)
     wall = res.wall_seconds
+    ru1 = resource.getrusage(resource.RUSAGE_SELF)
+    cpu_s = (ru1.ru_utime - ru0.ru_utime) + (ru1.ru_stime - ru0.ru_stime)
     c = st_t.counters, sw_t.counters
     steps_per_ep = int(round(spec.episode_s / host.cfg.fire_dt_s))
     decide_calls = timers.calls.get("decide", 0)
@@ -252,10 +269,12 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
     samples = sampler.samples
     out = {
         "agents": spec.agents, "hosts": spec.hosts, "iterations": spec.iterations, "episode_s": spec.episode_s,
-        "grid_cells": spec.grid_cells, "cell_m": scenario.config.cell_m, "decision_period_s": host.cfg.decision_period_s,
+        "grid_cells": spec.grid_cells, "fire_units": spec.fire_units, "hotspots": spec.hotspots, "cell_m": scenario.config.cell_m, "decision_period_s": host.cfg.decision_period_s,
         "setup_s": round(setup_s, 1), "wall_s": round(wall, 2), "sim_s": res.sim_seconds,
         "sim_s_per_wall_s": round(res.sim_seconds / wall, 2),
         "wall_s_per_sim_s_ms": round(1000 * wall / res.sim_seconds, 2),
+        "cpu_s": round(cpu_s, 1), "cpu_ms_per_sim_s": round(1000 * cpu_s / res.sim_seconds, 1),
+        "load_avg_end": os.getloadavg()[0],
         "decision_steps_per_s": round(spec.agents * decide_calls / wall),
         "policy_decisions_per_s": round(acting["n"] / wall),
         "agent_steps_per_s": round(spec.agents * res.sim_seconds / wall),
@@ -272,7 +291,7 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
                      for k, d in station.cycles.summary().items()},
         "status_cycle_max_ms": round(cycle_max_ms["v"], 1),
         "on_latest_after_training": latest_share,
-        "host_wall_s": parts, "host_calls": dict(timers.calls),
+        "host_wall_s": parts, "host_calls": dict(timers.calls), "per_iteration": per_iteration,
         "peak_rss_mb": round(peak_rss_mb(), 1),
         "rss_mb_start": samples[0]["rss_mb"] if samples else None, "rss_mb_end": samples[-1]["rss_mb"] if samples else None,
         "drops": {"station": station.drops.snapshot(), "host_link": host.link.drops.total,
@@ -308,7 +327,7 @@ def child(spec: RunSpec, soak: bool, timeout_s: float) -> dict:
 def summary_line(r: dict) -> str:
     share = [s["share"] for s in r["on_latest_after_training"]]
     return (f"{r['agents']:5d} agents x{r['hosts']} host: {r['sim_s']:.0f} sim s in {r['wall_s']:.1f} s = "
-            f"{r['sim_s_per_wall_s']:.1f}x real time; {r['decision_steps_per_s']} decision steps/s, "
+            f"{r['sim_s_per_wall_s']:.1f}x real time (CPU {r['cpu_ms_per_sim_s']:.0f} ms per sim s); {r['decision_steps_per_s']} decision steps/s, "
             f"{r['agent_steps_per_s']} agent-s/s; station msgs/s put {r['station_msgs_per_s']['put']} "
             f"recv {r['station_msgs_per_s']['received']}; passes/round {r['passes_per_round']}; "
             f"cycle p50 {r['cycle_ms']['idle'].get('p50_ms')} ms max {r['status_cycle_max_ms']} ms; "
@@ -324,6 +343,8 @@ def main() -> None:
     p.add_argument("--iterations", type=int, default=2)
     p.add_argument("--episode-s", type=float, default=150.0)
     p.add_argument("--grid-cells", type=int, default=1024, help="fire grid side in 30 m cells (default 1024)")
+    p.add_argument("--fire-units", type=float, default=1.0, help="initial burning area, km^2 (default 1, the demo's)")
+    p.add_argument("--hotspots", type=int, default=10, help="hotspots in the initial fire (default 10)")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--soak", action="store_true", help="one long run: --agents (default 3000) for --soak-sim-s")
     p.add_argument("--soak-sim-s", type=float, default=3600.0)
@@ -352,7 +373,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="bench-swarm-") as tmp:
         for n in a.agents:
             bank = str(a.bank) if a.bank else str(Path(tmp) / f"bank{n}")
-            r = child(RunSpec(n, a.iterations, a.episode_s, a.grid_cells, a.seed, a.hosts, bank), a.soak, a.timeout_s)
+            r = child(RunSpec(n, a.iterations, a.episode_s, a.grid_cells, a.fire_units, a.hotspots, a.seed, a.hosts, bank),
+                      a.soak, a.timeout_s)
             print(summary_line(r), flush=True)
             runs.append(r)
     scaling = None

@@ -187,6 +187,8 @@ class Station:
         """This process's incarnation, in every status: agents re-send what a new one lacks."""
         self.bank = PolicyBank(Path(cfg.bank_dir))
         self.bank.recover()
+        self._served: tuple[float, dict[str, int]] | None = None
+        """(monotonic time read, `bank.served_versions()`): see `served_versions`."""
         # train_threads (1 by default) for the cloning too: on a loaded 2-core VM two torch
         # threads took 29-141 s for what one thread does in 10-11 s (docs/benchmarks.md).
         self.seeder = BankSeeder(self.bank, self._seed_policy, created_s=clock.now(), torch_threads=cfg.train_threads)
@@ -209,9 +211,10 @@ class Station:
         self.learner = SharedLearner(self.bank, PPOConfig(seed=cfg.seed), MergeStrategy.parse(cfg.merge), cfg.merge_n,
                                      budget=UpdateBudget(cfg.update_max_transitions, cfg.update_max_seconds),
                                      once_per_episode=True)
-        # The worker's thread owns the learner from its first episode on (started lazily, so a
-        # station that never trains never starts it); see phase2.worker for who owns what.
+        # The worker's thread owns the learner from its first episode on; started at once so that
+        # it pre-imports what the first update needs; see phase2.worker for who owns what.
         self.trainer = TrainingWorker(self.learner, self.bank, cfg.promotion, cfg.train_queue_max, cfg.train_threads)
+        self.trainer.start()  # now, not at the first episode: its thread pre-imports what updates need (warm_imports)
         self.ledger = EpisodeLedger.load(Path(cfg.bank_dir), floor=self.bank.highest_trained_episode() + 1)
         self.stats.episodes_trained = list(self.ledger.trained)
         self.stats.episodes_lost = list(self.ledger.lost)
@@ -430,6 +433,7 @@ class Station:
         return signed
 
     def _announce(self, manifest) -> None:
+        self._served = None  # what is served may have changed: read the bank anew
         self._seq += 1
         msg = self.signer.sign(PolicyAnnouncement(**header(self.cfg.station_id, self._seq, self.clock.now()),
                                                   manifest=self._signed(manifest)))
@@ -693,6 +697,7 @@ class Station:
 
     def _finish_episode(self, outcome: EpisodeOutcome) -> None:
         episode = outcome.episode
+        self._served = None  # the worker wrote the bank
         for u in outcome.updates:
             g, a, result = u.group, u.activity, u.result
             if result.skipped_total:
@@ -726,13 +731,28 @@ class Station:
         self.publish_status()
 
     # -- status ------------------------------------------------------------------------------
+    SERVED_REREAD_S = 1.0
+    """Longest a status reuses the served versions it read from the bank (wall seconds)."""
+
+    def served_versions(self) -> dict[str, int]:
+        """The bank's served version per line, as every status carries it. Reading it means a
+        pointer, a manifest and a hashed ONNX file per line (12 reads and 6 hashes): at 3000 agents
+        and 25x real time the statuses (after each plan, every `status_period_s`) spent ~0.1 s
+        each on it (docs/benchmarks.md, "Swarm"). So it is read anew after anything this process
+        changes in the bank (an announcement, a finished episode) and otherwise at most every
+        `SERVED_REREAD_S`, which still sees a promotion made by another process
+        (`firefleet ground bank promote`) within a second."""
+        now = time.monotonic()
+        if self._served is None or now - self._served[0] > self.SERVED_REREAD_S:
+            self._served = (now, self.bank.served_versions())
+        return self._served[1]
+
     def agents_on_latest(self) -> int:
-        latest = self.bank.served_versions()
-        n = 0
-        for r in self.fleet.values():
-            if r.activity_type is not None and r.policy_version == latest.get(f"{r.group.key}/{r.activity_type.key}", -1):
-                n += 1
-        return n
+        latest = self.served_versions()
+        # one lookup per line, not a key string per agent (3000 agents, after every plan)
+        by_line = {(g, a): latest.get(bank_key(g, a), -1) for g in Group for a in ActivityType}
+        return sum(1 for r in self.fleet.values()
+                   if r.activity_type is not None and r.policy_version == by_line.get((r.group, r.activity_type), -1))
 
     def status(self) -> StationStatus:
         self._seq += 1
@@ -742,7 +762,7 @@ class Station:
             round_s=self._round_s,
             known_agents=len(self.known_agents()),
             episodes_trained=self.stats.episodes_trained[-limits.MAX_STATUS_EPISODES:],
-            policy_versions=self.bank.served_versions(),
+            policy_versions=self.served_versions(),
             drops=self.drops.snapshot(),
             assignments_sent=self.stats.assignments_sent,
             assignment_violations=self.stats.assignment_violations,

@@ -90,6 +90,15 @@ class EpisodeOutcome:
     seconds: float = 0.0
 
 
+def warm_imports() -> None:
+    """Import what the first update would otherwise import lazily: torch._dynamo (the first
+    torch.optim optimizer imports it) and onnx (the first ONNX export). 1-2 s on an idle 2-core
+    machine, 3-7 s loaded (docs/benchmarks.md, "Swarm"), paid once per process: on the worker's
+    thread as the station starts rather than while a swarm waits for its first training."""
+    import onnx  # noqa: F401
+    import torch._dynamo  # noqa: F401
+
+
 class TrainingWorker:
     """Runs `SharedLearner.update` for queued episodes on its own thread."""
 
@@ -176,6 +185,11 @@ class TrainingWorker:
             import torch
 
             torch.set_num_threads(self.torch_threads)
+        if not self._stop.is_set():
+            try:
+                warm_imports()
+            except ImportError as e:  # the update that needs it fails as it would have, and says why
+                log.warning("training worker: could not pre-import %s", e.name)
         while not self._stop.is_set():
             job = self._jobs.get()
             if job is None or self._stop.is_set():
