@@ -122,6 +122,9 @@ class RunSpec:
     seed: int
     hosts: int
     bank_dir: str
+    update_max_transitions: int | None = None
+    update_max_seconds: float | None = None
+    """The station's per-update budget (`phase2.budget`); None: StationConfig's defaults."""
 
 
 def start_hosts(spec: RunSpec, args, scenario, signer_pub: str, transport_cfgs: list):
@@ -165,8 +168,10 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
         "--seed", str(spec.seed), "--grid-cells", str(spec.grid_cells), "--fire-units", str(spec.fire_units),
         "--hotspots", str(spec.hotspots), "--no-progress", "--no-record"])
     scenario = scenario_from_args(args)
+    budget = {k: v for k, v in (("update_max_transitions", spec.update_max_transitions),
+                                ("update_max_seconds", spec.update_max_seconds)) if v is not None}
     scfg = StationConfig(bank_dir=spec.bank_dir, map_size_m=scenario.extent_m, map_cell_m=scenario.config.cell_m,
-                         seed=spec.seed, plan_period_s=DEMO_PLAN_PERIOD_S)
+                         seed=spec.seed, plan_period_s=DEMO_PLAN_PERIOD_S, **budget)
     signer = StationSigner.generate()
     st_c, sw_c = loopback_pair_configs()
     st_t = ZenohTransport(st_c).open()
@@ -269,6 +274,7 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
     samples = sampler.samples
     out = {
         "agents": spec.agents, "hosts": spec.hosts, "iterations": spec.iterations, "episode_s": spec.episode_s,
+        "update_max_transitions": scfg.update_max_transitions, "update_max_seconds": scfg.update_max_seconds,
         "grid_cells": spec.grid_cells, "fire_units": spec.fire_units, "hotspots": spec.hotspots, "cell_m": scenario.config.cell_m, "decision_period_s": host.cfg.decision_period_s,
         "setup_s": round(setup_s, 1), "wall_s": round(wall, 2), "sim_s": res.sim_seconds,
         "sim_s_per_wall_s": round(res.sim_seconds / wall, 2),
@@ -345,6 +351,10 @@ def main() -> None:
     p.add_argument("--grid-cells", type=int, default=1024, help="fire grid side in 30 m cells (default 1024)")
     p.add_argument("--fire-units", type=float, default=1.0, help="initial burning area, km^2 (default 1, the demo's)")
     p.add_argument("--hotspots", type=int, default=10, help="hotspots in the initial fire (default 10)")
+    p.add_argument("--update-max-transitions", type=int, default=None,
+                   help="the station's per-update transition cap (default StationConfig's, 50 000)")
+    p.add_argument("--update-max-seconds", type=float, default=None,
+                   help="the station's per-update gradient-step time cap (default StationConfig's, 20 s)")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--soak", action="store_true", help="one long run: --agents (default 3000) for --soak-sim-s")
     p.add_argument("--soak-sim-s", type=float, default=3600.0)
@@ -373,8 +383,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="bench-swarm-") as tmp:
         for n in a.agents:
             bank = str(a.bank) if a.bank else str(Path(tmp) / f"bank{n}")
-            r = child(RunSpec(n, a.iterations, a.episode_s, a.grid_cells, a.fire_units, a.hotspots, a.seed, a.hosts, bank),
-                      a.soak, a.timeout_s)
+            r = child(RunSpec(n, a.iterations, a.episode_s, a.grid_cells, a.fire_units, a.hotspots, a.seed, a.hosts, bank,
+                              a.update_max_transitions, a.update_max_seconds), a.soak, a.timeout_s)
             print(summary_line(r), flush=True)
             runs.append(r)
     scaling = None

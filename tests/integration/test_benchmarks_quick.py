@@ -79,3 +79,29 @@ def test_assign_benchmark_quick_mode(tmp_path: Path) -> None:
             assert d["violations"] == 0 and d["unstaffed_max"] <= 0, name
             assert d["gap_pct_median"] >= -1e-6, name  # the exact optimum is the floor
         assert s["distributors"]["exact"]["gap_pct_max"] == 0.0
+
+
+@pytest.mark.timeout(300)
+def test_swarm_benchmark_quick_mode(tmp_path: Path) -> None:
+    """A 60-agent swarm host against a live station over loopback Zenoh, 2 episodes: every
+    report round planned once, both episodes trained, every figure written."""
+    out = tmp_path / "swarm.json"
+    subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_swarm.py"), "--quick", "--out", str(out)],
+                   check=True, cwd=ROOT, timeout=280, capture_output=True)
+    res = json.loads(out.read_text())
+    (r,) = res["runs"]
+    assert r["agents"] == 60 and r["hosts"] == 1 and r["sim_s"] == 120.0
+    assert r["report_rounds"] == 9 and r["planning_passes"] == r["report_rounds"] and r["passes_per_round"] == 1.0
+    assert r["episodes_trained"] == 2 and len(r["per_iteration"]) == 2 and r["swarm_late_rounds"] == 0
+    assert r["sim_s_per_wall_s"] > 0 and r["decision_steps_per_s"] > 0 and r["station_msgs_per_s"]["received"] > 0
+    assert r["cycle_ms"]["idle"]["steps"] > 0 and r["peak_rss_mb"] > 0
+    shares = [s["share"] for s in r["on_latest_after_training"]]
+    assert len(shares) == 2 and all(s is not None and 0 < s <= 1 for s in shares)
+    assert r["inboxes"]["station/report_batches"]["received"] >= 9 and r["inboxes"]["station/report_batches"]["dropped"] == 0
+    assert set(r["host_wall_s"]) >= {"round_wait", "train_wait", "decide", "fire_step", "fly_and_spray", "other"}
+
+
+def test_swarm_benchmark_says_what_two_hosts_need() -> None:
+    p = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_swarm.py"), "--hosts", "2"],
+                       cwd=ROOT, timeout=60, capture_output=True, text=True)
+    assert p.returncode != 0 and "world" in p.stderr
