@@ -489,14 +489,8 @@ class Station:
     def _ingest_reports(self) -> None:
         self.ingest.reports(self.reports_in.drain(), self.report_batches_in.drain())
 
-    TRAJECTORY_PARTS_PER_STEP = 256
-    """Most trajectory parts one loop step decodes. A 3000-agent episode ends with ~5000 parts
-    at once; decoding them in one step held the loop (planning, statuses) for 2.5-7 s
-    (docs/benchmarks.md, "Swarm"); in steps of 256 the loop keeps its period and the episode is
-    complete, and trained, a few steps later. The rest wait in the bounded inbox."""
-
     def _ingest_trajectories(self) -> None:
-        for key, payload in self.traj_in.drain(self.TRAJECTORY_PARTS_PER_STEP):
+        for key, payload in self.traj_in.drain():
             sender = keys.chunk(key, keys.AGENT_ID_CHUNK)
             try:
                 batch = codec.decode_ingress(payload, TrajectoryBatch, sender_in_key=sender)
