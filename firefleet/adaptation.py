@@ -16,8 +16,11 @@ the policies are evaluated with ONNX Runtime, as the drones run them.
 
 from __future__ import annotations
 
+import csv
+import json
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import numpy as np
 
@@ -131,3 +134,52 @@ def adaptation_iterations(pre_change_growth: float, post_change_curve: Sequence[
         if growth <= pre_change_growth:
             return it
     return None
+
+
+class AdaptationError(ValueError):
+    """A training run the adaptation metrics cannot be measured on (one line: what is missing)."""
+
+
+def measure_run(run: Path, agents: int = 300, validation_fires: int = 2) -> dict:
+    """The three metrics of one `firefleet train` run made with `shift_at > 0`:
+
+    pi_before = the versions validated at the shift (curve.csv, the pre-change row), pi_after =
+    what the bank served at the last post-shift validation; observations from flying the run's
+    first `validation_fires` validation fires (normal and turned wind) with pi_after.
+    Used by `firefleet eval --adaptation` and `firefleet experiment adaptation|merge`."""
+    from firefleet.evaluate import store_from_bank
+    from firefleet.train import load_train_config, validation_set
+    from ground_station.phase2.bank import PolicyBank
+    from shared.errors import ConfigError
+
+    try:
+        cfg = load_train_config(run / "config.toml")
+        curve = list(csv.DictReader(open(run / "curve.csv")))
+    except (ConfigError, OSError) as e:
+        raise AdaptationError(str(e)) from None
+    if cfg.shift_at <= 0:
+        raise AdaptationError("the run has no wind shift (shift_at = 0)")
+    bank = PolicyBank(run / "bank")
+    pre = [r for r in curve if int(r["iteration"]) == cfg.shift_at and r["shifted"] == "False"]
+    post = [r for r in curve if r["shifted"] == "True"]
+    if not pre or not post:
+        raise AdaptationError("curve.csv lacks the validations around the shift")
+    before = store_from_bank(bank, versions=json.loads(pre[0]["versions"]))
+    after = store_from_bank(bank, versions=json.loads(post[-1]["served"]))
+    vset = validation_set(cfg)[:validation_fires]
+    n = min(agents, cfg.agents)
+    obs_normal = collect_observations(after, [s.config(cfg.grid_cells) for s in vset], n)
+    obs_shift = collect_observations(after, [shifted(s.config(cfg.grid_cells), cfg.wind_shift_deg) for s in vset], n)
+    iters = adaptation_iterations(float(pre[0]["growth_km2"]),
+                                  [(int(r["iteration"]) - cfg.shift_at, float(r["growth_km2"])) for r in post])
+    return {
+        "run": str(run),
+        "merge": cfg.merge,
+        "stability_kl": stability_kl(after, obs_normal)["all"],
+        "adaptation_kl": policy_kl(before, after, obs_shift)["all"],
+        "adaptation_iterations": iters,
+        "post_shift_iterations": cfg.iterations - cfg.shift_at,
+        "pre_change_growth_km2": float(pre[0]["growth_km2"]),
+        "post_change_growth_km2": [float(r["growth_km2"]) for r in post],
+        "observations": obs_normal.size + obs_shift.size,
+    }

@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from firefleet.evaluate import (EVAL_SET_VERSION, FIRE_SIZES_FU, HOTSPOT_COUNTS, Arm, EvalScenario, evaluate, held_out_set,
+from firefleet.evaluate import (ARM_OVERRIDES, EVAL_SET_VERSION, FIRE_SIZES_FU, HOTSPOT_COUNTS, Arm, EvalScenario, evaluate, held_out_set,
                                 markdown_table, write_csv)
 
 if TYPE_CHECKING:  # annotations only: the report's types, without importing them at start
@@ -28,8 +28,13 @@ if TYPE_CHECKING:  # annotations only: the report's types, without importing the
 def build_parser(prog: str) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=prog, description=(
         "Evaluate fleets on the held-out scenarios (fresh fire per episode, run until out or --cap-s). "
-        "Arms: none | teacher | nearest (nearest-fire greedy baseline, no phase 1, no policy) | bank:DIR[@VERSION], each optionally with :greedy. Deterministic for the seeds."))
-    p.add_argument("--arms", nargs="+", default=["none", "teacher"], help="arms to evaluate (default: none teacher)")
+        "Arms: none | teacher | nearest (nearest-fire greedy baseline, no phase 1, no policy) | bank:DIR[@VERSION], each "
+        "optionally with :greedy, then any +KEY=VALUE phase-1 overrides of that arm's world ("
+        + ", ".join(f"{k}={'|'.join(v)}" for k, v in ARM_OVERRIDES.items())
+        + "; teacher and bank arms only), e.g. bank:runs/train/bank+distributor=astar+edges=progression. "
+        "Deterministic for the seeds."))
+    p.add_argument("--arms", nargs="+", default=["none", "teacher"],
+                   help="arms to evaluate (default: none teacher); an arm's name in the tables is its text")
     p.add_argument("--sizes", nargs="+", default=list(FIRE_SIZES_FU), choices=list(FIRE_SIZES_FU), help="fire sizes (default all)")
     p.add_argument("--hotspots", nargs="+", type=int, default=list(HOTSPOT_COUNTS), help="hotspot counts (default 10 30)")
     p.add_argument("--seeds", type=int, default=10, help="held-out seeds per scenario (default 10)")
@@ -134,49 +139,16 @@ class FirstEpisodes:
 
 def adaptation_main(args: argparse.Namespace, prog: str) -> int:
     """Stability KL, adaptation KL and adaptation iterations of one training run with a wind shift."""
-    import csv
+    from firefleet.adaptation import AdaptationError, measure_run
 
-    from firefleet.adaptation import adaptation_iterations, collect_observations, policy_kl, shifted, stability_kl
-    from firefleet.evaluate import store_from_bank
-    from firefleet.train import load_train_config, validation_set
-    from ground_station.phase2.bank import PolicyBank
-    from shared.errors import ConfigError
-
-    run = args.adaptation
-    try:
-        cfg = load_train_config(run / "config.toml")
-        curve = list(csv.DictReader(open(run / "curve.csv")))
-    except (ConfigError, OSError) as e:
-        print(f"{prog}: --adaptation {run}: {e}", file=sys.stderr)
-        return 2
-    if cfg.shift_at <= 0:
-        print(f"{prog}: --adaptation {run}: the run has no wind shift (shift_at = 0)", file=sys.stderr)
-        return 2
     import torch
 
     torch.set_num_threads(1)
-    bank = PolicyBank(run / "bank")
-    pre = [r for r in curve if int(r["iteration"]) == cfg.shift_at and r["shifted"] == "False"]
-    post = [r for r in curve if r["shifted"] == "True"]
-    if not pre or not post:
-        print(f"{prog}: --adaptation {run}: curve.csv lacks the validations around the shift", file=sys.stderr)
+    try:
+        result = measure_run(args.adaptation, args.agents)
+    except AdaptationError as e:
+        print(f"{prog}: --adaptation {args.adaptation}: {e}", file=sys.stderr)
         return 2
-    before = store_from_bank(bank, versions=json.loads(pre[0]["versions"]))
-    after = store_from_bank(bank, versions=json.loads(post[-1]["served"]))
-    vset = validation_set(cfg)[:2]
-    obs_normal = collect_observations(after, [s.config(cfg.grid_cells) for s in vset], min(args.agents, cfg.agents))
-    obs_shift = collect_observations(after, [shifted(s.config(cfg.grid_cells), cfg.wind_shift_deg) for s in vset], min(args.agents, cfg.agents))
-    iters = adaptation_iterations(float(pre[0]["growth_km2"]),
-                                  [(int(r["iteration"]) - cfg.shift_at, float(r["growth_km2"])) for r in post])
-    result = {
-        "run": str(run),
-        "stability_kl": stability_kl(after, obs_normal)["all"],
-        "adaptation_kl": policy_kl(before, after, obs_shift)["all"],
-        "adaptation_iterations": iters,
-        "pre_change_growth_km2": float(pre[0]["growth_km2"]),
-        "post_change_growth_km2": [float(r["growth_km2"]) for r in post],
-        "observations": obs_normal.size + obs_shift.size,
-    }
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "adaptation.json").write_text(json.dumps(result, indent=1))
     print(json.dumps(result, indent=1))

@@ -12,6 +12,10 @@ until no cell burns or the time cap. An arm is what flies:
                       records stand-in). Not called "greedy": that is the suffix below
     bank:DIR[@V]      a policy bank, frozen: its served versions (or every policy at version V)
     ...:greedy        suffix: act on the most probable action instead of sampling
+    ...+KEY=VALUE     suffix, repeatable: one phase-1 choice of the in-process world for this
+                      arm (`ARM_OVERRIDES`: distributor=lsap|exact|astar|rules,
+                      edges=contour|progression), e.g. bank:runs/t/bank+distributor=astar+edges=progression;
+                      the arm's name is the whole text. Not for none/nearest (they plan nothing)
 
 Deterministic for a seed: the fire, the fleet and the action sampling are all seeded.
 """
@@ -21,6 +25,7 @@ from __future__ import annotations
 import csv
 import logging
 import math
+import re
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -31,6 +36,8 @@ from scipy import stats as sstats
 from edge_agent.policy.store import PolicyStore
 from firefleet.baseline import NearestFireController
 from firefleet.world import PolicySource, RunResult, TeacherPolicies, World, WorldConfig, returns_by_policy
+from ground_station.phase1.assign import DISTRIBUTORS
+from ground_station.phase1.decompose import EDGE_MODES
 from ground_station.phase2.bank import PolicyBank
 from shared.activities import ActivityType
 from shared.groups import Group
@@ -68,6 +75,31 @@ def held_out_set(sizes: Sequence[str] = tuple(FIRE_SIZES_FU), hotspots: Sequence
 
 
 # -- arms -------------------------------------------------------------------------------------
+ARM_OVERRIDES: dict[str, tuple[str, ...]] = {
+    "distributor": tuple(sorted(DISTRIBUTORS)),
+    "edges": tuple(EDGE_MODES),
+}
+"""The phase-1 choices an arm may set on its world (`+KEY=VALUE`): WorldConfig field -> allowed
+values. One line here makes a new selectable part (e.g. hotspots) an arm override, and the
+`ablation` experiment ablates every key listed."""
+_OVERRIDE_RE = re.compile(r"\+(" + "|".join(map(re.escape, ARM_OVERRIDES)) + r")=")
+
+
+def parse_overrides(text: str) -> tuple[tuple[str, str], ...]:
+    """"distributor=astar+edges=progression" -> (("distributor", "astar"), ("edges", "progression")), checked."""
+    out: dict[str, str] = {}
+    for part in text.split("+"):
+        key, eq, value = part.partition("=")
+        if not eq or key not in ARM_OVERRIDES:
+            raise ValueError(f"arm override {part!r}: expected KEY=VALUE with KEY one of {list(ARM_OVERRIDES)}")
+        if value not in ARM_OVERRIDES[key]:
+            raise ValueError(f"arm override {part!r}: {key} must be one of {list(ARM_OVERRIDES[key])}")
+        if key in out:
+            raise ValueError(f"arm override {key!r} given twice")
+        out[key] = value
+    return tuple(sorted(out.items()))
+
+
 @dataclass(frozen=True)
 class Arm:
     name: str
@@ -76,22 +108,40 @@ class Arm:
     bank_dir: str = ""
     version: int | None = None
     greedy: bool = False
+    world: tuple[tuple[str, str], ...] = ()
+    """WorldConfig overrides (key, value) of this arm, from `+KEY=VALUE` (`ARM_OVERRIDES`)."""
 
     @classmethod
     def parse(cls, text: str) -> "Arm":
-        spec, greedy = (text[: -len(":greedy")], True) if text.endswith(":greedy") else (text, False)
+        # The overrides start at the first "+KEY=" with a known KEY, so a bank directory may
+        # hold a "+" elsewhere in its name.
+        m = _OVERRIDE_RE.search(text)
+        head, world = (text[: m.start()], parse_overrides(text[m.start() + 1:])) if m else (text, ())
+        spec, greedy = (head[: -len(":greedy")], True) if head.endswith(":greedy") else (head, False)
         if spec in ("none", "teacher", "nearest"):
             if spec == "nearest" and greedy:
                 raise ValueError(f"arm {text!r}: the nearest-fire baseline samples nothing; :greedy does not apply")
-            return cls(text, spec, greedy=greedy)
+            if world and spec != "teacher":
+                raise ValueError(f"arm {text!r}: {spec} plans nothing in phase 1; +{world[0][0]}=... does not apply")
+            return cls(text, spec, greedy=greedy, world=world)
         if spec.startswith("bank:"):
             path, _, ver = spec[len("bank:"):].partition("@")
             if not path:
                 raise ValueError(f"arm {text!r}: bank:DIR needs a directory")
             if ver and not ver.isdigit():
                 raise ValueError(f"arm {text!r}: version after @ must be an integer")
-            return cls(text, "bank", path, int(ver) if ver else None, greedy)
-        raise ValueError(f"unknown arm {text!r}; expected none, teacher, nearest or bank:DIR[@VERSION], optionally with :greedy")
+            return cls(text, "bank", path, int(ver) if ver else None, greedy, world)
+        raise ValueError(f"unknown arm {text!r}; expected none, teacher, nearest or bank:DIR[@VERSION], optionally with "
+                         ":greedy, then +KEY=VALUE overrides")
+
+    def with_world(self, name: str, **overrides: str) -> "Arm":
+        """This arm under another name with these world overrides added (checked like +KEY=VALUE)."""
+        merged = dict(self.world) | overrides
+        return replace(self, name=name, world=parse_overrides("+".join(f"{k}={v}" for k, v in merged.items())) if merged else ())
+
+    def world_config(self, **base) -> WorldConfig:
+        """The WorldConfig this arm flies: `base` fields, then its overrides."""
+        return WorldConfig(**(base | dict(self.world)))
 
 
 def store_from_bank(bank: PolicyBank, version: int | None = None,
@@ -160,7 +210,7 @@ def run_episode(arm: Arm, policies: PolicySource, sc: EvalScenario, agents: int,
     if wind_shift_deg:
         cfg = replace(cfg, wind_to_deg=(cfg.wind_to_deg + wind_shift_deg) % 360.0)
     controller = NearestFireController() if arm.kind == "nearest" else None
-    world = World(cfg, policies, WorldConfig(agents=n, greedy=arm.greedy, seed=sc.seed), controller=controller)
+    world = World(cfg, policies, arm.world_config(agents=n, greedy=arm.greedy, seed=sc.seed), controller=controller)
     initial_km2 = float(world.ever_burning.sum()) * world.fire.cell_area_m2 / 1e6
     res = world.run(cap_s, stop_when_contained=True)
     if on_episode is not None:

@@ -22,8 +22,7 @@ class Missing:
 # name -> module under firefleet.experiments, or Missing
 EXPERIMENTS: dict[str, str | Missing] = {
     "containment": "containment",
-    "ablation": Missing("the hotspot detector variants (transformer vs colour/threshold), the rule-based and exact "
-                        "distributors beside A*, and edge progression vs contours, each selectable in the eval harness"),
+    "ablation": "ablation",
     "algorithms": Missing("MAPPO, MA-A2C and QMIX baselines (BenchMARL on sim.env, validated on mpe2 simple_spread) "
                           "and PPO/A2C/DQN runs of the two-phase fleet on the PettingZoo environment with 25 agents"),
     "scalability": Missing("the one-fire-unit-per-agent scenario family (5 ... 3000 agents), total area fought in "

@@ -67,3 +67,16 @@ def replace_section(results_md: Path, name: str, body: str) -> None:
     else:
         new = text + ("\n" if text and not text.endswith("\n") else "") + ("\n" if text else "") + block + "\n"
     results_md.write_text(new)
+
+
+def machine_line() -> str:
+    """Host, platform, CPUs, Python, commit and the load average at the end of the run: what a
+    full run's wall time was measured on (the project's machine is shared, so the load matters)."""
+    import os
+
+    from firefleet.report.html import machine_info
+
+    m = machine_info()
+    load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
+    return (f"{m['host']} ({m['platform']}, {m['cpus']} CPUs, Python {m['python']}, commit {m['commit']}; "
+            f"load average {load} at the end)")
