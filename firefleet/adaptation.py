@@ -140,12 +140,12 @@ class AdaptationError(ValueError):
     """A training run the adaptation metrics cannot be measured on (one line: what is missing)."""
 
 
-def measure_run(run: Path, agents: int = 300, validation_fires: int = 2) -> dict:
+def measure_run(run: Path, agents: int = 300, validation_fires: int = 2, duration_s: float = 300.0) -> dict:
     """The three metrics of one `firefleet train` run made with `shift_at > 0`:
 
     pi_before = the versions validated at the shift (curve.csv, the pre-change row), pi_after =
     what the bank served at the last post-shift validation; observations from flying the run's
-    first `validation_fires` validation fires (normal and turned wind) with pi_after.
+    first `validation_fires` validation fires (normal and turned wind) with pi_after, `duration_s` each.
     Used by `firefleet eval --adaptation` and `firefleet experiment adaptation|merge`."""
     from firefleet.evaluate import store_from_bank
     from firefleet.train import load_train_config, validation_set
@@ -168,8 +168,8 @@ def measure_run(run: Path, agents: int = 300, validation_fires: int = 2) -> dict
     after = store_from_bank(bank, versions=json.loads(post[-1]["served"]))
     vset = validation_set(cfg)[:validation_fires]
     n = min(agents, cfg.agents)
-    obs_normal = collect_observations(after, [s.config(cfg.grid_cells) for s in vset], n)
-    obs_shift = collect_observations(after, [shifted(s.config(cfg.grid_cells), cfg.wind_shift_deg) for s in vset], n)
+    obs_normal = collect_observations(after, [s.config(cfg.grid_cells) for s in vset], n, duration_s)
+    obs_shift = collect_observations(after, [shifted(s.config(cfg.grid_cells), cfg.wind_shift_deg) for s in vset], n, duration_s)
     iters = adaptation_iterations(float(pre[0]["growth_km2"]),
                                   [(int(r["iteration"]) - cfg.shift_at, float(r["growth_km2"])) for r in post])
     return {

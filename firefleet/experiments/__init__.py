@@ -27,8 +27,6 @@ EXPERIMENTS: dict[str, str | Missing] = {
                           "and PPO/A2C/DQN runs of the two-phase fleet on the PettingZoo environment with 25 agents"),
     "scalability": Missing("the one-fire-unit-per-agent scenario family (5 ... 3000 agents), total area fought in "
                            "2 000 steps, and the slope/R² fit"),
-    "merge": Missing("a `firefleet train` run per merge strategy (Best-N, Hybrid-N, Weighted-N) built inside the "
-                     "command; today experiments/merge_compare.py compares given runs (docs/results.md section 5)"),
-    "adaptation": Missing("a training run with a 90° wind shift per strategy built inside the command; today "
-                          "`firefleet eval --adaptation TRAIN_OUT` measures one given run (docs/results.md section 6)"),
+    "merge": "merge",
+    "adaptation": "adaptation",
 }
