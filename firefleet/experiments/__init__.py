@@ -25,8 +25,7 @@ EXPERIMENTS: dict[str, str | Missing] = {
     "ablation": "ablation",
     "algorithms": Missing("MAPPO, MA-A2C and QMIX baselines (BenchMARL on sim.env, validated on mpe2 simple_spread) "
                           "and PPO/A2C/DQN runs of the two-phase fleet on the PettingZoo environment with 25 agents"),
-    "scalability": Missing("the one-fire-unit-per-agent scenario family (5 ... 3000 agents), total area fought in "
-                           "2 000 steps, and the slope/R² fit"),
+    "scalability": "scalability",
     "merge": "merge",
     "adaptation": "adaptation",
 }
