@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 import time
 from pathlib import Path
 
@@ -81,7 +82,9 @@ def train_run(args: argparse.Namespace, strategy: str, seed: int, root: Path) ->
 
         shutil.rmtree(run)  # a stale or partial run: the bank must start from the seed policies
     t0 = time.monotonic()
+    print(f"merge: training {run} ({cfg.iterations} iterations, {cfg.agents} agents)", file=sys.stderr)
     train(cfg, run)
+    print(f"merge: {run} trained in {time.monotonic() - t0:.0f} s", file=sys.stderr)
     return run, time.monotonic() - t0, False
 
 
@@ -282,7 +285,7 @@ def plots(summary: list[dict], out: Path) -> list[Path]:
         ax.plot([i - 0.2] * len(its), its, "o", color="C0")
         ax.bar(i + 0.2, s["paper_adaptation_iterations"], 0.4, color="C1")
     ax.set_xticks(range(len(summary)), labels, fontsize=8)
-    ax.set_title("adaptation iterations (ours: dots, per seed reached)", fontsize=9)
+    ax.set_title("adaptation iterations\n(ours: dots, one per seed; paper: bars)", fontsize=8)
     fig.suptitle("Table 1 after a 90° wind shift: ours beside the paper's", fontsize=10)
     fig.tight_layout()
     b = out / f"{NAME}_table1.png"

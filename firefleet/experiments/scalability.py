@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -230,6 +231,7 @@ def run(args: argparse.Namespace, out: Path) -> Section:
                 w0 = time.monotonic()
                 r = fleet.fight(hotspot_tiles(n, seed, args.fu_per_agent), n, steps, seed)
                 wall = time.monotonic() - w0
+                print(f"scalability: {name} {n} agents seed {seed}: put out {r.fought_fu:.4f} fu in {wall:.0f} s", file=sys.stderr)
                 rows.append({**base, "status": "ran", "seed": seed, "fought_fu": r.fought_fu, "fought_per_agent_fu": r.fought_fu / n,
                              "burning_end_fu": r.burning_end_fu, "burnt_out_fu": r.burnt_out_fu, "water_l": r.water_l, "wall_s": wall})
                 last = (n, wall)
