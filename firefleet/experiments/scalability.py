@@ -217,48 +217,49 @@ def run(args: argparse.Namespace, out: Path) -> Section:
             if fleet.max_agents is not None and n > fleet.max_agents:
                 rows.append({**base, "status": f"not run: {fleet.why_not}", "seed": "", "fought_fu": float("nan"),
                              "fought_per_agent_fu": float("nan"), "burning_end_fu": float("nan"), "burnt_out_fu": float("nan"),
-                             "water_l": float("nan"), "wall_s": float("nan")})
+                             "water_l": float("nan"), "wall_s": float("nan"), "cpu_s": float("nan")})
                 continue
             predicted = last[1] * n / last[0] if last else 0.0
             if args.max_wall_s is not None and predicted > args.max_wall_s:
                 rows.append({**base, "status": f"not run: predicted {predicted:.0f} s per seed > --max-wall-s {args.max_wall_s:.0f}",
                              "seed": "", "fought_fu": float("nan"), "fought_per_agent_fu": float("nan"),
                              "burning_end_fu": float("nan"), "burnt_out_fu": float("nan"), "water_l": float("nan"),
-                             "wall_s": predicted})
+                             "wall_s": predicted, "cpu_s": float("nan")})
                 continue
             for s in range(seeds):
                 seed = HELD_OUT_SEED_BASE + s
-                w0 = time.monotonic()
+                w0, c0 = time.monotonic(), time.process_time()
                 r = fleet.fight(hotspot_tiles(n, seed, args.fu_per_agent), n, steps, seed)
-                wall = time.monotonic() - w0
+                wall, cpu = time.monotonic() - w0, time.process_time() - c0
                 print(f"scalability: {name} {n} agents seed {seed}: put out {r.fought_fu:.4f} fu in {wall:.0f} s", file=sys.stderr)
                 rows.append({**base, "status": "ran", "seed": seed, "fought_fu": r.fought_fu, "fought_per_agent_fu": r.fought_fu / n,
-                             "burning_end_fu": r.burning_end_fu, "burnt_out_fu": r.burnt_out_fu, "water_l": r.water_l, "wall_s": wall})
+                             "burning_end_fu": r.burning_end_fu, "burnt_out_fu": r.burnt_out_fu, "water_l": r.water_l, "wall_s": wall, "cpu_s": cpu})
                 last = (n, wall)
     wall = time.monotonic() - t0
     fits = {name: fit([r["agents"] for r in rows if r["fleet"] == name and r["status"] == "ran"],
                       [r["fought_fu"] for r in rows if r["fleet"] == name and r["status"] == "ran"]) for name in args.fleets}
     fit_rows = [{"fleet": k, **v} for k, v in fits.items()]
     files = [write_rows(out / f"{NAME}.csv", rows), write_rows(out / f"{NAME}_fit.csv", fit_rows), plot(rows, fits, out)]
-    lines = ["| fleet | agents | seeds | area fought, fu | per agent, fu | still burning at the end, fu | water, L | wall per run, s |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines = ["| fleet | agents | seeds | area fought, fu | per agent, fu | still burning at the end, fu | water, L | wall per run, s | CPU per run, s |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for name in args.fleets:
         for n in ladder:
             rs = [r for r in rows if r["fleet"] == name and r["agents"] == n]
             ran = [r for r in rs if r["status"] == "ran"]
             if not ran:
-                lines.append(f"| {name} | {n} | — | {rs[0]['status']} | | | | |")
+                lines.append(f"| {name} | {n} | — | {rs[0]['status']} | | | | | |")
                 continue
             mean = lambda k: sum(r[k] for r in ran) / len(ran)  # noqa: E731
             lines.append(f"| {name} | {n} | {len(ran)} | {mean('fought_fu'):.4f} | {mean('fought_per_agent_fu'):.5f} | "
-                         f"{mean('burning_end_fu'):.4f} | {mean('water_l'):.0f} | {mean('wall_s'):.1f} |")
+                         f"{mean('burning_end_fu'):.4f} | {mean('water_l'):.0f} | {mean('wall_s'):.1f} | {mean('cpu_s'):.1f} |")
     fit_lines = [f"- `{k}`: slope {v['slope']:.4g} fu per agent (± {v['stderr']:.2g}), intercept {v['intercept']:.4g} fu, "
                  f"R² = {v['r2']:.4f} (scipy.stats.linregress over every run)" for k, v in fits.items()]
     md = (f"### Scalability (Figure 8): area fought against fleet size\n\n"
           f"Every agent gets a hotspot of {args.fu_per_agent:g} fire units (1 fu = 1 km²; the paper's fire unit has no "
           f"stated size) on its own tile of uniform fuel, staged beside it; {steps} steps of 1 s; {seeds} seed(s) per size; "
           f"mix 50:35:15; the two-phase fleet flies {note} through `firefleet.world.World` (phase 1 every report round). "
-          "Area fought = cells that burned and, at the end, neither burn nor burnt out (only water puts a cell out here)."
+          "Area fought = cells that burned and, at the end, neither burn nor burnt out (only water puts a cell out here). "
+          "CPU per run is this process's CPU time: on a shared machine it is what an idle core would need."
           f"{' (--quick)' if args.quick else ''}\n\n" + "\n".join(lines) + "\n\n" + "\n".join(fit_lines) + "\n\n"
           "The paper (Figure 8) shows the two-phase fleet's area growing with the fleet to 3000 agents and the MARL "
           "baselines stopping near 25-30 agents; its slope is not printed. The MARL baselines' rows come from issue 11 "
