@@ -200,17 +200,19 @@ def verdicts(summary: list[dict], imp: dict[str, MeanCI], f: float, p: float) ->
                    + ("inside" if inside else "outside") + f" our 95 % CI ({_fmt(w, 1)} %): **"
                    + ("agrees" if inside else "disagrees") + "**.")
     out.append("Figure 7, best strategy: the paper's is Weighted-N, ours is "
-               + (f"{LABEL[best]}" if best else "none (tied or no data)") + ": **" + ("agrees" if best == "weighted" else "disagrees") + "**.")
+               + (f"{LABEL[best]}: **" + ("agrees" if best == "weighted" else "disagrees") + "**." if best
+                  else "none (tied or no data): not testable."))
     sig = math.isfinite(p) and p < 0.05
     out.append(f"ANOVA: the paper finds the strategies different (F = {PAPER_FIG7['F']}, p = {PAPER_FIG7['p']:.3g}); ours "
-               + (f"F = {f:.3g}, p = {p:.3g}: " if math.isfinite(f) else "cannot be computed (no variance): ")
-               + ("**agrees** (p < 0.05)" if sig else "**disagrees** (no significant difference)") + ".")
+               + ((f"F = {f:.3g}, p = {p:.3g}: " + ("**agrees** (p < 0.05)" if sig else "**disagrees** (no significant difference)"))
+                  if math.isfinite(f) and math.isfinite(p) else "cannot be computed (no variance between episodes): not testable") + ".")
     for col, label, paper_idx in (("stability_kl", "stability KL", 0), ("adaptation_kl", "adaptation KL", 1)):
         vals = {s: by[s][col] for s in STRATEGIES if math.isfinite(by[s][col])}
         low = _unique_extreme(vals, min)
         paper_low = min(STRATEGIES, key=lambda s: PAPER_TABLE1[s][paper_idx])
         out.append(f"Table 1, lowest {label}: the paper's is {LABEL[paper_low]}, ours is "
-                   + (LABEL[low] if low else "none (tied or no data)") + ": **" + ("agrees" if low == paper_low else "disagrees") + "**.")
+                   + (f"{LABEL[low]}: **" + ("agrees" if low == paper_low else "disagrees") + "**." if low
+                      else "none (tied or no data): not testable."))
     return out
 
 

@@ -81,7 +81,7 @@ def test_quick_merge_and_adaptation_write_table1_beside_the_paper(tmp_path: Path
     runs = list(csv.DictReader(open(out / "merge_runs.csv")))
     assert len(runs) == 3 and len({r["run"] for r in runs}) == 3
     md = (out / "merge.md").read_text()
-    assert "ANOVA" in md and "13.92" in md and ("agrees" in md or "disagrees" in md)
+    assert "ANOVA" in md and "13.92" in md and "Table 1, lowest stability KL" in md
     for png in ("merge_improvement.png", "merge_table1.png"):
         assert (out / png).read_bytes()[:8] == PNG
     # the same command again reuses the three runs instead of training them anew
