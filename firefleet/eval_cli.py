@@ -40,6 +40,9 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=int, default=10, help="held-out seeds per scenario (default 10)")
     p.add_argument("--agents", type=int, default=300, help="fleet size, mix 50:35:15 (default 300)")
     p.add_argument("--cap-s", type=float, default=1800.0, help="simulated seconds before an episode is cut (default 1800)")
+    p.add_argument("--forecaster", type=Path, default=None, metavar="RELEASE",
+                   help="the hotspot forecaster release (`firefleet ground train-forecaster --out DIR`) that arms with "
+                        "+hotspots=forecast fly")
     p.add_argument("--baseline", default=None, help="arm the paired change is measured against (default: the third arm, else the first)")
     p.add_argument("--adaptation", type=Path, default=None, metavar="TRAIN_OUT",
                    help="instead of arms: the adaptation metrics (A.3.6) of a `firefleet train` run made with shift_at > 0")
@@ -61,6 +64,10 @@ def main(argv: list[str] | None = None, prog: str = "firefleet eval") -> int:
         for a in arms:
             if a.kind == "bank" and not Path(a.bank_dir).is_dir():
                 raise ValueError(f"--arms {a.name}: no policy bank at {a.bank_dir}")
+        if any(dict(a.world).get("hotspots") == "forecast" for a in arms) and args.forecaster is None:
+            raise ValueError("an arm with +hotspots=forecast needs --forecaster RELEASE (a train-forecaster output)")
+        if args.forecaster is not None and not args.forecaster.is_dir():
+            raise ValueError(f"--forecaster {args.forecaster}: no forecaster release there")
         if args.seeds < 1 or args.agents < 1 or args.cap_s <= 0:
             raise ValueError("--seeds and --agents must be >= 1 and --cap-s > 0")
         if any(h < 0 for h in args.hotspots):
@@ -82,7 +89,8 @@ def main(argv: list[str] | None = None, prog: str = "firefleet eval") -> int:
     started = time.time()
     firsts = FirstEpisodes(scenarios[0])
     try:
-        rows = evaluate(arms, scenarios, args.agents, args.cap_s, progress=bar, on_episode=firsts)
+        rows = evaluate(arms, scenarios, args.agents, args.cap_s, progress=bar, on_episode=firsts,
+                        forecaster_dir=str(args.forecaster or ""))
     finally:
         bar.close()
     wall = time.monotonic() - t0

@@ -14,7 +14,7 @@ until no cell burns or the time cap. An arm is what flies:
     ...:greedy        suffix: act on the most probable action instead of sampling
     ...+KEY=VALUE     suffix, repeatable: one phase-1 choice of the in-process world for this
                       arm (`ARM_OVERRIDES`: distributor=lsap|exact|astar|rules,
-                      edges=contour|progression), e.g. bank:runs/t/bank+distributor=astar+edges=progression;
+                      edges=contour|progression, hotspots=threshold|forecast: needs --forecaster), e.g. bank:runs/t/bank+distributor=astar+edges=progression;
                       the arm's name is the whole text. Not for none/nearest (they plan nothing)
 
 Deterministic for a seed: the fire, the fleet and the action sampling are all seeded.
@@ -38,6 +38,7 @@ from firefleet.baseline import NearestFireController
 from firefleet.world import PolicySource, RunResult, TeacherPolicies, World, WorldConfig, returns_by_policy
 from ground_station.phase1.assign import DISTRIBUTORS
 from ground_station.phase1.decompose import EDGE_MODES
+from ground_station.phase1.planner import HOTSPOT_MODES
 from ground_station.phase2.bank import PolicyBank
 from shared.activities import ActivityType
 from shared.groups import Group
@@ -78,6 +79,7 @@ def held_out_set(sizes: Sequence[str] = tuple(FIRE_SIZES_FU), hotspots: Sequence
 ARM_OVERRIDES: dict[str, tuple[str, ...]] = {
     "distributor": tuple(sorted(DISTRIBUTORS)),
     "edges": tuple(EDGE_MODES),
+    "hotspots": tuple(HOTSPOT_MODES),
 }
 """The phase-1 choices an arm may set on its world (`+KEY=VALUE`): WorldConfig field -> allowed
 values. One line here makes a new selectable part (e.g. hotspots) an arm override, and the
@@ -204,13 +206,14 @@ the time series and the final fire of some episodes this way)."""
 
 
 def run_episode(arm: Arm, policies: PolicySource, sc: EvalScenario, agents: int, cap_s: float,
-                grid_cells: int = 200, wind_shift_deg: float = 0.0, on_episode: EpisodeHook | None = None) -> EpisodeMetrics:
+                grid_cells: int = 200, wind_shift_deg: float = 0.0, on_episode: EpisodeHook | None = None,
+                forecaster_dir: str = "") -> EpisodeMetrics:
     n = 0 if arm.kind == "none" else agents
     cfg = sc.config(grid_cells)
     if wind_shift_deg:
         cfg = replace(cfg, wind_to_deg=(cfg.wind_to_deg + wind_shift_deg) % 360.0)
     controller = NearestFireController() if arm.kind == "nearest" else None
-    world = World(cfg, policies, arm.world_config(agents=n, greedy=arm.greedy, seed=sc.seed), controller=controller)
+    world = World(cfg, policies, arm.world_config(agents=n, greedy=arm.greedy, seed=sc.seed, forecaster_dir=forecaster_dir), controller=controller)
     initial_km2 = float(world.ever_burning.sum()) * world.fire.cell_area_m2 / 1e6
     res = world.run(cap_s, stop_when_contained=True)
     if on_episode is not None:
@@ -227,8 +230,9 @@ def run_episode(arm: Arm, policies: PolicySource, sc: EvalScenario, agents: int,
 def evaluate(arms: Sequence[Arm], scenarios: Sequence[EvalScenario], agents: int, cap_s: float,
              progress: Callable[[str, float], None] | None = None, grid_cells: int = 200,
              policies: dict[str, PolicySource] | None = None, wind_shift_deg: float = 0.0,
-             on_episode: EpisodeHook | None = None) -> list[EpisodeMetrics]:
-    """Every arm on every scenario; `policies` overrides what an arm flies (by arm name)."""
+             on_episode: EpisodeHook | None = None, forecaster_dir: str = "") -> list[EpisodeMetrics]:
+    """Every arm on every scenario; `policies` overrides what an arm flies (by arm name);
+    `forecaster_dir` is the forecaster release an arm with `+hotspots=forecast` flies."""
     out: list[EpisodeMetrics] = []
     total = len(arms) * len(scenarios)
     for i, arm in enumerate(arms):
@@ -236,7 +240,7 @@ def evaluate(arms: Sequence[Arm], scenarios: Sequence[EvalScenario], agents: int
         for j, sc in enumerate(scenarios):
             if progress is not None:
                 progress(f"{arm.name} {sc.name} seed {sc.seed}", (i * len(scenarios) + j) / total)
-            out.append(run_episode(arm, pol, sc, agents, cap_s, grid_cells, wind_shift_deg, on_episode))
+            out.append(run_episode(arm, pol, sc, agents, cap_s, grid_cells, wind_shift_deg, on_episode, forecaster_dir))
     if progress is not None:
         progress("done", 1.0)
     return out

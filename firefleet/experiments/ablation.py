@@ -4,10 +4,9 @@ against the full system, on the held-out fires, with the same policy bank in eve
 The full system is the paper's: the A* distributor, edge progression and forecast hotspots
 (`FULL_SYSTEM`), restricted to what the world can select today (`ARM_OVERRIDES` in
 firefleet/evaluate.py). Every other value of every selectable part is one arm, e.g.
-`distributor=rules` (A* replaced by the rule-based assigner) or `edges=contour`. A part the
-world cannot select yet (hotspots: `threshold` only until WorldConfig has `hotspots`) is flown
-at its one value and the section says so; listing it in `ARM_OVERRIDES` adds its arms here
-with no other change.
+`distributor=rules` (A* replaced by the rule-based assigner) or `edges=contour`. Hotspots
+are ablated only with `--forecaster RELEASE` (the forecast needs a trained release); without
+it every arm flies `threshold` and the section says so.
 
 Every arm flies through `firefleet.evaluate.evaluate` (the arms are `bank:DIR+KEY=VALUE`, as
 `firefleet eval --arms` takes them); differences are paired over the same fire and seed:
@@ -57,6 +56,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--agents", type=int, default=None, help="fleet size (default 300; quick: 30)")
     p.add_argument("--cap-s", type=float, default=None, help="simulated seconds per episode (default 1800; quick: 300)")
     p.add_argument("--grid-cells", type=int, default=None, help="fire grid cells per side (default 200; quick: 60)")
+    p.add_argument("--forecaster", type=Path, default=None, metavar="RELEASE",
+                   help="a hotspot forecaster release (`firefleet ground train-forecaster`): with it the full system "
+                        "flies forecast hotspots and `hotspots=threshold` is an arm; without it hotspots are not ablated")
 
 
 def scale_of(args: argparse.Namespace) -> Scale:
@@ -68,22 +70,29 @@ def scale_of(args: argparse.Namespace) -> Scale:
     return s
 
 
-def reference() -> dict[str, str]:
+def selectable(forecaster: bool = False) -> dict[str, tuple[str, ...]]:
+    """The parts this run can ablate: `ARM_OVERRIDES`, less hotspots without a forecaster release
+    (its `forecast` value needs one)."""
+    return {k: v for k, v in ARM_OVERRIDES.items() if forecaster or k != "hotspots"}
+
+
+def reference(forecaster: bool = False) -> dict[str, str]:
     """The full system as far as the world can select it."""
-    return {k: v for k, v in FULL_SYSTEM.items() if k in ARM_OVERRIDES and v in ARM_OVERRIDES[k]}
+    parts = selectable(forecaster)
+    return {k: v for k, v in FULL_SYSTEM.items() if k in parts and v in parts[k]}
 
 
-def not_selectable() -> dict[str, str]:
-    """Parts of the full system the world cannot select yet -> what it flies instead."""
-    return {k: FALLBACK.get(k, "its default") for k in FULL_SYSTEM if k not in reference()}
+def not_selectable(forecaster: bool = False) -> dict[str, str]:
+    """Parts of the full system the world cannot select in this run -> what it flies instead."""
+    return {k: FALLBACK.get(k, "its default") for k in FULL_SYSTEM if k not in reference(forecaster)}
 
 
-def ablation_arms(bank: str) -> list[Arm]:
+def ablation_arms(bank: str, forecaster: bool = False) -> list[Arm]:
     """The full system, then one arm per other value of each selectable part."""
-    ref = reference()
+    ref = reference(forecaster)
     full = Arm(FULL, "bank", bank).with_world(FULL, **ref)
     arms = [full]
-    for key, values in ARM_OVERRIDES.items():
+    for key, values in selectable(forecaster).items():
         for v in values:
             if v != ref.get(key):
                 arms.append(full.with_world(f"{key}={v}", **{key: v}))
@@ -178,15 +187,19 @@ def run(args: argparse.Namespace, out: Path) -> Section:
         bank_note = "a seed bank trained in seconds for --quick (policies distilled from the scripted teacher, no PPO update)"
     else:
         raise ValueError(f"the full run needs a policy bank: train it with `{RECOMMENDED_TRAIN}`, then pass --bank runs/train/bank")
-    arms = ablation_arms(str(bank))
+    forecaster = getattr(args, "forecaster", None)
+    if forecaster is not None and not forecaster.is_dir():
+        raise ValueError(f"--forecaster {forecaster}: no forecaster release there")
+    arms = ablation_arms(str(bank), forecaster is not None)
     scenarios = held_out_set(scale.sizes, scale.hotspots, scale.seeds)
-    rows = evaluate(arms, scenarios, scale.agents, scale.cap_s, grid_cells=scale.grid_cells)
+    rows = evaluate(arms, scenarios, scale.agents, scale.cap_s, grid_cells=scale.grid_cells,
+                    forecaster_dir=str(forecaster or ""))
     wall = time.monotonic() - t0
     write_csv(rows, out / f"{NAME}.csv")
     summary = summarise(rows, arms)
     files = [out / f"{NAME}.csv", write_rows(out / f"{NAME}_summary.csv", summary), plot(summary, out)]
-    ref = reference()
-    missing = not_selectable()
+    ref = reference(forecaster is not None)
+    missing = not_selectable(forecaster is not None)
     arm_specs = ", ".join(f"`{a.name}` = `bank:DIR+" + "+".join(f"{k}={v}" for k, v in a.world) + "`" for a in arms)
     md = (f"### Ablation (Figure 5): one phase-1 part swapped at a time\n\n"
           f"Held-out set v{EVAL_SET_VERSION}: sizes {scale.sizes} × hotspots {scale.hotspots} × {scale.seeds} seeds, "
@@ -194,9 +207,10 @@ def run(args: argparse.Namespace, out: Path) -> Section:
           f"{' (--quick)' if args.quick else ''}; every arm flies {bank_note}. "
           f"`full` = the paper's full phase 1 as far as the world selects it: "
           + ", ".join(f"{k} = {v}" for k, v in ref.items())
-          + (". **Not ablated yet:** " + ", ".join(f"{k} (the world has no `{k}` choice yet, so every arm flies "
-                                                  f"`{v}`; the paper's `{FULL_SYSTEM[k]}` arm appears when "
-                                                  f"`ARM_OVERRIDES` in firefleet/evaluate.py lists `{k}`)"
+          + (". **Not ablated yet:** " + ", ".join(f"{k} (not selectable in this run, so every arm flies "
+                                                  f"`{v}`; the paper's `{FULL_SYSTEM[k]}` arm needs "
+                                                  + ("`--forecaster RELEASE`" if k == "hotspots" else
+                                                     f"`ARM_OVERRIDES` in firefleet/evaluate.py to list `{k}`") + ")"
                                                   for k, v in missing.items()) if missing else "")
           + f". Arms: {arm_specs}. Means with 95 % CIs over episodes; changes are paired against `full` on the same "
           "fire and seed (return: difference; containment and water: % change, negative = the swapped arm is faster "

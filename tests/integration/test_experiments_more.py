@@ -41,16 +41,20 @@ def test_a_bad_arm_override_is_refused_in_one_line(text: str, message: str) -> N
         Arm.parse(text)
 
 
-def test_the_ablation_swaps_one_part_at_a_time_against_the_full_system() -> None:
-    arms = ablation_arms("B")
+@pytest.mark.parametrize("forecaster", [False, True])
+def test_the_ablation_swaps_one_part_at_a_time_against_the_full_system(forecaster: bool) -> None:
+    arms = ablation_arms("B", forecaster)
     full = dict(arms[0].world)
-    assert arms[0].name == FULL and full == reference() and full["distributor"] == "astar" and full["edges"] == "progression"
+    assert arms[0].name == FULL and full == reference(forecaster) and full["distributor"] == "astar" and full["edges"] == "progression"
     for a in arms[1:]:
         diff = {k for k, v in dict(a.world).items() if full[k] != v}
         assert len(diff) == 1 and a.name == f"{diff.pop()}={dict(a.world)[a.name.split('=')[0]]}"
-    assert len(arms) == 1 + sum(len(v) - 1 for v in ARM_OVERRIDES.values())
-    if "hotspots" not in ARM_OVERRIDES:  # until the world can select hotspots, the section says so
-        assert not_selectable() == {"hotspots": "threshold"}
+    parts = {k: v for k, v in ARM_OVERRIDES.items() if forecaster or k != "hotspots"}
+    assert len(arms) == 1 + sum(len(v) - 1 for v in parts.values())
+    if forecaster:  # the paper's full system: forecast hotspots, and the threshold ablation as an arm
+        assert full["hotspots"] == "forecast" and "hotspots=threshold" in [a.name for a in arms] and not not_selectable(True)
+    else:  # without a release hotspots are not ablated, and the section says so
+        assert "hotspots" not in full and not_selectable() == {"hotspots": "threshold"}
 
 
 def test_quick_ablation_writes_a_paired_table_plot_and_section(tmp_path: Path) -> None:
@@ -130,3 +134,15 @@ def test_quick_scalability_fits_a_line_over_the_ladder(tmp_path: Path) -> None:
     r2 = float(f["r2"])
     assert math.isfinite(float(f["slope"])) and (0.0 <= r2 <= 1.0 or (math.isnan(r2) and float(f["slope"]) == 0.0))
     assert (out / "scalability.png").read_bytes()[:8] == PNG
+
+
+def test_a_forecast_arm_without_a_forecaster_release_is_a_one_line_error(tmp_path: Path, capsys) -> None:
+    from firefleet.eval_cli import main as eval_main
+
+    bank = tmp_path / "bank"
+    bank.mkdir()
+    assert eval_main(["--arms", "none", f"bank:{bank}+hotspots=forecast", "--no-progress", "--out", str(tmp_path / "o")]) == 2
+    assert "needs --forecaster" in capsys.readouterr().err
+    assert eval_main(["--arms", "none", f"bank:{bank}+hotspots=forecast", "--forecaster", str(tmp_path / "nothing"),
+                      "--no-progress", "--out", str(tmp_path / "o")]) == 2
+    assert "no forecaster release there" in capsys.readouterr().err
