@@ -24,8 +24,7 @@ EXPERIMENTS: dict[str, str | Missing] = {
     "containment": "containment",
     "ablation": Missing("the hotspot detector variants (transformer vs colour/threshold), the rule-based and exact "
                         "distributors beside A*, and edge progression vs contours, each selectable in the eval harness"),
-    "algorithms": Missing("MAPPO, MA-A2C and QMIX baselines (BenchMARL on sim.env, validated on mpe2 simple_spread) "
-                          "and PPO/A2C/DQN runs of the two-phase fleet on the PettingZoo environment with 25 agents"),
+    "algorithms": "algorithms",
     "scalability": Missing("the one-fire-unit-per-agent scenario family (5 ... 3000 agents), total area fought in "
                            "2 000 steps, and the slope/R² fit"),
     "merge": Missing("a `firefleet train` run per merge strategy (Best-N, Hybrid-N, Weighted-N) built inside the "

@@ -1,0 +1,386 @@
+"""Algorithms (the paper's Figure 6): the two-phase fleet's PPO, A2C and DQN against MAPPO
+(Yu et al. 2022), MA-A2C and QMIX (Rashid et al. 2018) on the PettingZoo fire world
+(`sim.env`, 25 agents), evaluation return with 95 % CIs over training seeds; beside it the
+validation of the MARL baselines on mpe2 `simple_spread` (3 agents).
+
+Arms
+- `mappo`, `ma_a2c`, `qmix`: BenchMARL 1.5.2 (the `marl` extra), set to the papers by
+  `firefleet/marl/configs/*.yaml` and `firefleet.marl.mappo` (value normalisation etc.).
+- `two-phase ppo|a2c|dqn`: `firefleet.train.train` (phase 1 plans every report round, phase 2's
+  SharedLearner refines one policy per (group, activity) from the behaviour-cloned Π⁰), on the
+  same fires (size, hotspots, grid, episode length, reward "threat") as the env, trained in
+  chunks on one bank so the curve has checkpoints.
+- `random`: uniformly random actions (mask-respecting), the floor.
+
+Every arm is scored by the same loop (`firefleet.marl.bench.evaluate_act`): deterministic
+actions on the env's training fires `EVAL_SEED_BASE + k` (the env refuses held-out seeds;
+training draws its fires at random from [0, 10 000), so an overlap is possible but unlikely),
+per episode the mean over agents of each agent's undiscounted return. A "step" is one
+decision step of the whole fleet (5 simulated s), what BenchMARL calls a frame.
+
+`--quick` (CI): tiny budgets on a 40-cell grid with 12-step episodes; it checks only that the
+pipeline produces well-formed results. Without benchmarl installed the command exits 2
+saying so (the MARL arms need the `marl` extra).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from firefleet.evaluate import MeanCI, mean_ci
+from firefleet.experiments.output import Section, write_rows
+
+NAME = "algorithms"
+MARL_ARMS = ("mappo", "ma_a2c", "qmix")
+OUR_ARMS = ("ppo", "a2c", "dqn")
+LABELS = {"mappo": "MAPPO (BenchMARL)", "ma_a2c": "MA-A2C (BenchMARL)", "qmix": "QMIX (BenchMARL)",
+          "ppo": "two-phase PPO", "a2c": "two-phase A2C", "dqn": "two-phase DQN", "random": "random"}
+EVAL_SEED_BASE = 9000
+MPE_EVAL_SEED_BASE = 7000
+MPE_PUBLISHED = -7.5
+"""Yu et al.'s MAPPO on simple_spread (about -120 on the on-policy repository's scale) on
+mpe2's scale (R_mpe2 ~ (R_onpolicy + 75) / 6; ../shared/notes/marl-baselines.md section 4)."""
+
+
+@dataclass(frozen=True)
+class Scale:
+    agents: int
+    size: str
+    hotspots: int
+    grid_cells: int
+    max_cycles: int
+    steps: int
+    """Training budget per arm and seed, in fleet decision steps."""
+    checkpoints: int
+    """Evaluations along the way (beside the one before training)."""
+    eval_fires: int
+    seeds: int
+    seed_steps: int
+    """Behaviour-cloning steps of the two-phase fleet's Π⁰."""
+    mpe_frames: int
+    mpe_algorithms: tuple[str, ...]
+    mpe_eval: int
+    mpe_batch: int | None = None
+    """None: the paper's batch (configs/*.yaml); CI-sized runs use a smaller one."""
+    dqn: tuple = ()
+    """DQNConfig overrides of the two-phase DQN arm (CI-sized runs only)."""
+
+    def env_kwargs(self) -> dict:
+        return {"agents": self.agents, "size": self.size, "hotspots": self.hotspots, "grid_cells": self.grid_cells,
+                "max_cycles": self.max_cycles, "reward": "threat"}
+
+
+FULL = Scale(agents=25, size="small", hotspots=10, grid_cells=60, max_cycles=30, steps=2400, checkpoints=3, eval_fires=3,
+             seeds=2, seed_steps=1500, mpe_frames=32_000, mpe_algorithms=("mappo",), mpe_eval=10)
+"""The comparison at the issue's low end (2 000 - 20 000 steps): 2 400 steps = 80 episodes of
+30 decision steps (150 simulated s) on a small fire, 60-cell grid (fast: the machine is 2
+shared cores). The mpe2 validation's 32 000 frames (10 of the paper's batches) are 0.16 % of its 20M."""
+QUICK = Scale(agents=25, size="small", hotspots=10, grid_cells=40, max_cycles=12, steps=48, checkpoints=1, eval_fires=1,
+              seeds=1, seed_steps=200, mpe_frames=400, mpe_algorithms=("mappo",), mpe_eval=1, mpe_batch=200,
+              dqn=(("gradient_steps", 25), ("target_update_every", 25)))
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--part", choices=("all", "validation", "comparison", "report"), default="all",
+                   help="validation (mpe2 simple_spread), comparison (the fire world), both, or report (only rebuild the "
+                        "section); the section is built from both parts' CSVs in OUT, so the parts can run separately")
+    p.add_argument("--steps", type=int, default=None, help="training steps per arm and seed (default 2400; quick: 48)")
+    p.add_argument("--arms", nargs="+", choices=(*MARL_ARMS, *OUR_ARMS), default=None, help="arms (default all six)")
+    p.add_argument("--mpe-frames", type=int, default=None, help="validation frames (default 64000; quick: 3200)")
+
+
+def _scale(args: argparse.Namespace) -> Scale:
+    s = QUICK if args.quick else FULL
+    if args.seeds is not None:
+        s = dataclasses.replace(s, seeds=args.seeds)
+    if args.steps is not None:
+        s = dataclasses.replace(s, steps=args.steps)
+    if args.mpe_frames is not None:
+        s = dataclasses.replace(s, mpe_frames=args.mpe_frames)
+    if s.seeds < 1 or s.steps < s.max_cycles or s.mpe_frames < 1:
+        raise ValueError(f"--seeds must be >= 1, --steps >= one episode ({s.max_cycles}), --mpe-frames >= 1")
+    return s
+
+
+def _need_benchmarl() -> None:
+    try:
+        import benchmarl  # noqa: F401
+    except ImportError:
+        raise ValueError("the MARL baselines need BenchMARL: pip install torch==2.13.0 -e '.[marl]' "
+                         "(docs/results.md, algorithms)") from None
+
+
+# -- the two-phase arms ----------------------------------------------------------------------
+def _bank_act(bank_root: Path):
+    """Act with the bank's served policies, per agent the (group, activity) line its
+    observation's one-hots name; greedy (the policy's mode), like the MARL arms."""
+    from firefleet.evaluate import store_from_bank
+    from ground_station.phase2.bank import PolicyBank
+    from shared.activities import ActivityType
+    from shared.groups import Group
+    from shared.observation import LAYOUT
+
+    store = store_from_bank(PolicyBank(bank_root))
+    s_act, s_grp = LAYOUT.slices["activity"], LAYOUT.slices["group"]
+    rng = np.random.default_rng(0)
+
+    def act(obs: dict, infos: dict) -> dict:
+        agents = list(obs)
+        o = np.stack([obs[a]["obs"] for a in agents]).astype(np.float32)
+        acts = np.zeros(len(agents), np.int64)
+        line_act, line_grp = o[:, s_act].argmax(1), o[:, s_grp].argmax(1)
+        for g in Group:
+            for at in ActivityType:
+                idx = np.flatnonzero((line_grp == int(g)) & (line_act == int(at)))
+                if idx.size:
+                    acts[idx] = store.runner(g, at).sample(o[idx], rng, greedy=True)[0]
+        return {a: int(acts[i]) for i, a in enumerate(agents)}
+
+    return act
+
+
+def _train_ours(algorithm: str, sc: Scale, seed: int, out: Path, env, progress) -> dict:
+    from firefleet.marl.bench import evaluate_act
+    from firefleet.train import TrainConfig, train
+    from ground_station.phase2.bank import PolicyBank
+    from ground_station.phase2.seed import seed_actor
+
+    shutil.rmtree(out, ignore_errors=True)
+    episodes = sc.steps // sc.max_cycles
+    chunks = np.array_split(np.arange(episodes), max(1, min(sc.checkpoints, episodes)))
+    seeds = [EVAL_SEED_BASE + k for k in range(sc.eval_fires)]
+    t0 = time.monotonic()
+    curve, done, eval_s = [], 0, 0.0
+    for c, chunk in enumerate(chunks):
+        cfg = TrainConfig(iterations=len(chunk), agents=sc.agents, episode_s=sc.max_cycles * 5.0, train_sizes=[sc.size],
+                          train_hotspots=[sc.hotspots], grid_cells=sc.grid_cells, scenario_seed=1 + seed * len(chunks) + c,
+                          policy_seed=seed, seed_steps=sc.seed_steps, algorithm=algorithm, reward_region="threat", eval_every=0,
+                          dqn=dict(sc.dqn))
+        cfg.validate()
+        if c == 0:  # Π⁰ before any update: the curve's first point
+            bank = PolicyBank(out / "bank")
+            bank.ensure_seeded(lambda: seed_actor(seed=seed, steps=sc.seed_steps), created_s=0.0)
+            t = time.monotonic()
+            curve.append((0, float(np.mean(evaluate_act(env, _bank_act(out / "bank"), seeds)))))
+            eval_s += time.monotonic() - t
+        train(cfg, out)
+        done += len(chunk) * sc.max_cycles
+        t = time.monotonic()
+        rets = evaluate_act(env, _bank_act(out / "bank"), seeds)
+        eval_s += time.monotonic() - t
+        curve.append((done, float(np.mean(rets))))
+        if progress:
+            progress(f"two-phase {algorithm} seed {seed}: {done} steps, eval return {np.mean(rets):.3f}")
+    return {"curve": curve, "final": rets, "wall_s": time.monotonic() - t0, "eval_s": eval_s, "steps": done}
+
+
+# -- run -------------------------------------------------------------------------------------
+def _say(msg: str) -> None:
+    print(f"[algorithms] {msg}", flush=True)
+
+
+def _validation(sc: Scale, out: Path) -> None:
+    from firefleet.marl.bench import EnvSpec, Say, random_returns, train_arm
+
+    env = EnvSpec("simple_spread", {"N": 3, "max_cycles": 25, "local_ratio": 0.5}, 25)
+    seeds = [MPE_EVAL_SEED_BASE + k for k in range(sc.mpe_eval)]
+    rows, curve = [], []
+    rnd = random_returns(env, seeds, n_actions=5)
+    rows.append({"algorithm": "random", "seed": 0, "frames": 0, "eval_return": float(np.mean(rnd)), "wall_s": 0.0})
+    for algo in sc.mpe_algorithms:
+        r = train_arm(algo, env, 0, sc.mpe_frames, seeds, max(1, sc.mpe_frames // 8), out / "benchmarl" / f"mpe_{algo}",
+                      Say(f"algorithms simple_spread {algo}"), frames_per_batch=sc.mpe_batch)
+        rows.append({"algorithm": algo, "seed": 0, "frames": r.frames, "eval_return": float(np.mean(r.final)), "wall_s": r.wall_s})
+        curve += [{"algorithm": algo, "seed": 0, "frames": f, "eval_return": v} for f, v in r.curve]
+    write_rows(out / f"{NAME}_validation.csv", rows)
+    write_rows(out / f"{NAME}_validation_curve.csv", curve)
+
+
+def _comparison(sc: Scale, arms: list[str], out: Path) -> None:
+    from firefleet.marl.bench import EnvSpec, Say, random_returns, train_arm
+
+    env = EnvSpec("firefleet", sc.env_kwargs(), sc.max_cycles)
+    seeds = [EVAL_SEED_BASE + k for k in range(sc.eval_fires)]
+    rows, curve = [], []
+    rnd = random_returns(env, seeds, n_actions=18)
+    rows.append({"arm": "random", "seed": 0, "steps": 0, "eval_return": float(np.mean(rnd)), "wall_s": 0.0, "eval_s": 0.0})
+    for seed in range(sc.seeds):
+        for arm in arms:
+            _say(f"seed {seed}: {arm}")
+            if arm in MARL_ARMS:
+                r = train_arm(arm, env, seed, sc.steps, seeds, max(1, sc.steps // sc.checkpoints),
+                              out / "benchmarl" / f"{arm}_{seed}", Say(f"algorithms {arm} seed {seed}"))
+                res = {"curve": r.curve, "final": r.final, "wall_s": r.wall_s, "eval_s": r.eval_s, "steps": r.frames}
+            else:
+                res = _train_ours(arm, sc, seed, out / "two_phase" / f"{arm}_{seed}", env, _say)
+            rows.append({"arm": arm, "seed": seed, "steps": res["steps"], "eval_return": float(np.mean(res["final"])),
+                         "wall_s": round(res["wall_s"], 1), "eval_s": round(res["eval_s"], 1)})
+            curve += [{"arm": arm, "seed": seed, "steps": f, "eval_return": v} for f, v in res["curve"]]
+            # as it goes: an interrupted full run keeps the seeds it finished
+            write_rows(out / f"{NAME}.csv", rows)
+            write_rows(out / f"{NAME}_curve.csv", curve)
+
+
+def _read(path: Path) -> list[dict]:
+    import csv
+
+    if not path.exists():
+        return []
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def _plots(rows: list[dict], curve: list[dict], vcurve: list[dict], vrows: list[dict], out: Path) -> list[Path]:
+    from matplotlib.figure import Figure
+
+    files = []
+    arms = [a for a in (*OUR_ARMS, *MARL_ARMS) if any(r["arm"] == a for r in rows)]
+    rnd = [float(r["eval_return"]) for r in rows if r["arm"] == "random"]
+    if arms:
+        fig = Figure(figsize=(11, 4.2))
+        ax, bx = fig.subplots(1, 2)
+        for a in arms:
+            pts: dict[int, list[float]] = {}
+            for r in curve:
+                if r["arm"] == a:
+                    pts.setdefault(int(r["steps"]), []).append(float(r["eval_return"]))
+            xs = sorted(pts)
+            cis = [mean_ci(pts[x]) for x in xs]
+            ax.plot(xs, [c.mean for c in cis], marker="o", label=LABELS[a])
+            lo = [c.lo if math.isfinite(c.lo) else c.mean for c in cis]
+            hi = [c.hi if math.isfinite(c.hi) else c.mean for c in cis]
+            ax.fill_between(xs, lo, hi, alpha=0.15)
+        if rnd:
+            ax.axhline(rnd[0], color="grey", ls="--", label="random")
+        ax.set_xlabel("training steps (fleet decision steps)")
+        ax.set_ylabel("evaluation return per agent")
+        ax.set_title("learning curves (mean, 95 % CI over seeds)")
+        ax.legend(fontsize=7)
+        cis = [mean_ci(float(r["eval_return"]) for r in rows if r["arm"] == a) for a in arms]
+        err = [[c.mean - c.lo if math.isfinite(c.lo) else 0 for c in cis], [c.hi - c.mean if math.isfinite(c.hi) else 0 for c in cis]]
+        bx.bar(range(len(arms)), [c.mean for c in cis], yerr=err, capsize=4,
+               color=["C0" if a in OUR_ARMS else "C1" for a in arms])
+        if rnd:
+            bx.axhline(rnd[0], color="grey", ls="--")
+        bx.set_xticks(range(len(arms)), [LABELS[a].replace(" (BenchMARL)", "") for a in arms], rotation=20, fontsize=8)
+        bx.set_ylabel("final evaluation return per agent")
+        bx.set_title("after training (95 % CI over seeds)")
+        fig.tight_layout()
+        p = out / f"{NAME}_fire.png"
+        fig.savefig(p, dpi=110)
+        files.append(p)
+    if vcurve:
+        fig = Figure(figsize=(5.5, 4))
+        ax = fig.subplots()
+        for algo in sorted({r["algorithm"] for r in vcurve}):
+            xs = [int(r["frames"]) for r in vcurve if r["algorithm"] == algo]
+            ys = [float(r["eval_return"]) for r in vcurve if r["algorithm"] == algo]
+            ax.plot(xs, ys, marker="o", label=LABELS[algo])
+        for r in vrows:
+            if r["algorithm"] == "random":
+                ax.axhline(float(r["eval_return"]), color="grey", ls="--", label="random")
+        ax.axhline(MPE_PUBLISHED, color="green", ls=":", label="Yu et al. MAPPO (20M steps), mpe2 scale")
+        ax.set_xlabel("frames")
+        ax.set_ylabel("evaluation return per agent")
+        ax.set_title("validation: mpe2 simple_spread, 3 agents")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        p = out / f"{NAME}_validation.png"
+        fig.savefig(p, dpi=110)
+        files.append(p)
+    return files
+
+
+def _table(rows: list[dict]) -> str:
+    arms = [a for a in ("random", *OUR_ARMS, *MARL_ARMS) if any(r["arm"] == a for r in rows)]
+    lines = ["| arm | seeds | steps | evaluation return per agent (95 % CI) | wall s per seed |", "|---|---|---|---|---|"]
+    for a in arms:
+        rs = [r for r in rows if r["arm"] == a]
+        ci: MeanCI = mean_ci(float(r["eval_return"]) for r in rs)
+        wall = np.mean([float(r["wall_s"]) for r in rs])
+        lines.append(f"| {LABELS[a]} | {len(rs) if a != 'random' else '-'} | {rs[0]['steps']} | {ci.fmt(3)} | "
+                     f"{wall:.0f} |")
+    return "\n".join(lines) + "\n"
+
+
+def _vtable(vrows: list[dict]) -> str:
+    lines = ["| policy | frames | evaluation return per agent | wall s |", "|---|---|---|---|"]
+    for r in vrows:
+        lines.append(f"| {LABELS[r['algorithm']]} | {r['frames']} | {float(r['eval_return']):.2f} | {float(r['wall_s']):.0f} |")
+    lines.append(f"| Yu et al. 2022 MAPPO, 20M steps (≈ −120 on the on-policy scale) | 20 000 000 | ≈ {MPE_PUBLISHED} | - |")
+    return "\n".join(lines) + "\n"
+
+
+def _markdown(sc: Scale, args: argparse.Namespace, rows: list[dict], vrows: list[dict], wall_s: float, images: list[Path]) -> str:
+    import os
+
+    from importlib.metadata import PackageNotFoundError, version
+
+    from firefleet.report.html import machine_info
+
+    def ver(name: str) -> str:
+        try:
+            return version(name)
+        except PackageNotFoundError:
+            return "(not installed)"
+
+    m = machine_info()
+    load = os.getloadavg()[0]
+    q = " (--quick: checks the pipeline only; these numbers mean nothing)" if args.quick else ""
+    md = [f"### Algorithms (Figure 6): two-phase PPO/A2C/DQN vs MAPPO, MA-A2C, QMIX{q}\n"]
+    md.append(f"The PettingZoo fire world `sim.env.parallel_env(agents={sc.agents}, size={sc.size!r}, hotspots={sc.hotspots}, "
+              f"grid_cells={sc.grid_cells}, max_cycles={sc.max_cycles}, reward='threat')`; each arm trained for about "
+              f"{sc.steps} fleet decision steps (5 simulated s each; whole episodes/batches) per seed, then evaluated with "
+              f"deterministic actions on {sc.eval_fires} fixed training fires (env seeds {EVAL_SEED_BASE}…): the mean over "
+              "agents of each agent's episode return. 95 % CIs over training seeds (Student t). MARL baselines: BenchMARL "
+              f"{ver('benchmarl')} on torchrl {ver('torchrl')}, torch {ver('torch')}, set to the papers in `firefleet/marl/configs/` (MAPPO with value normalisation, "
+              "advantage normalisation, Huber δ = 10, agent-specific critic input; MA-A2C the same without clipping, one "
+              "pass; QMIX's hypernetwork mixer, embed 32, hard target updates every 200 episodes, ε 1 → 0.05, Adam not "
+              "RMSprop, MLP not GRU agents). Two-phase arms: `firefleet train` on the same fires (phase 1 every report "
+              f"round, phase 2 per (group, activity) from the behaviour-cloned Π⁰ of {sc.seed_steps} steps, so their curves "
+              "start from the cloned teacher, the MARL arms from scratch).\n")
+    if rows:
+        md.append(_table(rows))
+        md.append(f"\n![algorithms]({NAME}_fire.png)\n")
+    else:
+        md.append("\n(comparison not run: `--part comparison`)\n")
+    md.append("\n**Validation** of the MARL baselines on mpe2 `simple_spread_v3` (N = 3, local_ratio 0.5, 25 steps, "
+              "discrete actions), MAPPO's batch "
+              + ("as the paper's (3 200 frames = 128 threads × 25, " if sc.mpe_batch is None else f"of {sc.mpe_batch} frames (CI size; "
+                 "the paper's is 3 200, ") + "10 epochs, 1 minibatch), "
+              f"at a reduced budget of {sc.mpe_frames} frames, one seed (the paper's 20M steps would take ≈ 13 h per seed "
+              "on 2 idle cores), evaluated on "
+              f"{sc.mpe_eval} fixed episodes (seeds {MPE_EVAL_SEED_BASE}…), return per agent:\n\n")
+    md.append(_vtable(vrows) if vrows else "(validation not run: `--part validation`)\n")
+    if vrows:
+        md.append(f"\n![validation]({NAME}_validation.png)\n")
+    md.append(f"\nWall time {wall_s:.0f} s (this invocation) on {m['host']} ({m['platform']}, {m['cpus']} CPUs, "
+              f"load {load:.1f} at the end: a shared, loaded machine; Python {m['python']}, commit {m['commit']}), "
+              f"2026-12-17. Command: `{args.command_line}`.\n")
+    return "".join(md)
+
+
+def run(args: argparse.Namespace, out: Path) -> Section:
+    sc = _scale(args)
+    if args.part != "report":
+        _need_benchmarl()
+    arms = list(args.arms) if args.arms else [*OUR_ARMS, *MARL_ARMS]
+    t0 = time.monotonic()
+    if args.part in ("all", "validation"):
+        _validation(sc, out)
+    if args.part in ("all", "comparison"):
+        _comparison(sc, arms, out)
+    rows, curve = _read(out / f"{NAME}.csv"), _read(out / f"{NAME}_curve.csv")
+    vrows, vcurve = _read(out / f"{NAME}_validation.csv"), _read(out / f"{NAME}_validation_curve.csv")
+    images = _plots(rows, curve, vcurve, vrows, out)
+    files = [p for p in (out / f"{NAME}.csv", out / f"{NAME}_curve.csv", out / f"{NAME}_validation.csv",
+                         out / f"{NAME}_validation_curve.csv") if p.exists()] + images
+    return Section(NAME, _markdown(sc, args, rows, vrows, time.monotonic() - t0, images), files)
