@@ -372,7 +372,8 @@ def run(args: argparse.Namespace, out: Path) -> Section:
     sc = _scale(args)
     if args.part != "report":
         _need_benchmarl()
-    arms = list(args.arms) if args.arms else [*OUR_ARMS, *MARL_ARMS]
+    # the baselines first, then ours: an interrupted run keeps the most-asked-for arms
+    arms = list(args.arms) if args.arms else ["mappo", "qmix", "ppo", "ma_a2c", "a2c", "dqn"]
     t0 = time.monotonic()
     if args.part in ("all", "validation"):
         _validation(sc, out)

@@ -1,0 +1,101 @@
+"""`firefleet experiment algorithms`: the MARL baselines (BenchMARL) and the two-phase arms on
+the PettingZoo fire world at CI scale, the MAPPO pieces BenchMARL lacks (value normalisation,
+Huber value loss), and the env adapter the critics read."""
+
+from __future__ import annotations
+
+import csv
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from firefleet.experiments.cli import main
+
+pytestmark = pytest.mark.timeout(600)
+
+
+def _has_benchmarl() -> bool:
+    try:
+        import benchmarl  # noqa: F401
+        import mpe2  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+needs_marl = pytest.mark.skipif(not _has_benchmarl(), reason="the `marl` extra (benchmarl, torchrl, mpe2) is not installed: "
+                                "pip install torch==2.13.0 -e '.[marl]'")
+
+
+def test_without_benchmarl_the_command_exits_2_naming_the_extra(tmp_path: Path, monkeypatch, capsys) -> None:
+    monkeypatch.setitem(sys.modules, "benchmarl", None)  # import benchmarl -> ImportError
+    assert main(["algorithms", "--quick", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "BenchMARL" in err and ".[marl]" in err and len(err.strip().splitlines()) == 1
+
+
+def test_critic_features_are_each_agents_row_of_the_fire_worlds_state() -> None:
+    from firefleet.marl.envs import firefleet
+
+    env = firefleet(agents=4, size="small", grid_cells=40, max_cycles=3)
+    obs, infos = env.reset(seed=3)
+    state = env.state()
+    rows = state.reshape(4, -1)
+    for i, a in enumerate(env.possible_agents):
+        assert env.observation_space(a).contains(obs[a])
+        np.testing.assert_array_equal(obs[a]["critic"], rows[i])
+    assert not np.array_equal(rows[0], rows[1])  # agent-specific, not one global vector
+    obs, *_ = env.step({a: 0 for a in env.agents})
+    np.testing.assert_array_equal(obs[env.possible_agents[2]]["critic"], env.state().reshape(4, -1)[2])
+
+
+@needs_marl
+def test_value_norm_tracks_the_targets_and_round_trips() -> None:
+    import torch
+
+    from firefleet.marl.mappo import ValueNorm, huber
+
+    vn = ValueNorm()
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        vn.update(torch.as_tensor(rng.normal(30.0, 4.0, 512)))
+    mean, var = vn.stats()
+    assert abs(float(mean) - 30.0) < 0.5 and abs(math.sqrt(float(var)) - 4.0) < 0.5  # debiased from the first batch on
+    x = torch.tensor([10.0, 30.0, 50.0])
+    torch.testing.assert_close(vn.denormalize(vn.normalize(x)), x)
+    assert abs(float(vn.normalize(torch.tensor(30.0)))) < 0.15
+    # Huber with delta 10 is 10 * torch's smooth_l1 with beta 10 (torchrl's "smooth_l1" has delta 1)
+    d = torch.linspace(-40, 40, 81)
+    torch.testing.assert_close(huber(d, 10.0), 10.0 * torch.nn.functional.smooth_l1_loss(d, torch.zeros_like(d), beta=10.0,
+                                                                                            reduction="none"))
+
+
+@needs_marl
+def test_quick_algorithms_writes_well_formed_results_and_section(tmp_path: Path) -> None:
+    results = tmp_path / "results.md"
+    results.write_text("# Results\n\nbefore\n")
+    out = tmp_path / "out"
+    # one arm of each code path: BenchMARL on-policy (MA-A2C is the same class), off-policy, and firefleet train
+    assert main(["algorithms", "--quick", "--arms", "mappo", "qmix", "ppo", "--out", str(out), "--results-md", str(results)]) == 0
+    rows = list(csv.DictReader(open(out / "algorithms.csv")))
+    assert [r["arm"] for r in rows] == ["random", "mappo", "qmix", "ppo"]
+    for r in rows:
+        assert math.isfinite(float(r["eval_return"]))
+        assert r["arm"] == "random" or int(r["steps"]) > 0
+    curve = list(csv.DictReader(open(out / "algorithms_curve.csv")))
+    for arm in ("ppo", "mappo", "qmix"):
+        steps = [int(c["steps"]) for c in curve if c["arm"] == arm]
+        assert steps[0] == 0 and len(steps) >= 2 and steps == sorted(steps)  # before training, then checkpoints
+    val = list(csv.DictReader(open(out / "algorithms_validation.csv")))
+    assert [v["algorithm"] for v in val] == ["random", "mappo"] and all(math.isfinite(float(v["eval_return"])) for v in val)
+    # simple_spread returns are negative distances: a random policy cannot score above 0
+    assert float(val[0]["eval_return"]) < 0
+    for png in ("algorithms_fire.png", "algorithms_validation.png"):
+        assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    text = results.read_text()
+    assert text.startswith("# Results\n\nbefore\n") and "<!-- experiment:algorithms -->" in text
+    assert "--quick" in text and "Validation" in text and "MAPPO (BenchMARL)" in text and "Wall time" in text
+    assert "](img/algorithms_fire.png)" in text and (tmp_path / "img" / "algorithms_fire.png").exists()
