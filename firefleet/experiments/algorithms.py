@@ -160,8 +160,9 @@ def _train_ours(algorithm: str, sc: Scale, seed: int, out: Path, env, progress) 
     t0 = time.monotonic()
     curve, done, eval_s = [], 0, 0.0
     for c, chunk in enumerate(chunks):
+        # train() draws fires scenario_seed * 1000 + iteration, below the held-out range (scenario_seed <= 9)
         cfg = TrainConfig(iterations=len(chunk), agents=sc.agents, episode_s=sc.max_cycles * 5.0, train_sizes=[sc.size],
-                          train_hotspots=[sc.hotspots], grid_cells=sc.grid_cells, scenario_seed=1 + seed * len(chunks) + c,
+                          train_hotspots=[sc.hotspots], grid_cells=sc.grid_cells, scenario_seed=1 + (seed * len(chunks) + c) % 9,
                           policy_seed=seed, seed_steps=sc.seed_steps, algorithm=algorithm, reward_region="threat", eval_every=0,
                           dqn=dict(sc.dqn))
         cfg.validate()
@@ -224,9 +225,17 @@ def _comparison(sc: Scale, arms: list[str], out: Path) -> None:
             rows.append({"arm": arm, "seed": seed, "steps": res["steps"], "eval_return": float(np.mean(res["final"])),
                          "wall_s": round(res["wall_s"], 1), "eval_s": round(res["eval_s"], 1)})
             curve += [{"arm": arm, "seed": seed, "steps": f, "eval_return": v} for f, v in res["curve"]]
-            # as it goes: an interrupted full run keeps the seeds it finished
-            write_rows(out / f"{NAME}.csv", rows)
-            write_rows(out / f"{NAME}_curve.csv", curve)
+            # as it goes: an interrupted full run keeps the seeds it finished; rows of other
+            # (arm, seed) pairs already in OUT (another invocation's --arms) are kept
+            _merge_rows(out / f"{NAME}.csv", rows)
+            _merge_rows(out / f"{NAME}_curve.csv", curve)
+
+
+def _merge_rows(path: Path, rows: list[dict]) -> None:
+    """Write `rows` over the file's rows of the same (arm, seed), keeping the others."""
+    mine = {(r["arm"], str(r["seed"])) for r in rows}
+    kept = [r for r in _read(path) if (r["arm"], r["seed"]) not in mine]
+    write_rows(path, kept + rows)
 
 
 def _read(path: Path) -> list[dict]:
