@@ -45,6 +45,8 @@ LABELS = {"mappo": "MAPPO (BenchMARL)", "ma_a2c": "MA-A2C (BenchMARL)", "qmix": 
           "ppo": "two-phase PPO", "a2c": "two-phase A2C", "dqn": "two-phase DQN", "random": "random"}
 EVAL_SEED_BASE = 9000
 MPE_EVAL_SEED_BASE = 7000
+PAPER_MPE_BATCH = 3200
+"""Yu et al.'s MPE batch: 128 rollout threads x 25 steps (configs/mappo.yaml)."""
 MPE_PUBLISHED = -7.5
 """Yu et al.'s MAPPO on simple_spread (about -120 on the on-policy repository's scale) on
 mpe2's scale (R_mpe2 ~ (R_onpolicy + 75) / 6; ../shared/notes/marl-baselines.md section 4)."""
@@ -94,7 +96,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "section); the section is built from both parts' CSVs in OUT, so the parts can run separately")
     p.add_argument("--steps", type=int, default=None, help="training steps per arm and seed (default 2400; quick: 48)")
     p.add_argument("--arms", nargs="+", choices=(*MARL_ARMS, *OUR_ARMS), default=None, help="arms (default all six)")
-    p.add_argument("--mpe-frames", type=int, default=None, help="validation frames (default 64000; quick: 3200)")
+    p.add_argument("--mpe-frames", type=int, default=None, help="validation frames (default 32000; quick: 400)")
+    p.add_argument("--mpe-batch", type=int, default=None,
+                   help="validation frames per MAPPO update (default the paper's 3200; quick: 200); a run with another "
+                        "batch is kept beside the paper-batch one in OUT")
 
 
 def _scale(args: argparse.Namespace) -> Scale:
@@ -105,6 +110,10 @@ def _scale(args: argparse.Namespace) -> Scale:
         s = dataclasses.replace(s, steps=args.steps)
     if args.mpe_frames is not None:
         s = dataclasses.replace(s, mpe_frames=args.mpe_frames)
+    if args.mpe_batch is not None:
+        s = dataclasses.replace(s, mpe_batch=args.mpe_batch)
+    if s.mpe_batch is not None and s.mpe_batch < 25:
+        raise ValueError("--mpe-batch must be >= 25 (one simple_spread episode)")
     if s.seeds < 1 or s.steps < s.max_cycles or s.mpe_frames < 1:
         raise ValueError(f"--seeds must be >= 1, --steps >= one episode ({s.max_cycles}), --mpe-frames >= 1")
     return s
@@ -193,16 +202,18 @@ def _validation(sc: Scale, out: Path) -> None:
 
     env = EnvSpec("simple_spread", {"N": 3, "max_cycles": 25, "local_ratio": 0.5}, 25)
     seeds = [MPE_EVAL_SEED_BASE + k for k in range(sc.mpe_eval)]
+    batch = sc.mpe_batch or PAPER_MPE_BATCH
     rows, curve = [], []
     rnd = random_returns(env, seeds, n_actions=5)
-    rows.append({"algorithm": "random", "seed": 0, "frames": 0, "eval_return": float(np.mean(rnd)), "wall_s": 0.0})
+    rows.append({"algorithm": "random", "batch": 0, "seed": 0, "frames": 0, "eval_return": float(np.mean(rnd)), "wall_s": 0.0})
     for algo in sc.mpe_algorithms:
-        r = train_arm(algo, env, 0, sc.mpe_frames, seeds, max(1, sc.mpe_frames // 8), out / "benchmarl" / f"mpe_{algo}",
+        r = train_arm(algo, env, 0, sc.mpe_frames, seeds, max(1, sc.mpe_frames // 8), out / "benchmarl" / f"mpe_{algo}_{batch}",
                       Say(f"algorithms simple_spread {algo}"), frames_per_batch=sc.mpe_batch)
-        rows.append({"algorithm": algo, "seed": 0, "frames": r.frames, "eval_return": float(np.mean(r.final)), "wall_s": r.wall_s})
-        curve += [{"algorithm": algo, "seed": 0, "frames": f, "eval_return": v} for f, v in r.curve]
-    write_rows(out / f"{NAME}_validation.csv", rows)
-    write_rows(out / f"{NAME}_validation_curve.csv", curve)
+        rows.append({"algorithm": algo, "batch": batch, "seed": 0, "frames": r.frames, "eval_return": float(np.mean(r.final)),
+                     "wall_s": round(r.wall_s, 1)})
+        curve += [{"algorithm": algo, "batch": batch, "seed": 0, "frames": f, "eval_return": v} for f, v in r.curve]
+    _merge_keyed(out / f"{NAME}_validation.csv", rows, ("algorithm", "batch"))
+    _merge_keyed(out / f"{NAME}_validation_curve.csv", curve, ("algorithm", "batch"))
 
 
 def _comparison(sc: Scale, arms: list[str], out: Path) -> None:
@@ -233,9 +244,28 @@ def _comparison(sc: Scale, arms: list[str], out: Path) -> None:
 
 def _merge_rows(path: Path, rows: list[dict]) -> None:
     """Write `rows` over the file's rows of the same (arm, seed), keeping the others."""
-    mine = {(r["arm"], str(r["seed"])) for r in rows}
-    kept = [r for r in _read(path) if (r["arm"], r["seed"]) not in mine]
-    write_rows(path, kept + rows)
+    _merge_keyed(path, rows, ("arm", "seed"))
+
+
+def _merge_keyed(path: Path, rows: list[dict], key: tuple[str, ...]) -> None:
+    import csv
+
+    def k(r: dict) -> tuple:
+        return tuple(str(r.get(f, "")) for f in key)
+
+    mine = {k(r) for r in rows}
+    kept = [r for r in _read(path) if k(r) not in mine]
+    if key == ("algorithm", "batch"):  # rows written before the batch column: the paper's batch
+        for r in kept:
+            if not r.get("batch"):
+                r["batch"] = "0" if r["algorithm"] == "random" else str(PAPER_MPE_BATCH)
+        kept = [r for r in kept if k(r) not in mine]
+    fields = list(dict.fromkeys([f for r in kept + rows for f in r]))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields, restval="")
+        w.writeheader()
+        w.writerows(kept + rows)
 
 
 def _read(path: Path) -> list[dict]:
@@ -289,10 +319,13 @@ def _plots(rows: list[dict], curve: list[dict], vcurve: list[dict], vrows: list[
     if vcurve:
         fig = Figure(figsize=(5.5, 4))
         ax = fig.subplots()
-        for algo in sorted({r["algorithm"] for r in vcurve}):
-            xs = [int(r["frames"]) for r in vcurve if r["algorithm"] == algo]
-            ys = [float(r["eval_return"]) for r in vcurve if r["algorithm"] == algo]
-            ax.plot(xs, ys, marker="o", label=LABELS[algo])
+        def batch(r: dict) -> str:
+            return r.get("batch") or str(PAPER_MPE_BATCH)
+
+        for algo, b in sorted({(r["algorithm"], batch(r)) for r in vcurve}):
+            pts = [r for r in vcurve if r["algorithm"] == algo and batch(r) == b]
+            ax.plot([int(r["frames"]) for r in pts], [float(r["eval_return"]) for r in pts], marker="o",
+                    label=f"{LABELS[algo]}, {b} frames/update")
         for r in vrows:
             if r["algorithm"] == "random":
                 ax.axhline(float(r["eval_return"]), color="grey", ls="--", label="random")
@@ -321,10 +354,13 @@ def _table(rows: list[dict]) -> str:
 
 
 def _vtable(vrows: list[dict]) -> str:
-    lines = ["| policy | frames | evaluation return per agent | wall s |", "|---|---|---|---|"]
+    lines = ["| policy | frames per update | frames | evaluation return per agent | wall s |", "|---|---|---|---|---|"]
     for r in vrows:
-        lines.append(f"| {LABELS[r['algorithm']]} | {r['frames']} | {float(r['eval_return']):.2f} | {float(r['wall_s']):.0f} |")
-    lines.append(f"| Yu et al. 2022 MAPPO, 20M steps (≈ −120 on the on-policy scale) | 20 000 000 | ≈ {MPE_PUBLISHED} | - |")
+        b = r.get("batch") or ("0" if r["algorithm"] == "random" else str(PAPER_MPE_BATCH))
+        lines.append(f"| {LABELS[r['algorithm']]} | {b if b != '0' else '-'} | {r['frames']} | {float(r['eval_return']):.2f} | "
+                     f"{float(r['wall_s']):.0f} |")
+    lines.append(f"| Yu et al. 2022 MAPPO, 20M steps (≈ −120 on the on-policy scale) | {PAPER_MPE_BATCH} | 20 000 000 | "
+                 f"≈ {MPE_PUBLISHED} | - |")
     return "\n".join(lines) + "\n"
 
 
@@ -362,12 +398,12 @@ def _markdown(sc: Scale, args: argparse.Namespace, rows: list[dict], vrows: list
     else:
         md.append("\n(comparison not run: `--part comparison`)\n")
     md.append("\n**Validation** of the MARL baselines on mpe2 `simple_spread_v3` (N = 3, local_ratio 0.5, 25 steps, "
-              "discrete actions), MAPPO's batch "
-              + ("as the paper's (3 200 frames = 128 threads × 25, " if sc.mpe_batch is None else f"of {sc.mpe_batch} frames (CI size; "
-                 "the paper's is 3 200, ") + "10 epochs, 1 minibatch), "
-              f"at a reduced budget of {sc.mpe_frames} frames, one seed (the paper's 20M steps would take ≈ 13 h per seed "
-              "on 2 idle cores), evaluated on "
-              f"{sc.mpe_eval} fixed episodes (seeds {MPE_EVAL_SEED_BASE}…), return per agent:\n\n")
+              f"discrete actions): MAPPO with the paper's settings, its batch of {PAPER_MPE_BATCH} frames (128 threads × 25) "
+              "and, where a row says so, a smaller batch (more updates in the same frames), 10 epochs, 1 minibatch, one "
+              "seed, at a budget far below the paper's 20M steps (≈ 13 h per seed on 2 idle cores); evaluated with "
+              f"deterministic actions on {sc.mpe_eval} fixed episodes (seeds {MPE_EVAL_SEED_BASE}…), the mean per-agent return. "
+              "The published figure is converted to mpe2's scale as in `../shared/notes/marl-baselines.md` §4 "
+              "(R_mpe2 ≈ (R_onpolicy + 75) / 6).\n\n")
     md.append(_vtable(vrows) if vrows else "(validation not run: `--part validation`)\n")
     if vrows:
         md.append(f"\n![validation]({NAME}_validation.png)\n")
