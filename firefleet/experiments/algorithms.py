@@ -74,6 +74,8 @@ class Scale:
     """None: the paper's batch (configs/*.yaml); CI-sized runs use a smaller one."""
     dqn: tuple = ()
     """DQNConfig overrides of the two-phase DQN arm (CI-sized runs only)."""
+    fire_batch: int | None = None
+    """None: the YAML's frames per update on the fire world; CI-sized runs use a smaller one."""
 
     def env_kwargs(self) -> dict:
         return {"agents": self.agents, "size": self.size, "hotspots": self.hotspots, "grid_cells": self.grid_cells,
@@ -86,8 +88,8 @@ FULL = Scale(agents=25, size="small", hotspots=10, grid_cells=60, max_cycles=30,
 30 decision steps (150 simulated s) on a small fire, 60-cell grid (fast: the machine is 2
 shared cores). The mpe2 validation's 32 000 frames (10 of the paper's batches) are 0.16 % of its 20M."""
 QUICK = Scale(agents=25, size="small", hotspots=10, grid_cells=40, max_cycles=12, steps=48, checkpoints=1, eval_fires=1,
-              seeds=1, seed_steps=200, mpe_frames=400, mpe_algorithms=("mappo",), mpe_eval=1, mpe_batch=200,
-              dqn=(("gradient_steps", 25), ("target_update_every", 25)))
+              seeds=1, seed_steps=200, mpe_frames=100, mpe_algorithms=("mappo",), mpe_eval=1, mpe_batch=50,
+              dqn=(("gradient_steps", 25), ("target_update_every", 25)), fire_batch=24)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -229,7 +231,8 @@ def _comparison(sc: Scale, arms: list[str], out: Path) -> None:
             _say(f"seed {seed}: {arm}")
             if arm in MARL_ARMS:
                 r = train_arm(arm, env, seed, sc.steps, seeds, max(1, sc.steps // sc.checkpoints),
-                              out / "benchmarl" / f"{arm}_{seed}", Say(f"algorithms {arm} seed {seed}"))
+                              out / "benchmarl" / f"{arm}_{seed}", Say(f"algorithms {arm} seed {seed}"),
+                              frames_per_batch=sc.fire_batch)
                 res = {"curve": r.curve, "final": r.final, "wall_s": r.wall_s, "eval_s": r.eval_s, "steps": r.frames}
             else:
                 res = _train_ours(arm, sc, seed, out / "two_phase" / f"{arm}_{seed}", env, _say)
