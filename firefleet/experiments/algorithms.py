@@ -99,6 +99,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steps", type=int, default=None, help="training steps per arm and seed (default 2400; quick: 48)")
     p.add_argument("--arms", nargs="+", choices=(*MARL_ARMS, *OUR_ARMS), default=None, help="arms (default all six)")
     p.add_argument("--mpe-frames", type=int, default=None, help="validation frames (default 32000; quick: 400)")
+    p.add_argument("--first-seed", type=int, default=0,
+                   help="training seeds first-seed ... first-seed + seeds - 1 (another invocation's seeds in OUT are kept)")
     p.add_argument("--mpe-batch", type=int, default=None,
                    help="validation frames per MAPPO update (default the paper's 3200; quick: 200); a run with another "
                         "batch is kept beside the paper-batch one in OUT")
@@ -218,7 +220,7 @@ def _validation(sc: Scale, out: Path) -> None:
     _merge_keyed(out / f"{NAME}_validation_curve.csv", curve, ("algorithm", "batch"))
 
 
-def _comparison(sc: Scale, arms: list[str], out: Path) -> None:
+def _comparison(sc: Scale, arms: list[str], out: Path, first_seed: int = 0) -> None:
     from firefleet.marl.bench import EnvSpec, Say, random_returns, train_arm
 
     env = EnvSpec("firefleet", sc.env_kwargs(), sc.max_cycles)
@@ -226,7 +228,7 @@ def _comparison(sc: Scale, arms: list[str], out: Path) -> None:
     rows, curve = [], []
     rnd = random_returns(env, seeds, n_actions=18)
     rows.append({"arm": "random", "seed": 0, "steps": 0, "eval_return": float(np.mean(rnd)), "wall_s": 0.0, "eval_s": 0.0})
-    for seed in range(sc.seeds):
+    for seed in range(first_seed, first_seed + sc.seeds):
         for arm in arms:
             _say(f"seed {seed}: {arm}")
             if arm in MARL_ARMS:
@@ -426,7 +428,9 @@ def run(args: argparse.Namespace, out: Path) -> Section:
     if args.part in ("all", "validation"):
         _validation(sc, out)
     if args.part in ("all", "comparison"):
-        _comparison(sc, arms, out)
+        if args.first_seed < 0:
+            raise ValueError(f"--first-seed must be >= 0, got {args.first_seed}")
+        _comparison(sc, arms, out, args.first_seed)
     rows, curve = _read(out / f"{NAME}.csv"), _read(out / f"{NAME}_curve.csv")
     vrows, vcurve = _read(out / f"{NAME}_validation.csv"), _read(out / f"{NAME}_validation_curve.csv")
     images = _plots(rows, curve, vcurve, vrows, out)
