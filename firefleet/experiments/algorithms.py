@@ -346,16 +346,48 @@ def _plots(rows: list[dict], curve: list[dict], vcurve: list[dict], vrows: list[
     return files
 
 
-def _table(rows: list[dict]) -> str:
+def _table(rows: list[dict], curve: list[dict]) -> str:
     arms = [a for a in ("random", *OUR_ARMS, *MARL_ARMS) if any(r["arm"] == a for r in rows)]
-    lines = ["| arm | seeds | steps | evaluation return per agent (95 % CI) | wall s per seed |", "|---|---|---|---|---|"]
+    lines = ["| arm | seeds | steps | before training | after training (95 % CI over seeds) | wall s per seed |",
+             "|---|---|---|---|---|---|"]
     for a in arms:
         rs = [r for r in rows if r["arm"] == a]
         ci: MeanCI = mean_ci(float(r["eval_return"]) for r in rs)
+        before = [float(c["eval_return"]) for c in curve if c["arm"] == a and int(c["steps"]) == 0]
         wall = np.mean([float(r["wall_s"]) for r in rs])
-        lines.append(f"| {LABELS[a]} | {len(rs) if a != 'random' else '-'} | {rs[0]['steps']} | {ci.fmt(3)} | "
-                     f"{wall:.0f} |")
+        lines.append(f"| {LABELS[a]} | {len(rs) if a != 'random' else '-'} | {rs[0]['steps']} | "
+                     f"{f'{np.mean(before):.3f}' if before else '-'} | {ci.fmt(3)} | {wall:.0f} |")
     return "\n".join(lines) + "\n"
+
+
+def _verdict(rows: list[dict]) -> str:
+    """The paper's Figure 6 claim against these numbers, in words computed from them."""
+    def ci(a: str) -> MeanCI:
+        return mean_ci(float(r["eval_return"]) for r in rows if r["arm"] == a)
+
+    ours = [a for a in OUR_ARMS if any(r["arm"] == a for r in rows)]
+    theirs = [a for a in MARL_ARMS if any(r["arm"] == a for r in rows)]
+    if not ours or not theirs:
+        return ""
+    best_ours = max(ours, key=lambda a: ci(a).mean)
+    best_theirs = max(theirs, key=lambda a: ci(a).mean)
+    worst_ours = min(ours, key=lambda a: ci(a).mean)
+    o, t = ci(worst_ours), ci(best_theirs)
+    every = o.mean > t.mean
+    sep = o.n >= 2 and t.n >= 2 and math.isfinite(o.lo) and math.isfinite(t.hi) and o.lo > t.hi
+    text = (f"\nThe paper (Figure 6): the two-phase algorithms significantly outperform MAPPO, MA-A2C and QMIX, PPO the best "
+            f"of them, with much wider CIs for the MARL baselines. Here: every two-phase arm "
+            f"{'is above' if every else 'is not above'} the best MARL baseline ({LABELS[best_theirs]}, {t.fmt(3)}; the "
+            f"weakest two-phase arm, {LABELS[worst_ours]}: {o.fmt(3)})"
+            + (", with non-overlapping 95 % CIs" if sep else ", CIs not separable at these seed counts" if every else "")
+            + f"; the best two-phase arm is {LABELS[best_ours]}. ")
+    text += ("At this budget most of the gap is the two-phase fleet's start: its Π⁰ (the 'before training' column) is "
+             "cloned from the scripted teacher, and phase 1 gives each drone a target, while the MARL baselines start "
+             "from scratch; a deterministic evaluation of a barely trained MARL policy sends every drone the same "
+             "way (its mode), which can score 0. "
+             + ("The claim's direction is confirmed at this small budget, not at the paper's scale.\n" if every else
+                "The claim is not confirmed at this budget.\n"))
+    return text
 
 
 def _vtable(vrows: list[dict]) -> str:
@@ -369,9 +401,8 @@ def _vtable(vrows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _markdown(sc: Scale, args: argparse.Namespace, rows: list[dict], vrows: list[dict], wall_s: float, images: list[Path]) -> str:
-    import os
-
+def _markdown(sc: Scale, args: argparse.Namespace, rows: list[dict], vrows: list[dict], wall_s: float, images: list[Path],
+              out_dir: Path) -> str:
     from importlib.metadata import PackageNotFoundError, version
 
     from firefleet.report.html import machine_info
@@ -383,12 +414,11 @@ def _markdown(sc: Scale, args: argparse.Namespace, rows: list[dict], vrows: list
             return "(not installed)"
 
     m = machine_info()
-    load = os.getloadavg()[0]
     q = " (--quick: checks the pipeline only; these numbers mean nothing)" if args.quick else ""
     md = [f"### Algorithms (Figure 6): two-phase PPO/A2C/DQN vs MAPPO, MA-A2C, QMIX{q}\n"]
     md.append(f"The PettingZoo fire world `sim.env.parallel_env(agents={sc.agents}, size={sc.size!r}, hotspots={sc.hotspots}, "
-              f"grid_cells={sc.grid_cells}, max_cycles={sc.max_cycles}, reward='threat')`; each arm trained for about "
-              f"{sc.steps} fleet decision steps (5 simulated s each; whole episodes/batches) per seed, then evaluated with "
+              f"grid_cells={sc.grid_cells}, max_cycles={sc.max_cycles}, reward='threat')`; each arm trained for the "
+              "table's fleet decision steps (5 simulated s each; whole episodes/batches) per seed, then evaluated with "
               f"deterministic actions on {sc.eval_fires} fixed training fires (env seeds {EVAL_SEED_BASE}…): the mean over "
               "agents of each agent's episode return. 95 % CIs over training seeds (Student t). MARL baselines: BenchMARL "
               f"{ver('benchmarl')} on torchrl {ver('torchrl')}, torch {ver('torch')}, set to the papers in `firefleet/marl/configs/` (MAPPO with value normalisation, "
@@ -398,7 +428,8 @@ def _markdown(sc: Scale, args: argparse.Namespace, rows: list[dict], vrows: list
               f"round, phase 2 per (group, activity) from the behaviour-cloned Π⁰ of {sc.seed_steps} steps, so their curves "
               "start from the cloned teacher, the MARL arms from scratch).\n")
     if rows:
-        md.append(_table(rows))
+        md.append(_table(rows, _read(out_dir / f"{NAME}_curve.csv")))
+        md.append(_verdict(rows))
         md.append(f"\n![algorithms]({NAME}_fire.png)\n")
     else:
         md.append("\n(comparison not run: `--part comparison`)\n")
@@ -409,12 +440,15 @@ def _markdown(sc: Scale, args: argparse.Namespace, rows: list[dict], vrows: list
               f"deterministic actions on {sc.mpe_eval} fixed episodes (seeds {MPE_EVAL_SEED_BASE}…), the mean per-agent return. "
               "The published figure is converted to mpe2's scale as in `../shared/notes/marl-baselines.md` §4 "
               "(R_mpe2 ≈ (R_onpolicy + 75) / 6).\n\n")
+    vrows = sorted(vrows, key=lambda r: (r["algorithm"] != "random", r["algorithm"], -int(r.get("batch") or 0)))
     md.append(_vtable(vrows) if vrows else "(validation not run: `--part validation`)\n")
     if vrows:
         md.append(f"\n![validation]({NAME}_validation.png)\n")
-    md.append(f"\nWall time {wall_s:.0f} s (this invocation) on {m['host']} ({m['platform']}, {m['cpus']} CPUs, "
-              f"load {load:.1f} at the end: a shared, loaded machine; Python {m['python']}, commit {m['commit']}), "
-              f"2026-12-17. Command: `{args.command_line}`.\n")
+    runs = (out_dir / f"{NAME}_runs.txt").read_text().strip().splitlines() if (out_dir / f"{NAME}_runs.txt").exists() else []
+    md.append(f"\nMachine: {m['host']} ({m['platform']}, {m['cpus']} CPUs, a shared machine under load from other work; "
+              f"Python {m['python']}), 2026-12-17. The runs whose CSVs this section reads (wall time, 1-min load average at "
+              "their end):\n\n" + "".join(f"- {r}\n" for r in runs)
+              + f"\nThis section: `{args.command_line}` (commit {m['commit']}).\n")
     return "".join(md)
 
 
@@ -431,9 +465,14 @@ def run(args: argparse.Namespace, out: Path) -> Section:
         if args.first_seed < 0:
             raise ValueError(f"--first-seed must be >= 0, got {args.first_seed}")
         _comparison(sc, arms, out, args.first_seed)
+    if args.part != "report":
+        import os
+
+        with open(out / f"{NAME}_runs.txt", "a") as f:
+            f.write(f"`{args.command_line}`: {time.monotonic() - t0:.0f} s, load {os.getloadavg()[0]:.1f}\n")
     rows, curve = _read(out / f"{NAME}.csv"), _read(out / f"{NAME}_curve.csv")
     vrows, vcurve = _read(out / f"{NAME}_validation.csv"), _read(out / f"{NAME}_validation_curve.csv")
     images = _plots(rows, curve, vcurve, vrows, out)
     files = [p for p in (out / f"{NAME}.csv", out / f"{NAME}_curve.csv", out / f"{NAME}_validation.csv",
                          out / f"{NAME}_validation_curve.csv") if p.exists()] + images
-    return Section(NAME, _markdown(sc, args, rows, vrows, time.monotonic() - t0, images), files)
+    return Section(NAME, _markdown(sc, args, rows, vrows, time.monotonic() - t0, images, out), files)
