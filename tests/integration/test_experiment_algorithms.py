@@ -97,5 +97,6 @@ def test_quick_algorithms_writes_well_formed_results_and_section(tmp_path: Path)
         assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     text = results.read_text()
     assert text.startswith("# Results\n\nbefore\n") and "<!-- experiment:algorithms -->" in text
-    assert "--quick" in text and "Validation" in text and "MAPPO (BenchMARL)" in text and "Wall time" in text
+    assert "--quick" in text and "Validation" in text and "MAPPO (BenchMARL)" in text
+    assert "The runs whose CSVs this section reads" in text and "algorithms --quick --arms mappo qmix ppo" in text  # provenance
     assert "](img/algorithms_fire.png)" in text and (tmp_path / "img" / "algorithms_fire.png").exists()
