@@ -23,8 +23,7 @@ class Missing:
 EXPERIMENTS: dict[str, str | Missing] = {
     "containment": "containment",
     "ablation": "ablation",
-    "algorithms": Missing("MAPPO, MA-A2C and QMIX baselines (BenchMARL on sim.env, validated on mpe2 simple_spread) "
-                          "and PPO/A2C/DQN runs of the two-phase fleet on the PettingZoo environment with 25 agents"),
+    "algorithms": "algorithms",
     "scalability": "scalability",
     "merge": "merge",
     "adaptation": "adaptation",

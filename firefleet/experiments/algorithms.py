@@ -1,0 +1,478 @@
+"""Algorithms (the paper's Figure 6): the two-phase fleet's PPO, A2C and DQN against MAPPO
+(Yu et al. 2022), MA-A2C and QMIX (Rashid et al. 2018) on the PettingZoo fire world
+(`sim.env`, 25 agents), evaluation return with 95 % CIs over training seeds; beside it the
+validation of the MARL baselines on mpe2 `simple_spread` (3 agents).
+
+Arms
+- `mappo`, `ma_a2c`, `qmix`: BenchMARL 1.5.2 (the `marl` extra), set to the papers by
+  `firefleet/marl/configs/*.yaml` and `firefleet.marl.mappo` (value normalisation etc.).
+- `two-phase ppo|a2c|dqn`: `firefleet.train.train` (phase 1 plans every report round, phase 2's
+  SharedLearner refines one policy per (group, activity) from the behaviour-cloned Π⁰), on the
+  same fires (size, hotspots, grid, episode length, reward "threat") as the env, trained in
+  chunks on one bank so the curve has checkpoints.
+- `random`: uniformly random actions (mask-respecting), the floor.
+
+Every arm is scored by the same loop (`firefleet.marl.bench.evaluate_act`): deterministic
+actions on the env's training fires `EVAL_SEED_BASE + k` (the env refuses held-out seeds;
+training draws its fires at random from [0, 10 000), so an overlap is possible but unlikely),
+per episode the mean over agents of each agent's undiscounted return. A "step" is one
+decision step of the whole fleet (5 simulated s), what BenchMARL calls a frame.
+
+`--quick` (CI): tiny budgets on a 40-cell grid with 12-step episodes; it checks only that the
+pipeline produces well-formed results. Without benchmarl installed the command exits 2
+saying so (the MARL arms need the `marl` extra).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from firefleet.evaluate import MeanCI, mean_ci
+from firefleet.experiments.output import Section, write_rows
+
+NAME = "algorithms"
+MARL_ARMS = ("mappo", "ma_a2c", "qmix")
+OUR_ARMS = ("ppo", "a2c", "dqn")
+LABELS = {"mappo": "MAPPO (BenchMARL)", "ma_a2c": "MA-A2C (BenchMARL)", "qmix": "QMIX (BenchMARL)",
+          "ppo": "two-phase PPO", "a2c": "two-phase A2C", "dqn": "two-phase DQN", "random": "random"}
+EVAL_SEED_BASE = 9000
+MPE_EVAL_SEED_BASE = 7000
+PAPER_MPE_BATCH = 3200
+"""Yu et al.'s MPE batch: 128 rollout threads x 25 steps (configs/mappo.yaml)."""
+MPE_PUBLISHED = -7.5
+"""Yu et al.'s MAPPO on simple_spread (about -120 on the on-policy repository's scale) on
+mpe2's scale (R_mpe2 ~ (R_onpolicy + 75) / 6; ../shared/notes/marl-baselines.md section 4)."""
+
+
+@dataclass(frozen=True)
+class Scale:
+    agents: int
+    size: str
+    hotspots: int
+    grid_cells: int
+    max_cycles: int
+    steps: int
+    """Training budget per arm and seed, in fleet decision steps."""
+    checkpoints: int
+    """Evaluations along the way (beside the one before training)."""
+    eval_fires: int
+    seeds: int
+    seed_steps: int
+    """Behaviour-cloning steps of the two-phase fleet's Π⁰."""
+    mpe_frames: int
+    mpe_algorithms: tuple[str, ...]
+    mpe_eval: int
+    mpe_batch: int | None = None
+    """None: the paper's batch (configs/*.yaml); CI-sized runs use a smaller one."""
+    dqn: tuple = ()
+    """DQNConfig overrides of the two-phase DQN arm (CI-sized runs only)."""
+    fire_batch: int | None = None
+    """None: the YAML's frames per update on the fire world; CI-sized runs use a smaller one."""
+
+    def env_kwargs(self) -> dict:
+        return {"agents": self.agents, "size": self.size, "hotspots": self.hotspots, "grid_cells": self.grid_cells,
+                "max_cycles": self.max_cycles, "reward": "threat"}
+
+
+FULL = Scale(agents=25, size="small", hotspots=10, grid_cells=60, max_cycles=30, steps=2400, checkpoints=3, eval_fires=3,
+             seeds=2, seed_steps=1500, mpe_frames=32_000, mpe_algorithms=("mappo",), mpe_eval=10)
+"""The comparison at the issue's low end (2 000 - 20 000 steps): 2 400 steps = 80 episodes of
+30 decision steps (150 simulated s) on a small fire, 60-cell grid (fast: the machine is 2
+shared cores). The mpe2 validation's 32 000 frames (10 of the paper's batches) are 0.16 % of its 20M."""
+QUICK = Scale(agents=25, size="small", hotspots=10, grid_cells=40, max_cycles=12, steps=48, checkpoints=1, eval_fires=1,
+              seeds=1, seed_steps=200, mpe_frames=100, mpe_algorithms=("mappo",), mpe_eval=1, mpe_batch=50,
+              dqn=(("gradient_steps", 25), ("target_update_every", 25)), fire_batch=24)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--part", choices=("all", "validation", "comparison", "report"), default="all",
+                   help="validation (mpe2 simple_spread), comparison (the fire world), both, or report (only rebuild the "
+                        "section); the section is built from both parts' CSVs in OUT, so the parts can run separately")
+    p.add_argument("--steps", type=int, default=None, help="training steps per arm and seed (default 2400; quick: 48)")
+    p.add_argument("--arms", nargs="+", choices=(*MARL_ARMS, *OUR_ARMS), default=None, help="arms (default all six)")
+    p.add_argument("--mpe-frames", type=int, default=None, help="validation frames (default 32000; quick: 400)")
+    p.add_argument("--first-seed", type=int, default=0,
+                   help="training seeds first-seed ... first-seed + seeds - 1 (another invocation's seeds in OUT are kept)")
+    p.add_argument("--mpe-batch", type=int, default=None,
+                   help="validation frames per MAPPO update (default the paper's 3200; quick: 200); a run with another "
+                        "batch is kept beside the paper-batch one in OUT")
+
+
+def _scale(args: argparse.Namespace) -> Scale:
+    s = QUICK if args.quick else FULL
+    if args.seeds is not None:
+        s = dataclasses.replace(s, seeds=args.seeds)
+    if args.steps is not None:
+        s = dataclasses.replace(s, steps=args.steps)
+    if args.mpe_frames is not None:
+        s = dataclasses.replace(s, mpe_frames=args.mpe_frames)
+    if args.mpe_batch is not None:
+        s = dataclasses.replace(s, mpe_batch=args.mpe_batch)
+    if s.mpe_batch is not None and s.mpe_batch < 25:
+        raise ValueError("--mpe-batch must be >= 25 (one simple_spread episode)")
+    if s.seeds < 1 or s.steps < s.max_cycles or s.mpe_frames < 1:
+        raise ValueError(f"--seeds must be >= 1, --steps >= one episode ({s.max_cycles}), --mpe-frames >= 1")
+    return s
+
+
+def _need_benchmarl() -> None:
+    try:
+        import benchmarl  # noqa: F401
+    except ImportError:
+        raise ValueError("the MARL baselines need BenchMARL: pip install torch==2.13.0 -e '.[marl]' "
+                         "(docs/results.md, algorithms)") from None
+
+
+# -- the two-phase arms ----------------------------------------------------------------------
+def _bank_act(bank_root: Path):
+    """Act with the bank's served policies, per agent the (group, activity) line its
+    observation's one-hots name; greedy (the policy's mode), like the MARL arms."""
+    from firefleet.evaluate import store_from_bank
+    from ground_station.phase2.bank import PolicyBank
+    from shared.activities import ActivityType
+    from shared.groups import Group
+    from shared.observation import LAYOUT
+
+    store = store_from_bank(PolicyBank(bank_root))
+    s_act, s_grp = LAYOUT.slices["activity"], LAYOUT.slices["group"]
+    rng = np.random.default_rng(0)
+
+    def act(obs: dict, infos: dict) -> dict:
+        agents = list(obs)
+        o = np.stack([obs[a]["obs"] for a in agents]).astype(np.float32)
+        acts = np.zeros(len(agents), np.int64)
+        line_act, line_grp = o[:, s_act].argmax(1), o[:, s_grp].argmax(1)
+        for g in Group:
+            for at in ActivityType:
+                idx = np.flatnonzero((line_grp == int(g)) & (line_act == int(at)))
+                if idx.size:
+                    acts[idx] = store.runner(g, at).sample(o[idx], rng, greedy=True)[0]
+        return {a: int(acts[i]) for i, a in enumerate(agents)}
+
+    return act
+
+
+def _train_ours(algorithm: str, sc: Scale, seed: int, out: Path, env, progress) -> dict:
+    from firefleet.marl.bench import evaluate_act
+    from firefleet.train import TrainConfig, train
+    from ground_station.phase2.bank import PolicyBank
+    from ground_station.phase2.seed import seed_actor
+
+    shutil.rmtree(out, ignore_errors=True)
+    episodes = sc.steps // sc.max_cycles
+    chunks = np.array_split(np.arange(episodes), max(1, min(sc.checkpoints, episodes)))
+    seeds = [EVAL_SEED_BASE + k for k in range(sc.eval_fires)]
+    t0 = time.monotonic()
+    curve, done, eval_s = [], 0, 0.0
+    for c, chunk in enumerate(chunks):
+        # train() draws fires scenario_seed * 1000 + iteration, below the held-out range (scenario_seed <= 9)
+        cfg = TrainConfig(iterations=len(chunk), agents=sc.agents, episode_s=sc.max_cycles * 5.0, train_sizes=[sc.size],
+                          train_hotspots=[sc.hotspots], grid_cells=sc.grid_cells, scenario_seed=1 + (seed * len(chunks) + c) % 9,
+                          policy_seed=seed, seed_steps=sc.seed_steps, algorithm=algorithm, reward_region="threat", eval_every=0,
+                          dqn=dict(sc.dqn))
+        cfg.validate()
+        if c == 0:  # Π⁰ before any update: the curve's first point
+            bank = PolicyBank(out / "bank")
+            bank.ensure_seeded(lambda: seed_actor(seed=seed, steps=sc.seed_steps), created_s=0.0)
+            t = time.monotonic()
+            curve.append((0, float(np.mean(evaluate_act(env, _bank_act(out / "bank"), seeds)))))
+            eval_s += time.monotonic() - t
+        train(cfg, out)
+        done += len(chunk) * sc.max_cycles
+        t = time.monotonic()
+        rets = evaluate_act(env, _bank_act(out / "bank"), seeds)
+        eval_s += time.monotonic() - t
+        curve.append((done, float(np.mean(rets))))
+        if progress:
+            progress(f"two-phase {algorithm} seed {seed}: {done} steps, eval return {np.mean(rets):.3f}")
+    return {"curve": curve, "final": rets, "wall_s": time.monotonic() - t0, "eval_s": eval_s, "steps": done}
+
+
+# -- run -------------------------------------------------------------------------------------
+def _say(msg: str) -> None:
+    print(f"[algorithms] {msg}", flush=True)
+
+
+def _validation(sc: Scale, out: Path) -> None:
+    from firefleet.marl.bench import EnvSpec, Say, random_returns, train_arm
+
+    env = EnvSpec("simple_spread", {"N": 3, "max_cycles": 25, "local_ratio": 0.5}, 25)
+    seeds = [MPE_EVAL_SEED_BASE + k for k in range(sc.mpe_eval)]
+    batch = sc.mpe_batch or PAPER_MPE_BATCH
+    rows, curve = [], []
+    rnd = random_returns(env, seeds, n_actions=5)
+    rows.append({"algorithm": "random", "batch": 0, "seed": 0, "frames": 0, "eval_return": float(np.mean(rnd)), "wall_s": 0.0})
+    for algo in sc.mpe_algorithms:
+        r = train_arm(algo, env, 0, sc.mpe_frames, seeds, max(1, sc.mpe_frames // 8), out / "benchmarl" / f"mpe_{algo}_{batch}",
+                      Say(f"algorithms simple_spread {algo}"), frames_per_batch=sc.mpe_batch)
+        rows.append({"algorithm": algo, "batch": batch, "seed": 0, "frames": r.frames, "eval_return": float(np.mean(r.final)),
+                     "wall_s": round(r.wall_s, 1)})
+        curve += [{"algorithm": algo, "batch": batch, "seed": 0, "frames": f, "eval_return": v} for f, v in r.curve]
+    _merge_keyed(out / f"{NAME}_validation.csv", rows, ("algorithm", "batch"))
+    _merge_keyed(out / f"{NAME}_validation_curve.csv", curve, ("algorithm", "batch"))
+
+
+def _comparison(sc: Scale, arms: list[str], out: Path, first_seed: int = 0) -> None:
+    from firefleet.marl.bench import EnvSpec, Say, random_returns, train_arm
+
+    env = EnvSpec("firefleet", sc.env_kwargs(), sc.max_cycles)
+    seeds = [EVAL_SEED_BASE + k for k in range(sc.eval_fires)]
+    rows, curve = [], []
+    rnd = random_returns(env, seeds, n_actions=18)
+    rows.append({"arm": "random", "seed": 0, "steps": 0, "eval_return": float(np.mean(rnd)), "wall_s": 0.0, "eval_s": 0.0})
+    for seed in range(first_seed, first_seed + sc.seeds):
+        for arm in arms:
+            _say(f"seed {seed}: {arm}")
+            if arm in MARL_ARMS:
+                r = train_arm(arm, env, seed, sc.steps, seeds, max(1, sc.steps // sc.checkpoints),
+                              out / "benchmarl" / f"{arm}_{seed}", Say(f"algorithms {arm} seed {seed}"),
+                              frames_per_batch=sc.fire_batch)
+                res = {"curve": r.curve, "final": r.final, "wall_s": r.wall_s, "eval_s": r.eval_s, "steps": r.frames}
+            else:
+                res = _train_ours(arm, sc, seed, out / "two_phase" / f"{arm}_{seed}", env, _say)
+            rows.append({"arm": arm, "seed": seed, "steps": res["steps"], "eval_return": float(np.mean(res["final"])),
+                         "wall_s": round(res["wall_s"], 1), "eval_s": round(res["eval_s"], 1)})
+            curve += [{"arm": arm, "seed": seed, "steps": f, "eval_return": v} for f, v in res["curve"]]
+            # as it goes: an interrupted full run keeps the seeds it finished; rows of other
+            # (arm, seed) pairs already in OUT (another invocation's --arms) are kept
+            _merge_rows(out / f"{NAME}.csv", rows)
+            _merge_rows(out / f"{NAME}_curve.csv", curve)
+
+
+def _merge_rows(path: Path, rows: list[dict]) -> None:
+    """Write `rows` over the file's rows of the same (arm, seed), keeping the others."""
+    _merge_keyed(path, rows, ("arm", "seed"))
+
+
+def _merge_keyed(path: Path, rows: list[dict], key: tuple[str, ...]) -> None:
+    import csv
+
+    def k(r: dict) -> tuple:
+        return tuple(str(r.get(f, "")) for f in key)
+
+    mine = {k(r) for r in rows}
+    kept = [r for r in _read(path) if k(r) not in mine]
+    if key == ("algorithm", "batch"):  # rows written before the batch column: the paper's batch
+        for r in kept:
+            if not r.get("batch"):
+                r["batch"] = "0" if r["algorithm"] == "random" else str(PAPER_MPE_BATCH)
+        kept = [r for r in kept if k(r) not in mine]
+    fields = list(dict.fromkeys([f for r in kept + rows for f in r]))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields, restval="")
+        w.writeheader()
+        w.writerows(kept + rows)
+
+
+def _read(path: Path) -> list[dict]:
+    import csv
+
+    if not path.exists():
+        return []
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def _plots(rows: list[dict], curve: list[dict], vcurve: list[dict], vrows: list[dict], out: Path) -> list[Path]:
+    from matplotlib.figure import Figure
+
+    files = []
+    arms = [a for a in (*OUR_ARMS, *MARL_ARMS) if any(r["arm"] == a for r in rows)]
+    rnd = [float(r["eval_return"]) for r in rows if r["arm"] == "random"]
+    if arms:
+        fig = Figure(figsize=(11, 4.2))
+        ax, bx = fig.subplots(1, 2)
+        for a in arms:
+            pts: dict[int, list[float]] = {}
+            for r in curve:
+                if r["arm"] == a:
+                    pts.setdefault(int(r["steps"]), []).append(float(r["eval_return"]))
+            xs = sorted(pts)
+            cis = [mean_ci(pts[x]) for x in xs]
+            ax.plot(xs, [c.mean for c in cis], marker="o", label=LABELS[a])
+            lo = [c.lo if math.isfinite(c.lo) else c.mean for c in cis]
+            hi = [c.hi if math.isfinite(c.hi) else c.mean for c in cis]
+            ax.fill_between(xs, lo, hi, alpha=0.15)
+        if rnd:
+            ax.axhline(rnd[0], color="grey", ls="--", label="random")
+        ax.set_xlabel("training steps (fleet decision steps)")
+        ax.set_ylabel("evaluation return per agent")
+        ax.set_title("learning curves (mean, 95 % CI over seeds)")
+        ax.legend(fontsize=7)
+        cis = [mean_ci(float(r["eval_return"]) for r in rows if r["arm"] == a) for a in arms]
+        err = [[c.mean - c.lo if math.isfinite(c.lo) else 0 for c in cis], [c.hi - c.mean if math.isfinite(c.hi) else 0 for c in cis]]
+        bx.bar(range(len(arms)), [c.mean for c in cis], yerr=err, capsize=4,
+               color=["C0" if a in OUR_ARMS else "C1" for a in arms])
+        if rnd:
+            bx.axhline(rnd[0], color="grey", ls="--")
+        bx.set_xticks(range(len(arms)), [LABELS[a].replace(" (BenchMARL)", "") for a in arms], rotation=20, fontsize=8)
+        bx.set_ylabel("final evaluation return per agent")
+        bx.set_title("after training (95 % CI over seeds)")
+        fig.tight_layout()
+        p = out / f"{NAME}_fire.png"
+        fig.savefig(p, dpi=110)
+        files.append(p)
+    if vcurve:
+        fig = Figure(figsize=(5.5, 4))
+        ax = fig.subplots()
+        def batch(r: dict) -> str:
+            return r.get("batch") or str(PAPER_MPE_BATCH)
+
+        for algo, b in sorted({(r["algorithm"], batch(r)) for r in vcurve}):
+            pts = [r for r in vcurve if r["algorithm"] == algo and batch(r) == b]
+            ax.plot([int(r["frames"]) for r in pts], [float(r["eval_return"]) for r in pts], marker="o",
+                    label=f"{LABELS[algo]}, {b} frames/update")
+        for r in vrows:
+            if r["algorithm"] == "random":
+                ax.axhline(float(r["eval_return"]), color="grey", ls="--", label="random")
+        ax.axhline(MPE_PUBLISHED, color="green", ls=":", label="Yu et al. MAPPO (20M steps), mpe2 scale")
+        ax.set_xlabel("frames")
+        ax.set_ylabel("evaluation return per agent")
+        ax.set_title("validation: mpe2 simple_spread, 3 agents")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        p = out / f"{NAME}_validation.png"
+        fig.savefig(p, dpi=110)
+        files.append(p)
+    return files
+
+
+def _table(rows: list[dict], curve: list[dict]) -> str:
+    arms = [a for a in ("random", *OUR_ARMS, *MARL_ARMS) if any(r["arm"] == a for r in rows)]
+    lines = ["| arm | seeds | steps | before training | after training (95 % CI over seeds) | wall s per seed |",
+             "|---|---|---|---|---|---|"]
+    for a in arms:
+        rs = [r for r in rows if r["arm"] == a]
+        ci: MeanCI = mean_ci(float(r["eval_return"]) for r in rs)
+        before = [float(c["eval_return"]) for c in curve if c["arm"] == a and int(c["steps"]) == 0]
+        wall = np.mean([float(r["wall_s"]) for r in rs])
+        lines.append(f"| {LABELS[a]} | {len(rs) if a != 'random' else '-'} | {rs[0]['steps']} | "
+                     f"{f'{np.mean(before):.3f}' if before else '-'} | {ci.fmt(3)} | {wall:.0f} |")
+    return "\n".join(lines) + "\n"
+
+
+def _verdict(rows: list[dict]) -> str:
+    """The paper's Figure 6 claim against these numbers, in words computed from them."""
+    def ci(a: str) -> MeanCI:
+        return mean_ci(float(r["eval_return"]) for r in rows if r["arm"] == a)
+
+    ours = [a for a in OUR_ARMS if any(r["arm"] == a for r in rows)]
+    theirs = [a for a in MARL_ARMS if any(r["arm"] == a for r in rows)]
+    if not ours or not theirs:
+        return ""
+    best_ours = max(ours, key=lambda a: ci(a).mean)
+    best_theirs = max(theirs, key=lambda a: ci(a).mean)
+    worst_ours = min(ours, key=lambda a: ci(a).mean)
+    o, t = ci(worst_ours), ci(best_theirs)
+    every = o.mean > t.mean
+    sep = o.n >= 2 and t.n >= 2 and math.isfinite(o.lo) and math.isfinite(t.hi) and o.lo > t.hi
+    text = (f"\nThe paper (Figure 6): the two-phase algorithms significantly outperform MAPPO, MA-A2C and QMIX, PPO the best "
+            f"of them, with much wider CIs for the MARL baselines. Here: every two-phase arm "
+            f"{'is above' if every else 'is not above'} the best MARL baseline ({LABELS[best_theirs]}, {t.fmt(3)}; the "
+            f"weakest two-phase arm, {LABELS[worst_ours]}: {o.fmt(3)})"
+            + (", with non-overlapping 95 % CIs" if sep else ", CIs not separable at these seed counts" if every else "")
+            + f"; the best two-phase arm is {LABELS[best_ours]}. ")
+    text += ("At this budget most of the gap is the two-phase fleet's start: its Π⁰ (the 'before training' column) is "
+             "cloned from the scripted teacher, and phase 1 gives each drone a target, while the MARL baselines start "
+             "from scratch; a deterministic evaluation of a barely trained MARL policy sends every drone the same "
+             "way (its mode), which can score 0. "
+             + ("The claim's direction is confirmed at this small budget, not at the paper's scale.\n" if every else
+                "The claim is not confirmed at this budget.\n"))
+    return text
+
+
+def _vtable(vrows: list[dict]) -> str:
+    lines = ["| policy | frames per update | frames | evaluation return per agent | wall s |", "|---|---|---|---|---|"]
+    for r in vrows:
+        b = r.get("batch") or ("0" if r["algorithm"] == "random" else str(PAPER_MPE_BATCH))
+        lines.append(f"| {LABELS[r['algorithm']]} | {b if b != '0' else '-'} | {r['frames']} | {float(r['eval_return']):.2f} | "
+                     f"{float(r['wall_s']):.0f} |")
+    lines.append(f"| Yu et al. 2022 MAPPO, 20M steps (≈ −120 on the on-policy scale) | {PAPER_MPE_BATCH} | 20 000 000 | "
+                 f"≈ {MPE_PUBLISHED} | - |")
+    return "\n".join(lines) + "\n"
+
+
+def _markdown(sc: Scale, args: argparse.Namespace, rows: list[dict], vrows: list[dict], wall_s: float, images: list[Path],
+              out_dir: Path) -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    from firefleet.report.html import machine_info
+
+    def ver(name: str) -> str:
+        try:
+            return version(name)
+        except PackageNotFoundError:
+            return "(not installed)"
+
+    m = machine_info()
+    q = " (--quick: checks the pipeline only; these numbers mean nothing)" if args.quick else ""
+    md = [f"### Algorithms (Figure 6): two-phase PPO/A2C/DQN vs MAPPO, MA-A2C, QMIX{q}\n"]
+    md.append(f"The PettingZoo fire world `sim.env.parallel_env(agents={sc.agents}, size={sc.size!r}, hotspots={sc.hotspots}, "
+              f"grid_cells={sc.grid_cells}, max_cycles={sc.max_cycles}, reward='threat')`; each arm trained for the "
+              "table's fleet decision steps (5 simulated s each; whole episodes/batches) per seed, then evaluated with "
+              f"deterministic actions on {sc.eval_fires} fixed training fires (env seeds {EVAL_SEED_BASE}…): the mean over "
+              "agents of each agent's episode return. 95 % CIs over training seeds (Student t). MARL baselines: BenchMARL "
+              f"{ver('benchmarl')} on torchrl {ver('torchrl')}, torch {ver('torch')}, set to the papers in `firefleet/marl/configs/` (MAPPO with value normalisation, "
+              "advantage normalisation, Huber δ = 10, agent-specific critic input; MA-A2C the same without clipping, one "
+              "pass; QMIX's hypernetwork mixer, embed 32, hard target updates every 200 episodes, ε 1 → 0.05, Adam not "
+              "RMSprop, MLP not GRU agents). Two-phase arms: `firefleet train` on the same fires (phase 1 every report "
+              f"round, phase 2 per (group, activity) from the behaviour-cloned Π⁰ of {sc.seed_steps} steps, so their curves "
+              "start from the cloned teacher, the MARL arms from scratch).\n")
+    if rows:
+        md.append(_table(rows, _read(out_dir / f"{NAME}_curve.csv")))
+        md.append(_verdict(rows))
+        md.append(f"\n![algorithms]({NAME}_fire.png)\n")
+    else:
+        md.append("\n(comparison not run: `--part comparison`)\n")
+    md.append("\n**Validation** of the MARL baselines on mpe2 `simple_spread_v3` (N = 3, local_ratio 0.5, 25 steps, "
+              f"discrete actions): MAPPO with the paper's settings, its batch of {PAPER_MPE_BATCH} frames (128 threads × 25) "
+              "and, where a row says so, a smaller batch (more updates in the same frames), 10 epochs, 1 minibatch, one "
+              "seed, at a budget far below the paper's 20M steps (≈ 13 h per seed on 2 idle cores); evaluated with "
+              f"deterministic actions on {sc.mpe_eval} fixed episodes (seeds {MPE_EVAL_SEED_BASE}…), the mean per-agent return. "
+              "The published figure is converted to mpe2's scale as in `../shared/notes/marl-baselines.md` §4 "
+              "(R_mpe2 ≈ (R_onpolicy + 75) / 6).\n\n")
+    vrows = sorted(vrows, key=lambda r: (r["algorithm"] != "random", r["algorithm"], -int(r.get("batch") or 0)))
+    md.append(_vtable(vrows) if vrows else "(validation not run: `--part validation`)\n")
+    if vrows:
+        md.append(f"\n![validation]({NAME}_validation.png)\n")
+    runs = (out_dir / f"{NAME}_runs.txt").read_text().strip().splitlines() if (out_dir / f"{NAME}_runs.txt").exists() else []
+    md.append(f"\nMachine: {m['host']} ({m['platform']}, {m['cpus']} CPUs, a shared machine under load from other work; "
+              f"Python {m['python']}), 2026-12-17. The runs whose CSVs this section reads (wall time, 1-min load average at "
+              "their end):\n\n" + "".join(f"- {r}\n" for r in runs)
+              + f"\nThis section: `{args.command_line}` (commit {m['commit']}).\n")
+    return "".join(md)
+
+
+def run(args: argparse.Namespace, out: Path) -> Section:
+    sc = _scale(args)
+    if args.part != "report":
+        _need_benchmarl()
+    # the baselines first, then ours: an interrupted run keeps the most-asked-for arms
+    arms = list(args.arms) if args.arms else ["mappo", "qmix", "ppo", "ma_a2c", "a2c", "dqn"]
+    t0 = time.monotonic()
+    if args.part in ("all", "validation"):
+        _validation(sc, out)
+    if args.part in ("all", "comparison"):
+        if args.first_seed < 0:
+            raise ValueError(f"--first-seed must be >= 0, got {args.first_seed}")
+        _comparison(sc, arms, out, args.first_seed)
+    if args.part != "report":
+        import os
+
+        with open(out / f"{NAME}_runs.txt", "a") as f:
+            f.write(f"`{args.command_line}`: {time.monotonic() - t0:.0f} s, load {os.getloadavg()[0]:.1f}\n")
+    rows, curve = _read(out / f"{NAME}.csv"), _read(out / f"{NAME}_curve.csv")
+    vrows, vcurve = _read(out / f"{NAME}_validation.csv"), _read(out / f"{NAME}_validation_curve.csv")
+    images = _plots(rows, curve, vcurve, vrows, out)
+    files = [p for p in (out / f"{NAME}.csv", out / f"{NAME}_curve.csv", out / f"{NAME}_validation.csv",
+                         out / f"{NAME}_validation_curve.csv") if p.exists()] + images
+    return Section(NAME, _markdown(sc, args, rows, vrows, time.monotonic() - t0, images, out), files)
