@@ -26,6 +26,7 @@ from shared.messages import (
     DetectorBlob,
     HostJoin,
     MergedDrops,
+    SensedPatch,
     WaterDrops,
     WorldAnnouncement,
     Message,
@@ -232,6 +233,28 @@ def check_bounds(msg: Message) -> None:
 
     elif isinstance(msg, (WorldAnnouncement, HostJoin, WaterDrops, MergedDrops)):
         _check_world(msg)
+    elif isinstance(msg, SensedPatch):
+        _check_sensed(msg)
+
+
+def _check_sensed(msg: "SensedPatch") -> None:
+    """Bounds of a bridge's `SensedPatch` (schema 1.10): the patch a square of at most
+    `MAX_SENSED_CELLS` finite intensities in 0..1, positions finite, cells > 0."""
+    try:
+        check_id(msg.agent_id, "agent id")
+    except ContractError as e:
+        raise BadMessage(BAD_ID, str(e)) from None
+    _text("world_id", msg.world_id)
+    if len(msg.pos_en_m) != 2 or len(msg.origin_en_m) != 2:
+        raise BadMessage(BAD_VALUE, "sensed patch: positions must be (east, north)")
+    _finite("sensed patch", msg.time_s, msg.cell_m, *msg.pos_en_m, *msg.origin_en_m)
+    if msg.cell_m <= 0 or msg.step < 0:
+        raise BadMessage(BAD_VALUE, f"sensed patch: cell {msg.cell_m} m, step {msg.step}")
+    if _cells(msg.patch) > limits.MAX_SENSED_CELLS ** 2:
+        raise BadMessage(TOO_LARGE, f"sensed patch {msg.patch.shape}")
+    a = unpack_array(msg.patch, "float32", ndim=2)
+    if a.shape[0] != a.shape[1] or not np.isfinite(a).all() or (a < 0).any() or (a > 1).any():
+        raise BadMessage(BAD_VALUE, f"sensed patch {a.shape}: square, finite, 0..1")
 
 
 def _check_world(msg: "WorldAnnouncement | HostJoin | WaterDrops | MergedDrops") -> None:

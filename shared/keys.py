@@ -178,6 +178,12 @@ def sim_host_alive(host_id: str) -> str:
     return f"{ROOT}/sim/host/{check_id(host_id, 'host id')}/alive"
 
 
+def sim_sensed(agent_id: str) -> str:
+    """(schema 1.10) The `SensedPatch` a vehicle bridge publishes for its drone every fire step
+    (the bridge's host id is the drone's agent id)."""
+    return f"{ROOT}/sim/host/{check_id(agent_id, 'agent id')}/sensed"
+
+
 ALL_SIM_HOST_JOIN = f"{ROOT}/sim/host/*/join"
 ALL_SIM_HOST_DROPS = f"{ROOT}/sim/host/*/drops"
 ALL_SIM_HOST_ALIVE = f"{ROOT}/sim/host/*/alive"

@@ -53,6 +53,9 @@ at most one per spraying vehicle, so 16 hosts of 4096 drones."""
 MAX_WORLD_HOSTS = 64
 """Swarm hosts one simulation world takes (`sim.world_server`)."""
 
+MAX_SENSED_CELLS = 64
+"""Side of a `SensedPatch` (schema 1.10; the observation's patch is `SENSOR_CELLS` = 11)."""
+
 MAX_PAYLOAD_BYTES: dict[str, int] = {
     "report": 256 * 1024,
     "trajectory": 4 * 1024 * 1024,
@@ -71,6 +74,7 @@ MAX_PAYLOAD_BYTES: dict[str, int] = {
     "host_join": 4 * 1024,
     "water_drops": 4 * 1024 * 1024,
     "merged_drops": 4 * 1024 * 1024,
+    "sensed_patch": 16 * 1024,
 }
 """Encoded bytes per message kind (the `kind` tag), checked before any decoding."""
 

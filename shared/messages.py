@@ -373,6 +373,12 @@ class WorldAnnouncement(_Msg, frozen=True, tag="world_announcement"):
     started: bool = False
     realtime: bool = False
     """The world paces its steps to wall time (a real drone flies in the run)."""
+    origin_lat_deg: float = -35.363261
+    origin_lon_deg: float = 149.165230
+    origin_amsl_m: float = 584.0
+    """(schema 1.10) The geodetic point the scenario's ENU (0, 0, 0) stands for (default
+    `shared.geo.SITL_HOME`): a real vehicle's bridge converts its GPS position with it, and a
+    real drone's `[home]` must be this point for its ENU frame to be the fire's."""
 
 
 class HostJoin(_Msg, frozen=True, tag="host_join"):
@@ -401,6 +407,26 @@ class WaterDrops(_Msg, frozen=True, tag="water_drops"):
     """At a digest step: `sim.lockstep.fire_digest` of this host's replica before the step."""
 
 
+class SensedPatch(_Msg, frozen=True, tag="sensed_patch"):
+    """(schema 1.10) The fire under one simulated-sensor drone, from a vehicle bridge's replica
+    (`sim.vehicle_bridge`), on `keys.sim_sensed(agent_id)`: what `sim.sensors.SimulatedFireSensor`
+    returns at the vehicle's position after fire step `step`. The drone's `[sensors] fire =
+    "world"` sensor reads it (the edge agent may not import the simulator)."""
+
+    agent_id: str
+    world_id: str
+    step: int
+    time_s: float
+    """The replica's fire time after the step (simulated s)."""
+    pos_en_m: list[float]
+    """The vehicle's position (scenario ENU, east, north) the patch was sampled at."""
+    origin_en_m: list[float]
+    """South-west corner of the patch (east, north)."""
+    cell_m: float
+    patch: Array
+    """float32[k, k], rows north, cols east, intensity 0..1."""
+
+
 class MergedDrops(_Msg, frozen=True, tag="merged_drops"):
     """The world's merge of every host's drops for fire step `step` on `keys.SIM_WORLD_DROPS`:
     hosts in sorted order, each host's drops in its own order; every replica (the world's own
@@ -424,7 +450,7 @@ class MergedDrops(_Msg, frozen=True, tag="merged_drops"):
 Message = (
     SensorReport | Assignment | TrajectoryBatch | PolicyAnnouncement | PolicyBlob | AgentStatus | AgentCommand | StationStatus
     | DetectorAnnouncement | DetectorBlob | ReportBatch | StatusBatch | AssignmentBatch | WorldAnnouncement | HostJoin
-    | WaterDrops | MergedDrops
+    | WaterDrops | MergedDrops | SensedPatch
 )
 
 MESSAGE_TYPES: tuple[type, ...] = (
@@ -445,6 +471,7 @@ MESSAGE_TYPES: tuple[type, ...] = (
     HostJoin,
     WaterDrops,
     MergedDrops,
+    SensedPatch,
 )
 
 BATCH_SINCE: tuple[int, int] = (1, 8)

@@ -16,6 +16,7 @@ from shared.messages import (
     AssignmentBatch,
     HostJoin,
     MergedDrops,
+    SensedPatch,
     WaterDrops,
     WorldAnnouncement,
     WorldScenario,
@@ -116,6 +117,11 @@ def example_messages() -> dict[str, object]:
                                     litres=drops_l, digest="00ff")
     out["merged_drops"] = MergedDrops(**header("world", 2, 15.0), world_id="5eed", step=15, hosts=["ha", "hb"],
                                       counts=[2, 0], pos_en_m=drops_xy, litres=drops_l, digest="00ff")
+    patch = np.zeros((11, 11), np.float32)
+    patch[5, 5] = 0.75
+    out["sensed_patch"] = SensedPatch(**header("d1", 3, 16.0), agent_id="d1", world_id="5eed", step=15, time_s=16.0,
+                                      pos_en_m=[3000.0, 2990.0], origin_en_m=[2820.0, 2820.0], cell_m=30.0,
+                                      patch=pack_array(patch))
     assert {type(m) for m in out.values()} == set(MESSAGE_TYPES), "every message kind needs an example"
     return out
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-SCHEMA_VERSION: tuple[int, int] = (1, 9)
+SCHEMA_VERSION: tuple[int, int] = (1, 10)
 """1.1 added AgentCommand (operator HOLD/RTL/LAND/RESUME); 1.2 added DetectorAnnouncement and
 DetectorBlob (the onboard fire detector shipped like policies); 1.3 appended `signature` (the
 station's Ed25519 signature) to Assignment, AgentCommand, PolicyAnnouncement,
@@ -19,7 +19,10 @@ StatusBatch and AssignmentBatch (a host that speaks for many agents sends one me
 report round and gets one signed batch of assignments back, on `host/{id}/...` keys; a drone
 keeps the single kinds; issue 10 item 2); 1.9 added WorldAnnouncement, HostJoin, WaterDrops and
 MergedDrops on `sim/...` keys (one fire, many hosts: the simulation world's lockstep replicas,
-issue 10 item 4; simulator traffic only, never a station's or a drone's)."""
+issue 10 item 4; simulator traffic only, never a station's or a drone's); 1.10 appended the
+geodetic origin of the scenario's frame to WorldAnnouncement and added SensedPatch on
+`sim/host/{id}/sensed` (a real drone in a simulated world: its bridge's replica senses for it,
+issue 10 item 5)."""
 """(major, minor) of the wire messages; the major is also the `v1` in every key."""
 
 OBS_LAYOUT_VERSION = 1

@@ -37,6 +37,7 @@ from shared import codec, keys, limits
 from shared.clock import Clock, WallClock
 from shared.codec import DropCounter
 from shared.errors import BadMessage
+from shared.geo import SITL_HOME, GeoOrigin
 from shared.messages import HostJoin, MergedDrops, WorldAnnouncement, header
 from shared.transport import Inbox, ZenohTransport
 from shared.units import REPORT_PERIOD_S, m2_to_fire_units
@@ -65,6 +66,9 @@ class WorldServerConfig:
     realtime: bool = False
     """Pace the steps to wall time: one `fire_dt_s` of simulated time per `fire_dt_s` of wall."""
     announce_period_s: float = 0.25
+    origin: GeoOrigin = SITL_HOME
+    """The geodetic point of the scenario's ENU (0, 0, 0), announced (schema 1.10) so a real
+    drone's bridge (`sim.vehicle_bridge`) and its `[home]` share the fire's frame."""
 
     def __post_init__(self) -> None:
         if not 1 <= self.hosts <= limits.MAX_WORLD_HOSTS:
@@ -150,7 +154,8 @@ class WorldServer:
                                  scenario=lockstep.scenario_message(self.sc.config), fire_dt_s=c.fire_dt_s,
                                  steps=c.steps, iterations=c.iterations, episode_s=c.episode_s,
                                  digest_every=c.digest_every, hosts=list(self.joined), started=self.started,
-                                 realtime=c.realtime)
+                                 realtime=c.realtime, origin_lat_deg=c.origin.lat_deg,
+                                 origin_lon_deg=c.origin.lon_deg, origin_amsl_m=c.origin.amsl_m)
 
     def _announce(self) -> None:
         self.t.put(keys.SIM_WORLD_ANNOUNCE, codec.encode(self.announcement()), keys.QOS_SIM_STEP)

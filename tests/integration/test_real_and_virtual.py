@@ -1,0 +1,222 @@
+"""Real and virtual together (issue 10 item 5), over a real Zenoh router on 127.0.0.1: a drone
+flown through the MAVLink emulator joins a simulation world beside a virtual swarm host through
+its vehicle bridge (`sim.vehicle_bridge`). Its water must land on the virtual host's replica at
+the drone's place in the fire's frame (the world's announced geodetic origin, not the emulator's
+home), and the drone's `[sensors] fire = "world"` sensor (`edge_agent.world_sensor`, over Zenoh)
+must read exactly the world's fire under it.
+
+Time: the emulator runs SPEED x faster than the wall clock and the world is paced (`realtime`)
+on a clock sped up the same, so a fire second is a vehicle second, as with a real drone at 1x."""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from edge_agent.world_sensor import WorldFireSensor
+from firefleet.router import router_config
+from shared import codec, keys
+from shared.geo import GeoOrigin, enu_to_global
+from shared.groups import Group
+from shared.messages import SensedPatch, header
+from shared.transport import TransportConfig, ZenohTransport, free_tcp_port
+from sim.lockstep import Drops, scenario_config
+from sim.mavlink_emulator import MavlinkVehicleEmulator
+from sim.scenario import ScenarioConfig, build_scenario
+from sim.sensors import SimulatedFireSensor
+from sim.vehicle_bridge import EmulatorProbe, VehicleBridge
+from sim.world_link import WorldLink
+from sim.world_server import WorldServer, WorldServerConfig
+
+pytestmark = pytest.mark.timeout(120)
+
+SPEED = 4.0
+STEPS = 24
+SCENARIO = ScenarioConfig(seed=5, grid_cells=60, fire_units=0.2, hotspots=3)
+ORIGIN = GeoOrigin(lat_deg=45.18, lon_deg=5.72, amsl_m=300.0)
+"""The world's frame: deliberately not the emulator's default home (SITL's CMAC)."""
+
+
+class ScaledClock:
+    def __init__(self, scale: float) -> None:
+        self.scale = scale
+        self._t0 = time.monotonic()
+
+    def now(self) -> float:
+        return (time.monotonic() - self._t0) * self.scale
+
+    def sleep(self, seconds: float) -> None:
+        if seconds > 0:
+            time.sleep(seconds / self.scale)
+
+
+class _Thread(threading.Thread):
+    def __init__(self, target, name: str) -> None:
+        super().__init__(name=name, daemon=True)
+        self._fn = target
+        self.value: object = None
+        self.error: BaseException | None = None
+
+    def run(self) -> None:
+        try:
+            self.value = self._fn()
+        except BaseException as e:
+            self.error = e
+
+    def result(self, timeout_s: float = 90.0) -> object:
+        self.join(timeout_s)
+        assert not self.is_alive(), f"{self.name} did not finish in {timeout_s} s"
+        if self.error is not None:
+            raise self.error
+        return self.value
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _pump_on(udp: int) -> None:
+    """What the drone's MavsdkVehicle.spray sends (DO_SET_SERVO 9, 1900 us), as a GCS would."""
+    from pymavlink import mavutil
+
+    conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{udp}", source_system=255)
+    try:
+        assert conn.wait_heartbeat(timeout=10) is not None, "no heartbeat from the emulator"
+        conn.mav.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_DO_SET_SERVO, 0, 9, 1900, 0, 0, 0, 0, 0)
+        ack = conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=10)
+        assert ack is not None and ack.result == 0
+    finally:
+        conn.close()
+
+
+@pytest.fixture
+def net():
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    router = ZenohTransport(router_config([ep])).open()
+    sessions: list[ZenohTransport] = []
+
+    def client() -> ZenohTransport:
+        t = ZenohTransport(TransportConfig(mode="client", connect=[ep])).open()
+        sessions.append(t)
+        return t
+
+    yield client
+    for t in reversed(sessions):
+        t.close()
+    router.close()
+
+
+def _burning_cell_en(fire) -> np.ndarray:
+    r, c = np.unravel_index(np.argmax(fire.intensity), fire.shape)
+    return fire.origin_en_m + np.array([(c + 0.5) * fire.cell_m, (r + 0.5) * fire.cell_m])
+
+
+def test_an_emulated_drone_waters_the_shared_fire_and_senses_it_through_zenoh(net) -> None:
+    control = build_scenario(SCENARIO).fire
+    spot = _burning_cell_en(control)
+    udp = _free_udp_port()
+    clock = ScaledClock(SPEED)
+    cfg = WorldServerConfig(hosts=2, iterations=1, episode_s=float(STEPS), report_period_s=6.0, join_timeout_s=30.0,
+                            realtime=True, origin=ORIGIN)
+    server = WorldServer(build_scenario(SCENARIO), cfg, net(), pace_clock=clock)
+    stop = threading.Event()
+    world_t = _Thread(lambda: server.run(stop), "world")
+
+    def virtual_host():  # a swarm host of 2 drones that never spray: its replica is the witness
+        link = WorldLink(net(), "ha", agents=2, join_timeout_s=30.0, world_timeout_s=30.0)
+        ann = link.join()
+        fire = build_scenario(scenario_config(ann.scenario)).fire
+        for k in range(ann.steps):
+            link.step(k, fire, Drops.of_vehicles(np.zeros((2, 2)), np.zeros(2)))
+        return fire, link
+
+    replicas: dict[int, np.ndarray] = {}
+    home = enu_to_global(float(spot[0]), float(spot[1]), 0.0, ORIGIN)
+    with MavlinkVehicleEmulator(f"udpout:127.0.0.1:{udp}", Group.MEDIUM, home=GeoOrigin(*home),
+                                speed_scale=SPEED) as emulator:
+        water0 = emulator.state.water_l
+        _pump_on(udp)
+        drone_side = net()
+        sensor = WorldFireSensor(drone_side, "d1", clock, max_age_s=3.0)
+        bridge = VehicleBridge(net(), "d1", EmulatorProbe(emulator), join_timeout_s=30.0, world_timeout_s=30.0,
+                               on_step=lambda k, fire: replicas.__setitem__(k, fire.intensity.copy()))
+        bridge_t = _Thread(bridge.run, "bridge")
+        host_t = _Thread(virtual_host, "host-a")
+        world_t.start()
+        host_t.start()
+        bridge_t.start()
+        fire_a, link_a = host_t.result()
+        res = bridge_t.result()
+        world = world_t.result()
+        deadline = time.monotonic() + 5.0
+        while (sensor.latest is None or sensor.latest.step < STEPS - 1) and time.monotonic() < deadline:
+            time.sleep(0.02)
+        sensed = sensor.sense(np.array([spot]))
+        water_left = emulator.state.water_l
+
+    # The drone sat at the fire's hottest cell, in the world's frame, with its pump on.
+    assert world.divergences == 0 and link_a.divergences == 0 and res.divergences == 0
+    assert res.steps == STEPS and world.hosts == ["d1", "ha"]
+    np.testing.assert_allclose(res.positions_en_m, np.repeat(spot[None], STEPS, 0), atol=0.05)
+    # Its water is what left its tank (at most one step's flow still in flight), and the world took all of it.
+    assert 10.0 < res.water_l <= water0 - water_left + 1e-9
+    assert world.water_l == pytest.approx(res.water_l)
+    # ... and it landed under the drone on the other host's replica: cooler there than the same fire left dry.
+    for _ in range(STEPS):
+        control.step(cfg.fire_dt_s)
+    r, c = (int(a[0]) for a in fire_a.cells_of(spot[None]))
+    assert fire_a.s.water_on_cell_l[r, c] > 0
+    assert fire_a.intensity[r - 1:r + 2, c - 1:c + 2].sum() < control.intensity[r - 1:r + 2, c - 1:c + 2].sum()
+    # The drone's sensor, across Zenoh, reads the world's fire under it after the last step.
+    truth = SimulatedFireSensor(fire_a).sense(np.array([spot]))
+    assert sensor.latest.step == STEPS - 1 and sensor.drops.total == 0
+    np.testing.assert_array_equal(sensed.patch, truth.patch)
+    np.testing.assert_allclose(sensed.origin_en_m, truth.origin_en_m)
+    assert sensed.patch.max() > 0
+    np.testing.assert_array_equal(replicas[STEPS - 1], fire_a.intensity)
+
+
+def test_world_sensor_is_empty_when_stale_and_refuses_a_forged_or_misshapen_patch(net) -> None:
+    class Manual:
+        t = 100.0
+
+        def now(self) -> float:
+            return self.t
+
+        def sleep(self, s: float) -> None:
+            self.t += s
+
+    clock = Manual()
+    rx, tx = net(), net()
+    sensor = WorldFireSensor(rx, "d1", clock, max_age_s=3.0)
+    time.sleep(0.5)
+
+    def patch_msg(sender: str, agent: str, step: int, patch: np.ndarray) -> bytes:
+        return codec.encode(SensedPatch(**header(sender, step + 1, 0.0), agent_id=agent, world_id="w", step=step,
+                                        time_s=float(step), pos_en_m=[100.0, 100.0], origin_en_m=[-65.0, -65.0],
+                                        cell_m=30.0, patch=codec.pack_array(patch)))
+
+    empty = sensor.sense(np.array([[100.0, 100.0]]))
+    assert sensor.stale == 1 and not empty.patch.any()
+    good = np.full((11, 11), 0.5, np.float32)
+    tx.put(keys.sim_sensed("d1"), patch_msg("d1", "d1", 3, good), keys.QOS_SIM_STEP)
+    tx.put(keys.sim_sensed("d1"), patch_msg("d2", "d1", 4, good), keys.QOS_SIM_STEP)  # another sender
+    tx.put(keys.sim_sensed("d1"), patch_msg("d1", "d1", 5, np.full((5, 5), 0.5, np.float32)), keys.QOS_SIM_STEP)
+    tx.put(keys.sim_sensed("d1"), patch_msg("d1", "d1", 6, np.full((11, 11), 7.0, np.float32)), keys.QOS_SIM_STEP)
+    tx.put(keys.sim_sensed("d1"), patch_msg("d1", "d1", 2, good * 0), keys.QOS_SIM_STEP)  # older than the latest
+    deadline = time.monotonic() + 5.0
+    while sensor.drops.total < 4 and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert sensor.drops.total == 4, sensor.drops.snapshot()
+    got = sensor.sense(np.array([[100.0, 100.0]]))
+    assert sensor.latest.step == 3 and sensor.used == 1
+    np.testing.assert_array_equal(got.patch[0], good)
+    np.testing.assert_array_equal(got.origin_en_m, [[-65.0, -65.0]])
+    clock.t += 3.5  # the bridge went quiet: past max_age the drone senses nothing
+    assert not sensor.sense(np.array([[100.0, 100.0]])).patch.any() and sensor.stale == 2
