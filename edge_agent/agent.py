@@ -198,6 +198,10 @@ class EdgeAgent:
         self.sensors = EnvironmentSensors(env_sensor) if env_sensor is not None else build_environment_sensors(cfg, clock)
         self.camera_source: CameraSource | None = None
         self.detectors: DetectorStore | None = None
+        if fire_sensor is None and cfg.sensors.fire == "world":
+            from edge_agent.world_sensor import WorldFireSensor
+
+            fire_sensor = WorldFireSensor(transport, cfg.agent.id, clock, max_age_s=cfg.sensors.fire_max_age_s)
         if fire_sensor is None and cfg.camera.enabled:
             try:
                 fire_sensor, self.detectors, self.camera_source = build_camera_sensor(

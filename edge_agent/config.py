@@ -305,10 +305,19 @@ class SensorsSection(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     """"ardupilot": the flight controller's wind estimate (MAVLink WIND, mavsdk vehicle only)."""
     wind_max_age_s: float = 10.0
     """A WIND estimate older than this is unknown (reported calm)."""
+    fire: Literal["none", "world"] = "none"
+    """"world": the drone flies in a simulation world (issue 10 item 5) and senses the world's fire
+    under it, published by its vehicle bridge (`SensedPatch`, `edge_agent.world_sensor`); its
+    `[home]` must then be in the world's frame (the world's announced geodetic origin). Excludes
+    `[camera]`."""
+    fire_max_age_s: float = 3.0
+    """A world patch older than this (agent clock) is not used: the drone senses nothing."""
 
     def __post_init__(self) -> None:
         if not _positive(self.wind_max_age_s):
             raise ValueError("wind_max_age_s must be a finite number > 0")
+        if not _positive(self.fire_max_age_s):
+            raise ValueError("fire_max_age_s must be a finite number > 0")
 
     @property
     def enabled(self) -> bool:
@@ -406,6 +415,8 @@ def _merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
 
 def _check(cfg: AgentConfig, source: str) -> None:
     """Rules across sections: what a Struct's own __post_init__ cannot see."""
+    if cfg.sensors.fire == "world" and cfg.camera.enabled:
+        raise ConfigError(f'{source}: `sensors.fire = "world"` and a `[camera]` are two fire sensors; keep one')
     if cfg.sensors.wind == "ardupilot" and cfg.vehicle.backend != "mavsdk":
         raise ConfigError(f'{source}: `sensors.wind = "ardupilot"` needs `vehicle.backend = "mavsdk"` '
                           "(the wind estimate comes from the flight controller)")

@@ -220,3 +220,98 @@ def test_world_sensor_is_empty_when_stale_and_refuses_a_forged_or_misshapen_patc
     np.testing.assert_array_equal(got.origin_en_m, [[-65.0, -65.0]])
     clock.t += 3.5  # the bridge went quiet: past max_age the drone senses nothing
     assert not sensor.sense(np.array([[100.0, 100.0]])).patch.any() and sensor.stale == 2
+
+
+@pytest.mark.skipif(__import__("importlib").util.find_spec("mavsdk") is None, reason="mavsdk (the [edge] extra) not installed")
+def test_a_real_drone_agent_flies_beside_a_swarm_host_over_one_fire(net, seeded_bank, station_signer) -> None:
+    """The whole chain through the router: the station, a realtime world, a swarm host of 3 virtual
+    drones, and `EdgeAgent` with the MAVSDK backend flying the emulator with `[sensors] fire =
+    "world"` and its bridge. The station assigns the drone as it does the virtual ones, the
+    drone's sensor reads the world's fire under it, and every replica stays the world's."""
+    from edge_agent.agent import EdgeAgent
+    from edge_agent.config import decode_agent_config
+    from edge_agent.policy.store import PolicyStore
+    from edge_agent.vehicle.mavsdk_vehicle import MavsdkVehicle
+    from ground_station.config import StationConfig
+    from ground_station.station import Station
+    from shared.clock import WallClock
+    from sim.swarm import SwarmConfig, SwarmHost
+
+    sc = ScenarioConfig(seed=5, grid_cells=60, fire_units=0.2, hotspots=3, staging_ring_m=0.0)
+    spot = _burning_cell_en(build_scenario(sc).fire)
+    udp = _free_udp_port()
+    clock = ScaledClock(SPEED)
+    station = Station(StationConfig(bank_dir=str(seeded_bank), map_size_m=sc.grid_cells * sc.cell_m, map_cell_m=sc.cell_m,
+                                    plan_period_s=0.1, seed=1), net(), WallClock())
+    stop = threading.Event()
+    st_thread = threading.Thread(target=station.run, args=(stop,), name="station", daemon=True)
+    wcfg = WorldServerConfig(hosts=2, iterations=1, episode_s=60.0, report_period_s=15.0, join_timeout_s=60.0,
+                             realtime=True, origin=ORIGIN)
+    server = WorldServer(build_scenario(sc), wcfg, net(), pace_clock=clock)
+    world_t = _Thread(lambda: server.run(stop), "world")
+
+    def swarm_host():
+        t = net()
+        link = WorldLink(t, "ha", agents=3, join_timeout_s=60.0, world_timeout_s=60.0)
+        ann = link.join()
+        cfg = SwarmConfig(agents=3, id_prefix="ha", iterations=ann.iterations, episode_s=ann.episode_s, seed=1,
+                          station_public_key=station_signer.public_hex, training_timeout_s=60.0)
+        h = SwarmHost(build_scenario(scenario_config(ann.scenario)), cfg, t, world=link)
+        return h, h.run()
+
+    cfg = decode_agent_config({
+        "agent": {"id": "d1", "group": Group.MEDIUM.key, "decision_period_s": 5.0, "report_period_s": 5.0, "tick_s": 0.2},
+        "vehicle": {"backend": "mavsdk", "url": f"udpin://127.0.0.1:{udp}", "takeoff_alt_m": 8.0, "connect_timeout_s": 20.0},
+        "home": {"east_m": float(spot[0]), "north_m": float(spot[1])},
+        "sensors": {"fire": "world", "fire_max_age_s": 4.0},
+        "failsafe": {"link_rtl_after_s": 600.0},
+        "security": {"station_public_key": station_signer.public_hex},
+    }, "real-drone")
+    home = enu_to_global(float(spot[0]), float(spot[1]), 0.0, ORIGIN)
+    agent_errors: list[BaseException] = []
+    with MavlinkVehicleEmulator(f"udpout:127.0.0.1:{udp}", Group.MEDIUM, home=GeoOrigin(*home),
+                                speed_scale=SPEED) as emulator:
+        agent = EdgeAgent(cfg, net(), clock, PolicyStore(), vehicle=MavsdkVehicle(cfg.vehicle.url, Group.MEDIUM, clock))
+        sensor = agent.runtime.fire_sensor
+        assert isinstance(sensor, WorldFireSensor)
+        bridge = VehicleBridge(net(), "d1", EmulatorProbe(emulator), join_timeout_s=60.0, world_timeout_s=60.0)
+
+        def fly() -> None:
+            try:
+                agent.run(stop)
+            except BaseException as e:
+                agent_errors.append(e)
+
+        agent_t = threading.Thread(target=fly, name="edge-agent", daemon=True)
+        bridge_t = _Thread(bridge.run, "bridge")
+        host_t = _Thread(swarm_host, "host-a")
+        try:
+            st_thread.start()
+            agent_t.start()
+            world_t.start()
+            bridge_t.start()
+            host_t.start()
+            host, swarm_res = host_t.result(110.0)
+            res = bridge_t.result(30.0)
+            world = world_t.result(30.0)
+            last = sensor.latest
+        finally:
+            stop.set()
+            agent_t.join(30.0)
+            st_thread.join(30.0)
+    assert not agent_t.is_alive() and not agent_errors, agent_errors
+    assert world.hosts == ["d1", "ha"] and world.gone == [] and world.divergences == 0 and res.divergences == 0
+    assert world.water_l == pytest.approx(res.water_l + swarm_res.water_used_l)
+    # the station planned the real drone like the virtual ones
+    assert agent.link.assignments_received > 0 and swarm_res.assignments_received > 0
+    # the drone flew on the world's patches, and the last is the world's fire where the bridge saw it
+    assert sensor.used > 0 and sensor.drops.total == 0
+    assert last is not None and last.step == wcfg.steps - 1
+    truth = SimulatedFireSensor(host.sc.fire).sense(np.array([last.pos_en_m]))
+    np.testing.assert_array_equal(codec.unpack_array(last.patch, "float32"), truth.patch[0])
+    np.testing.assert_array_equal(SimulatedFireSensor(host.sc.fire).sense(np.array([last.pos_en_m])).patch,
+                                  SimulatedFireSensor(server.sc.fire).sense(np.array([last.pos_en_m])).patch)
+    # it took off from its home at the fire's hottest cell, in the world's frame
+    assert max(abs(e - spot[0]) + abs(n - spot[1]) for e, n in res.positions_en_m[:3]) < 1.0
+    print(f"real drone: {agent.link.assignments_received} assignments, {sensor.used} patches used, "
+          f"{sensor.stale} stale, {res.water_l:.1f} L; swarm {swarm_res.assignments_received} assignments")
