@@ -242,10 +242,12 @@ def test_a_real_drone_agent_flies_beside_a_swarm_host_over_one_fire(net, seeded_
     udp = _free_udp_port()
     clock = ScaledClock(SPEED)
     station = Station(StationConfig(bank_dir=str(seeded_bank), map_size_m=sc.grid_cells * sc.cell_m, map_cell_m=sc.cell_m,
-                                    plan_period_s=0.1, seed=1), net(), WallClock())
+                                    plan_period_s=0.1, episode_timeout_s=3.0, seed=1), net(), WallClock())
+    # episode_timeout_s: the drone numbers and ends its own episodes (its `episode_s`, 300 s), so the
+    # station waits that long for its upload of the swarm's episode, then trains without it (docs/multi-host.md)
     stop = threading.Event()
     st_thread = threading.Thread(target=station.run, args=(stop,), name="station", daemon=True)
-    wcfg = WorldServerConfig(hosts=2, iterations=1, episode_s=60.0, report_period_s=15.0, join_timeout_s=60.0,
+    wcfg = WorldServerConfig(hosts=2, iterations=1, episode_s=30.0, report_period_s=15.0, join_timeout_s=60.0,
                              realtime=True, origin=ORIGIN)
     server = WorldServer(build_scenario(sc), wcfg, net(), pace_clock=clock)
     world_t = _Thread(lambda: server.run(stop), "world")
@@ -313,5 +315,5 @@ def test_a_real_drone_agent_flies_beside_a_swarm_host_over_one_fire(net, seeded_
                                   SimulatedFireSensor(server.sc.fire).sense(np.array([last.pos_en_m])).patch)
     # it took off from its home at the fire's hottest cell, in the world's frame
     assert max(abs(e - spot[0]) + abs(n - spot[1]) for e, n in res.positions_en_m[:3]) < 1.0
-    print(f"real drone: {agent.link.assignments_received} assignments, {sensor.used} patches used, "
-          f"{sensor.stale} stale, {res.water_l:.1f} L; swarm {swarm_res.assignments_received} assignments")
+    # the swarm's episode was trained (without the drone's upload, which its own episode clock has not sent)
+    assert station.stats.episodes_trained == host.episodes == [0] and swarm_res.late_trainings == 0
