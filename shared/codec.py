@@ -279,6 +279,9 @@ def _check_world(msg: "WorldAnnouncement | HostJoin | WaterDrops | MergedDrops")
                 or not 1 <= sc.grid_cells <= 8192 or sc.cell_m <= 0 or sc.hotspots < 0):
             raise BadMessage(BAD_VALUE, "world announcement out of range")
         _text("fire_model", sc.fire_model)
+        _finite("world origin", msg.origin_lat_deg, msg.origin_lon_deg, msg.origin_amsl_m)
+        if not (abs(msg.origin_lat_deg) < 89.0 and abs(msg.origin_lon_deg) <= 180.0):
+            raise BadMessage(BAD_VALUE, f"world origin {msg.origin_lat_deg}, {msg.origin_lon_deg} out of range")
     elif isinstance(msg, HostJoin):
         if msg.agents < 0:
             raise BadMessage(BAD_VALUE, f"agents {msg.agents}")

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import logging
 import signal
 import sys
@@ -18,6 +19,7 @@ from pathlib import Path
 
 from shared.cliutil import LOG_LEVELS, OneLineParser, fail, positive_float, positive_int
 from shared.errors import ConfigError, ContractError, TransportError
+from shared.geo import SITL_HOME, GeoOrigin
 from shared.transport import TransportConfig, ZenohTransport
 from sim.cli import add_scenario_args, scenario_from_args
 from sim.world_server import WorldError, WorldServer, WorldServerConfig
@@ -44,8 +46,21 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
                    help="go on without a host silent this long (it may be waiting for training; default 900)")
     p.add_argument("--realtime", action="store_true",
                    help="pace the fire to wall time (one simulated second per second): needed when a real drone flies")
+    p.add_argument("--origin", type=_geo_origin, default=SITL_HOME, metavar="LAT,LON,AMSL",
+                   help="the geodetic point of the fire's ENU (0, 0): a real drone's bridge and `[home]` use it "
+                        f"(default {SITL_HOME.lat_deg},{SITL_HOME.lon_deg},{SITL_HOME.amsl_m}, SITL's CMAC)")
     p.add_argument("--log-level", default="WARNING", type=str.upper, choices=LOG_LEVELS, help="logging level (default WARNING)")
     return p
+
+
+def _geo_origin(text: str) -> GeoOrigin:
+    try:
+        lat, lon, amsl = (float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected LAT,LON,AMSL (degrees, degrees, metres), got {text!r}") from None
+    if not (abs(lat) < 89.0 and abs(lon) <= 180.0 and math.isfinite(amsl)):
+        raise argparse.ArgumentTypeError(f"latitude within +-89, longitude within +-180, AMSL finite: got {text!r}")
+    return GeoOrigin(lat, lon, amsl)
 
 
 def main(argv: list[str] | None = None, prog: str = "firefleet sim world") -> int:
@@ -55,7 +70,7 @@ def main(argv: list[str] | None = None, prog: str = "firefleet sim world") -> in
         scenario = scenario_from_args(args)
         cfg = WorldServerConfig(hosts=args.hosts, iterations=args.iterations, episode_s=args.episode_s,
                                 join_timeout_s=args.join_timeout_s, host_timeout_s=args.host_timeout_s,
-                                realtime=args.realtime)
+                                realtime=args.realtime, origin=args.origin)
     except (ConfigError, ContractError, ValueError) as e:
         return fail(prog, e)
     default = [] if args.zenoh_config else ["tcp/127.0.0.1:7447"]

@@ -29,6 +29,7 @@ EDGE_TESTS: tuple[str, ...] = (
     "tests/onboard/test_sd_notify.py",
     "tests/onboard/test_sensors_config.py",
     "tests/onboard/test_systemd_unit.py",
+    "tests/onboard/test_world_sensor.py",
     "tests/security/test_radio_signing.py",
     "tests/security/test_zenoh_acl.py",
     "tests/security/test_zenoh_cli_config.py",
