@@ -506,9 +506,10 @@ def test_fuzzed_payloads_over_zenoh_are_counted_and_services_keep_serving(zenoh_
 
 
 def test_fuzz_profile_is_ci_sized() -> None:
-    """The CI run stays a few thousand examples: 14 decoders x (mutations + random bytes)."""
-    assert 14 * (FUZZ_EXAMPLES + max(50, FUZZ_EXAMPLES // 3)) <= 20_000 or os.environ.get("FIREFLEET_FUZZ_EXAMPLES")
-    assert len(TARGETS) == 14 and REASONS >= {"undecodable", "bad_body", "bad_chunk", "duplicate"}
+    """The CI run stays a few thousand examples: 19 decoders x (mutations + random bytes)
+    (14, then item 4's four world decoders and item 5's sensed patch)."""
+    assert 19 * (FUZZ_EXAMPLES + max(50, FUZZ_EXAMPLES // 3)) <= 20_000 or os.environ.get("FIREFLEET_FUZZ_EXAMPLES")
+    assert len(TARGETS) == 19 and REASONS >= {"undecodable", "bad_body", "bad_chunk", "duplicate"}
     assert {AgentCommand, Assignment, TrajectoryBatch, SensorReport, ReportBatch, StatusBatch,
             AssignmentBatch} <= {t.kind for t in TARGETS.values()}
 
