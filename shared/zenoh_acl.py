@@ -46,7 +46,7 @@ class Principal:
     """One Zenoh identity: a user name (and optionally a certificate CN) with its role."""
 
     role: str
-    """agent | swarm | station | world"""
+    """agent | swarm | station | world | bridge (a simulated drone's vehicle bridge, named for the drone)"""
     name: str
     """agent id (agent), id prefix (swarm), station id (station) or the world's id (world; the
     world's messages name `sim.world_server.WORLD_SENDER` as their sender)."""
@@ -56,7 +56,7 @@ class Principal:
     """If set, the subject also requires this client-certificate CN (mTLS)."""
 
     def __post_init__(self) -> None:
-        if self.role not in ("agent", "swarm", "station", "world"):
+        if self.role not in ("agent", "swarm", "station", "world", "bridge"):
             raise ValueError(f"unknown role {self.role!r}")
         check_id(self.name, f"{self.role} name")
 
@@ -73,7 +73,7 @@ def _rule(rid: str, messages: list[str], flow: str, key_exprs: list[str]) -> dic
     return {"id": rid, "messages": messages, "flows": [flow], "permission": "allow", "key_exprs": key_exprs}
 
 
-def _agent_rules(p: Principal) -> list[dict[str, Any]]:
+def _agent_rules(p: Principal, bridged: frozenset[str] = frozenset()) -> list[dict[str, Any]]:
     k = keys.agent_keys(p.name) if p.role == "agent" else keys.agent_keys(id_prefix=p.name)
     own_out = [k["report"], k["status"], k["trajectory"]]
     own_in = [k["assignment"], k["command"]]
@@ -85,6 +85,8 @@ def _agent_rules(p: Principal) -> list[dict[str, Any]]:
     # reads only the world's, so no host can forge the world's merge or another host's water.
     sim_out = [keys.sim_host_tree(p.name)] if p.role == "swarm" else []
     sim_in = [keys.SIM_WORLD_TREE] if p.role == "swarm" else []
+    if p.role == "agent" and p.name in bridged:  # schema 1.10: a drone in a simulated world reads its own patch
+        sim_in = [keys.sim_sensed(p.name)]
     tokens = [keys.host_alive(p.name)] + ([keys.sim_host_alive(p.name)] if p.role == "swarm" else [])
     watched = [keys.ALL_STATION_ALIVE] + ([keys.SIM_WORLD_ALIVE] if p.role == "swarm" else [])
     i = p.ident
@@ -97,6 +99,21 @@ def _agent_rules(p: Principal) -> list[dict[str, Any]]:
         _rule(f"{i}-recv", ["put"], "egress", own_in + shared_in + sim_in),
         _rule(f"{i}-replies", ["reply"], "egress", shared_in),
         _rule(f"{i}-tokens", ["liveliness_token"], "egress", watched),
+    ]
+
+
+def _bridge_rules(p: Principal) -> list[dict[str, Any]]:
+    """A real drone's vehicle bridge (schema 1.10, `sim.vehicle_bridge`): a world host of one, named
+    for its drone: its own `sim/host/{id}/**` (join, drops, the drone's sensed patch) and the world's
+    `sim/world/**`; nothing of the agent, host, policy or station trees (it cannot speak for the drone)."""
+    i = p.ident
+    return [
+        _rule(f"{i}-put", ["put"], "ingress", [keys.sim_host_tree(p.name)]),
+        _rule(f"{i}-token", ["liveliness_token"], "ingress", [keys.sim_host_alive(p.name)]),
+        _rule(f"{i}-sub", _SUBSCRIBE, "ingress", [keys.SIM_WORLD_TREE]),
+        _rule(f"{i}-watch", _LIVELINESS_WATCH, "ingress", [keys.SIM_WORLD_ALIVE]),
+        _rule(f"{i}-recv", ["put"], "egress", [keys.SIM_WORLD_TREE]),
+        _rule(f"{i}-tokens", ["liveliness_token"], "egress", [keys.SIM_WORLD_ALIVE]),
     ]
 
 
@@ -140,12 +157,13 @@ def access_control(principals: list[Principal]) -> dict[str, Any]:
     subjects: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
     seen: set[str] = set()
+    bridged = frozenset(p.name for p in principals if p.role == "bridge")
     for p in principals:
         if p.ident in seen:
             raise ValueError(f"{p.role} {p.name!r} given twice")
         seen.add(p.ident)
         mine = (_station_rules(p) if p.role == "station" else _world_rules(p) if p.role == "world"
-                else _agent_rules(p))
+                else _bridge_rules(p) if p.role == "bridge" else _agent_rules(p, bridged))
         rules += mine
         subject: dict[str, Any] = {"id": p.ident, "usernames": [p.username]}
         if p.cert_common_name:
@@ -244,6 +262,8 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--agent", action="append", default=[], help="agent id (user name = id; repeatable)")
     r.add_argument("--swarm", action="append", default=[], help="swarm host id prefix (user name = prefix; repeatable)")
     r.add_argument("--world", action="append", default=[], help="simulation world id (user name = id; repeatable)")
+    r.add_argument("--bridge", action="append", default=[],
+                   help="a simulated drone's vehicle bridge, by the drone's agent id (user name = ID-bridge; repeatable)")
     r.add_argument("--listen", action="append", default=None, help="endpoint (default tls/0.0.0.0:7447)")
     r.add_argument("--certs", default="/etc/firefleet/zenoh", help="directory of make-certs.sh output")
     r.add_argument("--passwords", default="/etc/firefleet/zenoh/passwords.txt", help="user:password file")
@@ -260,7 +280,8 @@ def main(argv: list[str] | None = None) -> int:
     if a.what == "router":
         tls = TlsFiles(a.certs, a.mtls)
         ps = ([Principal("station", s) for s in a.station] + [Principal("agent", x) for x in a.agent]
-              + [Principal("swarm", s) for s in a.swarm] + [Principal("world", w) for w in a.world])
+              + [Principal("swarm", s) for s in a.swarm] + [Principal("world", w) for w in a.world]
+              + [Principal("bridge", b, user=f"{b}-bridge") for b in a.bridge])
         if a.cn:
             ps = [Principal(p.role, p.name, cert_common_name=p.username) for p in ps]
         cfg = router_config(ps, a.listen or ["tls/0.0.0.0:7447"], tls, a.passwords)

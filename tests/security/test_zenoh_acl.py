@@ -303,3 +303,22 @@ def test_mtls_client_certificate_required(certs: Path) -> None:
             _client(certs, ep, "d1", timeout_ms=1500)  # no certificate
     finally:
         router.close()
+
+
+def test_a_bridge_speaks_only_for_its_drones_sim_host_and_the_drone_reads_only_its_patch() -> None:
+    """Schema 1.10 (issue 10 item 5), the generated rules (the committed example has no bridge): a
+    vehicle bridge writes its own `sim/host/{id}/**` and reads `sim/world/**`, nothing of the agent
+    tree; its drone, and only a bridged drone, may read its own `sim/host/{id}/sensed`."""
+    from shared.zenoh_acl import Principal
+
+    acl = access_control([Principal("station", "gs1"), Principal("agent", "d1"), Principal("agent", "d2"),
+                          Principal("bridge", "d1", user="d1-bridge"), Principal("world", "world")])
+    rules = {r["id"]: r for r in acl["rules"]}
+    bridge = [r for rid, r in rules.items() if rid.startswith("bridge-d1-")]
+    assert {k for r in bridge for k in r["key_exprs"]} == {keys.sim_host_tree("d1"), keys.sim_host_alive("d1"),
+                                                           keys.SIM_WORLD_TREE, keys.SIM_WORLD_ALIVE}
+    assert rules["bridge-d1-put"]["key_exprs"] == [keys.sim_host_tree("d1")]
+    assert keys.sim_sensed("d1") in rules["agent-d1-sub"]["key_exprs"]
+    assert keys.sim_sensed("d1") in rules["agent-d1-recv"]["key_exprs"]
+    assert not any("sim/" in k for k in rules["agent-d2-sub"]["key_exprs"] + rules["agent-d1-put"]["key_exprs"])
+    assert {s["id"]: s["usernames"] for s in acl["subjects"]}["bridge-d1"] == ["d1-bridge"]
