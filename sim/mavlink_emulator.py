@@ -751,6 +751,14 @@ def build_parser(prog: str = "firefleet sim vehicle") -> argparse.ArgumentParser
     parser.add_argument("--home", default=f"{DEFAULT_HOME.lat_deg},{DEFAULT_HOME.lon_deg},{DEFAULT_HOME.amsl_m}",
                         metavar="LAT,LON,AMSL", help="home position (default %(default)s, SITL's CMAC)")
     parser.add_argument("--speed-scale", type=float, default=1.0, help="simulated seconds per real second (default 1)")
+    parser.add_argument("--world", metavar="AGENT_ID", default="",
+                        help="join a simulation world (`firefleet sim world`) as this drone's vehicle bridge "
+                             "(sim/vehicle_bridge.py): its water lands on the world's fire and the agent's "
+                             "[sensors] fire = \"world\" reads the world's fire under it; stops when the world ends")
+    parser.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+                        help="with --world: Zenoh router endpoint (default tcp/127.0.0.1:7447)")
+    parser.add_argument("--join-timeout-s", type=float, default=120.0,
+                        help="with --world: give up if no world starts with this drone within this many seconds")
     parser.add_argument("--log-level", default="INFO", help="logging level (default %(default)s)")
     return parser
 
@@ -765,6 +773,8 @@ def main(argv: Sequence[str] | None = None, prog: str = "firefleet sim vehicle")
         home=GeoOrigin(lat, lon, amsl), speed_scale=args.speed_scale,
     )
     stop = threading.Event()
+    if args.world:
+        return _run_bridged(emulator, args, prog, stop)
     with emulator:
         log.info("sending MAVLink to %s; Ctrl-C to stop", args.listen)
         try:
@@ -772,6 +782,54 @@ def main(argv: Sequence[str] | None = None, prog: str = "firefleet sim vehicle")
                 pass
         except KeyboardInterrupt:
             log.info("stopping")
+    return 0
+
+
+def _run_bridged(emulator: MavlinkVehicleEmulator, args: argparse.Namespace, prog: str, stop: threading.Event) -> int:
+    """The emulator with its vehicle bridge in this process (it reads the emulator object)."""
+    import json
+    import sys
+
+    from shared.errors import ContractError, TransportError
+    from shared.transport import TransportConfig, ZenohTransport
+    from sim.vehicle_bridge import EmulatorProbe, VehicleBridge
+    from sim.world_link import WorldLost
+
+    try:
+        transport = ZenohTransport(TransportConfig(mode="client", connect=args.connect or ["tcp/127.0.0.1:7447"])).open()
+    except (TransportError, ContractError, ValueError) as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        return 2
+    result: list[object] = []
+
+    def bridge() -> None:
+        try:
+            result.append(VehicleBridge(transport, args.world, EmulatorProbe(emulator),
+                                        join_timeout_s=args.join_timeout_s).run(stop))
+        except (WorldLost, TimeoutError, ContractError) as e:
+            result.append(e)
+
+    try:
+        with emulator:
+            log.info("sending MAVLink to %s; bridging %s to the simulation world", args.listen, args.world)
+            th = threading.Thread(target=bridge, name="vehicle-bridge", daemon=True)
+            th.start()
+            try:
+                while th.is_alive():
+                    th.join(0.5)
+            except KeyboardInterrupt:
+                stop.set()
+                th.join(10.0)
+    finally:
+        transport.close()
+    if result and isinstance(result[0], Exception):
+        print(f"{prog}: {result[0]}", file=sys.stderr)
+        return 1
+    if result:
+        r = result[0]
+        print(json.dumps({"agent": args.world, "steps": r.steps, "water_l": r.water_l, "patches": r.patches,
+                          "divergences": r.divergences}))
+        return 3 if r.divergences else 0
     return 0
 
 

@@ -277,3 +277,43 @@ def test_a_real_drone_agent_flies_beside_a_swarm_host_over_one_fire(net, seeded_
     assert max(abs(e - spot[0]) + abs(n - spot[1]) for e, n in res.positions_en_m[:3]) < 1.0
     # the swarm's episode was trained (without the drone's upload, which its own episode clock has not sent)
     assert station.stats.episodes_trained == host.episodes == [0] and swarm_res.late_trainings == 0
+
+
+def test_firefleet_sim_vehicle_world_bridges_the_emulator_and_stops_with_the_world(tmp_path) -> None:
+    """`firefleet sim vehicle --world d1`: the emulator and its bridge in one process join a world,
+    run its steps and print the bridge's result; with no world, one line and exit 1."""
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")])}
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    router = ZenohTransport(router_config([ep])).open()
+    try:
+        def cli(*extra: str) -> subprocess.CompletedProcess:
+            return subprocess.run([sys.executable, "-m", "firefleet", "sim", "vehicle", "--listen",
+                                   f"udp:127.0.0.1:{_free_udp_port()}", "--world", "d1", "--connect", ep,
+                                   "--log-level", "WARNING", *extra], capture_output=True, text=True, timeout=60, env=env)
+
+        lonely = cli("--join-timeout-s", "1")
+        assert lonely.returncode == 1 and "Traceback" not in lonely.stderr, lonely.stderr[-1500:]
+        assert lonely.stderr.strip().splitlines()[-1].endswith("is `firefleet sim world` running?")
+        world_side = ZenohTransport(TransportConfig(mode="client", connect=[ep])).open()
+        try:
+            server = WorldServer(build_scenario(SCENARIO), WorldServerConfig(hosts=1, episode_s=8.0, join_timeout_s=60.0),
+                                 world_side)
+            world_t = _Thread(server.run, "world")
+            world_t.start()
+            done = cli("--join-timeout-s", "30")
+            res = world_t.result(30.0)
+        finally:
+            world_side.close()
+    finally:
+        router.close()
+    assert done.returncode == 0, done.stderr[-1500:]
+    out = json.loads(done.stdout.strip().splitlines()[-1])
+    assert out == {"agent": "d1", "steps": 8, "water_l": 0.0, "patches": 8, "divergences": 0}
+    assert res.hosts == ["d1"] and res.steps == 8 and res.divergences == 0
