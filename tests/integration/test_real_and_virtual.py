@@ -19,10 +19,9 @@ import pytest
 
 from edge_agent.world_sensor import WorldFireSensor
 from firefleet.router import router_config
-from shared import codec, keys
+from shared import codec
 from shared.geo import GeoOrigin, enu_to_global
 from shared.groups import Group
-from shared.messages import SensedPatch, header
 from shared.transport import TransportConfig, ZenohTransport, free_tcp_port
 from sim.lockstep import Drops, scenario_config
 from sim.mavlink_emulator import MavlinkVehicleEmulator
