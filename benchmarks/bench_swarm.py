@@ -27,9 +27,21 @@ fire, the rest); drops and inbox high-water marks.
 that also reports RSS growth from the end of the first training to the end, every counted
 drop and every queue's high-water mark (Zenoh inboxes, the training queue).
 
-Two hosts (issue 10 item 4) need a world process that owns the fire and simulated time and
-hosts that only fly agents against it (branch `world`): `start_hosts` is the seam where
-`--hosts 2` starts them; until then it exits 2 saying so.
+`--hosts H` (H >= 2, issue 10 item 4, docs/multi-host.md): the fleet is split over H swarm hosts
+(`--agents` in all; host i flies N/H, the first ones one more when N/H is not whole) that fly
+over one fire owned by a simulation world (`sim.world_server.WorldServer`), the station, the
+world and every host joined through a Zenoh router (`firefleet.router`), each a client session
+of it. All of them run in the one child process (the station, the world and each host on its
+own thread), so the hosts share one interpreter: on this 2-core machine that measures the
+protocol's cost (lockstep round trips, routed messages) but not H hosts on H cores (a process
+per host is what `benchmarks/bench_multi_host.py` times, without these figures). The figures
+are the fleet's: decision steps and policy decisions summed over the hosts, host messages/s
+summed over the hosts' sessions, wall time the slowest host's `SwarmHost.run`, peak RSS the
+whole child process (station + world + router + every host); `host_wall_s` is the first host's
+breakdown and `host_wall_s_per_host` every host's.
+
+`--distributor NAME` (a name in `ground_station.phase1.assign.DISTRIBUTORS`, default "lsap"):
+the station's phase-1 task distributor (`StationConfig.distributor`).
 """
 
 from __future__ import annotations
@@ -125,41 +137,90 @@ class RunSpec:
     update_max_transitions: int | None = None
     update_max_seconds: float | None = None
     """The station's per-update budget (`phase2.budget`); None: StationConfig's defaults."""
+    distributor: str = "lsap"
+    """The station's phase-1 distributor (`StationConfig.distributor`)."""
+
+
+def host_shares(agents: int, hosts: int) -> list[int]:
+    """Agents per host: `agents` split as evenly as possible, the first hosts one more."""
+    q, r = divmod(agents, hosts)
+    return [q + (1 if i < r else 0) for i in range(hosts)]
+
+
+def host_prefix(i: int) -> str:
+    """Host i's id prefix: ha, hb, ... (none a prefix of another, as the world requires)."""
+    return "h" + chr(97 + i)
 
 
 def start_hosts(spec: RunSpec, args, scenario, signer_pub: str, transport_cfgs: list):
-    """The swarm hosts of a run (the seam for issue 10 item 4).
+    """The swarm hosts of a run: [(SwarmHost, its transport)], and the world (None with one host).
 
-    One host: a `SwarmHost` owning the fire in-process, on the swarm side of the loopback pair.
-    Several hosts need what branch `world` adds: a world process owning the fire and
-    simulated time, hosts that fly only their agents against it, all through a router (a
-    `TransportConfig` per host connecting to it). That is the only part missing here: the
-    metrics below read each host's `SwarmHost`/`SwarmResult` and its transport's counters."""
-    from sim.cli import swarm_config_from_args
+    One host: a `SwarmHost` owning the fire in-process on `transport_cfgs[0]` (the swarm side of
+    the loopback pair). Several: `transport_cfgs` are client configs of the router; a
+    `WorldServer` on its own thread owns the fire and simulated time, and each host joins it
+    (`WorldLink`) and flies its share of the agents over a replica of the world's fire."""
+    from sim.cli import _join_world, swarm_config_from_args
     from sim.swarm import SwarmHost
+    from sim.world_server import WorldServer, WorldServerConfig
     from shared.transport import ZenohTransport
 
-    if spec.hosts != 1:
-        raise SystemExit("bench_swarm: --hosts 2 needs the multi-host world (issue 10 item 4, branch `world`): "
-                         "a world process owning the fire and swarm hosts that fly agents against it")
-    sw_cfg = swarm_config_from_args(args)
-    sw_cfg.station_public_key = signer_pub
-    t = ZenohTransport(transport_cfgs[0]).open()
-    return [(SwarmHost(scenario, sw_cfg, t), t)]
+    if spec.hosts == 1:
+        sw_cfg = swarm_config_from_args(args)
+        sw_cfg.station_public_key = signer_pub
+        t = ZenohTransport(transport_cfgs[0]).open()
+        return [(SwarmHost(scenario, sw_cfg, t), t)], None
+    world_t = ZenohTransport(transport_cfgs[0]).open()
+    server = WorldServer(scenario, WorldServerConfig(hosts=spec.hosts, iterations=spec.iterations, episode_s=spec.episode_s,
+                                                     join_timeout_s=120.0), world_t)
+    world_res: dict = {}
+
+    def world_run() -> None:
+        try:
+            world_res["result"] = server.run()
+        except BaseException as e:  # reported by the main thread
+            world_res["error"] = e
+
+    world_th = threading.Thread(target=world_run, name="world", daemon=True)
+    world_th.start()
+    out, joins = [], []
+    for i, n in enumerate(host_shares(spec.agents, spec.hosts)):
+        sw_cfg = swarm_config_from_args(args, host_prefix(i))
+        sw_cfg.agents = n
+        sw_cfg.seed = spec.seed + i  # each host's own agents' randomness, as separate hosts would have
+        sw_cfg.station_public_key = signer_pub
+        t = ZenohTransport(transport_cfgs[1 + i]).open()
+        joins.append((sw_cfg, t))
+    # every host must join before the world starts: join on threads (each waits for the start)
+    links: list = [None] * len(joins)
+
+    def join(i: int) -> None:
+        links[i] = _join_world(joins[i][1], joins[i][0], 120.0)
+
+    ths = [threading.Thread(target=join, args=(i,), daemon=True) for i in range(len(joins))]
+    for th in ths:
+        th.start()
+    for th in ths:
+        th.join(180)
+    if any(lk is None for lk in links):
+        raise SystemExit(f"bench_swarm: not every host joined the world ({world_res.get('error', 'timeout')})")
+    for (sw_cfg, t), (link, sc) in zip(joins, links):
+        out.append((SwarmHost(sc, sw_cfg, t, world=link), t))
+    return out, (server, world_t, world_th, world_res)
 
 
 def run_one(spec: RunSpec, soak: bool) -> dict:
-    """One run in this process: station thread + host(s); returns its figures."""
+    """One run in this process: station thread + host(s) (+ router and world with several); its figures."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import numpy as np
 
     import sim.swarm as swarm_mod
     from firefleet.demo import DEMO_PLAN_PERIOD_S, _query_status, build_parser
+    from firefleet.router import router_config
     from ground_station.config import StationConfig
     from ground_station.station import Station
     from shared.clock import WallClock
     from shared.signing import StationSigner
-    from shared.transport import ZenohTransport, loopback_pair_configs
+    from shared.transport import TransportConfig, ZenohTransport, free_tcp_port, loopback_pair_configs
     from sim.cli import scenario_from_args
 
     t_setup = time.monotonic()
@@ -171,70 +232,102 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
     budget = {k: v for k, v in (("update_max_transitions", spec.update_max_transitions),
                                 ("update_max_seconds", spec.update_max_seconds)) if v is not None}
     scfg = StationConfig(bank_dir=spec.bank_dir, map_size_m=scenario.extent_m, map_cell_m=scenario.config.cell_m,
-                         seed=spec.seed, plan_period_s=DEMO_PLAN_PERIOD_S, **budget)
+                         seed=spec.seed, plan_period_s=DEMO_PLAN_PERIOD_S, distributor=spec.distributor, **budget)
     signer = StationSigner.generate()
-    st_c, sw_c = loopback_pair_configs()
+    router = None
+    if spec.hosts == 1:
+        st_c, sw_c = loopback_pair_configs()
+        host_cfgs = [sw_c]
+    else:
+        ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+        router = ZenohTransport(router_config([ep])).open()
+        st_c = TransportConfig(mode="client", connect=[ep])
+        host_cfgs = [TransportConfig(mode="client", connect=[ep]) for _ in range(spec.hosts + 1)]  # world + hosts
     st_t = ZenohTransport(st_c).open()
     station = Station(scfg, st_t, WallClock(), signer=signer)
     stop = threading.Event()
     loop = threading.Thread(target=station.run, args=(stop,), name="station", daemon=True)
     loop.start()
-    hosts = start_hosts(spec, args, scenario, signer.public_hex, [sw_c])
-    host, sw_t = hosts[0]
+    hosts, world = start_hosts(spec, args, scenario, signer.public_hex, host_cfgs)
+    host0, sw_t0 = hosts[0]
     setup_s = time.monotonic() - t_setup
 
-    timers = Timers()
+    def fleet_active() -> int:
+        return int(sum(np.sum(h.runtime.has_activity) for h, _ in hosts))
+
     rounds = {"sent": 0}
     latest_share: list[dict] = []
     after_training = {"pending": False}
-    report_round = timers.timed("round_wait", host._report_round)
-
-    def counted_round(now_s, result) -> None:
-        rounds["sent"] += 1
-        active = int(np.sum(host.runtime.has_activity))  # what this round's reports say they fly
-        report_round(now_s, result)
-        if after_training["pending"]:  # the first plan after a training: who flies the latest version?
-            after_training["pending"] = False
-            try:
-                st = _query_status(sw_t, scfg.station_id, now_s, timeout_s=10.0)
-                latest_share.append({"sim_s": now_s, "active": active, "on_latest": st.agents_on_latest_policy,
-                                     "share": round(st.agents_on_latest_policy / active, 4) if active else None})
-            except TimeoutError:
-                latest_share.append({"sim_s": now_s, "active": active, "on_latest": None, "share": None})
-
-    train_round = timers.timed("train_wait", host._train_round)
     per_iteration: list[dict] = []
-    mark = {"wall": time.monotonic(), "round_wait": 0.0}
-
-    def counted_train(now_s, result) -> None:
-        t0 = time.monotonic()
-        train_round(now_s, result)
-        after_training["pending"] = True
-        now = time.monotonic()
-        rw = timers.seconds.get("round_wait", 0.0)
-        per_iteration.append({"wall_s": round(now - mark["wall"], 2), "train_wait_s": round(now - t0, 2),
-                              "round_wait_s": round(rw - mark["round_wait"], 2),
-                              "fire_area_km2": round(host.sc.fire.burning_area_m2() / 1e6, 3),
-                              "active_agents": int(np.sum(host.runtime.has_activity))})
-        mark["wall"], mark["round_wait"] = now, rw
-
-    host._report_round = counted_round  # type: ignore[method-assign]
-    host._train_round = counted_train  # type: ignore[method-assign]
-    rt = host.runtime
     acting = {"n": 0}
-    prepare = rt.prepare
+    timers_of: dict[int, Timers] = {}  # thread ident -> that host's timers (fly_and_spray is module-wide)
+    all_timers: list[Timers] = []
+    acting_lock = threading.Lock()
+    for i, (host, sw_t) in enumerate(hosts):
+        timers = Timers()
+        all_timers.append(timers)
+        report_round = timers.timed("round_wait", host._report_round)
+        train_round = timers.timed("train_wait", host._train_round)
+        mark = {"wall": time.monotonic(), "round_wait": 0.0}
 
-    def counted_prepare(now_s):
-        step = prepare(now_s)
-        acting["n"] += int(np.sum(step.acting))
-        return step
+        def counted_round(now_s, result, report_round=report_round, first=(i == 0), sw_t=sw_t) -> None:
+            if first:  # rounds are the fleet's: every host sends each one; count the first host's
+                rounds["sent"] += 1
+                active = fleet_active()  # what this round's reports say they fly
+            report_round(now_s, result)
+            if first and after_training["pending"]:  # the first plan after a training: who flies the latest version?
+                after_training["pending"] = False
+                try:
+                    st = _query_status(sw_t, scfg.station_id, now_s, timeout_s=10.0)
+                    latest_share.append({"sim_s": now_s, "active": active, "on_latest": st.agents_on_latest_policy,
+                                         "share": round(st.agents_on_latest_policy / active, 4) if active else None})
+                except TimeoutError:
+                    latest_share.append({"sim_s": now_s, "active": active, "on_latest": None, "share": None})
 
-    rt.prepare = counted_prepare  # type: ignore[method-assign]
-    rt.decide = timers.timed("decide", rt.decide)  # type: ignore[method-assign]
-    scenario.fire.step = timers.timed("fire_step", scenario.fire.step)  # type: ignore[method-assign]
+        def counted_train(now_s, result, train_round=train_round, timers=timers, mark=mark, host=host,
+                          first=(i == 0)) -> None:
+            t0 = time.monotonic()
+            train_round(now_s, result)
+            if not first:
+                return
+            after_training["pending"] = True
+            now = time.monotonic()
+            rw = timers.seconds.get("round_wait", 0.0)
+            per_iteration.append({"wall_s": round(now - mark["wall"], 2), "train_wait_s": round(now - t0, 2),
+                                  "round_wait_s": round(rw - mark["round_wait"], 2),
+                                  "fire_area_km2": round(host.sc.fire.burning_area_m2() / 1e6, 3),
+                                  "active_agents": fleet_active()})
+            mark["wall"], mark["round_wait"] = now, rw
+
+        host._report_round = counted_round  # type: ignore[method-assign]
+        host._train_round = counted_train  # type: ignore[method-assign]
+        rt = host.runtime
+
+        def counted_prepare(now_s, prepare=rt.prepare):
+            step = prepare(now_s)
+            with acting_lock:
+                acting["n"] += int(np.sum(step.acting))
+            return step
+
+        rt.prepare = counted_prepare  # type: ignore[method-assign]
+        rt.decide = timers.timed("decide", rt.decide)  # type: ignore[method-assign]
+        host.sc.fire.step = timers.timed("fire_step", host.sc.fire.step)  # type: ignore[method-assign]
+        if host.world is not None:
+            # a replica's step: our vehicles fly (no fly_and_spray), our water goes out (with the
+            # digest at a digest step), we wait for the world's merge, the replica steps: disjoint calls
+            host.vehicles.step = timers.timed("fly_and_spray", host.vehicles.step)  # type: ignore[method-assign]
+            host.world.send = timers.timed("world_send", host.world.send)  # type: ignore[method-assign]
+            host.world._wait_merged = timers.timed("world_wait", host.world._wait_merged)  # type: ignore[method-assign]
+        host.__dict__["_bench_mark"] = mark
     fly = swarm_mod.fly_and_spray
-    swarm_mod.fly_and_spray = timers.timed("fly_and_spray", fly)
-    sampler = Sampler(lambda: host.clock.now(), lambda: len(station.trainer.in_flight))
+    fly_timed = {id(t): t.timed("fly_and_spray", fly) for t in all_timers}
+
+    def fly_dispatch(*a, **k):
+        t = timers_of.get(threading.get_ident(), all_timers[0])
+        return fly_timed[id(t)](*a, **k)
+
+    swarm_mod.fly_and_spray = fly_dispatch
+    sampler = Sampler(lambda: host0.clock.now(), lambda: len(station.trainer.in_flight))
     cycle_max_ms = {"v": 0.0}
     status = station.status
 
@@ -245,65 +338,117 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
 
     station.status = watched_status  # type: ignore[method-assign]
     station.cycles.reset()
-    c0 = (st_t.counters.puts, st_t.counters.received, sw_t.counters.puts, sw_t.counters.received)
+    c0 = (st_t.counters.puts, st_t.counters.received,
+          sum(t.counters.puts for _, t in hosts), sum(t.counters.received for _, t in hosts))
     sampler.start()
-    mark["wall"] = time.monotonic()
+    for h, _ in hosts:
+        h.__dict__["_bench_mark"]["wall"] = time.monotonic()
     ru0 = resource.getrusage(resource.RUSAGE_SELF)
+    results: list = [None] * len(hosts)
+    errors: list = []
+
+    def run_host(i: int) -> None:
+        timers_of[threading.get_ident()] = all_timers[i]
+        try:
+            results[i] = hosts[i][0].run()
+        except BaseException as e:  # reported below
+            errors.append(e)
+
     try:
-        res = host.run()
+        if len(hosts) == 1:
+            timers_of[threading.get_ident()] = all_timers[0]
+            results[0] = host0.run()
+        else:
+            ths = [threading.Thread(target=run_host, args=(i,), name=f"host-{host_prefix(i)}", daemon=True)
+                   for i in range(len(hosts))]
+            for th in ths:
+                th.start()
+            for th in ths:
+                th.join()
+            if errors:
+                raise errors[0]
     finally:
         swarm_mod.fly_and_spray = fly
         sampler.stop()
         stop.set()
         loop.join(30)
-    wall = res.wall_seconds
+    world_out = None
+    if world is not None:
+        server, world_t, world_th, world_res = world
+        world_th.join(60)
+        if "error" in world_res:
+            raise world_res["error"]
+        w = world_res.get("result")
+        world_out = None if w is None else {"hosts": w.hosts, "steps": w.steps, "digest_rounds": w.digest_rounds,
+                                            "divergences": w.divergences, "gone": w.gone, "water_l": round(w.water_l, 1),
+                                            "wall_s": round(w.wall_seconds, 2)}
+    res = results[0]
+    wall = max(r.wall_seconds for r in results)
     ru1 = resource.getrusage(resource.RUSAGE_SELF)
     cpu_s = (ru1.ru_utime - ru0.ru_utime) + (ru1.ru_stime - ru0.ru_stime)
-    c = st_t.counters, sw_t.counters
-    steps_per_ep = int(round(spec.episode_s / host.cfg.fire_dt_s))
-    decide_calls = timers.calls.get("decide", 0)
-    parts = {k: round(v, 2) for k, v in timers.seconds.items()}
-    parts["other"] = round(wall - sum(timers.seconds.values()), 2)
+    decide_steps = sum(h.cfg.agents * t.calls.get("decide", 0) for (h, _), t in zip(hosts, all_timers))
+
+    def parts_of(t: Timers, r) -> dict:
+        parts = {k: round(v, 2) for k, v in t.seconds.items()}
+        parts["other"] = round(r.wall_seconds - sum(t.seconds.values()), 2)
+        return parts
+
+    def boxes(prefix: str, host) -> dict:
+        return {f"{prefix}/{name}": box for name, box in (("assignment_batches", host.link.assignment_batches_in),
+                                                           ("station_status", host.link.station_in),
+                                                           ("policy", host.link.policy_in))}
+
+    host_boxes: dict = {}
+    for i, (h, _) in enumerate(hosts):
+        host_boxes.update(boxes("host" if i == 0 else f"host{i}", h))
     inboxes = {name: {"received": box.received, "dropped": box.dropped, "high_water": box.high_water,
                       "high_water_mb": round(box.high_water_bytes / 2**20, 2), "max_messages": box.max_messages}
                for name, box in (("station/reports", station.reports_in), ("station/report_batches", station.report_batches_in),
                                  ("station/trajectories", station.traj_in), ("station/statuses", station.status_in),
-                                 ("station/status_batches", station.status_batches_in),
-                                 ("host/assignment_batches", host.link.assignment_batches_in),
-                                 ("host/station_status", host.link.station_in), ("host/policy", host.link.policy_in))}
+                                 ("station/status_batches", station.status_batches_in), *host_boxes.items())}
     samples = sampler.samples
+    hp = (sum(t.counters.puts for _, t in hosts) - c0[2], sum(t.counters.received for _, t in hosts) - c0[3])
     out = {
-        "agents": spec.agents, "hosts": spec.hosts, "iterations": spec.iterations, "episode_s": spec.episode_s,
+        "agents": spec.agents, "hosts": spec.hosts, "agents_per_host": [h.cfg.agents for h, _ in hosts],
+        "distributor": scfg.distributor, "iterations": spec.iterations, "episode_s": spec.episode_s,
         "update_max_transitions": scfg.update_max_transitions, "update_max_seconds": scfg.update_max_seconds,
-        "grid_cells": spec.grid_cells, "fire_units": spec.fire_units, "hotspots": spec.hotspots, "cell_m": scenario.config.cell_m, "decision_period_s": host.cfg.decision_period_s,
+        "grid_cells": spec.grid_cells, "fire_units": spec.fire_units, "hotspots": spec.hotspots, "cell_m": scenario.config.cell_m, "decision_period_s": host0.cfg.decision_period_s,
         "setup_s": round(setup_s, 1), "wall_s": round(wall, 2), "sim_s": res.sim_seconds,
         "sim_s_per_wall_s": round(res.sim_seconds / wall, 2),
         "wall_s_per_sim_s_ms": round(1000 * wall / res.sim_seconds, 2),
         "cpu_s": round(cpu_s, 1), "cpu_ms_per_sim_s": round(1000 * cpu_s / res.sim_seconds, 1),
         "load_avg_end": os.getloadavg()[0],
-        "decision_steps_per_s": round(spec.agents * decide_calls / wall),
+        "decision_steps_per_s": round(decide_steps / wall),
         "policy_decisions_per_s": round(acting["n"] / wall),
         "agent_steps_per_s": round(spec.agents * res.sim_seconds / wall),
-        "station_msgs_per_s": {"put": round((c[0].puts - c0[0]) / wall), "received": round((c[0].received - c0[1]) / wall)},
-        "host_msgs_per_s": {"put": round((c[1].puts - c0[2]) / wall), "received": round((c[1].received - c0[3]) / wall)},
+        "station_msgs_per_s": {"put": round((st_t.counters.puts - c0[0]) / wall), "received": round((st_t.counters.received - c0[1]) / wall)},
+        "host_msgs_per_s": {"put": round(hp[0] / wall), "received": round(hp[1] / wall)},
         "reports_per_s": round(spec.agents * rounds["sent"] / wall),
         "assignments_per_s": round(station.stats.assignments_sent / wall),
         "report_rounds": rounds["sent"], "planning_passes": station.planner.counters.planning_passes,
         "rounds_planned": station.planner.counters.rounds_planned, "late_reports": station.planner.counters.late_reports,
         "passes_per_round": round(station.planner.counters.planning_passes / rounds["sent"], 3) if rounds["sent"] else None,
-        "swarm_late_rounds": res.late_rounds, "swarm_late_trainings": res.late_trainings,
+        "passes_per_host_round": (round(station.planner.counters.planning_passes / (rounds["sent"] * spec.hosts), 3)
+                                  if rounds["sent"] else None),
+        "swarm_late_rounds": sum(r.late_rounds for r in results), "swarm_late_trainings": sum(r.late_trainings for r in results),
+        "assignments_received_per_host": [r.assignments_received for r in results],
         "episodes_trained": len(station.stats.episodes_trained), "updates": len(station.stats.updates),
         "cycle_ms": {k: {m: round(v, 2) if isinstance(v, float) else v for m, v in d.items()}
                      for k, d in station.cycles.summary().items()},
         "status_cycle_max_ms": round(cycle_max_ms["v"], 1),
         "on_latest_after_training": latest_share,
-        "host_wall_s": parts, "host_calls": dict(timers.calls), "per_iteration": per_iteration,
-        "peak_rss_mb": round(peak_rss_mb(), 1),
+        "host_wall_s": parts_of(all_timers[0], res), "host_calls": dict(all_timers[0].calls), "per_iteration": per_iteration,
+        "peak_rss_mb": round(peak_rss_mb(), 1), "peak_rss_of": "the whole child process" + (
+            " (station, router, world and every host)" if spec.hosts > 1 else " (station and host)"),
         "rss_mb_start": samples[0]["rss_mb"] if samples else None, "rss_mb_end": samples[-1]["rss_mb"] if samples else None,
-        "drops": {"station": station.drops.snapshot(), "host_link": host.link.drops.total,
-                  "swarm_messages_dropped": res.messages_dropped},
+        "drops": {"station": station.drops.snapshot(), "host_link": sum(h.link.drops.total for h, _ in hosts),
+                  "swarm_messages_dropped": sum(r.messages_dropped for r in results)},
         "inboxes": inboxes, "train_queue_max": sampler.train_queue_max, "train_queue_cap": station.cfg.train_queue_max,
     }
+    if spec.hosts > 1:
+        out["host_wall_s_per_host"] = [parts_of(t, r) for t, r in zip(all_timers, results)]
+        out["host_run_wall_s"] = [round(r.wall_seconds, 2) for r in results]
+        out["world"] = world_out
     if soak:
         # growth from the end of the first training (one-time imports, caches and buffers are in
         # by then) to the end of the run
@@ -315,7 +460,11 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
         out["rss_samples"] = samples[:: max(1, len(samples) // 200)]
     for _, t in hosts:
         t.close()
+    if world is not None:
+        world[1].close()
     st_t.close()
+    if router is not None:
+        router.close()
     return out
 
 
@@ -332,7 +481,7 @@ def child(spec: RunSpec, soak: bool, timeout_s: float) -> dict:
 
 def summary_line(r: dict) -> str:
     share = [s["share"] for s in r["on_latest_after_training"]]
-    return (f"{r['agents']:5d} agents x{r['hosts']} host: {r['sim_s']:.0f} sim s in {r['wall_s']:.1f} s = "
+    return (f"{r['agents']:5d} agents x{r['hosts']} host, {r['distributor']}: {r['sim_s']:.0f} sim s in {r['wall_s']:.1f} s = "
             f"{r['sim_s_per_wall_s']:.1f}x real time (CPU {r['cpu_ms_per_sim_s']:.0f} ms per sim s); {r['decision_steps_per_s']} decision steps/s, "
             f"{r['agent_steps_per_s']} agent-s/s; station msgs/s put {r['station_msgs_per_s']['put']} "
             f"recv {r['station_msgs_per_s']['received']}; passes/round {r['passes_per_round']}; "
@@ -345,7 +494,11 @@ def main() -> None:
     p.add_argument("--quick", action="store_true", help=f"{QUICK_AGENTS[0]} agents, 2 episodes of {QUICK_EPISODE_S:.0f} s, "
                                                          f"{QUICK_GRID}^2 fire (CI)")
     p.add_argument("--agents", type=int, nargs="+", default=[300, 1000, 3000])
-    p.add_argument("--hosts", type=int, default=1, help="swarm hosts (1; 2 needs the multi-host world)")
+    p.add_argument("--hosts", type=int, default=1,
+                   help="swarm hosts (default 1); 2 or more split the fleet over hosts joined to one world through a router")
+    p.add_argument("--distributor", default="lsap",
+                   help="the station's phase-1 task distributor, a name in ground_station.phase1.assign.DISTRIBUTORS "
+                        "(default lsap)")
     p.add_argument("--iterations", type=int, default=2)
     p.add_argument("--episode-s", type=float, default=150.0)
     p.add_argument("--grid-cells", type=int, default=1024, help="fire grid side in 30 m cells (default 1024)")
@@ -367,16 +520,22 @@ def main() -> None:
     if a.one:
         print(json.dumps(run_one(RunSpec(**json.loads(a.one)), a.soak)), flush=True)
         return
-    if a.hosts < 1:
-        raise SystemExit("bench_swarm: --hosts must be >= 1")
-    if a.hosts != 1:
-        raise SystemExit("bench_swarm: --hosts 2 needs the multi-host world (issue 10 item 4, branch `world`)")
+    from ground_station.phase1.assign import DISTRIBUTORS
+    from shared import limits
+    from shared.cliutil import fail
+
+    if not 1 <= a.hosts <= limits.MAX_WORLD_HOSTS:
+        raise SystemExit(fail("bench_swarm", f"--hosts must be 1..{limits.MAX_WORLD_HOSTS}, got {a.hosts}"))
+    if a.distributor not in DISTRIBUTORS:
+        raise SystemExit(fail("bench_swarm", f"--distributor must be one of {sorted(DISTRIBUTORS)}, got {a.distributor!r}"))
     if a.quick:
         a.agents, a.episode_s, a.grid_cells, a.iterations = QUICK_AGENTS, QUICK_EPISODE_S, QUICK_GRID, 2
     if a.soak:
         if a.agents == [300, 1000, 3000]:
             a.agents = [3000]
         a.iterations = max(1, math.ceil(a.soak_sim_s / a.episode_s))
+    if min(a.agents) < a.hosts:
+        raise SystemExit(fail("bench_swarm", f"--agents: every count must be >= --hosts ({a.hosts}), got {min(a.agents)}"))
     out_path = a.out or ROOT / "benchmarks" / "results" / ("swarm_soak.json" if a.soak else "swarm.json")
     runs = []
     t0 = time.monotonic()
@@ -384,7 +543,7 @@ def main() -> None:
         for n in a.agents:
             bank = str(a.bank) if a.bank else str(Path(tmp) / f"bank{n}")
             r = child(RunSpec(n, a.iterations, a.episode_s, a.grid_cells, a.fire_units, a.hotspots, a.seed, a.hosts, bank,
-                              a.update_max_transitions, a.update_max_seconds), a.soak, a.timeout_s)
+                              a.update_max_transitions, a.update_max_seconds, a.distributor), a.soak, a.timeout_s)
             print(summary_line(r), flush=True)
             runs.append(r)
     scaling = None

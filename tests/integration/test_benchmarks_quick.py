@@ -101,7 +101,33 @@ def test_swarm_benchmark_quick_mode(tmp_path: Path) -> None:
     assert set(r["host_wall_s"]) >= {"round_wait", "train_wait", "decide", "fire_step", "fly_and_spray", "other"}
 
 
-def test_swarm_benchmark_says_what_two_hosts_need() -> None:
-    p = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_swarm.py"), "--hosts", "2"],
+@pytest.mark.timeout(200)
+def test_swarm_benchmark_two_hosts_through_a_router(tmp_path: Path) -> None:
+    """60 agents split over two swarm hosts on one world's fire through a router, 2 short
+    episodes: both hosts' agents planned and trained as one fleet, replicas never diverged,
+    every figure written (and the distributor asked for is the station's)."""
+    out = tmp_path / "swarm2.json"
+    subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_swarm.py"), "--agents", "60", "--hosts", "2",
+                    "--iterations", "2", "--episode-s", "30", "--grid-cells", "100", "--distributor", "exact",
+                    "--timeout-s", "170", "--out", str(out)], check=True, cwd=ROOT, timeout=190, capture_output=True)
+    (r,) = json.loads(out.read_text())["runs"]
+    assert r["agents"] == 60 and r["hosts"] == 2 and r["agents_per_host"] == [30, 30] and r["distributor"] == "exact"
+    assert r["sim_s"] == 60.0 and r["episodes_trained"] == 2 and r["swarm_late_rounds"] == 0
+    assert all(n > 0 for n in r["assignments_received_per_host"])  # both hosts' agents were planned
+    assert r["world"]["hosts"] == ["ha", "hb"] and r["world"]["divergences"] == 0 and r["world"]["gone"] == []
+    assert r["world"]["steps"] == 60 and r["world"]["digest_rounds"] > 0
+    assert r["report_rounds"] > 0 and r["planning_passes"] > 0 and r["passes_per_round"] > 0
+    assert r["sim_s_per_wall_s"] > 0 and r["decision_steps_per_s"] > 0 and r["station_msgs_per_s"]["received"] > 0
+    assert r["host_msgs_per_s"]["put"] > 0 and r["peak_rss_mb"] > 0 and len(r["host_wall_s_per_host"]) == 2
+    for parts in r["host_wall_s_per_host"]:
+        assert set(parts) >= {"round_wait", "train_wait", "decide", "world_send", "world_wait", "fire_step", "other"}
+    shares = [s["share"] for s in r["on_latest_after_training"]]
+    assert len(shares) == 2 and all(s is not None and 0 < s <= 1 for s in shares)
+    for box in ("host/assignment_batches", "host1/assignment_batches"):
+        assert r["inboxes"][box]["received"] > 0 and r["inboxes"][box]["dropped"] == 0
+
+
+def test_swarm_benchmark_refuses_an_unknown_distributor() -> None:
+    p = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_swarm.py"), "--distributor", "nope"],
                        cwd=ROOT, timeout=60, capture_output=True, text=True)
-    assert p.returncode != 0 and "world" in p.stderr
+    assert p.returncode == 2 and "--distributor" in p.stderr and "lsap" in p.stderr
