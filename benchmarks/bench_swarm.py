@@ -1,7 +1,7 @@
 """A whole swarm against a live station, faster than real time: how fast, and where the time goes.
 
     python benchmarks/bench_swarm.py [--quick] [--agents 300 1000 3000] [--hosts 1]
-                                     [--iterations 2] [--episode-s 150] [--grid-cells 1024]
+                                     [--distributor lsap] [--iterations 2] [--episode-s 150] [--grid-cells 1024]
                                      [--out benchmarks/results/swarm.json]
     python benchmarks/bench_swarm.py --soak [--soak-sim-s 3600] [--episode-s 300] [--agents 3000]
 
