@@ -17,9 +17,11 @@ policy decisions/s (agents that flew a policy); messages/s put and received by t
 and the hosts' Zenoh sessions (`TransportCounters`) and logical items/s (reports in,
 assignments out); the station loop's step times (`Station.cycles`: idle and while training,
 p50/p99/max) and the largest `cycle_max_ms` a status carried; planning passes per report round
-and host rounds planned; after each training, the share of active agents (those with an
-activity) that report the latest served version of their line, taken from the status of the
-first plan after it; peak RSS (`ru_maxrss`) and RSS sampled every second; where the host's
+(with several hosts also per host round, `passes_per_host_round`: each host's batch of a round
+may be planned on its own) and host rounds planned; after each training, the share of active
+agents (those with an activity) that report the latest served version of their line, taken from
+the status after the first plan after it (with several hosts: once every host has had its first
+round planned after the training); peak RSS (`ru_maxrss`) and RSS sampled every second; where the host's
 wall time went (waiting for plans, waiting for training, deciding, flying and spraying, the
 fire, the rest); drops and inbox high-water marks.
 
@@ -257,7 +259,10 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
 
     rounds = {"sent": 0}
     latest_share: list[dict] = []
-    after_training = {"pending": False}
+    after_training: dict = {"trained": set(), "planned": set()}
+    """Hosts that have trained and not yet had a round planned since: when the last of them has,
+    every host's agents had one plan after the training, and the status says who flies the latest."""
+    share_lock = threading.Lock()
     per_iteration: list[dict] = []
     acting = {"n": 0}
     timers_of: dict[int, Timers] = {}  # thread ident -> that host's timers (fly_and_spray is module-wide)
@@ -270,13 +275,19 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
         train_round = timers.timed("train_wait", host._train_round)
         mark = {"wall": time.monotonic(), "round_wait": 0.0}
 
-        def counted_round(now_s, result, report_round=report_round, first=(i == 0), sw_t=sw_t) -> None:
+        def counted_round(now_s, result, report_round=report_round, first=(i == 0), sw_t=sw_t, i=i) -> None:
             if first:  # rounds are the fleet's: every host sends each one; count the first host's
                 rounds["sent"] += 1
-                active = fleet_active()  # what this round's reports say they fly
+            active = fleet_active()  # what this round's reports say they fly
             report_round(now_s, result)
-            if first and after_training["pending"]:  # the first plan after a training: who flies the latest version?
-                after_training["pending"] = False
+            with share_lock:
+                if i in after_training["trained"]:
+                    after_training["planned"].add(i)
+                last = len(after_training["planned"]) == len(hosts)
+                if last:
+                    after_training["trained"].clear()
+                    after_training["planned"].clear()
+            if last:  # every host's first plan after a training: who flies the latest version?
                 try:
                     st = _query_status(sw_t, scfg.station_id, now_s, timeout_s=10.0)
                     latest_share.append({"sim_s": now_s, "active": active, "on_latest": st.agents_on_latest_policy,
@@ -285,12 +296,13 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
                     latest_share.append({"sim_s": now_s, "active": active, "on_latest": None, "share": None})
 
         def counted_train(now_s, result, train_round=train_round, timers=timers, mark=mark, host=host,
-                          first=(i == 0)) -> None:
+                          first=(i == 0), i=i) -> None:
             t0 = time.monotonic()
             train_round(now_s, result)
+            with share_lock:
+                after_training["trained"].add(i)
             if not first:
                 return
-            after_training["pending"] = True
             now = time.monotonic()
             rw = timers.seconds.get("round_wait", 0.0)
             per_iteration.append({"wall_s": round(now - mark["wall"], 2), "train_wait_s": round(now - t0, 2),
