@@ -294,6 +294,15 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
                                          "share": round(st.agents_on_latest_policy / active, 4) if active else None})
                 except TimeoutError:
                     latest_share.append({"sim_s": now_s, "active": active, "on_latest": None, "share": None})
+                after_training["next_from"] = now_s
+            elif first and after_training.get("next_from") is not None and now_s > after_training["next_from"]:
+                # one fleet round later: a share below 1 that is a round's lag shows here as 1
+                after_training["next_from"] = None
+                try:
+                    st = _query_status(sw_t, scfg.station_id, now_s, timeout_s=10.0)
+                    latest_share[-1]["share_next_round"] = round(st.agents_on_latest_policy / active, 4) if active else None
+                except TimeoutError:
+                    latest_share[-1]["share_next_round"] = None
 
         def counted_train(now_s, result, train_round=train_round, timers=timers, mark=mark, host=host,
                           first=(i == 0), i=i) -> None:
