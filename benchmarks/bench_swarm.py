@@ -267,6 +267,7 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
     acting = {"n": 0}
     timers_of: dict[int, Timers] = {}  # thread ident -> that host's timers (fly_and_spray is module-wide)
     all_timers: list[Timers] = []
+    marks: list[dict] = []  # per host: wall and round-wait seconds at the end of its last training
     acting_lock = threading.Lock()
     for i, (host, sw_t) in enumerate(hosts):
         timers = Timers()
@@ -339,7 +340,7 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
             host.vehicles.step = timers.timed("fly_and_spray", host.vehicles.step)  # type: ignore[method-assign]
             host.world.send = timers.timed("world_send", host.world.send)  # type: ignore[method-assign]
             host.world._wait_merged = timers.timed("world_wait", host.world._wait_merged)  # type: ignore[method-assign]
-        host.__dict__["_bench_mark"] = mark
+        marks.append(mark)
     fly = swarm_mod.fly_and_spray
     fly_timed = {id(t): t.timed("fly_and_spray", fly) for t in all_timers}
 
@@ -362,8 +363,8 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
     c0 = (st_t.counters.puts, st_t.counters.received,
           sum(t.counters.puts for _, t in hosts), sum(t.counters.received for _, t in hosts))
     sampler.start()
-    for h, _ in hosts:
-        h.__dict__["_bench_mark"]["wall"] = time.monotonic()
+    for mark in marks:
+        mark["wall"] = time.monotonic()
     ru0 = resource.getrusage(resource.RUSAGE_SELF)
     results: list = [None] * len(hosts)
     errors: list = []
