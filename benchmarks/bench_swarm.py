@@ -291,8 +291,11 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
             if last:  # every host's first plan after a training: who flies the latest version?
                 try:
                     st = _query_status(sw_t, scfg.station_id, now_s, timeout_s=10.0)
+                    # the station's latest report per agent: how many are this round's (the rest are a round old)
+                    fresh = sum(1 for r in list(station.fleet.values()) if abs(r.sent_s - now_s) < 1e-6)
                     latest_share.append({"sim_s": now_s, "active": active, "on_latest": st.agents_on_latest_policy,
-                                         "share": round(st.agents_on_latest_policy / active, 4) if active else None})
+                                         "share": round(st.agents_on_latest_policy / active, 4) if active else None,
+                                         "station_reports_of_this_round": fresh})
                 except TimeoutError:
                     latest_share.append({"sim_s": now_s, "active": active, "on_latest": None, "share": None})
                 after_training["next_from"] = now_s
