@@ -61,7 +61,9 @@ def test_ingest_benchmark_quick_mode(tmp_path: Path) -> None:
                    check=True, cwd=ROOT, timeout=180, capture_output=True)
     res = json.loads(out.read_text())
     assert res["agents"] == 300 and res["batch_bytes"] > 300 * 500
-    assert 0 < res["batch_decode_fuse_ms"] <= res["batch_ms"] and res["sign_batch_ms"] > 0
+    # timings are figures, not assertions: only that each was measured (a loaded machine can
+    # make the decode+fuse median exceed the whole-ingest median, measured apart)
+    assert res["batch_decode_fuse_ms"] > 0 and res["batch_ms"] > 0 and res["sign_batch_ms"] > 0
 
 
 @pytest.mark.timeout(300)
