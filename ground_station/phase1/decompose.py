@@ -31,6 +31,7 @@ from shared.errors import ConfigError
 from shared.groups import Group
 from ground_station.phase1.edges import EdgeTracker, hotspot_factor, progression_edges
 from ground_station.phase1.fusion import FireMap
+from ground_station.phase1.hotspot_ids import HotspotTracker
 from ground_station.phase1.terrain import Terrain
 
 if TYPE_CHECKING:
@@ -52,6 +53,7 @@ class AgentInfo:
 
 
 EDGE_MODES = ("contour", "progression")
+HOTSPOT_ID_MODES = ("auto", "tracked", "centroid")
 
 
 @dataclass(frozen=True)
@@ -95,10 +97,24 @@ class DecomposeConfig:
     """progression: c(w) x (1 + this x R), R the value at risk ahead (1 = a settlement at the edge)."""
     medium_danger_factor: float = 1.5
     """progression: segments whose c(w) / V is at least this are candidates for MEDIUM."""
+    hotspot_ids: str = "auto"
+    """How hotspots are named across cycles: "tracked" -- matched to last cycle's by overlap
+    (`hotspot_ids.HotspotTracker`, kept in the caller's `EdgeTracker`), so an id lasts as long as
+    the hotspot and a predicted region keeps its id when it flares; "centroid" -- "h-ROW-COL" of
+    the weighted centroid's cell, afresh every cycle (changes when the centroid crosses a cell);
+    "auto" (default) -- tracked under edges = "progression" or with a forecast, centroid
+    otherwise, so the default contour/threshold path and every result so far stand."""
+    hotspot_track_radius_m: float = 100.0
+    """tracked hotspot ids: a region with no overlap inherits an unclaimed id whose last
+    centroid is this close."""
 
     def __post_init__(self) -> None:
         if self.edges not in EDGE_MODES:
             raise ConfigError(f"edges must be one of {EDGE_MODES}, got {self.edges!r}")
+        if self.hotspot_ids not in HOTSPOT_ID_MODES:
+            raise ConfigError(f"hotspot_ids must be one of {HOTSPOT_ID_MODES}, got {self.hotspot_ids!r}")
+        if not self.hotspot_track_radius_m >= 0:
+            raise ConfigError("hotspot_track_radius_m must be >= 0")
         if self.lookahead_samples < 1 or not self.lookahead_m > 0 or self.track_radius_m < 0:
             raise ConfigError("need lookahead_samples >= 1, lookahead_m > 0, track_radius_m >= 0")
         if min(self.complexity_per_speed_mps, self.value_at_risk_weight, self.medium_danger_factor) < 0 \
@@ -175,11 +191,18 @@ def decompose(
 
     blab, n_comp = ndimage.label(burning, structure=_EIGHT)
     progression = cfg.edges == "progression"
-    if progression and tracker is None:
+    tracked = cfg.hotspot_ids == "tracked" or (cfg.hotspot_ids == "auto" and (progression or forecast is not None))
+    if (progression or tracked) and tracker is None:
         tracker = EdgeTracker()
-    hotspots = _hotspots(firemap, intensity, budget, cfg, n_edge_components=n_comp, terrain=terrain if progression else None)
+    names = tracker.hotspots if tracked and tracker is not None else None
+    if names is not None:
+        names.begin(firemap.shape)
+    hotspots = _hotspots(firemap, intensity, budget, cfg, n_edge_components=n_comp, terrain=terrain if progression else None,
+                         names=names)
     if forecast is not None:
-        hotspots += _predicted_hotspots(firemap, intensity, forecast, budget, cfg, n_comp, terrain if progression else None)
+        hotspots += _predicted_hotspots(firemap, intensity, forecast, budget, cfg, n_comp, terrain if progression else None, names)
+    if names is not None:
+        names.commit()
     edges = _edges(firemap, intensity, burning, blab, n_comp, wind, budget, cfg, tracker if progression else None, terrain, now_s)
     log.debug("decomposed: %d hotspots, %d edge segments, %d agents", len(hotspots), len(edges), len(agents))
     return hotspots + edges
@@ -187,7 +210,8 @@ def decompose(
 
 # ---------------------------------------------------------------------------- hotspots
 def _predicted_hotspots(firemap: FireMap, intensity: np.ndarray, forecast: "Forecast", budget: _Budget,
-                        cfg: DecomposeConfig, n_edge_components: int, terrain: Terrain | None) -> list[Activity]:
+                        cfg: DecomposeConfig, n_edge_components: int, terrain: Terrain | None,
+                        names: HotspotTracker | None = None) -> list[Activity]:
     """Hotspot activities for the forecast's hotspot regions that are not hotspots yet."""
     if forecast.prob.shape != firemap.shape:
         log.warning("forecast of shape %s for a map of %s: ignored", forecast.prob.shape, firemap.shape)
@@ -201,13 +225,15 @@ def _predicted_hotspots(firemap: FireMap, intensity: np.ndarray, forecast: "Fore
     old[0] = True
     new = ~old[lab]
     return _hotspots(firemap, np.where(new, np.maximum(forecast.intensity, np.float32(cfg.hotspot_threshold)), np.float32(0.0)),
-                     budget, cfg, n_edge_components, terrain, hot=new, predicted=True)
+                     budget, cfg, n_edge_components, terrain, hot=new, predicted=True, names=names)
 
 
 def _hotspots(firemap: FireMap, intensity: np.ndarray, budget: _Budget, cfg: DecomposeConfig, n_edge_components: int,
-              terrain: Terrain | None = None, hot: np.ndarray | None = None, predicted: bool = False) -> list[Activity]:
+              terrain: Terrain | None = None, hot: np.ndarray | None = None, predicted: bool = False,
+              names: HotspotTracker | None = None) -> list[Activity]:
     """Hotspot activities for the blobs of `hot` (default: the map at or above the threshold),
-    weighted by `intensity`; `predicted` ones (from a forecast) get ids "p-..." (Activity.predicted)."""
+    weighted by `intensity`; `predicted` ones (from a forecast) get ids "p-..." (Activity.predicted).
+    With `names` (tracked hotspot ids) the ids are the tracker's, else the centroid cell's."""
     if hot is None:
         hot = intensity >= np.float32(cfg.hotspot_threshold)
     lab, n = ndimage.label(hot, structure=_EIGHT)
@@ -227,6 +253,10 @@ def _hotspots(firemap: FireMap, intensity: np.ndarray, budget: _Budget, cfg: Dec
     keep = np.flatnonzero(cells >= cfg.min_hotspot_cells)  # component index (label - 1)
     if keep.size == 0:
         return []
+    # Every region big enough is named before the fleet budget cuts: one left unstaffed this
+    # cycle keeps its id for the next.
+    tracked_ids = names.name(lab, cells >= cfg.min_hotspot_cells, r_mean, c_mean, predicted,
+                             cfg.hotspot_track_radius_m / firemap.cell_m) if names is not None else None
     r_cell = np.rint(r_mean).astype(np.int64)
     c_cell = np.rint(c_mean).astype(np.int64)
     # Most complex first: with fewer agents than hotspots, the most complex are kept.
@@ -269,12 +299,15 @@ def _hotspots(firemap: FireMap, intensity: np.ndarray, budget: _Budget, cfg: Dec
         members = member_order[starts[comp] : starts[comp + 1]]
         east, north = firemap.cell_centre(rows[members], cols[members])
         ce, cn = firemap.cell_centre(r_mean[comp], c_mean[comp])
-        hid = f"{PREDICTED_PREFIX if predicted else 'h-'}{r_cell[comp]}-{c_cell[comp]}"
-        if hid in seen_ids:  # two blobs with centroids in one cell (a ring around a spot)
-            seen_ids[hid] += 1
-            hid = f"{hid}-{seen_ids[hid]}"
+        if tracked_ids is not None:
+            hid = tracked_ids[comp]  # unique by construction
         else:
-            seen_ids[hid] = 0
+            hid = f"{PREDICTED_PREFIX if predicted else 'h-'}{r_cell[comp]}-{c_cell[comp]}"
+            if hid in seen_ids:  # two blobs with centroids in one cell (a ring around a spot)
+                seen_ids[hid] += 1
+                hid = f"{hid}-{seen_ids[hid]}"
+            else:
+                seen_ids[hid] = 0
         out.append(
             Activity(
                 id=hid,
@@ -438,4 +471,4 @@ def _edges(
     return out
 
 
-__all__ = ["EDGE_MODES", "AgentInfo", "DecomposeConfig", "decompose"]
+__all__ = ["EDGE_MODES", "HOTSPOT_ID_MODES", "AgentInfo", "DecomposeConfig", "decompose"]

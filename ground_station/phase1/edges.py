@@ -53,6 +53,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ground_station.phase1.fusion import FireMap
+from ground_station.phase1.hotspot_ids import HotspotTracker
 from ground_station.phase1.terrain import Terrain
 from shared.activities import Activity, ActivityType
 from shared.groups import Group
@@ -105,7 +106,8 @@ class _Fire:
 
 
 class EdgeTracker:
-    """The memory edge progression needs between planning cycles (one per station / world)."""
+    """The memory phase 1 needs between planning cycles (one per station / world): the tracked
+    fires and edge segments, and the hotspot ids (`hotspots`)."""
 
     def __init__(self) -> None:
         self.fires: dict[int, _Fire] = {}
@@ -113,6 +115,8 @@ class EdgeTracker:
         """The last cycle's segments by activity id."""
         self._label: np.ndarray | None = None  # tracked fire id + 1 of every burning cell last cycle
         self._next_fire = 0
+        self.hotspots = HotspotTracker()
+        """Hotspot ids across cycles (decompose's tracked `hotspot_ids`)."""
 
     def reset(self) -> None:
         self.__init__()
