@@ -11,7 +11,7 @@ from pathlib import Path
 import msgspec
 
 from ground_station.phase1.assign import DISTRIBUTORS
-from ground_station.phase1.decompose import EDGE_MODES
+from ground_station.phase1.decompose import EDGE_MODES, DecomposeConfig, decompose_config_from
 from ground_station.phase1.planner import HOTSPOT_MODES
 from shared.errors import ConfigError, ContractError
 from shared.ids import check_id
@@ -126,6 +126,12 @@ class StationConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     """How phase 1 finds hotspots (phase1.planner.HOTSPOT_MODES): "threshold" (blobs of the current
     map; the default every published result used) or "forecast" (also the regions the forecaster in
     `forecaster_dir` predicts will be hotspots within its horizon: activities before they flare)."""
+    decompose: dict[str, float | int | str | None] = msgspec.field(default_factory=dict)
+    """`[decompose]`: phase 1's decomposition knobs, any field of `phase1.decompose.DecomposeConfig`
+    but `edges` (set above): what needs a MEDIUM drone (`heavy_hotspot_complexity`,
+    `medium_danger_mps`, `medium_danger_factor`), r(w) of a hotspot (`cells_per_agent`,
+    `max_agents_per_hotspot`), thresholds, `hotspot_ids`. Documented in docs/phase1.md; empty:
+    the defaults every published result used."""
     forecaster_dir: str = ""
     """Forecaster release directory (`firefleet ground train-forecaster --out`), needed by
     hotspots = "forecast"; its newest valid version is loaded at start (ONNX Runtime, no torch)."""
@@ -221,6 +227,11 @@ class StationConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     """`[live]`: the same channels on a Foxglove WebSocket server (`firefleet ground --live`); off by default."""
 
 
+def decompose_config(cfg: StationConfig, src: str = "station config") -> DecomposeConfig:
+    """The station's phase-1 decomposition config: `edges` and the `[decompose]` table."""
+    return decompose_config_from(cfg.decompose, f"{src}: [decompose]", edges=cfg.edges)
+
+
 def load_station_config(path: Path | None, overrides: dict | None = None) -> StationConfig:
     raw: dict = {}
     if path is not None:
@@ -250,6 +261,7 @@ def load_station_config(path: Path | None, overrides: dict | None = None) -> Sta
     if cfg.hotspots not in HOTSPOT_MODES:
         raise ConfigError(f"station config {path or '(defaults)'}: `hotspots` must be one of {list(HOTSPOT_MODES)}, "
                           f"got {cfg.hotspots!r}")
+    decompose_config(cfg, f"station config {path or '(defaults)'}")  # checked now, built again by the station
     if cfg.hotspots == "forecast" and not cfg.forecaster_dir:
         raise ConfigError(f"station config {path or '(defaults)'}: hotspots = \"forecast\" needs `forecaster_dir`")
     if cfg.distributor not in DISTRIBUTORS:

@@ -70,13 +70,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 
-from ground_station.config import StationConfig
+from ground_station.config import StationConfig, decompose_config
 from ground_station.detector.releases import DetectorRelease, DetectorReleases
 from ground_station.episode_ledger import EpisodeLedger
 from ground_station.phase1.assign import make_distributor
 from ground_station.ingest import ReportIngest
 from ground_station.presence import HostPresence
-from ground_station.phase1.decompose import DecomposeConfig
 from ground_station.phase1.edges import EdgeTracker
 from ground_station.phase1.terrain import Terrain
 from ground_station.phase1.fusion import FireMap
@@ -228,7 +227,7 @@ class Station:
         n_cells = int(round(cfg.map_size_m / cfg.map_cell_m))
         self.firemap = FireMap(cfg.map_origin_east_m, cfg.map_origin_north_m, cfg.map_cell_m, (n_cells, n_cells))
         self.distributor = make_distributor(cfg.distributor)
-        self.decompose_cfg = DecomposeConfig(edges=cfg.edges)
+        self.decompose_cfg = decompose_config(cfg)
         self.edge_tracker = EdgeTracker()
         """The last round's edge segments (edges = "progression": ids and advance carry over)."""
         self.terrain: Terrain | None = None

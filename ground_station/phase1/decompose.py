@@ -18,10 +18,11 @@ builds one `Activity` per result, which is inherent.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Sequence
+from typing import TYPE_CHECKING, Mapping, Sequence
 
 import numpy as np
 from scipy import ndimage
@@ -129,6 +130,39 @@ class DecomposeConfig:
             raise ConfigError("max_edge_segments must be >= 0")
         if self.danger_per_mps < 0 or self.heavy_hotspot_complexity < 0:
             raise ConfigError("danger_per_mps and heavy_hotspot_complexity must be >= 0")
+
+
+def decompose_config_from(table: Mapping[str, object], src: str = "decompose", **fixed) -> DecomposeConfig:
+    """A `DecomposeConfig` from a config file's table (the station's `[decompose]`): unknown
+    keys, keys set elsewhere (`fixed`, e.g. edges from the top level) and wrong types are a
+    ConfigError that names the key."""
+    fields = {f.name: f for f in dataclasses.fields(DecomposeConfig)}
+    out: dict[str, object] = dict(fixed)
+    for key, value in table.items():
+        if key not in fields or key in fixed:
+            where = "is set at the top level" if key in fixed else f"is not one of {sorted(set(fields) - set(fixed))}"
+            raise ConfigError(f"{src}: `{key}` {where}")
+        default = fields[key].default
+        if isinstance(value, bool) or (value is None and default is not None):
+            ok = False
+        elif isinstance(default, float) or default is None:
+            ok = value is None or isinstance(value, (int, float))
+            value = None if value is None else float(value)
+        elif isinstance(default, int):
+            ok = isinstance(value, int)
+        else:
+            ok = isinstance(value, type(default))
+        if not ok:
+            raise ConfigError(f"{src}: `{key}` must be like {default!r}, got {value!r}")
+        out[key] = value
+    if "max_edge_segments" in out and out["max_edge_segments"] is not None:
+        if float(out["max_edge_segments"]) != int(out["max_edge_segments"]):  # type: ignore[arg-type]
+            raise ConfigError(f"{src}: `max_edge_segments` must be a whole number")
+        out["max_edge_segments"] = int(out["max_edge_segments"])  # type: ignore[arg-type]
+    try:
+        return DecomposeConfig(**out)  # type: ignore[arg-type]
+    except ConfigError as e:
+        raise ConfigError(f"{src}: {e}") from None
 
 
 def _subsample(n: int, cap: int) -> np.ndarray:
@@ -471,4 +505,4 @@ def _edges(
     return out
 
 
-__all__ = ["EDGE_MODES", "HOTSPOT_ID_MODES", "AgentInfo", "DecomposeConfig", "decompose"]
+__all__ = ["EDGE_MODES", "HOTSPOT_ID_MODES", "AgentInfo", "DecomposeConfig", "decompose", "decompose_config_from"]

@@ -168,3 +168,27 @@ def test_groups_below_the_fleet_are_named_before_the_budget_cut():
     assert [a.id for a in acts if a.type == ActivityType.FIGHT_HOTSPOT] == ["h-0"]
     both = hotspots(img, tracker)
     assert sorted(both.values()) == ["h-0", "h-1"]
+
+
+# ---------------------------------------------------------------------------- configuration
+def test_the_station_config_sets_required_capability_and_r_w(tmp_path):
+    from ground_station.config import decompose_config, load_station_config
+
+    p = tmp_path / "station.toml"
+    p.write_text('edges = "progression"\n[decompose]\ncells_per_agent = 4\nmax_agents_per_hotspot = 3\n'
+                 'heavy_hotspot_complexity = 0\nmedium_danger_factor = 2\nhotspot_ids = "tracked"\n')
+    dc = decompose_config(load_station_config(p))
+    assert (dc.edges, dc.cells_per_agent, dc.max_agents_per_hotspot, dc.hotspot_ids) == ("progression", 4, 3, "tracked")
+    assert dc.heavy_hotspot_complexity == 0.0 and dc.medium_danger_factor == 2.0
+    img = base_fire()
+    img[30:36, 50:56] = 0.9  # 36 cells: r(w) = ceil(36 / 4) = 9, clamped to 3; heavy at any volume
+    acts = decompose(firemap_from(img), fleet(40), (0.0, 0.0), 0.0, dc)
+    (h,) = [a for a in acts if a.type == ActivityType.FIGHT_HOTSPOT]
+    assert h.required_agents == 3 and h.min_group == Group.MEDIUM
+    assert decompose_config(load_station_config(None)) == DecomposeConfig()
+    for bad, word in (('[decompose]\nedges = "contour"\n', "top level"), ('[decompose]\ncells_per_agnt = 4\n', "cells_per_agnt"),
+                      ('[decompose]\ncells_per_agent = "4"\n', "cells_per_agent"), ('[decompose]\ncells_per_agent = 0\n', ">= 1"),
+                      ('[decompose]\nhotspot_ids = "x"\n', "hotspot_ids")):
+        p.write_text(bad)
+        with pytest.raises(ConfigError, match=word):
+            load_station_config(p)
