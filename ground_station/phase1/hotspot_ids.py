@@ -39,7 +39,6 @@ class HotspotTracker:
         self._ids: dict[int, str] = {}  # tracked number -> its id, last cycle
         self._centroid: dict[int, tuple[float, float]] = {}  # (row, col), last cycle
         self._next = 0
-        self._begin_shape: tuple[int, int] | None = None
         self._new_label: np.ndarray | None = None
         self._new_ids: dict[int, str] = {}
         self._new_centroid: dict[int, tuple[float, float]] = {}

@@ -156,7 +156,7 @@ def test_progression_tracks_hotspot_ids_and_config_is_checked():
         DecomposeConfig(hotspot_track_radius_m=-1.0)
 
 
-def test_groups_below_the_fleet_are_named_before_the_budget_cut():
+def test_a_hotspot_left_unstaffed_keeps_its_id():
     """A hotspot the fleet cannot staff this cycle keeps its id for when it can."""
     tracker = EdgeTracker()
     img = base_fire()
