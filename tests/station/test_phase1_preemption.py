@@ -75,3 +75,35 @@ def test_a_segment_turned_dangerous_gets_a_more_capable_drone(name, edges):
     # the other segments stay where they were: reassignment is deliberate, not churn
     kept = sum(1 for a, ws in second.items() if a not in was and a != "m0" and ws and ws[0].id == previous.get(a))
     assert kept >= 4
+
+
+@pytest.mark.parametrize("name", sorted(DISTRIBUTORS))
+def test_a_hotspot_grown_heavy_keeps_its_id_and_gets_a_more_capable_drone(name):
+    """The same for a hotspot: it flares past `heavy_hotspot_complexity`, its tracked id stays."""
+    cfg = DecomposeConfig(edges="progression")
+    tracker, dist = EdgeTracker(), make_distributor(name)
+
+    def fire(peak: float, half: int) -> FireMap:
+        yy, xx = np.mgrid[0:96, 0:96]
+        img = np.where(np.hypot(yy - 48, xx - 48) <= 20, 0.4, 0.0)
+        img[48 - half : 49 + half, 58 - half : 59 + half] = peak  # east of the centre
+        fm = FireMap(0.0, 0.0, CELL, img.shape)
+        fm.ingest(FirePatch(0.0, 0.0, CELL, pack_array((img * 255).astype(np.uint8))), 0.0)
+        return fm
+
+    agents = [AgentInfo("s0", Group.SMALL, 58 * CELL + CELL / 2, 48 * CELL + CELL / 2)] + fleet()[1:]  # s0 over the spot
+    light = decompose(fire(1.0, 1), agents, (0.0, 0.0), 0.0, cfg, tracker)  # 9 cells: 0.36 ha-intensity, light
+    (h1,) = [w for w in light if w.type == ActivityType.FIGHT_HOTSPOT]
+    assert h1.min_group == Group.SMALL
+    first = dist.assign(light, agents, previous={})
+    previous = {a: ws[0].id for a, ws in first.items() if ws}
+    was = [a for a, w in previous.items() if w == h1.id]
+    assert was and all(a.startswith("s") for a in was)
+    pos = {w.id: (w.target_east_m, w.target_north_m) for w in light}
+    flown = [AgentInfo(a.agent_id, a.group, *pos[previous[a.agent_id]]) for a in agents]
+    heavy = decompose(fire(0.95, 2), flown, (0.0, 0.0), 60.0, cfg, tracker)  # 25 cells: 0.95
+    (h2,) = [w for w in heavy if w.type == ActivityType.FIGHT_HOTSPOT]
+    assert h2.id == h1.id and h2.min_group == Group.MEDIUM
+    second = dist.assign(heavy, flown, previous=previous)
+    assert check_assignment(heavy, flown, second, 1).total == 0
+    assert [a for a, ws in second.items() if any(w.id == h2.id for w in ws)] == ["m0"]
