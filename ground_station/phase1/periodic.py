@@ -27,6 +27,17 @@ a round to be complete:
   swarm gets exactly one plan per round. Members a host round was released without are
   `lagging`: its later rounds do not wait for them until they report again. An agent that is
   its own host (a drone) is never held: its report is the whole of its round.
+- **Lockstep hosts share a plan.** Several swarm hosts stepped by one world (docs/multi-host.md)
+  send the same `sent_s` per world round, each finishing at a slightly different wall time. A
+  host's whole round at T is also held while a peer has not reached T: a peer is another host
+  of several live agents (`members`; a host without a token has none), not waited out, whose
+  newest round is the one just before T at this host's cadence (T minus the gap between this
+  host's last two rounds, within a quarter of it). So every host of a world round goes into
+  one plan. The bound is the same `hold_s` since the round's first report; a peer that misses
+  it is counted (`rounds_released_without_peers`), its round goes into the next plan as news,
+  and it is not waited for again until it sends a round no plan has had yet. Hosts on
+  unrelated clocks, one host, or drones never match the cadence test, so nothing is held for
+  them (and `firefleet.world.World`, which has no `members`, holds nothing).
 - **Late reports.** A report of a host round that an earlier plan already held (some of the
   round's reports were in it) is late: it goes into the next plan, like any news, and is
   counted (`late_reports`). Nothing is ever planned twice for the same news.
@@ -76,6 +87,8 @@ class PlannerCounters:
     """Times a host's incomplete round was kept out of a plan."""
     rounds_released_incomplete: int = 0
     """Host rounds released after `hold_s` without some members."""
+    rounds_released_without_peers: int = 0
+    """Host rounds released after `hold_s` while a lockstep peer host had not sent the same round."""
     stale_last_plan: int = 0
     """Agents left out of the last plan as stale."""
 
@@ -124,6 +137,10 @@ class PeriodicPlanner:
         self._pending: dict[str, _Pending] = {}
         """Host -> its reports not yet released."""
         self._planned_rounds: dict[str, deque[float]] = {}
+        self._waited_out: set[str] = set()
+        """Peer hosts a round was released without: not waited for until they lead again."""
+        self._newest_host_round = -math.inf
+        """The newest round of a host of several agents that reached a plan."""
         self._next_s: float | None = None
 
     # -- in ------------------------------------------------------------------------------
@@ -137,6 +154,8 @@ class PeriodicPlanner:
         self._arrived_s[aid] = now_s
         self._host[aid] = host
         self.lagging.discard(aid)
+        if rep.sent_s > self._newest_host_round + _EPS:
+            self._waited_out.discard(host)  # it sends a round no plan has had: in step again
         if rep.sent_s in self._planned_rounds.get(host, ()):
             self.counters.late_reports += 1
         p = self._pending.get(host)
@@ -201,19 +220,27 @@ class PeriodicPlanner:
     def _release(self, now_s: float) -> int:
         """Move the pending reports of every host whose round may go into the plan; returns how many."""
         n = 0
+        missing_of = {host: self._missing(host) for host in self._pending}
         for host in sorted(self._pending):
             p = self._pending[host]
-            waited = self._waited_members(host)
-            # a member has the round if its latest report is of it (pending or already planned)
-            missing = {a for a in waited if a not in self.latest or self.latest[a].sent_s < p.round_s}
-            if missing and now_s - p.since_s < self.cfg.hold_s - _EPS:
+            missing = missing_of[host]
+            held_out = now_s - p.since_s >= self.cfg.hold_s - _EPS
+            if missing and not held_out:
+                self.counters.rounds_held += 1
+                continue
+            peers = set() if missing else self._peers_behind(host, p.round_s, missing_of)
+            if peers and not held_out:
                 self.counters.rounds_held += 1
                 continue
             if missing:
                 self.counters.rounds_released_incomplete += 1
                 self.lagging |= missing
+            if peers:
+                self.counters.rounds_released_without_peers += 1
+                self._waited_out |= peers
             del self._pending[host]
             rounds = self._planned_rounds.setdefault(host, deque(maxlen=_ROUNDS_REMEMBERED))
+            several = self._speaks_for_several(host)
             for aid in sorted(p.agents):
                 rep = self.latest[aid]
                 self._released[aid] = rep
@@ -221,8 +248,47 @@ class PeriodicPlanner:
                 if rep.sent_s not in rounds:
                     rounds.append(rep.sent_s)
                     self.counters.rounds_planned += 1
+                if several:
+                    self._newest_host_round = max(self._newest_host_round, rep.sent_s)
                 n += 1
         return n
+
+    def _missing(self, host: str) -> set[str]:
+        """The members `host`'s pending round still waits for."""
+        p = self._pending[host]
+        # a member has the round if its latest report is of it (pending or already planned)
+        return {a for a in self._waited_members(host) if a not in self.latest or self.latest[a].sent_s < p.round_s}
+
+    def _peers_behind(self, host: str, t: float, missing_of: dict[str, set[str]]) -> set[str]:
+        """Lockstep peer hosts that have not yet sent `host`'s round `t` whole (see the module doc)."""
+        if not self._waited_members(host):
+            return set()  # a drone, or holding is off: never held for peers
+        before = [r for r in self._planned_rounds.get(host, ()) if r < t - _EPS]
+        if not before:
+            return set()  # no cadence yet
+        cadence = t - max(before)
+        behind: set[str] = set()
+        for peer in set(self._host.values()) - {host} - self._waited_out:
+            if not self._speaks_for_several(peer):
+                continue  # a drone, gone (no token), or its agents expired
+            q = self._pending.get(peer)
+            if q is not None and q.round_s >= t - _EPS:
+                if missing_of.get(peer):
+                    behind.add(peer)  # it is sending t: wait for it to be whole
+                continue
+            planned = self._planned_rounds.get(peer, ())
+            newest = max(planned, default=-math.inf)
+            if newest >= t - _EPS:
+                continue  # already planned t (or later)
+            if q is not None:
+                newest = max(newest, q.round_s)
+            if abs((t - newest) - cadence) <= 0.25 * cadence + _EPS:
+                behind.add(peer)
+        return behind
+
+    def _speaks_for_several(self, host: str) -> bool:
+        """A live host of several agents (a swarm host), as `members` knows it."""
+        return self.members is not None and len(self.members(host)) > 1
 
     def _waited_members(self, host: str) -> set[str]:
         """The members of `host` whose report its round waits for (none if it is one agent)."""

@@ -111,6 +111,83 @@ def test_a_hosts_round_is_held_until_whole_and_a_missing_member_delays_it_once()
     assert p.counters.planning_passes == 3 and p.counters.rounds_planned == 3
 
 
+def _two_hosts(hold_s: float = 3.0) -> tuple[PeriodicPlanner, dict[str, set[str]]]:
+    members = {h: {f"{h}-0", f"{h}-1"} for h in ("ha", "hb")}
+    p = PeriodicPlanner(PeriodicConfig(period_s=0.1, hold_s=hold_s), members=lambda h: members.get(h, set()))
+    return p, members
+
+
+def _host_round(p: PeriodicPlanner, host: str, t: float, now_s: float) -> None:
+    for i in range(2):
+        p.offer(_report(f"{host}-{i}", t, host), host, now_s)
+
+
+def _lockstep_start(p: PeriodicPlanner) -> None:
+    """Rounds 0 and 15 of both hosts, each planned (the first rounds give the hosts their cadence)."""
+    for t, now in ((0.0, 0.0), (15.0, 1.0)):
+        _host_round(p, "ha", t, now)
+        _host_round(p, "hb", t, now)
+        assert p.take(now) is not None
+
+
+def test_two_lockstep_hosts_at_the_same_round_arriving_apart_get_one_plan() -> None:
+    p, _ = _two_hosts()
+    _lockstep_start(p)
+    passes = p.counters.planning_passes
+    _host_round(p, "ha", 30.0, 2.0)  # ha's round 30 is whole; hb, in step at 15, has not sent 30
+    assert p.take(2.0) is None and p.take(2.5) is None and p.counters.rounds_held == 2
+    _host_round(p, "hb", 30.0, 2.6)  # 0.6 s later on the planning clock
+    plan = p.take(2.6)
+    assert plan is not None and {r.sent_s for r in plan.reports.values()} == {30.0} and len(plan.reports) == 4
+    assert plan.new_agents == 4 and p.counters.planning_passes == passes + 1
+    assert p.counters.rounds_planned == 6 and p.counters.rounds_released_without_peers == 0
+
+
+def test_a_host_lagging_beyond_the_bound_is_planned_next_and_not_waited_for_until_in_step() -> None:
+    p, _ = _two_hosts()
+    _lockstep_start(p)
+    _host_round(p, "ha", 30.0, 2.0)
+    assert p.take(4.9) is None  # held at most hold_s since its round's first report
+    plan = p.take(5.0)
+    assert plan is not None and plan.reports["hb-0"].sent_s == 15.0 and plan.reports["ha-0"].sent_s == 30.0
+    assert p.counters.rounds_released_without_peers == 1
+    _host_round(p, "hb", 30.0, 5.5)  # hb's round 30, late: the next plan has it
+    plan = p.take(5.5)
+    assert plan is not None and plan.new_agents == 2 and plan.reports["hb-0"].sent_s == 30.0
+    # hb was waited out: ha's next round goes at once, not after another hold
+    _host_round(p, "ha", 45.0, 6.0)
+    assert p.take(6.0) is not None
+    # hb sends round 60 before ha (a round no plan has had: in step again); its whole round
+    # waits for ha, in step at 45, and both go into one plan
+    _host_round(p, "hb", 45.0, 6.5)
+    assert p.take(6.5) is not None
+    _host_round(p, "hb", 60.0, 7.0)
+    assert p.take(7.0) is None
+    _host_round(p, "ha", 60.0, 7.2)
+    plan = p.take(7.2)
+    assert plan is not None and {r.sent_s for r in plan.reports.values()} == {60.0}
+    assert p.counters.rounds_released_without_peers == 1
+
+
+def test_a_host_that_stopped_holds_no_one_and_unrelated_clocks_or_drones_are_never_held() -> None:
+    p, members = _two_hosts()
+    _lockstep_start(p)
+    members.pop("hb")  # its liveliness token went (the station's members() is empty for it)
+    _host_round(p, "ha", 30.0, 2.0)
+    assert p.take(2.0) is not None and p.counters.rounds_held == 0
+    # a drone (its own host) beside the swarm host is never held, and holds no one
+    p.offer(_report("d1", 1000.0, "d1"), "d1", 2.1)
+    _host_round(p, "ha", 45.0, 2.2)
+    plan = p.take(2.2)
+    assert plan is not None and "d1" in plan.reports and plan.reports["ha-0"].sent_s == 45.0
+    # a second swarm host on its own clock (not in step: its newest round is nowhere near 60)
+    members["hc"] = {"hc-0", "hc-1"}
+    _host_round(p, "hc", 5000.0, 2.3)
+    assert p.take(2.3) is not None
+    _host_round(p, "ha", 60.0, 2.4)
+    assert p.take(2.4) is not None and p.counters.rounds_held == 0
+
+
 def test_simulated_time_on_the_report_period_plans_every_round_at_its_tick() -> None:
     """What `firefleet.world.World` does: reports at t = 0, 15, 30 (its simulated clock), one
     plan at each, at once."""
