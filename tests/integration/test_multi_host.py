@@ -250,6 +250,16 @@ def test_a_station_a_world_and_two_swarm_hosts_fly_over_one_fire(net: _Net, seed
 
     station = Station(StationConfig(bank_dir=str(seeded_bank), map_size_m=SCENARIO.grid_cells * SCENARIO.cell_m,
                                     map_cell_m=SCENARIO.cell_m, plan_period_s=0.1, seed=1), net.client(), WallClock())
+    plan_rounds: list[float] = []  # each plan's newest report time: its world round
+    take = station.planner.take
+
+    def spy(now_s: float):
+        inp = take(now_s)
+        if inp is not None:
+            plan_rounds.append(inp.round_s)
+        return inp
+
+    station.planner.take = spy  # type: ignore[method-assign]
     stop = threading.Event()
     st_thread = threading.Thread(target=station.run, args=(stop,), name="station", daemon=True)
     st_thread.start()
@@ -295,6 +305,12 @@ def test_a_station_a_world_and_two_swarm_hosts_fly_over_one_fire(net: _Net, seed
     for r in (res_a, res_b):
         assert r.assignments_received > 0 and r.late_trainings == 0 and r.sim_seconds == 30.0
     assert station.stats.episodes_trained == [host_a.episodes[0]] and host_a.episodes == host_b.episodes
+    # both hosts' rounds at one world time go into one plan (issue 10 item 3): after the first
+    # (the hosts have no cadence yet, so nothing is held for a peer) one plan per world round
+    c = station.planner.counters
+    world_rounds = sorted(set(plan_rounds))
+    assert c.rounds_planned == 2 * len(world_rounds) and c.planning_passes <= len(world_rounds) + 1
+    assert all(plan_rounds.count(t) == 1 for t in world_rounds[1:]), plan_rounds
 
 
 def _cli(args: list[str], timeout: float = 60.0):
