@@ -150,7 +150,10 @@ class StationConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     round_timeout_s: float = 3.0
     """A host speaking for several agents (a swarm host) reports them with one time; while only
     part of such a round has arrived, its new reports are held out of the plans, at most this
-    many seconds of the planning clock, so the round is planned whole. A drone is never held."""
+    many seconds of the planning clock, so the round is planned whole. The same bound holds a
+    whole round at T while a live lockstep peer host (in step at the round before T, same
+    cadence: hosts of one `firefleet sim world`) has not sent T, so a world round is one plan.
+    A drone is never held, and a host without a token holds no one."""
     episode_timeout_s: float = 30.0
     """Wall seconds to wait for missing trajectory uploads before training with what came."""
     status_period_s: float = 0.5

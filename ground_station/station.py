@@ -6,8 +6,8 @@ One loop, one thread owns all state; Zenoh threads only queue payloads into inbo
   clock (injected; monotonic wall time by default) that brought news, one plan from the
   latest report of every agent (stale ones, older than `report_fresh_s`, left out), sent to
   every agent planned (`phase1.periodic`: nothing waits for a "round" to be complete; a swarm
-  host's round stays whole, held at most `round_timeout_s`; a late report goes into the next
-  plan). Each assignment answers its agent's report (`Assignment.round_s` = that report's
+  host's round stays whole, held at most `round_timeout_s`, and so does a world round of
+  several lockstep swarm hosts; a late report goes into the next plan). Each assignment answers its agent's report (`Assignment.round_s` = that report's
   `sent_s`, the agent's own clock).
 - Every episode's trajectory uploads are merged per (group, activity) and the policy is
   updated with PPO, exported to ONNX, stored in the bank and announced (phase 2). The
