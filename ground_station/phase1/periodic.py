@@ -35,7 +35,7 @@ a round to be complete:
   host's last two rounds, within a quarter of it). So every host of a world round goes into
   one plan. The bound is the same `hold_s` since the round's first report; a peer that misses
   it is counted (`rounds_released_without_peers`), its round goes into the next plan as news,
-  and it is not waited for again until it sends a round no plan has had yet. Hosts on
+  and it is not waited for again until one of its rounds is planned before or with its peers'. Hosts on
   unrelated clocks, one host, or drones never match the cadence test, so nothing is held for
   them (and `firefleet.world.World`, which has no `members`, holds nothing).
 - **Late reports.** A report of a host round that an earlier plan already held (some of the
@@ -137,10 +137,11 @@ class PeriodicPlanner:
         self._pending: dict[str, _Pending] = {}
         """Host -> its reports not yet released."""
         self._planned_rounds: dict[str, deque[float]] = {}
+        self._last_round: dict[str, float] = {}
+        """Host -> the round it last released (its newest `sent_s` then: the order, not the
+        largest, as an episode's clock may start again at 0)."""
         self._waited_out: set[str] = set()
         """Peer hosts a round was released without: not waited for until they lead again."""
-        self._newest_host_round = -math.inf
-        """The newest round of a host of several agents that reached a plan."""
         self._next_s: float | None = None
 
     # -- in ------------------------------------------------------------------------------
@@ -154,8 +155,6 @@ class PeriodicPlanner:
         self._arrived_s[aid] = now_s
         self._host[aid] = host
         self.lagging.discard(aid)
-        if rep.sent_s > self._newest_host_round + _EPS:
-            self._waited_out.discard(host)  # it sends a round no plan has had: in step again
         if rep.sent_s in self._planned_rounds.get(host, ()):
             self.counters.late_reports += 1
         p = self._pending.get(host)
@@ -221,6 +220,7 @@ class PeriodicPlanner:
         """Move the pending reports of every host whose round may go into the plan; returns how many."""
         n = 0
         missing_of = {host: self._missing(host) for host in self._pending}
+        last_before = dict(self._last_round)
         for host in sorted(self._pending):
             p = self._pending[host]
             missing = missing_of[host]
@@ -238,9 +238,13 @@ class PeriodicPlanner:
             if peers:
                 self.counters.rounds_released_without_peers += 1
                 self._waited_out |= peers
+            if host in self._waited_out and not any(
+                    h != host and abs(r - p.round_s) <= _EPS and self._speaks_for_several(h)
+                    for h, r in last_before.items()):
+                self._waited_out.discard(host)  # no earlier plan had its round: in step again
             del self._pending[host]
+            self._last_round[host] = p.round_s
             rounds = self._planned_rounds.setdefault(host, deque(maxlen=_ROUNDS_REMEMBERED))
-            several = self._speaks_for_several(host)
             for aid in sorted(p.agents):
                 rep = self.latest[aid]
                 self._released[aid] = rep
@@ -248,8 +252,6 @@ class PeriodicPlanner:
                 if rep.sent_s not in rounds:
                     rounds.append(rep.sent_s)
                     self.counters.rounds_planned += 1
-                if several:
-                    self._newest_host_round = max(self._newest_host_round, rep.sent_s)
                 n += 1
         return n
 
@@ -261,12 +263,12 @@ class PeriodicPlanner:
 
     def _peers_behind(self, host: str, t: float, missing_of: dict[str, set[str]]) -> set[str]:
         """Lockstep peer hosts that have not yet sent `host`'s round `t` whole (see the module doc)."""
-        if not self._waited_members(host):
+        if self.cfg.hold_s <= 0 or not self._speaks_for_several(host):
             return set()  # a drone, or holding is off: never held for peers
-        before = [r for r in self._planned_rounds.get(host, ()) if r < t - _EPS]
-        if not before:
+        own = self._last_round.get(host)
+        if own is None or own >= t - _EPS:
             return set()  # no cadence yet
-        cadence = t - max(before)
+        cadence = t - own
         behind: set[str] = set()
         for peer in set(self._host.values()) - {host} - self._waited_out:
             if not self._speaks_for_several(peer):
@@ -276,12 +278,9 @@ class PeriodicPlanner:
                 if missing_of.get(peer):
                     behind.add(peer)  # it is sending t: wait for it to be whole
                 continue
-            planned = self._planned_rounds.get(peer, ())
-            newest = max(planned, default=-math.inf)
+            newest = q.round_s if q is not None else self._last_round.get(peer, -math.inf)
             if newest >= t - _EPS:
                 continue  # already planned t (or later)
-            if q is not None:
-                newest = max(newest, q.round_s)
             if abs((t - newest) - cadence) <= 0.25 * cadence + _EPS:
                 behind.add(peer)
         return behind

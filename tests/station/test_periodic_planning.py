@@ -141,6 +141,16 @@ def test_two_lockstep_hosts_at_the_same_round_arriving_apart_get_one_plan() -> N
     assert plan is not None and {r.sent_s for r in plan.reports.values()} == {30.0} and len(plan.reports) == 4
     assert plan.new_agents == 4 and p.counters.planning_passes == passes + 1
     assert p.counters.rounds_planned == 6 and p.counters.rounds_released_without_peers == 0
+    # the next episode's clock starts again at 0: its first round has no cadence, its second waits
+    _host_round(p, "ha", 0.0, 3.0)
+    assert p.take(3.0) is not None
+    _host_round(p, "hb", 0.0, 3.05)
+    assert p.take(3.1) is not None
+    _host_round(p, "ha", 15.0, 4.0)
+    assert p.take(4.0) is None
+    _host_round(p, "hb", 15.0, 4.4)
+    plan = p.take(4.4)
+    assert plan is not None and {r.sent_s for r in plan.reports.values()} == {15.0}
 
 
 def test_a_host_lagging_beyond_the_bound_is_planned_next_and_not_waited_for_until_in_step() -> None:
@@ -166,6 +176,12 @@ def test_a_host_lagging_beyond_the_bound_is_planned_next_and_not_waited_for_unti
     _host_round(p, "ha", 60.0, 7.2)
     plan = p.take(7.2)
     assert plan is not None and {r.sent_s for r in plan.reports.values()} == {60.0}
+    # and ha waits for hb again
+    _host_round(p, "ha", 75.0, 8.0)
+    assert p.take(8.0) is None
+    _host_round(p, "hb", 75.0, 8.3)
+    plan = p.take(8.3)
+    assert plan is not None and {r.sent_s for r in plan.reports.values()} == {75.0}
     assert p.counters.rounds_released_without_peers == 1
 
 
