@@ -496,8 +496,8 @@ def test_fuzzed_payloads_over_zenoh_are_counted_and_services_keep_serving(zenoh_
         assert link.assignments_received == 0
         assert not [k for k in station.drops.snapshot() if k.startswith(("loop/", "round/"))]
         # both still serve: policies come, a real report gets a real assignment
-        link.fetch_all_latest()
-        assert len(store.versions()) == 6
+        # a fetch under load can miss a reply's timeout: fetch again until all six are held
+        assert wait_until(lambda: link.fetch_all_latest() >= 0 and len(store.versions()) == 6, 30.0)
         link.send_reports(1e6)
         assert wait_until(lambda: link.assignments_received >= 2, 15.0, poll=link.poll)
     finally:

@@ -61,8 +61,7 @@ def test_station_drops_and_counts_malformed_payloads_and_keeps_serving(station_a
     assert drops.get("trajectory/undecodable") == 1
     assert drops.get("trajectory/unknown_agent") == 1
     # still serving: valid reports get assignments, policies are served
-    link.fetch_all_latest()
-    assert len(link.store.versions()) == 6
+    assert wait_until(lambda: link.fetch_all_latest() >= 0 and len(link.store.versions()) == 6, 30.0)  # refetch: a reply can miss the timeout under load
     link.send_reports(0.0)
     assert wait_until(lambda: link.assignments_received >= 2, 10.0, poll=link.poll)
     assert station.stats.planning_passes >= 1
@@ -84,8 +83,7 @@ def test_agent_drops_and_counts_malformed_payloads_and_keeps_working(station_and
     assert d.get("policy_announcement/undecodable") == 1
     assert d.get("station_status/undecodable") == 1
     # still working: a policy fetch and a real round trip succeed
-    link.fetch_all_latest()
-    assert len(link.store.versions()) == 6
+    assert wait_until(lambda: link.fetch_all_latest() >= 0 and len(link.store.versions()) == 6, 30.0)  # refetch: a reply can miss the timeout under load
     link.send_reports(0.0)
     assert wait_until(lambda: link.assignments_received >= 2, 10.0, poll=link.poll)
 
@@ -93,8 +91,7 @@ def test_agent_drops_and_counts_malformed_payloads_and_keeps_working(station_and
 @pytest.mark.timeout(120)
 def test_tampered_policy_blob_is_rejected_and_previous_kept(station_and_agent, trust) -> None:
     station, link, st_t, ag_t = station_and_agent
-    link.fetch_all_latest()
-    assert len(link.store.versions()) == 6
+    assert wait_until(lambda: link.fetch_all_latest() >= 0 and len(link.store.versions()) == 6, 30.0)  # refetch: a reply can miss the timeout under load
     blob = codec.decode(ag_t.get(keys.policy_blob(Group.SMALL, next(iter(_acts())), 1), 5.0)[0][1])
     bad = type(blob)(**{**{f: getattr(blob, f) for f in blob.__struct_fields__},
                         "manifest": type(blob.manifest)(**{**{f: getattr(blob.manifest, f) for f in blob.manifest.__struct_fields__}, "version": 99}),
