@@ -18,11 +18,11 @@ from __future__ import annotations
 
 import argparse
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 from firefleet.evaluate import (ARM_OVERRIDES, EVAL_SET_VERSION, FIRE_SIZES_FU, HOTSPOT_COUNTS, Arm, EpisodeMetrics,
                                 MeanCI, evaluate, held_out_set, mean_ci, paired_change, write_csv)
+from firefleet.experiments.containment import Scale
 from firefleet.experiments.output import Section, machine_line, write_rows
 
 NAME = "ablation"
@@ -32,16 +32,6 @@ FULL_SYSTEM: dict[str, str] = {"distributor": "astar", "edges": "progression", "
 FALLBACK = {"hotspots": "threshold"}
 """What the world flies for a part it cannot select yet."""
 METRICS = (("return", "evaluation return"), ("containment_s", "containment time, s"), ("water_l", "water, L"))
-
-
-@dataclass(frozen=True)
-class Scale:
-    sizes: list[str]
-    hotspots: list[int]
-    seeds: int
-    agents: int
-    cap_s: float
-    grid_cells: int
 
 
 FULL_SCALE = Scale(list(FIRE_SIZES_FU), list(HOTSPOT_COUNTS), 10, 300, 1800.0, 200)
@@ -183,7 +173,7 @@ def run(args: argparse.Namespace, out: Path) -> Section:
             raise ValueError(f"--bank {args.bank}: no policy bank there")
         bank, bank_note = args.bank, f"the policy bank `{args.bank}` (its served versions)"
     elif args.quick:
-        bank = seed_bank(out / "seed_train", scale)  # type: ignore[arg-type]  # same fields as containment's Scale
+        bank = seed_bank(out / "seed_train", scale)
         bank_note = "a seed bank trained in seconds for --quick (policies distilled from the scripted teacher, no PPO update)"
     else:
         raise ValueError(f"the full run needs a policy bank: train it with `{RECOMMENDED_TRAIN}`, then pass --bank runs/train/bank")
