@@ -156,7 +156,10 @@ def _send_episode(ag_t: ZenohTransport, episode: int, steps: int = 4000, parts: 
 @pytest.mark.timeout(180)
 def test_rounds_are_planned_while_an_episode_trains_and_the_version_is_announced_after(zenoh_pair, seeded_bank: Path) -> None:
     st_t, ag_t = zenoh_pair
-    st = _station(seeded_bank, st_t)
+    # No transition cap: 8 agents x 4 parts x 4000 = 128 000 transitions, so the update always
+    # outlasts TRAIN_S (the default 50 000 cap finished inside 3 s on an idle machine once the
+    # worker stopped paying its torch imports in the first update).
+    st = _station(seeded_bank, st_t, update_max_transitions=1_000_000)
     announcements = ag_t.inbox(keys.policy_latest(G, A))
     stop = threading.Event()
     loop = threading.Thread(target=st.run, args=(stop,), name="station-under-test", daemon=True)
@@ -164,9 +167,7 @@ def test_rounds_are_planned_while_an_episode_trains_and_the_version_is_announced
     try:
         _send_round(ag_t, 15.0)
         assert wait_until(lambda: st.stats.planning_passes >= 1 and set(st.fleet) == set(AGENTS), 15.0)
-        # 8 agents x 2 parts x 4000: over the default 50 000-transition budget, so the update
-        # always outlasts TRAIN_S (one part each finished under 3 s on an idle machine).
-        _send_episode(ag_t, 0, parts=2)
+        _send_episode(ag_t, 0, parts=4)
         assert wait_until(lambda: st.trainer.busy_since is not None, 30.0), "the episode never started training"
         planned_at_start = st.stats.planning_passes
         sent_s, planned_while_training = 30.0, []
