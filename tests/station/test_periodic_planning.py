@@ -362,11 +362,17 @@ def test_status_and_plans_flow_while_an_update_trains_and_a_full_queue_is_a_coun
     try:
         net.ag_t.put(keys.agent_report(aid), codec.encode(_report(aid, 0.0)), keys.QOS_REPORT)
         assert wait_until(lambda: st.stats.planning_passes == 1, 10.0)
-        for episode in (0, 1, 2):  # 0 trains (held), 1 waits in the queue, 2 finds it full
+        def send(episode: int) -> None:
             b = _batch(aid, episode, 50, seed=episode)
             net.ag_t.put(keys.agent_trajectory(aid, episode, 0), codec.encode(b), keys.QOS_TRAJECTORY)
+
         with caplog.at_level(logging.WARNING, logger="ground_station.station"):
+            # 0 trains (held); only then 1 and 2, so 1 waits in the queue and 2 finds it full (sent
+            # together, 1 could find episode 0 still in the queue, not yet taken by the worker)
+            send(0)
             assert started.wait(30.0)
+            send(1)
+            send(2)
             assert wait_until(lambda: st.drops.snapshot().get("episode/queue_full", 0) == 1, 10.0)
         assert "training queue is full" in caplog.text
         assert st.trainer.busy_since is not None and 2 in st._episodes  # kept open, not lost
