@@ -119,15 +119,23 @@ def potentials(
     """Potentials with every residual arc's reduced cost >= -tol (`NotOptimalError` if the
     rounds do not settle: a negative cycle, or `max_rounds` too few for this start).
 
-    Without `start`: shortest-path distances from SRC (nodes SRC cannot reach stay inf).
-    With `start`: label-correcting from those values (inf entries from SRC's paths)."""
+    The labels are distances *to* SRC (label-correcting on the reversed residual network),
+    pi = -label: each node's smallest feasible potential given pi_SRC = 0. That is the choice
+    that certifies the most outside pairs: an activity's price is what its costliest seat
+    pays, not the 1e7 slot reward a distance *from* SRC gives an activity reached only
+    through SNK, which made nearly every outside pair "negative" on a real fire (staging
+    points: hundreds of idle agents near every activity). Idle agents with no candidate arc
+    (they cannot reach SRC) get pi_SRC, their largest feasible value.
+
+    Without `start`: from SRC alone. With `start`: label-correcting from those potentials
+    (inf entries unknown); potentials only rise from their start (labels only fall)."""
     net = _Network(p, flow, kappa)
     net.update(flow.x)
     pi = _initial(p, start)
     got, rounds, _ = net.relax(pi, np.flatnonzero(np.isfinite(pi)), tol, max_rounds or (p.n + p.m + 3), detect=0)
     if got is None:
         raise NotOptimalError(f"potentials did not settle in {rounds} rounds (negative cycle, or too few rounds)")
-    return _normal(p, got, rounds)
+    return _normal(p, got, rounds, net.idle(flow.x))
 
 
 @dataclass
@@ -173,7 +181,7 @@ def settle(
         got, rounds, found = net.relax(pi, active, tol, max_rounds - used, detect=max(1, check_every))
         used += rounds
         if got is not None:
-            return Settled(x, _normal(p, got, used), used, cancelled)
+            return Settled(x, _normal(p, got, used, net.idle(x)), used, cancelled)
         if found is None:
             return None
         pi, active, rings = found
@@ -185,24 +193,36 @@ def settle(
 
 
 def _initial(p: Problem, start: Potentials | None) -> np.ndarray:
+    """Labels (distances to SRC) from potentials: label = -pi, unknown (non-finite) = inf."""
     n, m = p.n, p.m
-    pi = np.full(n + m + 2, _INF)
+    lab = np.full(n + m + 2, _INF)
     if start is not None:
-        pi[:n], pi[n : n + m], pi[n + m + 1] = start.agent, start.activity, start.snk
-    pi[n + m] = 0.0
-    return pi
+        pi = np.concatenate([start.agent, start.activity, [0.0, start.snk]])
+        ok = np.isfinite(pi)
+        lab[ok] = -pi[ok]
+    lab[n + m] = 0.0
+    return lab
 
 
-def _normal(p: Problem, pi: np.ndarray, rounds: int) -> Potentials:
+def _normal(p: Problem, lab: np.ndarray, rounds: int, idle: np.ndarray) -> Potentials:
+    """Potentials pi = -label, shifted to pi_SRC = 0 (`shift`: the raw pi_SRC). A node that
+    cannot reach SRC is an idle agent without candidate arcs (every activity reaches SNK or
+    a seated agent, every seated agent SRC): its only residual in-arc is SRC -> it, cost 0,
+    so pi_SRC is its largest feasible potential."""
     n, m = p.n, p.m
+    pi = -lab
     shift = float(pi[n + m])
     pi = pi - shift
+    lost = ~np.isfinite(lab)
+    if lost[n:].any() or (lost[:n] & ~idle).any():
+        raise RuntimeError("duals: a node other than an idle agent cannot reach SRC (residual network malformed)")
+    pi[:n][lost[:n]] = 0.0
     return Potentials(pi[:n], pi[n : n + m], rounds, float(pi[n + m + 1]), shift)
 
 
 class _Network:
-    """Every arc the residual network of a staffing on these candidate arcs can have, sorted
-    by tail once; `update(x)` says which exist for seats x and what the SNK arcs cost (the
+    """Every arc the residual network of a staffing on these candidate arcs can have,
+    reversed (labels are distances to SRC) and sorted by the reversed tail once; `update(x)` says which exist for seats x and what the SNK arcs cost (the
     slot bonuses follow an activity's staffed count), so cancelling a cycle needs no rebuild."""
 
     def __init__(self, p: Problem, flow: Flow, kappa: int) -> None:
@@ -214,6 +234,7 @@ class _Network:
         self.nodes = n + m + 2
         u = np.concatenate([flow.ai, n + flow.aj, np.full(n, src), agents, n + acts, np.full(m, snk), [snk, src]]).astype(np.int64)
         v = np.concatenate([n + flow.aj, flow.ai, agents, np.full(n, src), np.full(m, snk), n + acts, [src, snk]]).astype(np.int64)
+        u, v = v, u  # reversed: labels are distances to SRC (see `potentials`)
         self.fa_orig = np.concatenate([np.arange(e), np.arange(e), np.full(2 * n + 2 * m + 2, -1)]).astype(np.int64)
         self.cut = np.cumsum([0, e, e, n, n, m, m, 1, 1])
         o = np.argsort(u, kind="stable")
@@ -223,6 +244,10 @@ class _Network:
         _, self.bonus = slots(p)
         self.first = slot_start(p)
         self.depth = max(1, int(np.ceil(np.log2(self.nodes + 1))))
+
+    def idle(self, x: np.ndarray) -> np.ndarray:
+        """Agents carrying no seat under x."""
+        return np.bincount(self.flow.ai[x], minlength=self.p.n) == 0
 
     def update(self, x: np.ndarray) -> None:
         p, flow, k = self.p, self.flow, self.cut
@@ -322,6 +347,7 @@ def price(
     tol: float = 1e-6,
     near_s: float = 0.0,
     since: Potentials | None = None,
+    activities: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Capable pairs outside `have` (sorted keys i * m + j) with reduced cost < -tol, as
     (agents, activities), and the keys of those with reduced cost < near_s (a superset:
@@ -335,24 +361,44 @@ def price(
     small superset (agents whose potential is high drop out), which is then priced exactly.
     `trees` is accepted for compatibility and unused.
 
-    `since`: potentials under which every pair outside `have` was already priced >= -tol,
-    and from which `pot` was computed by label-correcting (labels only fall). A pair's
-    reduced cost then changed by (fall of pi_i) - (fall of pi_j) >= (fall of pi_i), so only
-    agents whose label fell can have a pair turn negative: only they are priced.
+    `since`: potentials under which every pair outside `have` was already priced >= -tol
+    (`pot`'s raw values, `pot` + `pot.shift`, on the same scale: `pot` was label-corrected
+    from `since`). A pair's reduced cost changed by (change of pi_i) - (change of pi_j), so
+    only pairs whose agent's potential fell or whose activity's rose can have turned
+    negative: only they are priced (`potentials` raises potentials, so mostly activities).
+    `activities` (a mask, without `since`): only the pairs of those activities.
     """
     del trees
+    if activities is not None:
+        if since is not None:
+            raise ValueError("price: activities and since together are not supported")
+        return _price(cfg, p, pot, have, tol, near_s, None, activities)
+    if since is None:
+        return _price(cfg, p, pot, have, tol, near_s, None, None)
+    with np.errstate(invalid="ignore"):  # inf - inf (never reached): unchanged
+        fell = ((pot.agent + pot.shift) - since.agent < 0) | (np.isfinite(pot.agent) & ~np.isfinite(since.agent))
+        rose = ((pot.activity + pot.shift) - since.activity > 0) | (np.isfinite(pot.activity) != np.isfinite(since.activity))
+    parts = [_price(cfg, p, pot, have, tol, near_s, fell, None), _price(cfg, p, pot, have, tol, near_s, None, rose)]
+    ni, nj, near = (np.concatenate(x) for x in zip(*parts))
+    if parts[0][2].size and parts[1][2].size:  # a pair of a fallen agent and a risen activity is in both
+        neg, near = unique_keys(ni * p.m + nj), unique_keys(near)
+        ni, nj = neg // p.m, neg % p.m
+    return ni, nj, near
+
+
+def _price(cfg: CostParams, p: Problem, pot: Potentials, have: np.ndarray, tol: float, near_s: float,
+           agents: np.ndarray | None, acts: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`price` over the agents (mask) x activities (mask) given; None: all."""
     m = p.m
-    changed = None
-    if since is not None:
-        with np.errstate(invalid="ignore"):
-            changed = (pot.agent + pot.shift) - since.agent < 0  # inf - inf (never reached): unchanged
-        changed |= np.isfinite(pot.agent) & ~np.isfinite(since.agent)
     found_i: list[np.ndarray] = []
     found_j: list[np.ndarray] = []
+    if acts is not None and not acts.any():
+        none = np.zeros(0, dtype=np.int64)
+        return none, none, none
     for g in np.unique(p.group).tolist():
         members = np.flatnonzero(p.group == g)
-        if changed is not None:
-            members = members[changed[members]]
+        if agents is not None:
+            members = members[agents[members]]
             if members.size == 0:
                 continue
         pa = pot.agent[members]
@@ -360,7 +406,9 @@ def price(
         if not reach.any():
             continue  # no agent of g is reachable: arcs out of them cannot be negative
         members, pa = members[reach], pa[reach]
-        aj = np.flatnonzero(p.act_min <= g)
+        aj = np.flatnonzero((p.act_min <= g) if acts is None else (p.act_min <= g) & acts)
+        if aj.size == 0:
+            continue
         base = float(pa.min())
         speed = float(p.speed[members[0]])
         slack = pot.activity[aj] - cfg.overcapability_penalty_s * (g - p.act_min[aj]) - base + max(near_s, 0.0)

@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 from typing import Mapping, Sequence
 
 import numpy as np
-from scipy.optimize import linprog
+from scipy.optimize import linear_sum_assignment, linprog
 from scipy.sparse import coo_array
 from scipy.sparse.csgraph import min_weight_full_bipartite_matching
 from scipy.spatial import cKDTree
@@ -81,6 +81,25 @@ class ExactConfig:
     """Proof rounds (potentials + pricing) before giving up; in practice 1-3."""
     resolve_above: int = 1000
     """A pricing round that adds more pairs than this re-solves instead of repairing."""
+    enter_per_activity: int = 32
+    """Partial pricing: per activity, at most this many of its most negative outside pairs
+    enter per round; the rest are priced again next round."""
+    remember_per_activity: int = 8
+    """Per activity, at most this many of the pairs within `near_s` of entering are offered
+    to the next call (a crowded staging point puts hundreds of idle agents within seconds)."""
+    dense_above: float = 4.0
+    """kappa = 1: when the first pricing (of a sample of activities, scaled up) finds more
+    negative pairs than this many per slot, solve once densely (scipy's LAPJV on every
+    capable agent x slot pair) ..."""
+    dense_sample: int = 16
+    """... pricing every dense_sample-th activity for that test ..."""
+    warm_carry_share: float = 0.9
+    """... unless at least this share of the slots keep last call's seats (same ids)."""
+    crowded_share: float = 0.05
+    """... and the next call solves densely at once while more than this share of the
+    optimal seats lies outside the cold nearest-neighbour lists."""
+    dense_max_entries: int = 6_000_000
+    """... when agents x slots is at most this (a float64 matrix of 8 bytes each)."""
     repair_rounds: int = 400
     """Label-correcting rounds (`duals.settle`, with negative-cycle cancelling) allowed to
     make a staffing optimal that was not solved on its current arcs -- the previous call's,
@@ -144,6 +163,8 @@ class ExactDistributor:
         self._memory: _Memory | None = None
         self._kept = (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64))
         self._pot: Potentials | None = None
+        self._crowded = False
+        """The last call needed the dense solve and will again (see `ExactConfig.crowded_share`)."""
         self.last_proof: tuple[Flow, Potentials] | None = None
         """The last staffing (on its arcs) and the potentials that prove it optimal: for checks."""
 
@@ -181,15 +202,30 @@ class ExactDistributor:
         X = self.exact
         st = self.stats = ExactStats()
         m = p.m
+        n_slots = int(p.req.sum())
         t = time.perf_counter()
-        keys = self._candidates(p, warm)
-        ai, aj = keys // m, keys % m
-        c = pair_cost(self.cfg, p, p.pos, ai, aj)
-        x = _seats(p, keys, warm.flow_i, warm.flow_j, kappa) if warm is not None else None
+        can_dense = kappa == 1 and p.n * n_slots <= X.dense_max_entries
         start = warm.start if warm is not None else None
+        # Solve densely at once when last call was crowded, unless its staffing carries over
+        # (ids and r(w) still there): then the warm repair is likely cheaper -- and the
+        # sample test below still sends it to the dense solve if not.
+        carried = 0 if warm is None else int(warm.flow_i.size)
+        dense = can_dense and self._crowded and carried < X.warm_carry_share * n_slots
+        if dense:
+            # Last call was crowded (its optimum lay beyond the nearest-neighbour lists):
+            # solve densely at once; the proof starts from the seats (and stickiness pairs).
+            keys, c, x = self._dense_start(p, np.zeros(0, dtype=np.int64))
+            start = None  # last call's prices, on another crowd, make far more pairs negative
+            st.solves += 1
+            t = st.tick("solve", t)
+        else:
+            keys = self._candidates(p, warm)
+            c = pair_cost(self.cfg, p, p.pos, keys // m, keys % m)
+            x = _seats(p, keys, warm.flow_i, warm.flow_j, kappa) if warm is not None else None
+            t = st.tick("candidates", t)
+        ai, aj = keys // m, keys % m
         solved = False
         priced: list[np.ndarray] = []
-        t = st.tick("candidates", t)
         pot: Potentials | None = None
         priced_pot: Potentials | None = None  # the last potentials every outside pair was priced under
         for st.rounds in range(1, X.max_rounds + 1):
@@ -203,7 +239,7 @@ class ExactDistributor:
             flow = Flow(ai, aj, c, x)
             if solved:  # optimal on these arcs: its potentials must settle
                 pot = potentials(p, flow, kappa, tol=X.tolerance_s, start=start)
-            else:  # warm, or with new arcs: repair it (cancel negative cycles) or solve afresh
+            else:  # warm, dense, or with new arcs: repair it (cancel negative cycles) or solve afresh
                 done = settle(p, flow, kappa, tol=X.tolerance_s, max_rounds=X.repair_rounds, start=start)
                 if done is None:
                     st.bf_rounds += X.repair_rounds
@@ -216,15 +252,39 @@ class ExactDistributor:
             st.bf_rounds += pot.rounds
             start = pot
             t = st.tick("potentials", t)
-            # Priced in full once; after that only the agents whose potential fell since
-            # (the rest cannot have a pair turn negative: see `duals.price`).
-            ni, nj, near = price(self.cfg, p, pot, keys, tol=X.tolerance_s, near_s=X.near_s, since=priced_pot)
-            priced_pot = pot
+            if can_dense and not dense and priced_pot is None:
+                # A sample of the activities first: when their outside pairs are negative by
+                # the thousand, the candidates miss the long moves (agents crowded at staging
+                # points, the nearest ones all taken) and column generation would need many
+                # rounds of huge networks: one dense LSAP (scipy's LAPJV, every capable
+                # pair) gives the optimum instead, and the proof only has to find its prices.
+                sample = np.zeros(m, dtype=bool)
+                sample[:: X.dense_sample] = True
+                si, _, _ = price(self.cfg, p, pot, keys, tol=X.tolerance_s, activities=sample)
+                if si.size * (m / max(int(sample.sum()), 1)) > X.dense_above * n_slots:
+                    keys, c, x = self._dense_start(p, keys)
+                    ai, aj = keys // m, keys % m
+                    dense, solved = True, False
+                    st.solves += 1
+                    t = st.tick("solve", t)
+                    continue
+                t = st.tick("pricing", t)
+            # Priced in full once; after that only the pairs whose potentials moved the wrong
+            # way (the rest cannot have turned negative: see `duals.price`). After a dense
+            # solve only the negatives: the crowd within near_s of entering is large there.
+            ni, nj, near = price(self.cfg, p, pot, keys, tol=X.tolerance_s, near_s=0.0 if dense else X.near_s, since=priced_pot)
             t = st.tick("pricing", t)
             if ni.size == 0:
                 break
-            # Enter the negative pairs and those close to it: the repaired potentials move,
-            # and a pair just above zero now is often the next round's negative one.
+            if dense:  # optimal already: every negative pair enters, only the prices move
+                near, complete = unique_keys(ni * m + nj), True
+            else:
+                # Partial pricing: each activity's `enter_per_activity` most negative pairs.
+                # Entering every negative (and near) pair of a crowded instance made 700k-arc
+                # networks, whose solves and potentials took seconds.
+                near, complete = _cheapest_per_activity(self.cfg, p, pot, ni * m + nj, X.enter_per_activity, X.tolerance_s)
+            # `since` needs every outside pair priced >= -tol: only when all negatives entered.
+            priced_pot = pot if complete else None
             st.added += near.size
             priced.append(near)
             keys, c, x = _merge(keys, c, x, near, pair_cost(self.cfg, p, p.pos, near // m, near % m))
@@ -232,15 +292,18 @@ class ExactDistributor:
             # The staffing may no longer be optimal on the larger set: repair it, or -- when
             # many pairs entered (a cold start) -- solve again, which is then quicker.
             solved = False
-            if ni.size > X.resolve_above:
+            if near.size > X.resolve_above and not dense:
                 x = None
         else:
             raise RuntimeError(f"exact distributor: not proven optimal after {X.max_rounds} rounds")
         assert pot is not None
         st.arcs = keys.size
+        if can_dense:
+            self._crowded = dense and self._outside_knn(p, flow) > X.crowded_share
         # Remember for the next call the arcs no nearest-neighbour list would give: those
-        # priced in now, and the remembered ones still near tight (reduced cost < 1 s).
-        # and the pairs outside the candidates that came within near_s of entering.
+        # priced in now, the remembered ones still near tight, and (a few per activity) the
+        # pairs outside the candidates that came within near_s of entering.
+        near, _ = _cheapest_per_activity(self.cfg, p, pot, near, X.remember_per_activity, X.tolerance_s)
         keep = np.concatenate(priced + [near]) if priced else near
         if warm is not None and warm.arc_i.size:
             wi, wj = warm.arc_i, warm.arc_j
@@ -254,6 +317,27 @@ class ExactDistributor:
         for i, j in zip(flow.ai[flow.x].tolist(), flow.aj[flow.x].tolist()):
             held[i].append(j)
         return held, flow
+
+    def _dense_start(self, p: Problem, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The dense optimum's seats as a flow on `keys` + the seats + the stickiness pairs
+        (which `price` never prices, so they must be candidates)."""
+        m = p.m
+        seats = _solve_dense(self.cfg, p)
+        has_prev = np.flatnonzero(p.prev >= 0)
+        ok = p.group[has_prev] >= p.act_min[p.prev[has_prev]]
+        keys = unique_keys(np.concatenate([keys, seats, has_prev[ok] * m + p.prev[has_prev[ok]]]))
+        x = np.zeros(keys.size, dtype=bool)
+        x[np.searchsorted(keys, seats)] = True
+        return keys, pair_cost(self.cfg, p, p.pos, keys // m, keys % m), x
+
+    def _outside_knn(self, p: Problem, flow: Flow) -> float:
+        """Share of the seats that no cold nearest-neighbour list holds (crowding)."""
+        seats = unique_keys(flow.ai[flow.x] * p.m + flow.aj[flow.x])
+        if seats.size == 0:
+            return 0.0
+        knn = self._candidates(p, None)
+        at = np.minimum(np.searchsorted(knn, seats), max(knn.size - 1, 0))
+        return float(np.mean(knn[at] != seats)) if knn.size else 1.0
 
     def _candidates(self, p: Problem, warm: Warm | None) -> np.ndarray:
         """Sorted keys i * m + j of the initial candidate arcs (capable pairs only)."""
@@ -356,6 +440,44 @@ def _seats(p: Problem, keys: np.ndarray, fi: np.ndarray, fj: np.ndarray, kappa: 
     x = np.zeros(keys.size, dtype=bool)
     x[at[keys[at] == fk]] = True
     return x
+
+
+def _solve_dense(cfg: AssignConfig, p: Problem) -> np.ndarray:
+    """kappa = 1: the optimal seats (sorted keys i * m + j) by scipy's dense LSAP over every
+    capable agent x slot pair; a slot that may stay open gets a dummy row (as `_solve_lsap`)."""
+    slot_act, bonus = slots(p)
+    # `pair_cost` densely, written out (hypot and its broadcast temporaries cost several
+    # times this); rounding may differ in the last bit, which the proof then settles.
+    dx = p.pos[:, 0, None] - p.act_pos[None, :, 0]
+    dy = p.pos[:, 1, None] - p.act_pos[None, :, 1]
+    cost = np.sqrt(dx * dx + dy * dy)
+    cost /= p.speed[:, None]
+    over = p.group[:, None] - p.act_min[None, :]
+    cost += cfg.overcapability_penalty_s * np.maximum(over, 0)
+    cost[over < 0] = np.inf
+    has_prev = np.flatnonzero(p.prev >= 0)
+    cost[has_prev, p.prev[has_prev]] -= cfg.stickiness_bonus_s
+    w = cost[:, slot_act] - bonus[None, :]
+    if _short_of_agents(p):
+        dummy = np.full((slot_act.size, slot_act.size), np.inf)
+        np.fill_diagonal(dummy, 0.0)
+        w = np.vstack([w, dummy])
+    rows, cols = linear_sum_assignment(w)
+    real = rows < p.n
+    return unique_keys(rows[real] * p.m + slot_act[cols[real]])
+
+
+def _cheapest_per_activity(cfg: AssignConfig, p: Problem, pot: Potentials, keys: np.ndarray, k: int, tol: float
+                           ) -> tuple[np.ndarray, bool]:
+    """The keys (sorted) of each activity's k pairs of least reduced cost, and whether every
+    negative one is among them."""
+    ai, aj = keys // p.m, keys % p.m
+    red = pair_cost(cfg, p, p.pos, ai, aj) + pot.agent[ai] - pot.activity[aj]
+    o = np.lexsort((red, aj))
+    rank = np.arange(o.size) - np.searchsorted(aj[o], aj[o])
+    take = o[rank < k]
+    left = o[rank >= k]
+    return unique_keys(keys[take]), not bool((red[left] < -tol).any())
 
 
 def _merge(keys: np.ndarray, c: np.ndarray, x: np.ndarray, new: np.ndarray, new_c: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
