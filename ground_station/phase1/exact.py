@@ -118,6 +118,8 @@ class ExactStats:
     cancelled: int = 0
     """Negative cycles cancelled while repairing a warm or extended staffing."""
     bf_rounds: int = 0
+    dense: bool = False
+    """The dense LSAP solved this call (a crowded instance: see `ExactConfig.dense_above`)."""
     seconds: dict[str, float] = field(default_factory=dict)
 
     def tick(self, part: str, t0: float) -> float:
@@ -297,7 +299,7 @@ class ExactDistributor:
         else:
             raise RuntimeError(f"exact distributor: not proven optimal after {X.max_rounds} rounds")
         assert pot is not None
-        st.arcs = keys.size
+        st.arcs, st.dense = keys.size, dense
         if can_dense:
             self._crowded = dense and self._outside_knn(p, flow) > X.crowded_share
         # Remember for the next call the arcs no nearest-neighbour list would give: those

@@ -290,3 +290,83 @@ def test_pricing_finds_exactly_the_pairs_a_dense_scan_finds(near_s):
     since.agent[:50] = pot.agent[:50] + 5.0
     _, _, near2 = price(CFG, p, pot, have, near_s=near_s, since=since)
     assert set(near2.tolist()) == set(key[outside & (red < max(near_s, -1e-6)) & (ii < 50)].tolist())
+    # since: potentials that only rose for activities 0..29 (and fell for agents 0..49)
+    since.activity[:30] = pot.activity[:30] - 5.0
+    _, _, near3 = price(CFG, p, pot, have, near_s=near_s, since=since)
+    assert set(near3.tolist()) == set(key[outside & (red < max(near_s, -1e-6)) & ((ii < 50) | (jj < 30))].tolist())
+    # activities: a mask of the activities to price
+    mask = np.zeros(p.m, dtype=bool)
+    mask[::7] = True
+    ni4, nj4, near4 = price(CFG, p, pot, have, near_s=near_s, activities=mask)
+    assert set(near4.tolist()) == set(key[outside & (red < max(near_s, -1e-6)) & mask[jj]].tolist())
+    assert set((ni4 * p.m + nj4).tolist()) == set(key[outside & (red < -1e-6) & mask[jj]].tolist())
+
+
+def crowded_instance(seed: int, n: int = 600, m: int = 250, points: int = 3, side: float = 4000.0, jitter_m: float = 0.0):
+    """A real fire's shape: every agent at one of a few staging points (exactly on it when
+    jitter_m = 0: hundreds of agents tied at identical costs), activities spread round."""
+    rng = np.random.default_rng(seed)
+    stage = rng.uniform(0, side, (points, 2))
+    pos = stage[rng.integers(0, points, n)] + rng.normal(0.0, jitter_m, (n, 2)) * (jitter_m > 0)
+    agents = [AgentInfo(f"a{i}", g, float(pos[i, 0]), float(pos[i, 1])) for i, g in enumerate(fleet_groups(n))]
+    acts = [act(f"w{seed}-{j}", float(e), float(nn), Group(int(rng.choice(2, p=[0.6, 0.4]))), int(rng.integers(1, 3)),
+                float(rng.uniform(0.1, 5))) for j, (e, nn) in enumerate(rng.uniform(0, side, (m, 2)))]
+    return acts, agents
+
+
+def expanded_lsa_optimum(acts, agents, previous) -> float:
+    """The reference: scipy's dense LSA on the agents x slots matrix (every capable pair)."""
+    from scipy.optimize import linear_sum_assignment
+
+    from ground_station.phase1.costs import pair_cost, slots
+
+    p = build_problem(acts, agents, previous)
+    slot_act, bonus = slots(p)
+    w = pair_cost(CFG, p, p.pos, np.arange(p.n)[:, None], slot_act[None, :]) - bonus[None, :]
+    w[p.group[:, None] < p.act_min[slot_act][None, :]] = np.inf
+    rows, cols = linear_sum_assignment(w)
+    held = [[] for _ in range(p.n)]
+    for i, s in zip(rows.tolist(), cols.tolist()):
+        held[i].append(int(slot_act[s]))
+    return staffing_objective(CFG, p, held).total
+
+
+def test_crowded_staging_points_give_the_optimum_on_a_small_network():
+    # Hundreds of agents tied on three staging points: the nearest agents of every activity
+    # are the same few crowds, the optimum sends agents far past them. The exact optimum
+    # (against scipy's LSA on the expanded matrix), a proof that prices every capable pair,
+    # and -- what the previous pricing did not do: it entered every pair within near_s of
+    # entering, half of all capable pairs here -- a network that stays a small share of them.
+    d = ExactDistributor()
+    for seed, jitter in ((1, 0.0), (2, 15.0), (3, 0.0)):  # one distributor: the calls chain warm
+        acts, agents = crowded_instance(seed, jitter_m=jitter)
+        got = d.assign(acts, agents)
+        assert check_assignment(acts, agents, got).total == 0
+        assert value(acts, agents, {}, got) == pytest.approx(expanded_lsa_optimum(acts, agents, {}), rel=1e-12, abs=1e-6)
+        p = build_problem(acts, agents, {})
+        flow, pot = d.last_proof
+        assert min_reduced_cost(p, flow, 1, pot) >= -1e-6
+        ni, _, _ = price(CFG, p, pot, np.sort(flow.ai * p.m + flow.aj))
+        assert ni.size == 0
+        capable = int((p.group[:, None] >= p.act_min[None, :]).sum())
+        assert d.stats.arcs < 0.15 * capable, (d.stats.arcs, capable)
+
+
+def test_a_crowded_fire_is_solved_densely_and_stays_exact_with_previous_activities():
+    # The dense LSAP route (taken when the candidates miss the long moves), its next call
+    # (solved densely at once), with stickiness pairs (previous activities) in play.
+    acts, agents = crowded_instance(4, n=500, m=220, points=2)
+    d = ExactDistributor()
+    d.assign(acts, agents)
+    assert d.stats.dense
+    rng = np.random.default_rng(4)
+    previous = {a.agent_id: acts[int(rng.integers(0, len(acts)))].id for a in agents if rng.random() < 0.3}
+    acts2 = [act(f"w4b-{j}", w.target_east_m + 25.0, w.target_north_m, w.min_group, w.required_agents, w.complexity)
+             for j, w in enumerate(acts)]  # new ids: nothing carries over
+    previous2 = {a: "w4b-" + v.split("-", 1)[1] for a, v in previous.items()}
+    got = d.assign(acts, agents, previous=previous)
+    assert d.stats.dense and d.stats.rounds >= 1
+    assert value(acts, agents, previous, got) == pytest.approx(expanded_lsa_optimum(acts, agents, previous), rel=1e-12, abs=1e-6)
+    got2 = d.assign(acts2, agents, previous=previous2)
+    assert value(acts2, agents, previous2, got2) == pytest.approx(expanded_lsa_optimum(acts2, agents, previous2), rel=1e-12, abs=1e-6)
+    assert check_assignment(acts2, agents, got2).total == 0
