@@ -448,18 +448,29 @@ def _solve_dense(cfg: AssignConfig, p: Problem) -> np.ndarray:
     """kappa = 1: the optimal seats (sorted keys i * m + j) by scipy's dense LSAP over every
     capable agent x slot pair; a slot that may stay open gets a dummy row (as `_solve_lsap`)."""
     slot_act, bonus = slots(p)
-    # `pair_cost` densely, written out (hypot and its broadcast temporaries cost several
-    # times this); rounding may differ in the last bit, which the proof then settles.
-    dx = p.pos[:, 0, None] - p.act_pos[None, :, 0]
-    dy = p.pos[:, 1, None] - p.act_pos[None, :, 1]
-    cost = np.sqrt(dx * dx + dy * dy)
-    cost /= p.speed[:, None]
-    over = p.group[:, None] - p.act_min[None, :]
-    cost += cfg.overcapability_penalty_s * np.maximum(over, 0)
-    cost[over < 0] = np.inf
+    # `pair_cost` - bonus over agents x slots, written out in place (hypot and broadcast
+    # temporaries cost several times this); rounding may differ in the last bit, which the
+    # proof (on `pair_cost`) then settles.
+    sx, sy = p.act_pos[slot_act, 0], p.act_pos[slot_act, 1]
+    w = p.pos[:, 0, None] - sx[None, :]
+    w *= w
+    dy = p.pos[:, 1, None] - sy[None, :]
+    dy *= dy
+    w += dy
+    del dy
+    np.sqrt(w, out=w)
+    w *= (1.0 / p.speed)[:, None]
+    levels = np.arange(int(p.group.max()) + 1)[:, None]
+    over = levels - p.act_min[slot_act][None, :]  # (group level, slot)
+    extra = np.where(over < 0, np.inf, cfg.overcapability_penalty_s * np.maximum(over, 0)) - bonus[None, :]
+    w += extra[p.group]
     has_prev = np.flatnonzero(p.prev >= 0)
-    cost[has_prev, p.prev[has_prev]] -= cfg.stickiness_bonus_s
-    w = cost[:, slot_act] - bonus[None, :]
+    if has_prev.size:  # every slot of the previous activity
+        first = slot_start(p)
+        reps = p.req[p.prev[has_prev]]
+        rows = np.repeat(has_prev, reps)
+        cols = np.repeat(first[p.prev[has_prev]], reps) + (np.arange(reps.sum()) - np.repeat(np.cumsum(reps) - reps, reps))
+        w[rows, cols] -= cfg.stickiness_bonus_s
     if _short_of_agents(p):
         dummy = np.full((slot_act.size, slot_act.size), np.inf)
         np.fill_diagonal(dummy, 0.0)
