@@ -329,6 +329,23 @@ class _Network:
         return out
 
 
+def raise_agents(p: Problem, flow: Flow, kappa: int, pot: Potentials) -> Potentials:
+    """`pot` with every agent's potential raised to the most its residual in-arcs allow
+    (SRC -> i at 0 while it has room, j -> i at pi_j - C(i, j) for each seat), activities
+    kept: still feasible (an agent's out-arcs only gain; its in-arcs are the bound).
+
+    For pricing: the minimal potentials of `potentials` price a seated agent's move as if
+    leaving its seat were free; raised, its pair (i, j') costs C(i, j') - C(i, seat) +
+    pi_seat - pi_j', the honest price of the move, and several times fewer pairs look
+    negative. Not as a `start`: from raised agents the activities' labels would ratchet
+    up call after call."""
+    load = flow.load(p.n)
+    top = np.where(load < kappa, 0.0, _INF)
+    np.minimum.at(top, flow.ai[flow.x], pot.activity[flow.aj[flow.x]] - flow.c[flow.x])
+    agent = np.where(np.isfinite(top), np.maximum(top, pot.agent), pot.agent)
+    return Potentials(agent, pot.activity, pot.rounds, pot.snk, pot.shift)
+
+
 def min_reduced_cost(p: Problem, flow: Flow, kappa: int, pot: Potentials) -> float:
     """The smallest reduced cost over the residual arcs whose ends have finite potentials:
     >= -tol means `pot` certifies the flow on its arcs (what `potentials` settles on)."""
@@ -470,4 +487,4 @@ def unique_keys(keys: np.ndarray) -> np.ndarray:
     return k[np.r_[True, k[1:] != k[:-1]]]
 
 
-__all__ = ["Flow", "Potentials", "NotOptimalError", "Settled", "settle", "potentials", "price", "residual_arcs", "min_reduced_cost", "unique_keys"]
+__all__ = ["Flow", "Potentials", "NotOptimalError", "Settled", "settle", "potentials", "price", "raise_agents", "residual_arcs", "min_reduced_cost", "unique_keys"]

@@ -57,7 +57,7 @@ from ground_station.phase1.costs import (
     slots,
 )
 from ground_station.phase1.decompose import AgentInfo
-from ground_station.phase1.duals import Flow, Potentials, potentials, price, settle, unique_keys
+from ground_station.phase1.duals import Flow, Potentials, potentials, price, raise_agents, settle, unique_keys
 
 log = logging.getLogger(__name__)
 
@@ -87,11 +87,11 @@ class ExactConfig:
     remember_per_activity: int = 8
     """Per activity, at most this many of the pairs within `near_s` of entering are offered
     to the next call (a crowded staging point puts hundreds of idle agents within seconds)."""
-    dense_above: float = 4.0
+    dense_above: float = 30.0
     """kappa = 1: when the first pricing (of a sample of activities, scaled up) finds more
     negative pairs than this many per slot, solve once densely (scipy's LAPJV on every
     capable agent x slot pair) ..."""
-    dense_sample: int = 16
+    dense_sample: int = 8
     """... pricing every dense_sample-th activity for that test ..."""
     warm_carry_share: float = 0.9
     """... unless at least this share of the slots keep last call's seats (same ids)."""
@@ -252,7 +252,8 @@ class ExactDistributor:
                 flow = Flow(ai, aj, c, x)
                 st.cancelled += done.cancelled
             st.bf_rounds += pot.rounds
-            start = pot
+            start = pot  # the minimal potentials: the next label-correcting starts there
+            pot = raise_agents(p, flow, kappa, pot)  # ... and the raised ones are priced
             t = st.tick("potentials", t)
             if can_dense and not dense and priced_pot is None:
                 # A sample of the activities first: when their outside pairs are negative by
@@ -313,7 +314,7 @@ class ExactDistributor:
             keep = np.concatenate([keep, (wi * m + wj)[red < X.near_s]])
         keep = unique_keys(keep)
         self._kept = (keep // m, keep % m)
-        self._pot = pot
+        self._pot = start  # minimal: see `duals.raise_agents`
         self.last_proof = (flow, pot)
         held: list[list[int]] = [[] for _ in range(p.n)]
         for i, j in zip(flow.ai[flow.x].tolist(), flow.aj[flow.x].tolist()):

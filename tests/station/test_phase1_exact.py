@@ -353,20 +353,21 @@ def test_crowded_staging_points_give_the_optimum_on_a_small_network():
 
 
 def test_a_crowded_fire_is_solved_densely_and_stays_exact_with_previous_activities():
-    # The dense LSAP route (taken when the candidates miss the long moves), its next call
-    # (solved densely at once), with stickiness pairs (previous activities) in play.
-    acts, agents = crowded_instance(4, n=500, m=220, points=2)
+    # The dense LSAP route (taken when the candidates miss the long moves); the next call on
+    # new activity ids (nothing carries over: solved densely at once) with stickiness pairs
+    # (previous activities) in play; then the same instance again (the warm repair route).
+    acts, agents = crowded_instance(4, n=800, m=300, points=2, side=6000.0)
     d = ExactDistributor()
-    d.assign(acts, agents)
+    got = d.assign(acts, agents)
     assert d.stats.dense
+    assert value(acts, agents, {}, got) == pytest.approx(expanded_lsa_optimum(acts, agents, {}), rel=1e-12, abs=1e-6)
     rng = np.random.default_rng(4)
-    previous = {a.agent_id: acts[int(rng.integers(0, len(acts)))].id for a in agents if rng.random() < 0.3}
     acts2 = [act(f"w4b-{j}", w.target_east_m + 25.0, w.target_north_m, w.min_group, w.required_agents, w.complexity)
-             for j, w in enumerate(acts)]  # new ids: nothing carries over
-    previous2 = {a: "w4b-" + v.split("-", 1)[1] for a, v in previous.items()}
-    got = d.assign(acts, agents, previous=previous)
-    assert d.stats.dense and d.stats.rounds >= 1
-    assert value(acts, agents, previous, got) == pytest.approx(expanded_lsa_optimum(acts, agents, previous), rel=1e-12, abs=1e-6)
-    got2 = d.assign(acts2, agents, previous=previous2)
-    assert value(acts2, agents, previous2, got2) == pytest.approx(expanded_lsa_optimum(acts2, agents, previous2), rel=1e-12, abs=1e-6)
-    assert check_assignment(acts2, agents, got2).total == 0
+             for j, w in enumerate(acts)]
+    previous = {a.agent_id: acts2[int(rng.integers(0, len(acts2)))].id for a in agents if rng.random() < 0.3}
+    for call in range(2):
+        got = d.assign(acts2, agents, previous=previous)
+        assert value(acts2, agents, previous, got) == pytest.approx(expanded_lsa_optimum(acts2, agents, previous), rel=1e-12, abs=1e-6)
+        assert check_assignment(acts2, agents, got).total == 0
+        if call == 0:
+            assert d.stats.dense and d.stats.solves == 1  # at once: no sparse solve first
