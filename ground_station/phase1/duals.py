@@ -11,17 +11,22 @@ A flow is optimal on the full network iff node potentials pi exist with reduced 
 c + pi(tail) - pi(head) >= 0 on every residual arc. `potentials` finds such pi for the
 residual network of the candidate subset by label-correcting (Bellman-Ford) rounds,
 vectorised, that stop at the first round that changes nothing: the fixed point is exactly
-"every residual arc has reduced cost >= -tol". It starts from infinity (shortest paths from
-SRC) or from a guess -- last cycle's potentials: the instance changes little between cycles,
-so a few rounds repair them. Every round only lowers labels, so a start needs no care; a
-negative cycle (the flow is not optimal on the subset) never settles, and `max_rounds`
-bounds the attempt (`NotOptimalError`). `price` then evaluates C(i, j) + pi_i - pi_j for
-every capable pair outside the subset and returns those below -tolerance: the arcs that
-could still improve the flow. None left means the flow is optimal on the full network.
+"every residual arc has reduced cost >= -tol". The labels are distances *to* SRC (on the
+reversed network) and pi = -label: each node's smallest feasible potential. Distances
+*from* SRC (the largest) gave an activity that only SNK reaches a price near its 1e7 slot
+reward, and on a real fire nearly every outside pair priced negative. It starts from
+infinity or from a guess -- last cycle's potentials: the instance changes little between
+cycles, so a few rounds repair them. Every round only lowers labels, so a start needs no
+care; a negative cycle (the flow is not optimal on the subset) never settles, and
+`max_rounds` bounds the attempt (`NotOptimalError`). `raise_agents` then lifts each agent
+to the most its in-arcs allow (still feasible; a seated agent's moves priced honestly),
+and `price` evaluates C(i, j) + pi_i - pi_j for every capable pair outside the subset and
+returns those below -tolerance: the arcs that could still improve the flow. None left
+means the flow is optimal on the full network.
 
-Why our own label-correcting: scipy's sparse LSAP and OR-Tools' min-cost flow return no
-potentials through Python, HiGHS does (LP duals) but solving the LP costs several times the
-LSAP; scipy's Bellman-Ford always runs |V| rounds and takes no start.
+Why our own label-correcting: scipy's sparse and dense LSAP and OR-Tools' min-cost flow
+return no potentials through Python, HiGHS does (LP duals) but solving the LP costs several
+times the LSAP; scipy's Bellman-Ford always runs |V| rounds and takes no start.
 """
 
 from __future__ import annotations

@@ -7,8 +7,9 @@ rewards), solved exactly by column generation on the min-cost flow of `duals`:
 
 1. Candidate arcs. Cold: each agent's `knn` nearest capable activities, each activity's
    `knn` nearest agents of every capable group, the previous pairs. Warm (the previous
-   call's memory, by agent and activity id): its staffing, the pairs its proof found
-   within `near_s` of entering, the previous pairs -- the instance moves a little between
+   call's memory, by agent and activity id): its staffing, the pairs its proof priced in,
+   a few per activity (`remember_per_activity`) of those it found within `near_s` of
+   entering, the previous pairs -- the instance moves a little between
    cycles, so these stand in for the nearest-neighbour lists (`warm_knn` = 0).
 2. A staffing optimal on the candidates. Warm: last call's staffing (trimmed to today's
    r(w) and kappa) repaired by `duals.settle` -- label-correcting from last call's
@@ -18,13 +19,26 @@ rewards), solved exactly by column generation on the min-cost flow of `duals`:
    flow LP for HiGHS (a network matrix: the simplex vertex is integral), on the candidates
    plus a maximum-cardinality backbone (so the subset can staff as many slots as the
    full problem).
+   Crowded (kappa = 1): on a real fire the fleet waits on a few staging points, every
+   activity's nearest agents are the same crowd and the optimum sends agents far past
+   them (its seats' rank among an activity's nearest agents reaches 300 of 3000), so the
+   nearest-neighbour candidates are poor and column generation needs many rounds of huge
+   networks. When the first pricing of a sample of activities finds more than
+   `dense_above` negative pairs per slot, one dense LSAP over every capable agent x slot
+   pair (scipy's LAPJV, `_solve_dense`) gives the optimum; the proof then starts from its
+   seats alone and only has to find its prices. The next call goes dense at once while
+   the optimum stays outside the nearest-neighbour lists (`crowded_share`) and little of
+   the staffing carries over by id (`warm_carry_share`).
 3. Prove it on every capable pair: node potentials of the residual network (from
-   `potentials` or `settle`), reduced costs of all pairs outside the subset (`duals.price`).
-   Pairs below -tolerance_s (and those within `near_s`) join the candidates, the staffing
-   is repaired (or re-solved when more than `resolve_above` entered) and priced again --
-   then only for the agents whose potential fell, the only ones that can have a pair turn
-   negative. When no pair is left the staffing is optimal for the full problem (to
-   `tolerance_s` per arc): `last_proof` keeps the flow and the potentials that show it.
+   `potentials` or `settle`: each node's smallest feasible potential, then the agents'
+   raised to the most their in-arcs allow, `duals.raise_agents`), reduced costs of all
+   pairs outside the subset (`duals.price`). Negative pairs join the candidates (partial
+   pricing: each activity's `enter_per_activity` most negative; all of them after a dense
+   solve), the staffing is repaired (or re-solved when more than `resolve_above` entered)
+   and priced again -- then, when every negative pair entered, only the pairs whose agent's
+   potential fell or whose activity's rose, the only ones that can have turned negative.
+   When no pair is left the staffing is optimal for the full problem (to `tolerance_s` per
+   arc): `last_proof` keeps the flow and the potentials that show it.
 4. Agents left idle join as extras exactly as in `lsap` (`costs.place_extras`).
 """
 
@@ -78,7 +92,8 @@ class ExactConfig:
     (warm start): the instance moves a little, and a proof that needs no new pair saves a
     round of pricing."""
     max_rounds: int = 50
-    """Proof rounds (potentials + pricing) before giving up; in practice 1-3."""
+    """Proof rounds (potentials + pricing) before giving up; in practice 1-3 (5-8 after a
+    dense solve of a crowded fire: the prices of an optimum found without them)."""
     resolve_above: int = 1000
     """A pricing round that adds more pairs than this re-solves instead of repairing."""
     enter_per_activity: int = 32
@@ -92,7 +107,8 @@ class ExactConfig:
     negative pairs than this many per slot, solve once densely (scipy's LAPJV on every
     capable agent x slot pair) ..."""
     dense_sample: int = 8
-    """... pricing every dense_sample-th activity for that test ..."""
+    """... pricing every dense_sample-th activity for that test (a warm call that carried
+    `warm_carry_share` of the slots over tests its full first pricing instead) ..."""
     warm_carry_share: float = 0.9
     """... unless at least this share of the slots keep last call's seats (same ids)."""
     crowded_share: float = 0.05
@@ -230,6 +246,7 @@ class ExactDistributor:
         priced: list[np.ndarray] = []
         pot: Potentials | None = None
         priced_pot: Potentials | None = None  # the last potentials every outside pair was priced under
+        tested = False
         for st.rounds in range(1, X.max_rounds + 1):
             if x is None:
                 keys, c = self._with_backbone(p, keys, c)
@@ -255,7 +272,8 @@ class ExactDistributor:
             start = pot  # the minimal potentials: the next label-correcting starts there
             pot = raise_agents(p, flow, kappa, pot)  # ... and the raised ones are priced
             t = st.tick("potentials", t)
-            if can_dense and not dense and priced_pot is None:
+            first, tested = not tested, True  # the first pricing of this call decides on dense
+            if can_dense and not dense and first and carried < X.warm_carry_share * n_slots:
                 # A sample of the activities first: when their outside pairs are negative by
                 # the thousand, the candidates miss the long moves (agents crowded at staging
                 # points, the nearest ones all taken) and column generation would need many
@@ -279,6 +297,14 @@ class ExactDistributor:
             t = st.tick("pricing", t)
             if ni.size == 0:
                 break
+            if can_dense and not dense and first and ni.size > X.dense_above * n_slots:
+                # (the same test on a warm call's full pricing, which had to run anyway)
+                keys, c, x = self._dense_start(p, keys)
+                ai, aj = keys // m, keys % m
+                dense, solved = True, False
+                st.solves += 1
+                t = st.tick("solve", t)
+                continue
             if dense:  # optimal already: every negative pair enters, only the prices move
                 near, complete = unique_keys(ni * m + nj), True
             else:
