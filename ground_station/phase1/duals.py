@@ -120,27 +120,32 @@ def potentials(
     tol: float = 1e-6,
     max_rounds: int | None = None,
     start: Potentials | None = None,
+    reverse: bool = False,
 ) -> Potentials:
     """Potentials with every residual arc's reduced cost >= -tol (`NotOptimalError` if the
     rounds do not settle: a negative cycle, or `max_rounds` too few for this start).
 
-    The labels are distances *to* SRC (label-correcting on the reversed residual network),
-    pi = -label: each node's smallest feasible potential given pi_SRC = 0. That is the choice
+    `reverse` (what `exact` uses): the labels are distances *to* SRC (label-correcting on
+    the reversed residual network), pi = -label: each node's smallest feasible potential given pi_SRC = 0. That is the choice
     that certifies the most outside pairs: an activity's price is what its costliest seat
     pays, not the 1e7 slot reward a distance *from* SRC gives an activity reached only
     through SNK, which made nearly every outside pair "negative" on a real fire (staging
     points: hundreds of idle agents near every activity). Idle agents with no candidate arc
     (they cannot reach SRC) get pi_SRC, their largest feasible value.
 
+    Without `reverse` (the default, as before): distances from SRC, pi = label, each node's
+    largest feasible potential; nodes SRC cannot reach stay inf.
+
     Without `start`: from SRC alone. With `start`: label-correcting from those potentials
-    (inf entries unknown); potentials only rise from their start (labels only fall)."""
-    net = _Network(p, flow, kappa)
+    (inf entries unknown); labels only fall from their start (so reversed, potentials only
+    rise; forward, they only fall)."""
+    net = _Network(p, flow, kappa, reverse)
     net.update(flow.x)
-    pi = _initial(p, start)
+    pi = _initial(p, start, reverse)
     got, rounds, _ = net.relax(pi, np.flatnonzero(np.isfinite(pi)), tol, max_rounds or (p.n + p.m + 3), detect=0)
     if got is None:
         raise NotOptimalError(f"potentials did not settle in {rounds} rounds (negative cycle, or too few rounds)")
-    return _normal(p, got, rounds, net.idle(flow.x))
+    return _normal(p, got, rounds, net.idle(flow.x), reverse)
 
 
 @dataclass
@@ -162,6 +167,7 @@ def settle(
     max_rounds: int = 400,
     start: Potentials | None = None,
     check_every: int = 4,
+    reverse: bool = False,
 ) -> Settled | None:
     """Make `flow` optimal on its arcs and return it with its potentials, or None when
     `max_rounds` label-correcting rounds (all attempts together) did not get there.
@@ -175,18 +181,20 @@ def settle(
     cycle's optimum on this cycle's costs, in a few rounds, where a solver would start
     again from nothing. Each cancelled cycle lowers the objective, so this terminates.
     `check_every`: rounds between looks for cycles (each look costs a round's work; a
-    staffing with many cycles -- a heuristic's, cold -- wants 1, a warm one rarely has any)."""
+    staffing with many cycles -- a heuristic's, cold -- wants 1, a warm one rarely has any).
+    `reverse`: as in `potentials` (`exact` prices with the reversed labels; the default keeps
+    `astar`'s chain repair on the labels it was tuned with)."""
     x = flow.x.copy()
-    net = _Network(p, flow, kappa)
+    net = _Network(p, flow, kappa, reverse)
     net.update(x)
-    pi = _initial(p, start)
+    pi = _initial(p, start, reverse)
     active = np.flatnonzero(np.isfinite(pi))
     used = cancelled = 0
     while used < max_rounds:
         got, rounds, found = net.relax(pi, active, tol, max_rounds - used, detect=max(1, check_every))
         used += rounds
         if got is not None:
-            return Settled(x, _normal(p, got, used, net.idle(x)), used, cancelled)
+            return Settled(x, _normal(p, got, used, net.idle(x), reverse), used, cancelled)
         if found is None:
             return None
         pi, active, rings = found
@@ -197,24 +205,32 @@ def settle(
     return None
 
 
-def _initial(p: Problem, start: Potentials | None) -> np.ndarray:
-    """Labels (distances to SRC) from potentials: label = -pi, unknown (non-finite) = inf."""
+def _initial(p: Problem, start: Potentials | None, reverse: bool) -> np.ndarray:
+    """Labels from potentials: distances to SRC (reverse) label = -pi, unknown (non-finite)
+    = inf; distances from SRC label = pi."""
     n, m = p.n, p.m
     lab = np.full(n + m + 2, _INF)
     if start is not None:
         pi = np.concatenate([start.agent, start.activity, [0.0, start.snk]])
-        ok = np.isfinite(pi)
-        lab[ok] = -pi[ok]
+        if reverse:
+            ok = np.isfinite(pi)
+            lab[ok] = -pi[ok]
+        else:
+            lab = pi
     lab[n + m] = 0.0
     return lab
 
 
-def _normal(p: Problem, lab: np.ndarray, rounds: int, idle: np.ndarray) -> Potentials:
+def _normal(p: Problem, lab: np.ndarray, rounds: int, idle: np.ndarray, reverse: bool) -> Potentials:
     """Potentials pi = -label, shifted to pi_SRC = 0 (`shift`: the raw pi_SRC). A node that
     cannot reach SRC is an idle agent without candidate arcs (every activity reaches SNK or
     a seated agent, every seated agent SRC): its only residual in-arc is SRC -> it, cost 0,
     so pi_SRC is its largest feasible potential."""
     n, m = p.n, p.m
+    if not reverse:
+        shift = float(lab[n + m])
+        pi = lab - shift
+        return Potentials(pi[:n], pi[n : n + m], rounds, float(pi[n + m + 1]), shift)
     pi = -lab
     shift = float(pi[n + m])
     pi = pi - shift
@@ -227,10 +243,10 @@ def _normal(p: Problem, lab: np.ndarray, rounds: int, idle: np.ndarray) -> Poten
 
 class _Network:
     """Every arc the residual network of a staffing on these candidate arcs can have,
-    reversed (labels are distances to SRC) and sorted by the reversed tail once; `update(x)` says which exist for seats x and what the SNK arcs cost (the
+    (`reverse`: reversed, labels are distances to SRC) sorted by tail once; `update(x)` says which exist for seats x and what the SNK arcs cost (the
     slot bonuses follow an activity's staffed count), so cancelling a cycle needs no rebuild."""
 
-    def __init__(self, p: Problem, flow: Flow, kappa: int) -> None:
+    def __init__(self, p: Problem, flow: Flow, kappa: int, reverse: bool = True) -> None:
         n, m = p.n, p.m
         self.p, self.kappa, self.flow = p, kappa, flow
         src, snk = n + m, n + m + 1
@@ -239,7 +255,8 @@ class _Network:
         self.nodes = n + m + 2
         u = np.concatenate([flow.ai, n + flow.aj, np.full(n, src), agents, n + acts, np.full(m, snk), [snk, src]]).astype(np.int64)
         v = np.concatenate([n + flow.aj, flow.ai, agents, np.full(n, src), np.full(m, snk), n + acts, [src, snk]]).astype(np.int64)
-        u, v = v, u  # reversed: labels are distances to SRC (see `potentials`)
+        if reverse:  # labels are distances to SRC (see `potentials`)
+            u, v = v, u
         self.fa_orig = np.concatenate([np.arange(e), np.arange(e), np.full(2 * n + 2 * m + 2, -1)]).astype(np.int64)
         self.cut = np.cumsum([0, e, e, n, n, m, m, 1, 1])
         o = np.argsort(u, kind="stable")

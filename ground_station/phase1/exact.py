@@ -257,9 +257,9 @@ class ExactDistributor:
                 t = st.tick("solve", t)
             flow = Flow(ai, aj, c, x)
             if solved:  # optimal on these arcs: its potentials must settle
-                pot = potentials(p, flow, kappa, tol=X.tolerance_s, start=start)
+                pot = potentials(p, flow, kappa, tol=X.tolerance_s, start=start, reverse=True)
             else:  # warm, dense, or with new arcs: repair it (cancel negative cycles) or solve afresh
-                done = settle(p, flow, kappa, tol=X.tolerance_s, max_rounds=X.repair_rounds, start=start)
+                done = settle(p, flow, kappa, tol=X.tolerance_s, max_rounds=X.repair_rounds, start=start, reverse=True)
                 if done is None:
                     st.bf_rounds += X.repair_rounds
                     x = None
