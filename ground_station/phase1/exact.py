@@ -27,8 +27,8 @@ rewards), solved exactly by column generation on the min-cost flow of `duals`:
    `dense_above` negative pairs per slot, one dense LSAP over every capable agent x slot
    pair (scipy's LAPJV, `_solve_dense`) gives the optimum; the proof then starts from its
    seats alone and only has to find its prices. The next call goes dense at once while
-   the optimum stays outside the nearest-neighbour lists (`crowded_share`) and little of
-   the staffing carries over by id (`warm_carry_share`).
+   the optimum stays outside the nearest-neighbour lists (`crowded_share`): a warm repair
+   of a crowded staffing, even one whose ids all carried over, took longer than the solve.
 3. Prove it on every capable pair: node potentials of the residual network (from
    `potentials` or `settle`: each node's smallest feasible potential, then the agents'
    raised to the most their in-arcs allow, `duals.raise_agents`), reduced costs of all
@@ -110,7 +110,6 @@ class ExactConfig:
     """... pricing every dense_sample-th activity for that test (a warm call that carried
     `warm_carry_share` of the slots over tests its full first pricing instead) ..."""
     warm_carry_share: float = 0.9
-    """... unless at least this share of the slots keep last call's seats (same ids)."""
     crowded_share: float = 0.05
     """... and the next call solves densely at once while more than this share of the
     optimal seats lies outside the cold nearest-neighbour lists."""
@@ -224,11 +223,11 @@ class ExactDistributor:
         t = time.perf_counter()
         can_dense = kappa == 1 and p.n * n_slots <= X.dense_max_entries
         start = warm.start if warm is not None else None
-        # Solve densely at once when last call was crowded, unless its staffing carries over
-        # (ids and r(w) still there): then the warm repair is likely cheaper -- and the
-        # sample test below still sends it to the dense solve if not.
+        # Solve densely at once when last call was crowded (on a real fire's later rounds,
+        # with stable activity ids, the warm repair of a crowded staffing did not settle in
+        # `repair_rounds` and cost a sparse solve before the dense one anyway).
         carried = 0 if warm is None else int(warm.flow_i.size)
-        dense = can_dense and self._crowded and carried < X.warm_carry_share * n_slots
+        dense = can_dense and self._crowded
         if dense:
             # Last call was crowded (its optimum lay beyond the nearest-neighbour lists):
             # solve densely at once; the proof starts from the seats (and stickiness pairs).
