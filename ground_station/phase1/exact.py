@@ -472,38 +472,58 @@ def _seats(p: Problem, keys: np.ndarray, fi: np.ndarray, fj: np.ndarray, kappa: 
 
 def _solve_dense(cfg: AssignConfig, p: Problem) -> np.ndarray:
     """kappa = 1: the optimal seats (sorted keys i * m + j) by scipy's dense LSAP over every
-    capable agent x slot pair; a slot that may stay open gets a dummy row (as `_solve_lsap`)."""
+    capable agent x slot pair; a slot that may stay open gets a dummy column (as the dummy
+    rows of `_solve_lsap`).
+
+    The matrix is slots x agents (scipy's rows are the smaller side; it would transpose a
+    copy), slots ordered by their nearest capable agent's cost: scipy augments row by row,
+    and on a crowded fire placing the slots next to the crowd first shortens the later
+    augmenting paths (0-33 % less time on the probe's rounds, same optimum)."""
     slot_act, bonus = slots(p)
-    # `pair_cost` - bonus over agents x slots, written out in place (hypot and broadcast
-    # temporaries cost several times this); rounding may differ in the last bit, which the
-    # proof (on `pair_cost`) then settles.
-    sx, sy = p.act_pos[slot_act, 0], p.act_pos[slot_act, 1]
-    w = p.pos[:, 0, None] - sx[None, :]
+    order = np.argsort(_nearest_cost(cfg, p)[slot_act], kind="stable")
+    sa = slot_act[order]
+    # `pair_cost` - bonus, written out in place (hypot and broadcast temporaries cost
+    # several times this); rounding may differ in the last bit, which the proof (on
+    # `pair_cost`) then settles.
+    w = p.act_pos[sa, 0][:, None] - p.pos[None, :, 0]
     w *= w
-    dy = p.pos[:, 1, None] - sy[None, :]
+    dy = p.act_pos[sa, 1][:, None] - p.pos[None, :, 1]
     dy *= dy
     w += dy
     del dy
     np.sqrt(w, out=w)
-    w *= (1.0 / p.speed)[:, None]
-    levels = np.arange(int(p.group.max()) + 1)[:, None]
-    over = levels - p.act_min[slot_act][None, :]  # (group level, slot)
-    extra = np.where(over < 0, np.inf, cfg.overcapability_penalty_s * np.maximum(over, 0)) - bonus[None, :]
-    w += extra[p.group]
+    w *= (1.0 / p.speed)[None, :]
+    levels = np.arange(int(p.group.max()) + 1)[None, :]
+    over = levels - p.act_min[sa][:, None]  # (slot, group level)
+    extra = np.where(over < 0, np.inf, cfg.overcapability_penalty_s * np.maximum(over, 0)) - bonus[order][:, None]
+    w += extra[:, p.group]
     has_prev = np.flatnonzero(p.prev >= 0)
-    if has_prev.size:  # every slot of the previous activity
-        first = slot_start(p)
+    if has_prev.size:  # stickiness on every slot of the agent's previous activity
         reps = p.req[p.prev[has_prev]]
-        rows = np.repeat(has_prev, reps)
-        cols = np.repeat(first[p.prev[has_prev]], reps) + (np.arange(reps.sum()) - np.repeat(np.cumsum(reps) - reps, reps))
-        w[rows, cols] -= cfg.stickiness_bonus_s
+        slot = np.repeat(slot_start(p)[p.prev[has_prev]], reps) + (np.arange(reps.sum()) - np.repeat(np.cumsum(reps) - reps, reps))
+        row_of = np.empty_like(order)
+        row_of[order] = np.arange(order.size)
+        w[row_of[slot], np.repeat(has_prev, reps)] -= cfg.stickiness_bonus_s
     if _short_of_agents(p):
-        dummy = np.full((slot_act.size, slot_act.size), np.inf)
+        dummy = np.full((sa.size, sa.size), np.inf)
         np.fill_diagonal(dummy, 0.0)
-        w = np.vstack([w, dummy])
+        w = np.hstack([w, dummy])
     rows, cols = linear_sum_assignment(w)
-    real = rows < p.n
-    return unique_keys(rows[real] * p.m + slot_act[cols[real]])
+    real = cols < p.n
+    return unique_keys(cols[real] * p.m + sa[rows[real]])
+
+
+def _nearest_cost(cfg: AssignConfig, p: Problem) -> np.ndarray:
+    """Per activity, C to its nearest capable agent (without stickiness): KD-trees per group."""
+    best = np.full(p.m, np.inf)
+    for g, (members, tree) in _group_trees(p).items():
+        aj = np.flatnonzero(p.act_min <= g)
+        if aj.size == 0:
+            continue
+        d, _ = tree.query(p.act_pos[aj], k=1)
+        cost = d / float(p.speed[members[0]]) + cfg.overcapability_penalty_s * (g - p.act_min[aj])
+        best[aj] = np.minimum(best[aj], cost)
+    return best
 
 
 def _cheapest_per_activity(cfg: AssignConfig, p: Problem, pot: Potentials, keys: np.ndarray, k: int, tol: float
