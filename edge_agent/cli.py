@@ -14,8 +14,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
-import threading
 from pathlib import Path
 from typing import Any
 
@@ -25,7 +23,7 @@ from edge_agent.env_sensors import SensorError
 from edge_agent.policy.store import PolicyStore
 from edge_agent.startup import StartupWait
 from shared.clock import WallClock
-from shared.cliutil import EXIT_NOT_CONFIGURED, LOG_LEVELS, OneLineParser, fail, positive_float
+from shared.cliutil import EXIT_NOT_CONFIGURED, LOG_LEVELS, OneLineParser, fail, positive_float, stop_on_signals
 from shared.sd_notify import SystemdNotifier
 from shared.errors import ConfigError, FirefleetError, TransportError, TransportUnreachable, VehicleError
 from shared.groups import Group
@@ -113,9 +111,7 @@ def main(argv: list[str] | None = None, prog: str = "firefleet agent") -> int:
         where = args.config or "the embedded defaults"
         return fail(prog, f"refusing to fly: {where} is not configured for this drone: {'; '.join(refusals)} "
                           "(see deploy/README.md)", EXIT_NOT_CONFIGURED)
-    stop = threading.Event()
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    stop = stop_on_signals()
     notifier = SystemdNotifier()
     # READY before the waits below: systemd's start timeout must not kill an agent that is
     # rightly waiting for its router or flight controller; the watchdog covers the waits.

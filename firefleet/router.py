@@ -10,12 +10,10 @@ SIGTERM (exit 0); an endpoint that cannot be opened is one line on stderr (exit 
 from __future__ import annotations
 
 import logging
-import signal
 import sys
-import threading
 from pathlib import Path
 
-from shared.cliutil import LOG_LEVELS, OneLineParser, fail
+from shared.cliutil import LOG_LEVELS, OneLineParser, fail, stop_on_signals
 from shared.errors import TransportError
 from shared.transport import TransportConfig, ZenohTransport
 
@@ -42,9 +40,7 @@ def main(argv: list[str] | None = None, prog: str = "firefleet router") -> int:
     if args.config is not None and not args.config.is_file():
         return fail(prog, f"--config: {args.config} not found")
     cfg = router_config(args.listen, str(args.config) if args.config else None)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     try:
         t = ZenohTransport(cfg).open()
     except TransportError as e:

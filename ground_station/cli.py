@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import sys
 import threading
 from pathlib import Path
@@ -14,7 +13,7 @@ from pathlib import Path
 from ground_station.config import load_station_config
 from ground_station.station import Station, station_signer
 from shared.clock import WallClock
-from shared.cliutil import LOG_LEVELS, OneLineParser, fail, positive_float
+from shared.cliutil import LOG_LEVELS, OneLineParser, fail, positive_float, stop_on_signals
 from shared.errors import ConfigError, TransportError
 from shared.transport import TransportConfig, ZenohTransport
 
@@ -122,9 +121,7 @@ def main(argv: list[str] | None = None, prog: str = "firefleet ground") -> int:
     listen = args.listen if args.listen is not None else ([] if args.zenoh_config else ["tcp/127.0.0.1:7447"])
     tcfg = TransportConfig(listen=listen, connect=args.connect,
                            config_file=str(args.zenoh_config) if args.zenoh_config else None)
-    stop = threading.Event()
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    stop = stop_on_signals()
     try:
         transport = ZenohTransport(tcfg).open()
     except TransportError as e:

@@ -8,7 +8,9 @@ negative or zero period is refused by the parser with the flag's name.
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+import threading
 from typing import NoReturn
 
 EXIT_USAGE = 2
@@ -32,6 +34,16 @@ def fail(prog: str, message: str, code: int = EXIT_USAGE) -> int:
     text = " ".join(str(message).split())
     print(f"{prog}: {text}", file=sys.stderr)
     return code
+
+
+def stop_on_signals() -> threading.Event:
+    """An event set by SIGINT or SIGTERM: a long-running command's main loop waits on it, so
+    Ctrl-C and `systemctl stop` both end it through the same orderly shutdown (no
+    KeyboardInterrupt unwinding through a Zenoh callback). Call it from the main thread."""
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    return stop
 
 
 def _number(kind: type, low: float, inclusive: bool, what: str):

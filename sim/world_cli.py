@@ -12,12 +12,10 @@ import argparse
 import json
 import math
 import logging
-import signal
 import sys
-import threading
 from pathlib import Path
 
-from shared.cliutil import LOG_LEVELS, OneLineParser, fail, positive_float, positive_int
+from shared.cliutil import LOG_LEVELS, OneLineParser, fail, positive_float, positive_int, stop_on_signals
 from shared.errors import ConfigError, ContractError, TransportError
 from shared.geo import SITL_HOME, GeoOrigin
 from shared.transport import TransportConfig, ZenohTransport
@@ -76,9 +74,7 @@ def main(argv: list[str] | None = None, prog: str = "firefleet sim world") -> in
     default = [] if args.zenoh_config else ["tcp/127.0.0.1:7447"]
     tcfg = TransportConfig(mode=None if args.zenoh_config else "client", connect=args.connect or default,
                            config_file=str(args.zenoh_config) if args.zenoh_config else None)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     try:
         t = ZenohTransport(tcfg).open()
     except TransportError as e:

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import sys
 import threading
 import time
@@ -26,7 +25,7 @@ from pathlib import Path
 
 from ground_station.recording.format import KEY_METADATA, RAW_PREFIX, TRAJECTORY_TEMPLATE
 from shared import codec, keys
-from shared.cliutil import LOG_LEVELS, OneLineParser, fail, positive_float
+from shared.cliutil import LOG_LEVELS, OneLineParser, fail, positive_float, stop_on_signals
 from shared.errors import BadMessage, TransportError
 from shared.messages import TrajectoryBatch
 from shared.transport import TransportConfig, ZenohTransport
@@ -169,9 +168,7 @@ def main(argv: list[str] | None = None, prog: str = "firefleet replay") -> int:
         return fail(prog, f"{args.file}: no raw Zenoh channels ({RAW_PREFIX}...) to replay; not a Firefleet recording?")
     connect = args.connect if args.connect is not None else ([] if args.listen or args.zenoh_config else ["tcp/127.0.0.1:7447"])
     tcfg = TransportConfig(listen=args.listen, connect=connect, config_file=str(args.zenoh_config) if args.zenoh_config else None)
-    stop = threading.Event()
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    stop = stop_on_signals()
     try:
         transport = ZenohTransport(tcfg).open()
     except TransportError as e:
