@@ -29,6 +29,25 @@ class WallClock:
             time.sleep(seconds)
 
 
+class ScaledClock:
+    """Wall time sped up `scale` times, for a vehicle emulator run with the same speed_scale:
+    now() and sleep() agree, so every duration (decision period, ArduPilot's setpoint timeout)
+    means the same to the agent and to the emulated vehicle."""
+
+    def __init__(self, scale: float) -> None:
+        if not scale > 0:
+            raise ValueError(f"a clock's scale must be > 0, got {scale}")
+        self.scale = scale
+        self._t0 = time.monotonic()
+
+    def now(self) -> float:
+        return (time.monotonic() - self._t0) * self.scale
+
+    def sleep(self, seconds: float) -> None:
+        if seconds > 0:
+            time.sleep(seconds / self.scale)
+
+
 class ManualClock:
     """Simulated time advanced by its owner (the swarm host steps it)."""
 

@@ -33,6 +33,13 @@ def free_tcp_port() -> int:
         return int(s.getsockname()[1])
 
 
+def free_udp_port() -> int:
+    """A UDP port that was free a moment ago on 127.0.0.1 (a MAVLink endpoint in tests and the demo)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
 @dataclass
 class TransportConfig:
     mode: str | None = None

@@ -10,7 +10,6 @@ on a clock sped up the same, so a fire second is a vehicle second, as with a rea
 
 from __future__ import annotations
 
-import socket
 import threading
 import time
 
@@ -22,7 +21,8 @@ from firefleet.router import router_config
 from shared import codec
 from shared.geo import GeoOrigin, enu_to_global
 from shared.groups import Group
-from shared.transport import TransportConfig, ZenohTransport, free_tcp_port
+from shared.clock import ScaledClock
+from shared.transport import TransportConfig, ZenohTransport, free_tcp_port, free_udp_port
 from sim.lockstep import Drops, scenario_config
 from sim.mavlink_emulator import MavlinkVehicleEmulator
 from sim.scenario import ScenarioConfig, build_scenario
@@ -38,19 +38,6 @@ STEPS = 24
 SCENARIO = ScenarioConfig(seed=5, grid_cells=60, fire_units=0.2, hotspots=3)
 ORIGIN = GeoOrigin(lat_deg=45.18, lon_deg=5.72, amsl_m=300.0)
 """The world's frame: deliberately not the emulator's default home (SITL's CMAC)."""
-
-
-class ScaledClock:
-    def __init__(self, scale: float) -> None:
-        self.scale = scale
-        self._t0 = time.monotonic()
-
-    def now(self) -> float:
-        return (time.monotonic() - self._t0) * self.scale
-
-    def sleep(self, seconds: float) -> None:
-        if seconds > 0:
-            time.sleep(seconds / self.scale)
 
 
 class _Thread(threading.Thread):
@@ -72,12 +59,6 @@ class _Thread(threading.Thread):
         if self.error is not None:
             raise self.error
         return self.value
-
-
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _pump_on(udp: int) -> None:
@@ -119,7 +100,7 @@ def _burning_cell_en(fire) -> np.ndarray:
 def test_an_emulated_drone_waters_the_shared_fire_and_senses_it_through_zenoh(net) -> None:
     control = build_scenario(SCENARIO).fire
     spot = _burning_cell_en(control)
-    udp = _free_udp_port()
+    udp = free_udp_port()
     clock = ScaledClock(SPEED)
     cfg = WorldServerConfig(hosts=2, iterations=1, episode_s=float(STEPS), report_period_s=6.0, join_timeout_s=30.0,
                             realtime=True, origin=ORIGIN)
@@ -198,7 +179,7 @@ def test_a_real_drone_agent_flies_beside_a_swarm_host_over_one_fire(net, seeded_
 
     sc = ScenarioConfig(seed=5, grid_cells=60, fire_units=0.2, hotspots=3, staging_ring_m=0.0)
     spot = _burning_cell_en(build_scenario(sc).fire)
-    udp = _free_udp_port()
+    udp = free_udp_port()
     clock = ScaledClock(SPEED)
     station = Station(StationConfig(bank_dir=str(seeded_bank), map_size_m=sc.grid_cells * sc.cell_m, map_cell_m=sc.cell_m,
                                     plan_period_s=0.1, episode_timeout_s=3.0, seed=1), net(), WallClock())
@@ -294,7 +275,7 @@ def test_firefleet_sim_vehicle_world_bridges_the_emulator_and_stops_with_the_wor
     try:
         def cli(*extra: str) -> subprocess.CompletedProcess:
             return subprocess.run([sys.executable, "-m", "firefleet", "sim", "vehicle", "--listen",
-                                   f"udp:127.0.0.1:{_free_udp_port()}", "--world", "d1", "--connect", ep,
+                                   f"udp:127.0.0.1:{free_udp_port()}", "--world", "d1", "--connect", ep,
                                    "--log-level", "WARNING", *extra], capture_output=True, text=True, timeout=60, env=env)
 
         lonely = cli("--join-timeout-s", "1")

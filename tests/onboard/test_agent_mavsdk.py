@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import importlib.util
 import math
-import socket
 import threading
 import time
 
@@ -32,7 +31,8 @@ from shared.activities import Activity, ActivityType
 from shared.groups import Group
 from shared.messages import Assignment, PolicyManifest, header
 from shared.observation import LAYOUT, OBS_DIM
-from shared.transport import TransportConfig, ZenohTransport, free_tcp_port
+from shared.clock import ScaledClock
+from shared.transport import TransportConfig, ZenohTransport, free_tcp_port, free_udp_port
 from sim.mavlink_emulator import MavlinkVehicleEmulator
 
 pytestmark = pytest.mark.skipif(importlib.util.find_spec("mavsdk") is None, reason="mavsdk (the [edge] extra) not installed")
@@ -40,21 +40,6 @@ pytestmark = pytest.mark.skipif(importlib.util.find_spec("mavsdk") is None, reas
 SPEED = 4.0
 FENCE = [(-40.0, -40.0), (90.0, -40.0), (90.0, 60.0), (-40.0, 60.0)]
 TARGET = (300.0, 200.0)  # outside: projected to the corner (90, 60)
-
-
-class ScaledClock:
-    """Wall time sped up `scale` times (the emulator's speed_scale): now() and sleep() agree."""
-
-    def __init__(self, scale: float) -> None:
-        self.scale = scale
-        self._t0 = time.monotonic()
-
-    def now(self) -> float:
-        return (time.monotonic() - self._t0) * self.scale
-
-    def sleep(self, seconds: float) -> None:
-        if seconds > 0:
-            time.sleep(seconds / self.scale)
 
 
 def go_to_target_onnx() -> bytes:
@@ -88,12 +73,6 @@ def install_policy(store: PolicyStore, group: Group) -> None:
                                  algorithm="scripted", sha256=hashlib.sha256(blob).hexdigest(), size_bytes=len(blob),
                                  obs_layout_version=1, action_layout_version=1, obs_dim=OBS_DIM, n_actions=N_ACTIONS,
                                  input_name="obs", output_name="logits", created_s=0.0), blob, persist=False)
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @pytest.mark.timeout(90)

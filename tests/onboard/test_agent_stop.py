@@ -22,9 +22,9 @@ from edge_agent.startup import StartupWait, serial_device_of
 from edge_agent.vehicle.mavsdk_vehicle import MavsdkVehicle
 from edge_agent.vehicle.simulated import CopterMode
 from shared.groups import Group
-from shared.transport import TransportConfig, ZenohTransport, free_tcp_port
+from shared.clock import ScaledClock
+from shared.transport import TransportConfig, ZenohTransport, free_tcp_port, free_udp_port
 from sim.mavlink_emulator import MavlinkVehicleEmulator
-from tests.onboard.test_agent_mavsdk import ScaledClock, free_udp_port
 
 ROOT = Path(__file__).resolve().parents[2]
 SPEED = 4.0

@@ -39,16 +39,10 @@ from shared.errors import BadMessage
 from shared.groups import Group
 from shared.messages import Assignment, Detection, SensorReport, header
 from shared.testing import example_activity, example_messages
-from shared.transport import Inbox, TransportConfig, ZenohTransport
+from shared.transport import Inbox, TransportConfig, ZenohTransport, free_udp_port
 from tests.conftest import wait_until
 
 pytestmark = pytest.mark.timeout(60)
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 class Capture:

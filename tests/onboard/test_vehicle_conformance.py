@@ -40,18 +40,11 @@ from edge_agent.vehicle.simulated import (
     SimulatedVehicleArray,
 )
 from shared.clock import ManualClock, WallClock
+from shared.transport import free_udp_port
 from shared.groups import CAPABILITIES, Group
 from sim.mavlink_emulator import MavlinkVehicleEmulator, build_parser, connection_for_cli
 
 requires_mavsdk = pytest.mark.skipif(importlib.util.find_spec("mavsdk") is None, reason="mavsdk (the [edge] extra) not installed")
-
-
-def free_udp_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 # ---------------------------------------------------------------------------------------
