@@ -13,22 +13,16 @@ training) stay in the release directory.
 
 from __future__ import annotations
 
-import re
 from collections.abc import Mapping
 
 import msgspec
 
 from shared.messages import DetectorManifest
+from shared.version_dirs import VERSION_DIR, version_dir_name  # noqa: F401  (this module's names since schema 1.2)
 
 MANIFEST_KIND = "detector"
 MANIFEST_FILE = "manifest.json"
 ONNX_FILE = "detector.onnx"
-VERSION_DIR = re.compile(r"^v(\d{5,})$")
-"""A version directory's name: v00001, v00002, ..."""
-
-
-def version_dir_name(version: int) -> str:
-    return f"v{int(version):05d}"
 
 
 class ManifestMalformed(ValueError):

@@ -19,9 +19,9 @@ threshold, `horizon_s` after the last frame) and "intensity" (the predicted inte
 
 from __future__ import annotations
 
-import re
-
 import numpy as np
+
+from shared.version_dirs import VERSION_DIR  # noqa: F401  (one of this module's names)
 
 MANIFEST_KIND = "hotspot-forecaster"
 ARCHITECTURE = "conv-temporal-transformer-v1"
@@ -35,7 +35,6 @@ ONNX_FILE = "forecaster.onnx"
 MANIFEST_FILE = "manifest.json"
 METRICS_FILE = "metrics.json"
 STATE_FILE = "state.pt"
-VERSION_DIR = re.compile(r"^v(\d{5,})$")
 MANIFEST_FIELDS = ("kind", "version", "architecture", "file", "sha256", "size_bytes", "input_name", "output_names",
                    "channels", "normalisation", "history_frames", "frame_dt_s", "horizon_s", "hotspot_threshold",
                    "prob_threshold", "cell_m")

@@ -34,7 +34,6 @@ import json
 import logging
 import math
 import os
-import re
 import subprocess
 import sys
 import tempfile
@@ -63,6 +62,7 @@ from ground_station.detector.model import (
 from ground_station.phase2.bank import atomic_write
 from ground_station.phase2.export import sha256_hex
 from shared.errors import FirefleetError
+from shared.version_dirs import next_version, version_dir_name
 
 log = logging.getLogger(__name__)
 
@@ -78,7 +78,6 @@ STATE_FILE = "state.pt"
 METRICS_FILE = "metrics.json"
 MASK_THRESHOLD = 0.5
 VERIFY_ATOL = 1e-4
-_VERSION_DIR = re.compile(r"^v(\d{5,})$")
 _REQUIRED_SPEC = ("input_size_px", "layout", "dtype", "color_order", "pixel_scale", "mean_rgb", "std_rgb")
 
 
@@ -420,12 +419,6 @@ def make_manifest(onnx_bytes: bytes, version: int, file: str, precision: str, sp
     }
 
 
-def next_version(out_dir: Path) -> int:
-    found = [int(m.group(1)) for p in Path(out_dir).iterdir() if (m := _VERSION_DIR.match(p.name)) and p.is_dir()] \
-        if Path(out_dir).is_dir() else []
-    return max(found, default=0) + 1
-
-
 # ---------------------------------------------------------------------------------------
 # Training
 # ---------------------------------------------------------------------------------------
@@ -605,7 +598,7 @@ def train_detector(
 
     out_dir.mkdir(parents=True, exist_ok=True)
     version = next_version(out_dir)
-    vdir = out_dir / f"v{version:05d}"
+    vdir = out_dir / version_dir_name(version)
     vdir.mkdir()
     extra = {
         "metrics": metrics_ort,

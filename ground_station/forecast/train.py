@@ -47,6 +47,7 @@ from ground_station.forecast.metrics import Counter, threshold_hotspots
 from ground_station.forecast.model import ExportWrapper, ForecastNet
 from ground_station.phase2.bank import atomic_write
 from shared.errors import FirefleetError
+from shared.version_dirs import next_version, version_dir_name
 from shared.forecast import (
     ARCHITECTURE,
     CHANNELS,
@@ -58,7 +59,6 @@ from shared.forecast import (
     ONNX_FILE,
     OUTPUT_NAMES,
     STATE_FILE,
-    VERSION_DIR,
     build_input,
 )
 
@@ -300,12 +300,6 @@ def verify_onnx(onnx_bytes: bytes, wrapper: ExportWrapper, x: np.ndarray, atol: 
     return diff
 
 
-def next_version(out_dir: Path) -> int:
-    found = [int(m.group(1)) for p in out_dir.iterdir() if (m := VERSION_DIR.match(p.name)) and p.is_dir()] \
-        if out_dir.is_dir() else []
-    return max(found, default=0) + 1
-
-
 # ---------------------------------------------------------------------------------------
 # Training
 # ---------------------------------------------------------------------------------------
@@ -402,7 +396,7 @@ def train_forecaster(dataset_dir: str | Path, out_dir: str | Path, steps: int = 
 
     out_dir.mkdir(parents=True, exist_ok=True)
     version = next_version(out_dir)
-    vdir = out_dir / f"v{version:05d}"
+    vdir = out_dir / version_dir_name(version)
     vdir.mkdir()
     manifest = {
         "kind": MANIFEST_KIND, "version": version, "architecture": ARCHITECTURE, "file": ONNX_FILE,

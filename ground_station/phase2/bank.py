@@ -51,6 +51,7 @@ from shared.groups import Group
 from shared.messages import PolicyManifest
 from shared.observation import OBS_DIM
 from shared.version import ACTION_LAYOUT_VERSION, OBS_LAYOUT_VERSION
+from shared.version_dirs import version_dir_name, version_dirs
 
 log = logging.getLogger(__name__)
 
@@ -66,7 +67,6 @@ SERVED_FILE = "served.json"
 SEED_ALGORITHM = "bc"
 """`algorithm` of the version-1 policies cloned from the heuristic."""
 
-_VERSION_DIR = re.compile(r"^v(\d{5,})$")
 _TMP_FILE = re.compile(r"^\..+\.[0-9a-f]{32}\.tmp$")
 """The temporary files of `atomic_write` (`.{name}.{uuid hex}.tmp`)."""
 
@@ -185,15 +185,7 @@ class PolicyBank:
 
     def _version_dirs(self, group: Group, activity: ActivityType) -> list[tuple[int, Path]]:
         """Every v* directory, good or not, newest first."""
-        d = self._dir(group, activity)
-        if not d.is_dir():
-            return []
-        found = []
-        for p in d.iterdir():
-            m = _VERSION_DIR.match(p.name)
-            if m and p.is_dir():
-                found.append((int(m.group(1)), p))
-        return sorted(found, reverse=True)
+        return version_dirs(self._dir(group, activity))
 
     def _skip(self, path: Path, why: str) -> None:
         if path not in self._warned:
@@ -232,7 +224,7 @@ class PolicyBank:
     def get(self, group: Group, activity: ActivityType, version: int) -> BankEntry | None:
         """That version if it exists and is intact, else None."""
         with self._lock:
-            path = self._dir(group, activity) / f"v{version:05d}"
+            path = self._dir(group, activity) / version_dir_name(version)
             if not path.is_dir():
                 return None
             return self._load(group, activity, version, path)
@@ -397,7 +389,7 @@ class PolicyBank:
         existing = self._version_dirs(g, a)
         version = existing[0][0] + 1 if existing else 1
         self._dir(g, a).mkdir(parents=True, exist_ok=True)
-        path = self._dir(g, a) / f"v{version:05d}"
+        path = self._dir(g, a) / version_dir_name(version)
         _mkdir_version(path)
         parent = old.manifest.version if parent_version is None else parent_version
         manifest = msgspec.structs.replace(old.manifest, group=g, activity_type=a, version=version,
@@ -473,7 +465,7 @@ class PolicyBank:
             version = existing[0][0] + 1 if existing else 1
             act_dir = self._dir(group, activity)
             act_dir.mkdir(parents=True, exist_ok=True)
-            path = act_dir / f"v{version:05d}"
+            path = act_dir / version_dir_name(version)
             _mkdir_version(path)
             manifest = PolicyManifest(
                 group=group,
