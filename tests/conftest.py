@@ -27,6 +27,42 @@ def zenoh_pair() -> Iterator[tuple[ZenohTransport, ZenohTransport]]:
         yield a, b
 
 
+@pytest.fixture
+def station_and_agent(zenoh_pair, seeded_bank, trust):
+    """A `Station` (seeded bank, 0.5 s round timeout, manual clock) on its own thread, and the
+    `AgentLink` of two simulated agents (SMALL, LARGE) on the other end of a loopback Zenoh pair:
+    yields (station, link, station transport, agent transport). Imports are local: the edge-only
+    suite loads this file without the ground station's extras."""
+    import threading
+
+    import numpy as np
+
+    from edge_agent.link import AgentLink
+    from edge_agent.policy.store import PolicyStore
+    from edge_agent.runtime import AgentRuntime
+    from edge_agent.sensors import NullEnvironmentSensor, NullFireSensor
+    from edge_agent.vehicle.simulated import SimulatedVehicleArray
+    from ground_station.config import StationConfig
+    from ground_station.station import Station
+    from shared.clock import ManualClock
+    from shared.groups import Group
+
+    st_t, ag_t = zenoh_pair
+    station = Station(StationConfig(bank_dir=str(seeded_bank), round_timeout_s=0.5), st_t, ManualClock())
+    stop = threading.Event()
+    th = threading.Thread(target=station.run, args=(stop,), daemon=True)
+    th.start()
+    ids = ["ag-00001", "ag-00002"]
+    groups = [Group.SMALL, Group.LARGE]
+    vehicles = SimulatedVehicleArray.from_groups(groups, np.array([[100.0, 100.0], [200.0, 100.0]]))
+    store = PolicyStore(trust=trust)
+    rt = AgentRuntime(ids, groups, vehicles, NullFireSensor(), NullEnvironmentSensor(), store, np.random.default_rng(0))
+    link = AgentLink(ag_t, rt, store, id_prefix="ag-")
+    yield station, link, st_t, ag_t
+    stop.set()
+    th.join(timeout=10)
+
+
 def wait_until(cond: Callable[[], bool], timeout_s: float = 10.0, poll: Callable[[], None] | None = None) -> bool:
     """Poll `cond` until true or the wall-clock timeout passes (tests only)."""
     deadline = time.monotonic() + timeout_s

@@ -3,7 +3,6 @@ counted (by key kind and reason) while the station and the agents keep serving."
 
 from __future__ import annotations
 
-import threading
 from pathlib import Path
 
 import numpy as np
@@ -23,24 +22,6 @@ from shared.testing import example_messages
 from tests.conftest import wait_until
 
 GARBAGE = b"\x93\x01\x02not-a-message"
-
-
-@pytest.fixture
-def station_and_agent(zenoh_pair, seeded_bank: Path, trust):
-    st_t, ag_t = zenoh_pair
-    station = Station(StationConfig(bank_dir=str(seeded_bank), round_timeout_s=0.5), st_t, ManualClock())
-    stop = threading.Event()
-    th = threading.Thread(target=station.run, args=(stop,), daemon=True)
-    th.start()
-    ids = ["ag-00001", "ag-00002"]
-    groups = [Group.SMALL, Group.LARGE]
-    vehicles = SimulatedVehicleArray.from_groups(groups, np.array([[100.0, 100.0], [200.0, 100.0]]))
-    store = PolicyStore(trust=trust)
-    rt = AgentRuntime(ids, groups, vehicles, NullFireSensor(), NullEnvironmentSensor(), store, np.random.default_rng(0))
-    link = AgentLink(ag_t, rt, store, id_prefix="ag-")
-    yield station, link, st_t, ag_t
-    stop.set()
-    th.join(timeout=10)
 
 
 @pytest.mark.timeout(120)

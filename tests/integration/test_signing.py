@@ -12,20 +12,15 @@ import os
 import stat
 import subprocess
 import sys
-import threading
 from pathlib import Path
 
 import msgspec
 import numpy as np
 import pytest
 
-from edge_agent.link import AgentLink
 from edge_agent.perception.detector_store import DetectorStore
 from edge_agent.perception.fire_detector import DetectorRejected
 from edge_agent.policy.store import PolicyStore
-from edge_agent.runtime import AgentRuntime
-from edge_agent.sensors import NullEnvironmentSensor, NullFireSensor
-from edge_agent.vehicle.simulated import SimulatedVehicleArray
 from ground_station.config import StationConfig
 from ground_station.phase2.bank import PolicyBank
 from ground_station.station import Station
@@ -196,21 +191,9 @@ def test_a_station_without_a_configured_key_makes_one_in_its_bank_and_keeps_it(z
 
 # -- over Zenoh: a rogue peer on the network ----------------------------------------------------
 @pytest.fixture
-def fleet(zenoh_pair, seeded_bank, trust):
-    st_t, ag_t = zenoh_pair
-    station = Station(StationConfig(bank_dir=str(seeded_bank), round_timeout_s=0.5), st_t, ManualClock())
-    stop = threading.Event()
-    th = threading.Thread(target=station.run, args=(stop,), daemon=True)
-    th.start()
-    ids = ["ag-00001", "ag-00002"]
-    groups = [Group.SMALL, Group.LARGE]
-    vehicles = SimulatedVehicleArray.from_groups(groups, np.array([[100.0, 100.0], [200.0, 100.0]]))
-    store = PolicyStore(trust=trust)
-    rt = AgentRuntime(ids, groups, vehicles, NullFireSensor(), NullEnvironmentSensor(), store, np.random.default_rng(0))
-    link = AgentLink(ag_t, rt, store, id_prefix="ag-")
-    yield station, link, st_t
-    stop.set()
-    th.join(timeout=10)
+def fleet(station_and_agent):
+    station, link, st_t, _ = station_and_agent
+    return station, link, st_t
 
 
 @pytest.mark.timeout(120)
