@@ -164,19 +164,11 @@ def plot(summary: list[dict], out: Path) -> Path:
 
 
 def run(args: argparse.Namespace, out: Path) -> Section:
-    from firefleet.experiments.containment import RECOMMENDED_TRAIN, seed_bank
+    from firefleet.experiments.containment import fleet_bank
 
     scale = scale_of(args)
     t0 = time.monotonic()
-    if args.bank is not None:
-        if not args.bank.is_dir():
-            raise ValueError(f"--bank {args.bank}: no policy bank there")
-        bank, bank_note = args.bank, f"the policy bank `{args.bank}` (its served versions)"
-    elif args.quick:
-        bank = seed_bank(out / "seed_train", scale)
-        bank_note = "a seed bank trained in seconds for --quick (policies distilled from the scripted teacher, no PPO update)"
-    else:
-        raise ValueError(f"the full run needs a policy bank: train it with `{RECOMMENDED_TRAIN}`, then pass --bank runs/train/bank")
+    bank, bank_note = fleet_bank(args, out, scale, needs="a policy bank")
     forecaster = getattr(args, "forecaster", None)
     if forecaster is not None and not forecaster.is_dir():
         raise ValueError(f"--forecaster {forecaster}: no forecaster release there")

@@ -81,6 +81,19 @@ def seed_bank(out: Path, scale: Scale) -> Path:
     return out / "bank"
 
 
+def fleet_bank(args: argparse.Namespace, out: Path, scale: Scale, needs: str = "the two-phase fleet's bank") -> tuple[Path, str]:
+    """The policy bank an experiment flies and the phrase its section says of it: `--bank`, else
+    under --quick a seed bank trained in seconds; a full run without --bank is a clear error."""
+    if args.bank is not None:
+        if not args.bank.is_dir():
+            raise ValueError(f"--bank {args.bank}: no policy bank there")
+        return args.bank, f"the policy bank `{args.bank}` (its served versions)"
+    if args.quick:
+        return (seed_bank(out / "seed_train", scale),
+                "a seed bank trained in seconds for --quick (policies distilled from the scripted teacher, no PPO update)")
+    raise ValueError(f"the full run needs {needs}: train it with `{RECOMMENDED_TRAIN}`, then pass --bank runs/train/bank")
+
+
 def improvement(base: dict, other: dict) -> MeanCI:
     """Paired reduction in %: positive when `other` is smaller than `base`."""
     ch = paired_change(base, other)
@@ -199,16 +212,7 @@ def run(args: argparse.Namespace, out: Path) -> Section:
     scale = scale_of(args)
     records = load_records(args.records) if args.records is not None else []
     t0 = time.monotonic()
-    if args.bank is not None:
-        if not args.bank.is_dir():
-            raise ValueError(f"--bank {args.bank}: no policy bank there")
-        bank, fleet_note = args.bank, f"the policy bank `{args.bank}` (its served versions)"
-    elif args.quick:
-        bank = seed_bank(out / "seed_train", scale)
-        fleet_note = "a seed bank trained in seconds for --quick (policies distilled from the scripted teacher, no PPO update)"
-    else:
-        raise ValueError(f"the full run needs the two-phase fleet's bank: train it with `{RECOMMENDED_TRAIN}`, "
-                         "then pass --bank runs/train/bank")
+    bank, fleet_note = fleet_bank(args, out, scale)
     arms = [Arm.parse(BASELINE), Arm(FLEET, "bank", str(bank))]
     scenarios = held_out_set(scale.sizes, scale.hotspots, scale.seeds)
     rows = evaluate(arms, scenarios, scale.agents, scale.cap_s, grid_cells=scale.grid_cells)
