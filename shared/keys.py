@@ -35,13 +35,20 @@ QOS_DETECTOR = QoS(reliable_block=True, priority="DATA_HIGH")
 """Like policies: a detector release is a model the agents must not miss, never urgent."""
 
 
+def _under(tree: str, ident: str, what: str, leaf: str) -> str:
+    """`{ROOT}/{tree}/{ident}/{leaf}` with `ident` checked as one key chunk (no `/`, `*`, `$`:
+    a hostile id cannot widen a key into a wildcard or another agent's subtree)."""
+    return f"{ROOT}/{tree}/{check_id(ident, what)}/{leaf}"
+
+
+
 # --- host presence (issue 10) -------------------------------------------------------------
 def host_alive(host_id: str) -> str:
     """The one liveliness token of an agent host process: a swarm host (host id = its agent id
     prefix) or a real drone (a host of one: host id = its agent id). One token per process, not
     per agent: every token in a session's routing tables slows each of its puts (a put costs
     17 us with none, 1.38 ms with 3000; docs/benchmarks.md, "Presence")."""
-    return f"{ROOT}/host/{check_id(host_id, 'host id')}/alive"
+    return _under("host", host_id, "host id", "alive")
 
 
 ALL_HOSTS_ALIVE = f"{ROOT}/host/*/alive"
@@ -52,17 +59,17 @@ HOST_ID_CHUNK = 3
 # --- batched traffic of a host that speaks for many agents (schema 1.8, issue 10 item 2) --------
 def host_reports(host_id: str) -> str:
     """A host's report rounds, one `ReportBatch` per round (a drone reports on `agent_report`)."""
-    return f"{ROOT}/host/{check_id(host_id, 'host id')}/reports"
+    return _under("host", host_id, "host id", "reports")
 
 
 def host_statuses(host_id: str) -> str:
     """A host's coalesced status events, one `StatusBatch` per flush."""
-    return f"{ROOT}/host/{check_id(host_id, 'host id')}/statuses"
+    return _under("host", host_id, "host id", "statuses")
 
 
 def host_assignments(host_id: str) -> str:
     """The station's `AssignmentBatch` for a host's agents (the answer to its `ReportBatch`)."""
-    return f"{ROOT}/host/{check_id(host_id, 'host id')}/assignments"
+    return _under("host", host_id, "host id", "assignments")
 
 
 ALL_HOST_REPORTS = f"{ROOT}/host/*/reports"
@@ -72,23 +79,23 @@ ALL_HOST_ASSIGNMENTS = f"{ROOT}/host/*/assignments"
 
 # --- agent keys ------------------------------------------------------------------------
 def agent_report(agent_id: str) -> str:
-    return f"{ROOT}/agent/{check_id(agent_id, 'agent id')}/report"
+    return _under("agent", agent_id, "agent id", "report")
 
 
 def agent_status(agent_id: str) -> str:
-    return f"{ROOT}/agent/{check_id(agent_id, 'agent id')}/status"
+    return _under("agent", agent_id, "agent id", "status")
 
 
 def agent_assignment(agent_id: str) -> str:
-    return f"{ROOT}/agent/{check_id(agent_id, 'agent id')}/assignment"
+    return _under("agent", agent_id, "agent id", "assignment")
 
 
 def agent_command(agent_id: str) -> str:
-    return f"{ROOT}/agent/{check_id(agent_id, 'agent id')}/command"
+    return _under("agent", agent_id, "agent id", "command")
 
 
 def agent_trajectory(agent_id: str, episode: int, part: int) -> str:
-    return f"{ROOT}/agent/{check_id(agent_id, 'agent id')}/trajectory/{int(episode)}/{int(part)}"
+    return _under("agent", agent_id, "agent id", f"trajectory/{int(episode)}/{int(part)}")
 
 
 ALL_REPORTS = f"{ROOT}/agent/*/report"
@@ -127,11 +134,11 @@ ALL_DETECTOR = f"{ROOT}/detector/*"
 
 # --- station keys ----------------------------------------------------------------------
 def station_alive(station_id: str) -> str:
-    return f"{ROOT}/station/{check_id(station_id, 'station id')}/alive"
+    return _under("station", station_id, "station id", "alive")
 
 
 def station_status(station_id: str) -> str:
-    return f"{ROOT}/station/{check_id(station_id, 'station id')}/status"
+    return _under("station", station_id, "station id", "status")
 
 
 ALL_STATION_STATUS = f"{ROOT}/station/*/status"
@@ -160,28 +167,28 @@ SIM_WORLD_ALIVE = f"{ROOT}/sim/world/alive"
 
 
 def sim_host_tree(host_id: str) -> str:
-    return f"{ROOT}/sim/host/{check_id(host_id, 'host id')}/**"
+    return _under("sim/host", host_id, "host id", "**")
 
 
 def sim_host_join(host_id: str) -> str:
     """A host's `HostJoin`."""
-    return f"{ROOT}/sim/host/{check_id(host_id, 'host id')}/join"
+    return _under("sim/host", host_id, "host id", "join")
 
 
 def sim_host_drops(host_id: str) -> str:
     """A host's `WaterDrops`, one per fire step."""
-    return f"{ROOT}/sim/host/{check_id(host_id, 'host id')}/drops"
+    return _under("sim/host", host_id, "host id", "drops")
 
 
 def sim_host_alive(host_id: str) -> str:
     """A host's liveliness token towards the world (the world gives up on it when it goes)."""
-    return f"{ROOT}/sim/host/{check_id(host_id, 'host id')}/alive"
+    return _under("sim/host", host_id, "host id", "alive")
 
 
 def sim_sensed(agent_id: str) -> str:
     """(schema 1.10) The `SensedPatch` a vehicle bridge publishes for its drone every fire step
     (the bridge's host id is the drone's agent id)."""
-    return f"{ROOT}/sim/host/{check_id(agent_id, 'agent id')}/sensed"
+    return _under("sim/host", agent_id, "agent id", "sensed")
 
 
 ALL_SIM_HOST_JOIN = f"{ROOT}/sim/host/*/join"
@@ -200,7 +207,7 @@ STATION_TREE = f"{ROOT}/station/**"
 
 
 def station_tree(station_id: str) -> str:
-    return f"{ROOT}/station/{check_id(station_id, 'station id')}/**"
+    return _under("station", station_id, "station id", "**")
 
 
 def chunk(key: str, index: int) -> str:
