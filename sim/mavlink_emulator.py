@@ -10,7 +10,7 @@ What it emulates (see docs/vehicles.md for the full list and what it leaves out)
 * identity: HEARTBEAT as MAV_AUTOPILOT_ARDUPILOTMEGA / MAV_TYPE_QUADROTOR with the Copter
   mode number in custom_mode; AUTOPILOT_VERSION on request; a few parameters.
 * telemetry: HOME_POSITION 1 Hz, GLOBAL_POSITION_INT / LOCAL_POSITION_NED / ATTITUDE /
-  VFR_HUD 10 Hz, SYS_STATUS / BATTERY_STATUS / GPS_RAW_INT / EXTENDED_SYS_STATE 2 Hz;
+  VFR_HUD / SERVO_OUTPUT_RAW 10 Hz, SYS_STATUS / BATTERY_STATUS / GPS_RAW_INT / EXTENDED_SYS_STATE 2 Hz;
   SET_MESSAGE_INTERVAL changes those rates. HEARTBEAT and EXTENDED_SYS_STATE also go out at
   once when armed state, mode or landed state change, so clients see transitions promptly
   (real ArduPilot waits for the next scheduled message).
@@ -22,8 +22,13 @@ What it emulates (see docs/vehicles.md for the full list and what it leaves out)
 * targets: SET_POSITION_TARGET_LOCAL_NED and SET_POSITION_TARGET_GLOBAL_INT, position or
   velocity, in GUIDED only; velocity targets expire 3 s after the last one.
 
+* outputs: one connection the client uses, plus `outputs` (udpout) that hear the same stream
+  and may command too, as SITL's or MAVProxy's `--out`: a second client such as the vehicle
+  bridge's `sim.mavlink_probe.MavlinkProbe` listens there.
+
 Time: the physics advances by deltas of an injectable monotonic `time_fn` (default
-`time.monotonic`), multiplied by `speed_scale` (1.0 = real time).
+`time.monotonic`), multiplied by `speed_scale` (1.0 = real time). Boot times in messages
+(`time_boot_ms`, `time_usec`) are the vehicle's simulated time, as SITL's with `--speedup`.
 """
 
 from __future__ import annotations
@@ -99,6 +104,7 @@ _DEFAULT_PERIODS_S: dict[int, float] = {
     mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 0.1,
     mavlink.MAVLINK_MSG_ID_ATTITUDE: 0.1,
     mavlink.MAVLINK_MSG_ID_VFR_HUD: 0.1,
+    mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: 0.1,
     mavlink.MAVLINK_MSG_ID_SYS_STATUS: 0.5,
     mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: 0.5,
     mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: 0.5,
@@ -204,6 +210,26 @@ class _UdpEndpoint:
         self.sock.close()
 
 
+class _Fanout:
+    """Several endpoints as the one `file` the MAVLink object writes to: every message goes to
+    each, and what any of them hears is read (ArduPilot answers a command on any link)."""
+
+    def __init__(self, endpoints: list[_UdpEndpoint]) -> None:
+        self.endpoints = endpoints
+
+    def write(self, buf: bytes) -> None:
+        for e in self.endpoints:
+            e.write(buf)
+
+    def read(self, timeout_s: float) -> list[bytes]:
+        ready, _, _ = select.select([e.sock for e in self.endpoints], [], [], timeout_s)
+        return [d for e in self.endpoints if e.sock in ready for d in e.read(0.0)]
+
+    def close(self) -> None:
+        for e in self.endpoints:
+            e.close()
+
+
 class MavlinkVehicleEmulator:
     """An ArduCopter stand-in on a UDP MAVLink link, flown by `CopterModel` in its own thread.
 
@@ -228,8 +254,14 @@ class MavlinkVehicleEmulator:
         pump_relay: int = 0,
         prearm_ok: bool = True,
         physics_dt_s: float = 0.02,
+        outputs: Sequence[str] = (),
     ) -> None:
         self.connection = connection
+        self.outputs = list(outputs)
+        """Further `udpout:HOST:PORT` links that hear the same stream (SITL's `--out`)."""
+        for o in self.outputs:
+            if not o.startswith("udpout:"):
+                raise ValueError(f"an extra output must be udpout:HOST:PORT (it sends first), got {o!r}")
         self.group = Group(group)
         self.home_origin = home
         self.system_id = system_id
@@ -246,7 +278,7 @@ class MavlinkVehicleEmulator:
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self._link: _UdpEndpoint | None = None
+        self._link: _Fanout | None = None
         self._mav: mavlink.MAVLink | None = None
         self._periods_s = dict(_DEFAULT_PERIODS_S)
         self._next_due: dict[int, float] = {}
@@ -264,7 +296,7 @@ class MavlinkVehicleEmulator:
     def start(self) -> "MavlinkVehicleEmulator":
         if self._thread is not None:
             raise RuntimeError("emulator already started")
-        self._link = _UdpEndpoint(self.connection)
+        self._link = _Fanout([_UdpEndpoint(c) for c in [self.connection, *self.outputs]])
         self._mav = mavlink.MAVLink(self._link, srcSystem=self.system_id, srcComponent=self.component_id)
         self._mav.robust_parsing = True  # garbage on the port becomes BAD_DATA, not an exception
         self._stop.clear()
@@ -600,6 +632,7 @@ class MavlinkVehicleEmulator:
             mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._send_extended_sys_state,
             mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._send_autopilot_version,
             mavlink.MAVLINK_MSG_ID_WIND: self._send_wind,
+            mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: self._send_servo_output,
         }
         sender = senders.get(msg_id)
         if sender is None:
@@ -612,7 +645,15 @@ class MavlinkVehicleEmulator:
             return self._model.snapshot()
 
     def _boot_ms(self) -> int:
-        return int((self._time_fn() - self._t0) * 1000) & 0xFFFFFFFF
+        return int(self._snap().time_s * 1000) & 0xFFFFFFFF
+
+    def _send_servo_output(self) -> None:
+        """SERVO_OUTPUT_RAW of port 0 (servos 1-16, MAVLink 2's extension fields): what a second
+        client reads the pump from. Unset servos read 0, as ArduPilot's disabled outputs."""
+        assert self._mav is not None
+        s = self._snap()
+        pwm = self.servo_pwm
+        self._mav.servo_output_raw_send(int(s.time_s * 1e6) & 0xFFFFFFFF, 0, *(pwm.get(i, 0) for i in range(1, 17)))
 
     def _send_wind(self) -> None:
         assert self._mav is not None
@@ -694,7 +735,7 @@ class MavlinkVehicleEmulator:
         s = self._snap()
         lat, lon, amsl = enu_to_global(s.east_m, s.north_m, s.up_m, self.home_origin)
         cog = int(round(s.yaw_deg * 100)) % 36000
-        self._mav.gps_raw_int_send(int((self._time_fn() - self._t0) * 1e6), mavlink.GPS_FIX_TYPE_3D_FIX,
+        self._mav.gps_raw_int_send(int(s.time_s * 1e6), mavlink.GPS_FIX_TYPE_3D_FIX,
                                    int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(amsl * 1000)),
                                    80, 120, int(s.ground_speed_mps * 100), cog, 14)
 
@@ -751,14 +792,16 @@ def build_parser(prog: str = "firefleet sim vehicle") -> argparse.ArgumentParser
     parser.add_argument("--home", default=f"{DEFAULT_HOME.lat_deg},{DEFAULT_HOME.lon_deg},{DEFAULT_HOME.amsl_m}",
                         metavar="LAT,LON,AMSL", help="home position (default %(default)s, SITL's CMAC)")
     parser.add_argument("--speed-scale", type=float, default=1.0, help="simulated seconds per real second (default 1)")
+    parser.add_argument("--out", action="append", default=[], metavar="udp:HOST:PORT",
+                        help="a further client that hears the same stream (repeatable), as SITL's --out: e.g. "
+                             "`firefleet sim bridge --mavlink udpin:HOST:PORT` for a drone flown by its own agent")
     parser.add_argument("--world", metavar="AGENT_ID", default="",
                         help="join a simulation world (`firefleet sim world`) as this drone's vehicle bridge "
                              "(sim/vehicle_bridge.py): its water lands on the world's fire and the agent's "
                              "[sensors] fire = \"world\" reads the world's fire under it; stops when the world ends")
-    parser.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
-                        help="with --world: Zenoh router endpoint (default tcp/127.0.0.1:7447)")
-    parser.add_argument("--join-timeout-s", type=float, default=120.0,
-                        help="with --world: give up if no world starts with this drone within this many seconds")
+    from sim.bridge_cli import add_world_arguments
+
+    add_world_arguments(parser)
     parser.add_argument("--log-level", default="INFO", help="logging level (default %(default)s)")
     return parser
 
@@ -771,66 +814,29 @@ def main(argv: Sequence[str] | None = None, prog: str = "firefleet sim vehicle")
     emulator = MavlinkVehicleEmulator(
         connection_for_cli(args.listen), Group.parse(args.group),
         home=GeoOrigin(lat, lon, amsl), speed_scale=args.speed_scale,
+        outputs=[connection_for_cli(o) for o in args.out],
     )
-    stop = threading.Event()
+    from shared.cliutil import stop_on_signals
+
+    stop = stop_on_signals()
     if args.world:
         return _run_bridged(emulator, args, prog, stop)
     with emulator:
         log.info("sending MAVLink to %s; Ctrl-C to stop", args.listen)
-        try:
-            while not stop.wait(1.0):
-                pass
-        except KeyboardInterrupt:
-            log.info("stopping")
+        while not stop.wait(1.0):
+            pass
+        log.info("stopping")
     return 0
 
 
 def _run_bridged(emulator: MavlinkVehicleEmulator, args: argparse.Namespace, prog: str, stop: threading.Event) -> int:
     """The emulator with its vehicle bridge in this process (it reads the emulator object)."""
-    import json
-    import sys
+    from sim.bridge_cli import run_bridge
+    from sim.vehicle_bridge import EmulatorProbe
 
-    from shared.errors import ContractError, TransportError
-    from shared.transport import TransportConfig, ZenohTransport
-    from sim.vehicle_bridge import EmulatorProbe, VehicleBridge
-    from sim.world_link import WorldLost
-
-    try:
-        transport = ZenohTransport(TransportConfig(mode="client", connect=args.connect or ["tcp/127.0.0.1:7447"])).open()
-    except (TransportError, ContractError, ValueError) as e:
-        print(f"{prog}: error: {e}", file=sys.stderr)
-        return 2
-    result: list[object] = []
-
-    def bridge() -> None:
-        try:
-            result.append(VehicleBridge(transport, args.world, EmulatorProbe(emulator),
-                                        join_timeout_s=args.join_timeout_s).run(stop))
-        except (WorldLost, TimeoutError, ContractError) as e:
-            result.append(e)
-
-    try:
-        with emulator:
-            log.info("sending MAVLink to %s; bridging %s to the simulation world", args.listen, args.world)
-            th = threading.Thread(target=bridge, name="vehicle-bridge", daemon=True)
-            th.start()
-            try:
-                while th.is_alive():
-                    th.join(0.5)
-            except KeyboardInterrupt:
-                stop.set()
-                th.join(10.0)
-    finally:
-        transport.close()
-    if result and isinstance(result[0], Exception):
-        print(f"{prog}: {result[0]}", file=sys.stderr)
-        return 1
-    if result:
-        r = result[0]
-        print(json.dumps({"agent": args.world, "steps": r.steps, "water_l": r.water_l, "patches": r.patches,
-                          "divergences": r.divergences}))
-        return 3 if r.divergences else 0
-    return 0
+    with emulator:
+        log.info("sending MAVLink to %s; bridging %s to the simulation world", args.listen, args.world)
+        return run_bridge(EmulatorProbe(emulator), args.world, args, prog, stop)
 
 
 if __name__ == "__main__":

@@ -19,9 +19,10 @@ merge of step k-1; in a `realtime` world (paced to the vehicle's time) that is w
 of where the water fell. Sampling the tank per step makes the litres exact over the run (their sum
 is what left the tank) and at most one step late.
 
-`EmulatorProbe` reads the emulator object directly (tests, one process). For SITL or hardware a
-probe that listens to the vehicle's MAVLink stream as a second client (GLOBAL_POSITION_INT and the
-pump's SERVO_OUTPUT_RAW via pymavlink) fits the same protocol; it is not built yet (docs/multi-host.md).
+`EmulatorProbe` reads the emulator object directly (tests, one process). For SITL or hardware,
+`sim.mavlink_probe.MavlinkProbe` listens to the vehicle's MAVLink stream as a second client
+(GLOBAL_POSITION_INT and the pump's SERVO_OUTPUT_RAW); `firefleet sim bridge` runs it
+(docs/multi-host.md).
 """
 
 from __future__ import annotations

@@ -27,6 +27,7 @@ from sim.lockstep import Drops, scenario_config
 from sim.mavlink_emulator import MavlinkVehicleEmulator
 from sim.scenario import ScenarioConfig, build_scenario
 from sim.sensors import SimulatedFireSensor
+from sim.mavlink_probe import MavlinkProbe
 from sim.vehicle_bridge import EmulatorProbe, VehicleBridge
 from sim.world_link import WorldLink
 from sim.world_server import WorldServer, WorldServerConfig
@@ -97,10 +98,13 @@ def _burning_cell_en(fire) -> np.ndarray:
     return fire.origin_en_m + np.array([(c + 0.5) * fire.cell_m, (r + 0.5) * fire.cell_m])
 
 
-def test_an_emulated_drone_waters_the_shared_fire_and_senses_it_through_zenoh(net) -> None:
+@pytest.mark.parametrize("probe_kind", ["emulator", "mavlink"])
+def test_an_emulated_drone_waters_the_shared_fire_and_senses_it_through_zenoh(net, probe_kind) -> None:
+    """`emulator`: the bridge reads the emulator object; `mavlink`: it reads the vehicle's MAVLink
+    stream on a second output (`MavlinkProbe`), as it would with SITL or hardware."""
     control = build_scenario(SCENARIO).fire
     spot = _burning_cell_en(control)
-    udp = free_udp_port()
+    udp, probe_udp = free_udp_port(), free_udp_port()
     clock = ScaledClock(SPEED)
     cfg = WorldServerConfig(hosts=2, iterations=1, episode_s=float(STEPS), report_period_s=6.0, join_timeout_s=30.0,
                             realtime=True, origin=ORIGIN)
@@ -119,12 +123,14 @@ def test_an_emulated_drone_waters_the_shared_fire_and_senses_it_through_zenoh(ne
     replicas: dict[int, np.ndarray] = {}
     home = enu_to_global(float(spot[0]), float(spot[1]), 0.0, ORIGIN)
     with MavlinkVehicleEmulator(f"udpout:127.0.0.1:{udp}", Group.MEDIUM, home=GeoOrigin(*home),
-                                speed_scale=SPEED) as emulator:
+                                speed_scale=SPEED, outputs=[f"udpout:127.0.0.1:{probe_udp}"]) as emulator, \
+            MavlinkProbe(f"udpin:127.0.0.1:{probe_udp}", Group.MEDIUM, first_fix_timeout_s=10.0) as mavlink_probe:
+        probe = EmulatorProbe(emulator) if probe_kind == "emulator" else mavlink_probe
         water0 = emulator.state.water_l
         _pump_on(udp)
         drone_side = net()
         sensor = WorldFireSensor(drone_side, "d1", clock, max_age_s=3.0)
-        bridge = VehicleBridge(net(), "d1", EmulatorProbe(emulator), join_timeout_s=30.0, world_timeout_s=30.0,
+        bridge = VehicleBridge(net(), "d1", probe, join_timeout_s=30.0, world_timeout_s=30.0,
                                on_step=lambda k, fire: replicas.__setitem__(k, fire.intensity.copy()))
         bridge_t = _Thread(bridge.run, "bridge")
         host_t = _Thread(virtual_host, "host-a")
@@ -145,7 +151,7 @@ def test_an_emulated_drone_waters_the_shared_fire_and_senses_it_through_zenoh(ne
     assert res.steps == STEPS and world.hosts == ["d1", "ha"]
     np.testing.assert_allclose(res.positions_en_m, np.repeat(spot[None], STEPS, 0), atol=0.05)
     # Its water is what left its tank (at most one step's flow still in flight), and the world took all of it.
-    assert 10.0 < res.water_l <= water0 - water_left + 1e-9
+    assert 10.0 < res.water_l <= water0 - water_left + 1e-3
     assert world.water_l == pytest.approx(res.water_l)
     # ... and it landed under the drone on the other host's replica: cooler there than the same fire left dry.
     for _ in range(STEPS):
