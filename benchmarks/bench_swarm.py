@@ -210,13 +210,38 @@ def start_hosts(spec: RunSpec, args, scenario, signer_pub: str, transport_cfgs: 
     return out, (server, world_t, world_th, world_res)
 
 
+def status_after_plans(t, station_id: str, round_s: float, rounds_planned: int, timeout_s: float = 10.0):
+    """The station's status (its queryable) once it was built after the plan of every host's round
+    at `round_s`: `rounds_planned` is the station's counter read once every host's round was
+    answered, and only a status built after the last of those plans carries as many.
+    `firefleet.demo._query_status` takes the first status with that `round_s`; with several hosts
+    planned in several passes that can be the status after the first host's pass, built before
+    the other host's batch was in the fleet, so the other host's agents counted with their previous
+    round's report: the old version (the "50 %" of docs/benchmarks.md, "Swarm"). The station puts a
+    plan's assignments before its status, so a host answered can still find the previous one."""
+    from shared import codec, keys
+    from shared.messages import StationStatus
+
+    deadline = time.monotonic() + timeout_s
+    last = None
+    while time.monotonic() < deadline:
+        for _, payload in t.get(keys.station_status(station_id), timeout_s=2.0):
+            last = codec.decode_ingress(payload, StationStatus)
+        if last is not None and last.round_s >= round_s - 1e-6 and last.rounds_planned >= rounds_planned:
+            return last
+        time.sleep(0.02)
+    raise TimeoutError(f"no station status after the plans of round {round_s:.0f} s within {timeout_s:.0f} s "
+                       f"(last: round {getattr(last, 'round_s', None)}, rounds_planned {getattr(last, 'rounds_planned', None)} "
+                       f"< {rounds_planned})")
+
+
 def run_one(spec: RunSpec, soak: bool) -> dict:
     """One run in this process: station thread + host(s) (+ router and world with several); its figures."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import numpy as np
 
     import sim.swarm as swarm_mod
-    from firefleet.demo import DEMO_PLAN_PERIOD_S, _query_status, build_parser
+    from firefleet.demo import DEMO_PLAN_PERIOD_S, build_parser
     from firefleet.router import router_config
     from ground_station.config import StationConfig
     from ground_station.station import Station
@@ -290,7 +315,7 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
                     after_training["planned"].clear()
             if last:  # every host's first plan after a training: who flies the latest version?
                 try:
-                    st = _query_status(sw_t, scfg.station_id, now_s, timeout_s=10.0)
+                    st = status_after_plans(sw_t, scfg.station_id, now_s, station.planner.counters.rounds_planned)
                     # the station's latest report per agent: how many are this round's (the rest are a round old)
                     fresh = sum(1 for r in list(station.fleet.values()) if abs(r.sent_s - now_s) < 1e-6)
                     latest_share.append({"sim_s": now_s, "active": active, "on_latest": st.agents_on_latest_policy,
@@ -303,7 +328,7 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
                 # one fleet round later: a share below 1 that is a round's lag shows here as 1
                 after_training["next_from"] = None
                 try:
-                    st = _query_status(sw_t, scfg.station_id, now_s, timeout_s=10.0)
+                    st = status_after_plans(sw_t, scfg.station_id, now_s, station.planner.counters.rounds_planned)
                     latest_share[-1]["share_next_round"] = round(st.agents_on_latest_policy / active, 4) if active else None
                 except TimeoutError:
                     latest_share[-1]["share_next_round"] = None
@@ -456,6 +481,7 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
         "passes_per_host_round": (round(station.planner.counters.planning_passes / (rounds["sent"] * spec.hosts), 3)
                                   if rounds["sent"] else None),
         "swarm_late_rounds": sum(r.late_rounds for r in results), "swarm_late_trainings": sum(r.late_trainings for r in results),
+        "swarm_late_policies": sum(r.late_policies for r in results),
         "assignments_received_per_host": [r.assignments_received for r in results],
         "episodes_trained": len(station.stats.episodes_trained), "updates": len(station.stats.updates),
         "cycle_ms": {k: {m: round(v, 2) if isinstance(v, float) else v for m, v in d.items()}

@@ -244,6 +244,9 @@ class Station:
         self.fleet: dict[str, SensorReport] = self.planner.latest
         """Agent -> its latest report (the patch fused and stripped); the planner's."""
         self.previous: dict[str, str] = {}
+        self._flown: dict[str, list] = {}
+        """Agent -> the activities of its last assignment (what it flies now): the lines that
+        `_finish_episode` adopts if they are new (`PolicyMatcher.adopt_flown`)."""
         self.cycles = CycleStats()
         """Durations of the loop's steps, apart while an update trains (`loop_stats`)."""
         self._queue_full_logged: set[int] = set()
@@ -369,6 +372,7 @@ class Station:
         self.planner.forget(aid)
         self.ingest.forget(aid)
         self.previous.pop(aid, None)
+        self._flown.pop(aid, None)
         self.presence.forget(aid)
 
     def _host_members(self, host: str) -> set[str]:
@@ -581,6 +585,7 @@ class Station:
         now = self.clock.now()
         for a in plan.agents:
             acts = plan.assignment.get(a.agent_id, [])
+            self._flown[a.agent_id] = acts
             self._seq += 1
             msg = Assignment(**header(self.cfg.station_id, self._seq, now), agent_id=a.agent_id,
                              round_s=inp.reports[a.agent_id].sent_s, activities=acts,
@@ -731,6 +736,16 @@ class Station:
         if outcome.error is not None:
             self.stats.updates_failed += 1
             self._failed("episode", outcome.error)
+        if self.matcher is not None and not self.seeder.running:
+            # A line the fleet flies that was assigned while nothing had learned is still the
+            # seed; now something has: adopt it before the status that acknowledges the episode
+            # (what a swarm host waits for), not at the next plan, after the fleet's next reports
+            # were built on the seed (docs/benchmarks.md, "Swarm", latest-policy share).
+            try:
+                for manifest in self.matcher.adopt_flown(self._flown, {aid: r.group for aid, r in self.fleet.items()}):
+                    self._announce(manifest)
+            except Exception as e:  # the episode is trained all the same; the next plan tries again
+                self._failed("adoption", e)
         # done with, new versions or not (a failed one too): nobody waits for it any longer
         self.stats.episodes_trained.append(episode)
         self.publish_status()

@@ -93,6 +93,11 @@ class SwarmResult:
     """New station incarnations seen while waiting for training."""
     episodes_lost: int = 0
     """Episodes the station marked lost (it restarted and the re-send did not reach it)."""
+    late_policies: int = 0
+    """Trainings after which the host did not hold every version the station serves within
+    `station_timeout_s` (announcements lost or slow): it fetched them all at once instead, and
+    those still missing after that fetch are logged; 0 means every training's versions were
+    flown from the next report round on."""
     timeline: Timeline = field(default_factory=Timeline)
     """Ground truth at every report round and at the end; returns per iteration (sim.timeline)."""
 
@@ -221,8 +226,15 @@ class SwarmHost:
             have = self.store.versions()
             return all(have.get(k, 0) >= v for k, v in target.items())
 
+        # Every host waits here, not only the one whose upload finished the episode: its next
+        # round's reports (built right after) must fly what the status acknowledging it serves.
         if not self._wait(holding, self.cfg.station_timeout_s):
+            result.late_policies += 1
             link.fetch_all_latest()
+            have = self.store.versions()
+            missing = {k: v for k, v in target.items() if have.get(k, 0) < v}
+            log.warning("episode %d: the station's new versions not all held within %.0f s; fetched them%s", episode,
+                        self.cfg.station_timeout_s, f", still missing {missing}" if missing else "")
 
     def _episode_returns(self, episode: int) -> dict[str, float]:
         """Returns per (group, activity) of what this host just uploaded for `episode`, read back

@@ -188,6 +188,32 @@ class PolicyMatcher:
     def after_round(self, assignment: dict[str, list[Activity]], groups: dict[str, Group]) -> list[PolicyManifest]:
         """Record what each line flies this round and start every new line that got activities
         from its most similar learned line; returns the adopted versions (to announce)."""
+        means = self._line_means(assignment, groups)
+        adopted = self._adopt(means)
+        for (g, a), (profile, n) in means.items():
+            self.book.lines.setdefault(bank_key(g, a), LineExperience()).add(profile, n)
+        now = self.clock()
+        if adopted or now - self._saved_at >= self.save_period_s:
+            self.book.save()
+            self._saved_at = now
+        return adopted
+
+    def adopt_flown(self, assignment: dict[str, list[Activity]], groups: dict[str, Group]) -> list[PolicyManifest]:
+        """Start every new line of what the fleet flies now (its last assignments) from its most
+        similar learned line, recording no experience (`after_round` did, when they were planned).
+        The station calls it when an episode's training is done: a line assigned while nothing had
+        learned yet is adopted before the status acknowledging the episode, so the fleet's next
+        reports already fly it (docs/benchmarks.md, "Swarm": else that round reports the seed)."""
+        adopted = self._adopt(self._line_means(assignment, groups))
+        if adopted:
+            self.book.save()
+            self._saved_at = self.clock()
+        return adopted
+
+    @staticmethod
+    def _line_means(assignment: dict[str, list[Activity]],
+                    groups: dict[str, Group]) -> dict[tuple[Group, ActivityType], tuple[np.ndarray, int]]:
+        """Per line flown: the mean profile of its activities weighted by their agents, and the agents."""
         # Per line, each activity once with the number of its agents: the cost grows with the
         # activities of a round, not with the fleet.
         staffed: dict[tuple[Group, ActivityType], dict[str, list]] = {}
@@ -200,12 +226,16 @@ class PolicyMatcher:
             entry[1] += 1
         flown: dict[tuple[Group, ActivityType], list[tuple[ActivityProfile, int]]] = {
             line: [(ActivityProfile.of(a), n) for _, (a, n) in sorted(acts.items())] for line, acts in staffed.items()}
-        adopted: list[PolicyManifest] = []
         means: dict[tuple[Group, ActivityType], tuple[np.ndarray, int]] = {}
         for line, weighted in flown.items():
             vecs = np.array([p.vector() for p, _ in weighted])
             counts = np.array([n for _, n in weighted], dtype=np.float64)
             means[line] = ((vecs * counts[:, None]).sum(axis=0) / counts.sum(), int(counts.sum()))
+        return means
+
+    def _adopt(self, means: dict[tuple[Group, ActivityType], tuple[np.ndarray, int]]) -> list[PolicyManifest]:
+        """Adopt every new line among `means` from its most similar learned line (none learned: none)."""
+        adopted: list[PolicyManifest] = []
         sources: list[str] | None = None
         for (g, a), (profile, _) in sorted(means.items()):
             if (g, a) in self._settled:
@@ -226,10 +256,4 @@ class PolicyMatcher:
                      source.manifest.version, m.distance)
             adopted.append(manifest)
             self._settled.add((g, a))
-        for (g, a), (profile, n) in means.items():
-            self.book.lines.setdefault(bank_key(g, a), LineExperience()).add(profile, n)
-        now = self.clock()
-        if adopted or now - self._saved_at >= self.save_period_s:
-            self.book.save()
-            self._saved_at = now
         return adopted
