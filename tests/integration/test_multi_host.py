@@ -241,28 +241,46 @@ def test_the_world_goes_on_without_a_host_that_vanishes_and_refuses_a_late_joine
     assert th.result().steps == 30
 
 
-def test_a_station_a_world_and_two_swarm_hosts_fly_over_one_fire(net: _Net, seeded_bank, station_signer) -> None:
+def test_a_station_a_world_and_two_swarm_hosts_fly_over_one_fire(net: _Net, seeded_bank, station_signer,
+                                                                  caplog: pytest.LogCaptureFixture) -> None:
     """The whole run through the router: each host's agents sense the world's fire, both hosts'
-    water lands on it, and the station plans and trains both hosts' agents as one fleet."""
+    water lands on it, and the station plans and trains both hosts' agents as one fleet.
+
+    And issue 10 item 6's "100 % of active agents on the latest policy after each training" with
+    two hosts: the episode trains the lines flown by several drones (min_transitions 7: more than
+    one drone's 6 decisions) and leaves the others their seed; a line flown while nothing had
+    learned is then adopted from the most similar learned one (phase2.similarity). Every new
+    version, trained or adopted, must be served and held by both hosts before they build their
+    next round's reports: each agent's first report after the training names the version its
+    line serves (before the fix the adopted line came with the next plan, after those reports)."""
+    import logging
+
     from ground_station.config import StationConfig
     from ground_station.station import Station
     from shared.clock import WallClock
 
     station = Station(StationConfig(bank_dir=str(seeded_bank), map_size_m=SCENARIO.grid_cells * SCENARIO.cell_m,
-                                    map_cell_m=SCENARIO.cell_m, plan_period_s=0.1, seed=1), net.client(), WallClock())
+                                    map_cell_m=SCENARIO.cell_m, plan_period_s=0.1, seed=1, min_transitions=7),
+                      net.client(), WallClock())
+    seeds = station.bank.served_versions()
     plan_rounds: list[float] = []  # each plan's newest report time: its world round
+    flown: dict[float, dict] = {}  # report time -> agent -> (line, version) its planned report flies
     take = station.planner.take
 
     def spy(now_s: float):
         inp = take(now_s)
         if inp is not None:
             plan_rounds.append(inp.round_s)
+            for aid, r in inp.reports.items():
+                if r.activity_type is not None:
+                    flown.setdefault(r.sent_s, {})[aid] = (f"{r.group.key}/{r.activity_type.key}", r.policy_version)
         return inp
 
     station.planner.take = spy  # type: ignore[method-assign]
     stop = threading.Event()
     st_thread = threading.Thread(target=station.run, args=(stop,), name="station", daemon=True)
     st_thread.start()
+    caplog.set_level(logging.INFO, logger="ground_station.phase2.similarity")
     try:
         # drones staged on the fire's edge, so they spray within the short episode
         server, world_t, _ = _world(net, hosts=2, episode_s=30.0, report_period_s=15.0,
@@ -311,6 +329,18 @@ def test_a_station_a_world_and_two_swarm_hosts_fly_over_one_fire(net: _Net, seed
     world_rounds = sorted(set(plan_rounds))
     assert c.rounds_planned == 2 * len(world_rounds) and c.planning_passes <= len(world_rounds) + 1
     assert all(plan_rounds.count(t) == 1 for t in world_rounds[1:]), plan_rounds
+    # the latest policies from the first round after the training (the hosts' last, at 30 s)
+    served = station.bank.served_versions()
+    assert any(served[k] > v for k, v in seeds.items()), (seeds, served)  # the episode trained lines
+    assert any("new activity line" in r.getMessage() for r in caplog.records)  # and a line was adopted
+    first_after = flown[30.0]
+    assert {a[:2] for a in first_after} == {"ha", "hb"}
+    behind = {aid: (line, v, served[line]) for aid, (line, v) in first_after.items() if v != served[line]}
+    assert not behind, behind  # agent: (its line, the version it reported, the version served)
+    assert station.status().agents_on_latest_policy == len(first_after)
+    for h, r in ((host_a, res_a), (host_b, res_b)):
+        assert r.late_policies == 0
+        assert all(h.store.versions().get(line, 0) == served[line] for line, _ in first_after.values())
 
 
 def _cli(args: list[str], timeout: float = 60.0):
