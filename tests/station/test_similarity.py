@@ -105,3 +105,24 @@ def test_a_line_rolled_back_to_its_default_is_an_operator_decision_not_new(tmp_p
     bank.rollback(Group.SMALL, HOT, to_version=1)
     matcher = PolicyMatcher(bank, _experience(bank, {(Group.MEDIUM, HOT): 40.0}))
     assert matcher.after_round({"s1": [_act(1, HOT, 40.0)]}, {"s1": Group.SMALL}) == []
+
+
+def test_a_line_flown_before_anything_learned_is_adopted_by_adopt_flown_without_counting_it_twice(tmp_path: Path) -> None:
+    """What the station calls when an episode is trained: the lines its fleet flies (their last
+    assignments, planned while nothing had learned) start from the learned line now, before the
+    next plan; the experience of that plan was recorded once, by `after_round`."""
+    bank = _seeded_bank(tmp_path)
+    matcher = PolicyMatcher(bank)
+    flown = {"l1": [_act(1, HOT, 40.0)], "l2": [], "s1": [_act(2, EDGE, 40.0)]}
+    groups = {"l1": Group.LARGE, "l2": Group.LARGE, "s1": Group.SMALL}
+    assert matcher.after_round(flown, groups) == []  # nothing learned yet: the seeds fly
+    assert matcher.adopt_flown(flown, groups) == []  # still nothing learned
+    before = {k: (e.activities, list(e.mean)) for k, e in matcher.book.lines.items()}
+    bank.promote(Group.MEDIUM, HOT, _store(bank, Group.MEDIUM, HOT, 7, "ppo"), "test")  # an episode trained
+    adopted = matcher.adopt_flown(flown, groups)
+    assert sorted((m.group, m.activity_type) for m in adopted) == [(Group.SMALL, EDGE), (Group.LARGE, HOT)]
+    assert bank.lineage(bank.served(Group.LARGE, HOT))["adopted_from"] == "medium/hotspot"
+    assert {k: (e.activities, list(e.mean)) for k, e in matcher.book.lines.items()} == before
+    assert ExperienceBook(tmp_path / EXPERIENCE_FILE).lines.keys() == before.keys()  # saved with the adoption
+    # adopted once: the next plan of the same activities adopts nothing again
+    assert matcher.after_round(flown, groups) == [] and matcher.adopt_flown(flown, groups) == []
