@@ -214,13 +214,17 @@ def decompose(
     if not np.all(np.isfinite(wind)):
         log.warning("non-finite wind %s: using calm", wind)
         wind = np.zeros(2)
-    burning = firemap.burning(cfg.burning_threshold, cfg.max_age_s, now_s)
+    win = _window(firemap, cfg, forecast)
+    if win is None:
+        return []
+    burning = firemap.burning(cfg.burning_threshold, cfg.max_age_s, now_s, window=win)
     if not burning.any():
         return []
     if not agents:
         log.info("fire burns but no agents are known: no activities")
         return []
-    intensity = np.where(burning, firemap.intensity, np.float32(0.0))
+    origin = (win[0], win[2])
+    intensity = np.where(burning, firemap.intensity[win[0]:win[1], win[2]:win[3]], np.float32(0.0))
     budget = _Budget(total=len(agents), medium=sum(1 for a in agents if a.group >= Group.MEDIUM))
 
     blab, n_comp = ndimage.label(burning, structure=_EIGHT)
@@ -230,27 +234,60 @@ def decompose(
         tracker = EdgeTracker()
     names = tracker.hotspots if tracked and tracker is not None else None
     if names is not None:
-        names.begin(firemap.shape)
+        names.begin(burning.shape, origin, firemap.shape)
     hotspots = _hotspots(firemap, intensity, budget, cfg, n_edge_components=n_comp, terrain=terrain if progression else None,
-                         names=names)
+                         names=names, origin=origin)
     if forecast is not None:
-        hotspots += _predicted_hotspots(firemap, intensity, forecast, budget, cfg, n_comp, terrain if progression else None, names)
+        hotspots += _predicted_hotspots(firemap, intensity, forecast, budget, cfg, n_comp, terrain if progression else None, names,
+                                        window=win)
     if names is not None:
         names.commit()
-    edges = _edges(firemap, intensity, burning, blab, n_comp, wind, budget, cfg, tracker if progression else None, terrain, now_s)
+    edges = _edges(firemap, intensity, burning, blab, n_comp, wind, budget, cfg, tracker if progression else None, terrain, now_s,
+                   origin=origin)
     log.debug("decomposed: %d hotspots, %d edge segments, %d agents", len(hotspots), len(edges), len(agents))
     return hotspots + edges
+
+
+# ---------------------------------------------------------------------------- the fire's box
+def _bbox(mask: np.ndarray) -> tuple[int, int, int, int] | None:
+    """(r0, r1, c0, c1) of the True cells of `mask`; None if there are none."""
+    rows = np.flatnonzero(mask.any(axis=1))
+    if rows.size == 0:
+        return None
+    r0, r1 = int(rows[0]), int(rows[-1]) + 1
+    cols = np.flatnonzero(mask[r0:r1].any(axis=0))
+    return r0, r1, int(cols[0]), int(cols[-1]) + 1
+
+
+def _window(firemap: FireMap, cfg: DecomposeConfig, forecast: "Forecast | None") -> tuple[int, int, int, int] | None:
+    """The block of the map that decomposition works on: every cell burning now (by intensity;
+    the age filter only removes cells) and every cell the forecast calls a hotspot. Outside it
+    nothing burns and nothing is predicted, so labels (numbered in raster order, which a block
+    keeps), edges (outside the map counts as not burning, as outside the block does) and every
+    figure are what the whole map gives, at the cost of the fire's size (issue 9 item 6)."""
+    box = _bbox(firemap.intensity >= np.float32(cfg.burning_threshold))
+    if box is None:
+        return None
+    if forecast is not None and forecast.prob.shape == firemap.shape:
+        fw = forecast.window if forecast.window is not None and forecast.prob_threshold > 0 else (0, firemap.shape[0], 0, firemap.shape[1])
+        pbox = _bbox(forecast.prob[fw[0]:fw[1], fw[2]:fw[3]] >= np.float32(forecast.prob_threshold))
+        if pbox is not None:
+            box = (min(box[0], fw[0] + pbox[0]), max(box[1], fw[0] + pbox[1]),
+                   min(box[2], fw[2] + pbox[2]), max(box[3], fw[2] + pbox[3]))
+    return box
 
 
 # ---------------------------------------------------------------------------- hotspots
 def _predicted_hotspots(firemap: FireMap, intensity: np.ndarray, forecast: "Forecast", budget: _Budget,
                         cfg: DecomposeConfig, n_edge_components: int, terrain: Terrain | None,
-                        names: HotspotTracker | None = None) -> list[Activity]:
-    """Hotspot activities for the forecast's hotspot regions that are not hotspots yet."""
+                        names: HotspotTracker | None = None, window: tuple[int, int, int, int] | None = None) -> list[Activity]:
+    """Hotspot activities for the forecast's hotspot regions that are not hotspots yet
+    (`intensity` and the labels are the `window` block of the map; None: the whole map)."""
     if forecast.prob.shape != firemap.shape:
         log.warning("forecast of shape %s for a map of %s: ignored", forecast.prob.shape, firemap.shape)
         return []
-    pred = forecast.hotspot_mask
+    r0, r1, c0, c1 = window if window is not None else (0, firemap.shape[0], 0, firemap.shape[1])
+    pred = forecast.prob[r0:r1, c0:c1] >= np.float32(forecast.prob_threshold)
     lab, n = ndimage.label(pred, structure=_EIGHT)
     if n == 0:
         return []
@@ -258,16 +295,18 @@ def _predicted_hotspots(firemap: FireMap, intensity: np.ndarray, forecast: "Fore
     old[np.unique(lab[intensity >= np.float32(cfg.hotspot_threshold)])] = True
     old[0] = True
     new = ~old[lab]
-    return _hotspots(firemap, np.where(new, np.maximum(forecast.intensity, np.float32(cfg.hotspot_threshold)), np.float32(0.0)),
-                     budget, cfg, n_edge_components, terrain, hot=new, predicted=True, names=names)
+    return _hotspots(firemap, np.where(new, np.maximum(forecast.intensity[r0:r1, c0:c1], np.float32(cfg.hotspot_threshold)),
+                                       np.float32(0.0)),
+                     budget, cfg, n_edge_components, terrain, hot=new, predicted=True, names=names, origin=(r0, c0))
 
 
 def _hotspots(firemap: FireMap, intensity: np.ndarray, budget: _Budget, cfg: DecomposeConfig, n_edge_components: int,
               terrain: Terrain | None = None, hot: np.ndarray | None = None, predicted: bool = False,
-              names: HotspotTracker | None = None) -> list[Activity]:
+              names: HotspotTracker | None = None, origin: tuple[int, int] = (0, 0)) -> list[Activity]:
     """Hotspot activities for the blobs of `hot` (default: the map at or above the threshold),
     weighted by `intensity`; `predicted` ones (from a forecast) get ids "p-..." (Activity.predicted).
-    With `names` (tracked hotspot ids) the ids are the tracker's, else the centroid cell's."""
+    With `names` (tracked hotspot ids) the ids are the tracker's, else the centroid cell's.
+    `intensity` and `hot` may be a block of the map whose first cell is `origin` (row, col)."""
     if hot is None:
         hot = intensity >= np.float32(cfg.hotspot_threshold)
     lab, n = ndimage.label(hot, structure=_EIGHT)
@@ -275,7 +314,10 @@ def _hotspots(firemap: FireMap, intensity: np.ndarray, budget: _Budget, cfg: Dec
         return []
     flat = np.flatnonzero(lab)
     labels = lab.ravel()[flat]
-    rows, cols = np.divmod(flat, firemap.shape[1])
+    rows, cols = np.divmod(flat, lab.shape[1])
+    # map cells from here on (integers, so every figure below is the whole map's to the bit)
+    rows += origin[0]
+    cols += origin[1]
     w = intensity.ravel()[flat].astype(np.float64)
     cells = np.bincount(labels, minlength=n + 1)[1:]
     wsum = np.bincount(labels, weights=w, minlength=n + 1)[1:]
@@ -395,7 +437,10 @@ def _edges(
     tracker: EdgeTracker | None = None,
     terrain: Terrain | None = None,
     now_s: float = 0.0,
+    origin: tuple[int, int] = (0, 0),
 ) -> list[Activity]:
+    """Edge activities; `intensity`, `burning` and `blab` may be a block of the map whose first
+    cell is `origin` (row, col)."""
     if n_comp == 0 or budget.total <= 0:
         return []
     # Outside the map counts as not burning: a fire running off the known area still has an
@@ -412,10 +457,12 @@ def _edges(
     nrm_e = (not_e[er, ec].astype(np.float64) - not_w[er, ec])
     nrm_n = (not_n[er, ec].astype(np.float64) - not_s[er, ec])
     ew = intensity[er, ec].astype(np.float64)
+    er, ec = er + origin[0], ec + origin[1]  # map cells from here on
 
     comp_cells = np.bincount(blab.ravel(), minlength=n_comp + 1)[1:]
     allr, allc = np.nonzero(burning)
     alab = blab[allr, allc] - 1
+    allr, allc = allr + origin[0], allc + origin[1]
     cen_r = np.bincount(alab, weights=allr, minlength=n_comp) / np.maximum(comp_cells, 1)
     cen_c = np.bincount(alab, weights=allc, minlength=n_comp) / np.maximum(comp_cells, 1)
     n_edge = np.bincount(elab, minlength=n_comp)
@@ -429,7 +476,7 @@ def _edges(
         return []
     if tracker is not None:
         acts, medium_used = progression_edges(firemap, intensity, blab, n_comp, k, cen_r, cen_c, (er, ec), (nrm_e, nrm_n),
-                                              wind, budget.medium, cfg, tracker, terrain, now_s)
+                                              wind, budget.medium, cfg, tracker, terrain, now_s, origin=origin)
         budget.medium -= medium_used
         budget.total -= len(acts)
         return acts

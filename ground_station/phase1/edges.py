@@ -53,7 +53,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ground_station.phase1.fusion import FireMap
-from ground_station.phase1.hotspot_ids import HotspotTracker
+from ground_station.phase1.hotspot_ids import HotspotTracker, overlap
 from ground_station.phase1.terrain import Terrain
 from shared.activities import Activity, ActivityType
 from shared.groups import Group
@@ -114,6 +114,8 @@ class EdgeTracker:
         self.segments: dict[str, Segment] = {}
         """The last cycle's segments by activity id."""
         self._label: np.ndarray | None = None  # tracked fire id + 1 of every burning cell last cycle
+        self._origin = (0, 0)  # (row, col) of _label's first cell: it covers the fire's box, not the map
+        self._map_shape: tuple[int, int] | None = None
         self._next_fire = 0
         self.hotspots = HotspotTracker()
         """Hotspot ids across cycles (decompose's tracked `hotspot_ids`)."""
@@ -123,15 +125,19 @@ class EdgeTracker:
 
     # -------------------------------------------------------------- fires across cycles
     def match(self, blab: np.ndarray, n_comp: int, cen_r: np.ndarray, cen_c: np.ndarray, cell_m: float,
-              track_radius_m: float, now_s: float) -> list[_Fire]:
-        """The tracked fire of every component (0-based), creating fires for new ones."""
+              track_radius_m: float, now_s: float, origin: tuple[int, int] = (0, 0),
+              map_shape: tuple[int, int] | None = None) -> list[_Fire]:
+        """The tracked fire of every component (0-based), creating fires for new ones. `blab` may
+        be a block of the map (of `map_shape`, default blab's) whose first cell is `origin`."""
+        map_shape = tuple(map_shape) if map_shape is not None else blab.shape
         owner: list[_Fire | None] = [None] * n_comp
         claimed: set[int] = set()
-        if self._label is not None and self._label.shape == blab.shape and n_comp:
-            both = (blab > 0) & (self._label > 0)
+        if self._label is not None and self._map_shape == map_shape and n_comp:
+            new_part, old_part = overlap(blab, origin, self._label, self._origin)
+            both = (new_part > 0) & (old_part > 0)
             if both.any():
                 width = int(self._label.max()) + 1
-                key = (blab[both].astype(np.int64) - 1) * width + self._label[both]
+                key = (new_part[both].astype(np.int64) - 1) * width + old_part[both]
                 pairs, counts = np.unique(key, return_counts=True)
                 for i in np.argsort(-counts, kind="stable"):
                     comp, fid = divmod(int(pairs[i]), width)
@@ -158,7 +164,9 @@ class EdgeTracker:
         self.fires = {f.id: f for f in fires}  # fires no component claimed are out
         ids = np.array([-1] + [f.id for f in fires], dtype=np.int64)
         self._label = (ids[blab] + 1).astype(np.int32)
+        self._origin, self._map_shape = (int(origin[0]), int(origin[1])), map_shape
         return fires
+
 
 
 # ------------------------------------------------------------------ segment layout
@@ -273,12 +281,13 @@ def progression_edges(firemap: FireMap, intensity: np.ndarray, blab: np.ndarray,
                       cen_r: np.ndarray, cen_c: np.ndarray, edge_rc: tuple[np.ndarray, np.ndarray],
                       normals: tuple[np.ndarray, np.ndarray], wind: np.ndarray, medium_budget: int,
                       cfg: DecomposeConfig, tracker: EdgeTracker, terrain: Terrain | None,
-                      now_s: float) -> tuple[list[Activity], int]:
+                      now_s: float, origin: tuple[int, int] = (0, 0)) -> tuple[list[Activity], int]:
     """The tracked edge segments as activities (k[c] segments for component c) and how many
-    MEDIUM+ drones they claimed."""
-    fires = tracker.match(blab, n_comp, cen_r, cen_c, firemap.cell_m, cfg.track_radius_m, now_s)
+    MEDIUM+ drones they claimed. `intensity` and `blab` may be a block of the map whose first
+    cell is `origin` (row, col); `edge_rc` and the centroids are map cells."""
+    fires = tracker.match(blab, n_comp, cen_r, cen_c, firemap.cell_m, cfg.track_radius_m, now_s, origin, firemap.shape)
     er, ec = edge_rc
-    elab = blab[er, ec] - 1
+    elab = blab[er - origin[0], ec - origin[1]] - 1
     rows: list[dict] = []  # per segment: its cells and its measured advance
     for comp in np.flatnonzero(k > 0).tolist():
         fire = fires[comp]
@@ -318,7 +327,7 @@ def progression_edges(firemap: FireMap, intensity: np.ndarray, blab: np.ndarray,
     n = len(rows)
     east_c, north_c = firemap.cell_centre(er, ec)
     nrm_e, nrm_n = normals
-    ew = intensity[er, ec].astype(np.float64)
+    ew = intensity[er - origin[0], ec - origin[1]].astype(np.float64)
     vol = np.array([ew[r["cells"]].sum() for r in rows]) * firemap.cell_area_ha
     mean_i = np.array([ew[r["cells"]].mean() for r in rows])
     me = np.array([east_c[r["cells"]].mean() for r in rows])

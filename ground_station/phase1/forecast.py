@@ -66,6 +66,9 @@ class Forecast:
     intensity: np.ndarray
     """float32 [rows, cols]: predicted intensity then."""
     prob_threshold: float
+    window: tuple[int, int, int, int] | None = None
+    """(r0, r1, c0, c1): the block the network ran on; prob and intensity are zero outside it
+    (None: anywhere). Planning reads only this block."""
 
     @property
     def hotspot_mask(self) -> np.ndarray:
@@ -172,15 +175,18 @@ class Forecaster:
         return [int(np.argmin(np.abs(times - t))) for t in want]
 
     # ------------------------------------------------------------------ forecast
-    def _window(self, frames: np.ndarray, shape: tuple[int, int]) -> tuple[int, int, int, int]:
-        hot = (frames[0] >= self.burning_threshold) | (frames[-1] >= self.burning_threshold)
-        rows, cols = np.nonzero(hot)
+    def _window(self, frames: list[np.ndarray], shape: tuple[int, int]) -> tuple[int, int, int, int]:
+        # the box of the cells burning in any of `frames`, by row/column reductions: no stacked
+        # copies and no index arrays of whole maps
+        hot = [f >= self.burning_threshold for f in frames]
+        rows = np.flatnonzero(np.logical_or.reduce([h.any(axis=1) for h in hot]))
+        cols = np.flatnonzero(np.logical_or.reduce([h[rows[0]:rows[-1] + 1].any(axis=0) for h in hot]))
         m, k = self.margin_cells, SPATIAL_MULTIPLE
         # The origin on a multiple of 4 cells: the encoder's strides then fall on the same cells as
         # on the whole map (a window shifted by 2 cells gave forecasts up to 0.19 apart). The size
         # is rounded up to a multiple of 4; past the map's end the window is zero padding.
-        r0, r1 = max(0, int(rows.min()) - m) // k * k, min(shape[0], int(rows.max()) + 1 + m)
-        c0, c1 = max(0, int(cols.min()) - m) // k * k, min(shape[1], int(cols.max()) + 1 + m)
+        r0, r1 = max(0, int(rows[0]) - m) // k * k, min(shape[0], int(rows[-1]) + 1 + m)
+        c0, c1 = max(0, int(cols[0]) - m) // k * k, min(shape[1], int(cols[-1]) + 1 + m)
         h, w = -(-(r1 - r0) // k) * k, -(-(c1 - c0) // k) * k
         return r0, r0 + h, c0, c0 + w
 
@@ -193,7 +199,7 @@ class Forecaster:
         current = firemap.intensity
         if not (current >= self.burning_threshold).any():
             return None
-        r0, r1, c0, c1 = self._window(np.stack([self._ring[slots[0]][1], current]), firemap.shape)
+        r0, r1, c0, c1 = self._window([self._ring[slots[0]][1], current], firemap.shape)
         h, w = r1 - r0, c1 - c0
         # only the window is copied: a 1024 x 1024 map's T frames are 24 MB
         win = np.zeros((len(slots), h, w), np.float32)
@@ -211,7 +217,7 @@ class Forecaster:
         ph, pw = part.shape
         prob[r0 : r0 + ph, c0 : c0 + pw] = prob_w[0, :ph, :pw]
         inten[r0 : r0 + ph, c0 : c0 + pw] = inten_w[0, :ph, :pw]
-        return Forecast(float(now_s), self.horizon_s, prob, inten, self.prob_threshold)
+        return Forecast(float(now_s), self.horizon_s, prob, inten, self.prob_threshold, (r0, r0 + ph, c0, c0 + pw))
 
 
 __all__ = ["Forecast", "Forecaster", "ForecasterInvalid", "latest_version_dir", "read_manifest"]

@@ -88,14 +88,18 @@ class FireMap:
         return (rows >= 0) & (rows < self.shape[0]) & (cols >= 0) & (cols < self.shape[1])
 
     # ------------------------------------------------------------------ state
-    def burning(self, threshold: float = 0.05, max_age_s: float | None = None, now_s: float | None = None) -> np.ndarray:
-        """Cells whose fused intensity is >= threshold (and, with `max_age_s`, seen recently)."""
-        mask = self.intensity >= np.float32(threshold)
+    def burning(self, threshold: float = 0.05, max_age_s: float | None = None, now_s: float | None = None,
+                window: tuple[int, int, int, int] | None = None) -> np.ndarray:
+        """Cells whose fused intensity is >= threshold (and, with `max_age_s`, seen recently);
+        with `window` (r0, r1, c0, c1) only that block of the map (planning works on the
+        fire's box: on a 1024 x 1024 map the whole-map rasters cost more than the plan)."""
+        rs, cs = (slice(None), slice(None)) if window is None else (slice(window[0], window[1]), slice(window[2], window[3]))
+        mask = self.intensity[rs, cs] >= np.float32(threshold)
         if max_age_s is not None:
             if now_s is None:
                 raise ValueError("burning(max_age_s=...) needs now_s")
             # -inf last_seen (never observed) is never fresh, so it drops out here too.
-            mask &= (now_s - self.last_seen_s) <= max_age_s
+            mask &= (now_s - self.last_seen_s[rs, cs]) <= max_age_s
         return mask
 
     def age_s(self, now_s: float) -> np.ndarray:

@@ -31,15 +31,29 @@ from shared.activities import PREDICTED_PREFIX
 HOTSPOT_PREFIX = "h-"
 
 
+def overlap(a: np.ndarray, a_origin: tuple[int, int], b: np.ndarray, b_origin: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """The parts of two blocks of one map (first cells at `a_origin`, `b_origin`) that cover the
+    same cells, as views (empty where they do not meet)."""
+    r0, c0 = max(a_origin[0], b_origin[0]), max(a_origin[1], b_origin[1])
+    r1 = max(r0, min(a_origin[0] + a.shape[0], b_origin[0] + b.shape[0]))
+    c1 = max(c0, min(a_origin[1] + a.shape[1], b_origin[1] + b.shape[1]))
+    return (a[r0 - a_origin[0]:r1 - a_origin[0], c0 - a_origin[1]:c1 - a_origin[1]],
+            b[r0 - b_origin[0]:r1 - b_origin[0], c0 - b_origin[1]:c1 - b_origin[1]])
+
+
 class HotspotTracker:
     """Hotspot ids across cycles; one per fire map (`EdgeTracker.hotspots` holds it)."""
 
     def __init__(self) -> None:
         self._label: np.ndarray | None = None  # last cycle: tracked number + 1 of every hotspot cell
+        self._origin = (0, 0)  # (row, col) of _label's first cell: it covers the fire's box, not the map
+        self._map_shape: tuple[int, int] | None = None
         self._ids: dict[int, str] = {}  # tracked number -> its id, last cycle
         self._centroid: dict[int, tuple[float, float]] = {}  # (row, col), last cycle
         self._next = 0
         self._new_label: np.ndarray | None = None
+        self._new_origin = (0, 0)
+        self._new_map_shape: tuple[int, int] | None = None
         self._new_ids: dict[int, str] = {}
         self._new_centroid: dict[int, tuple[float, float]] = {}
         self._claimed: set[int] = set()
@@ -49,11 +63,15 @@ class HotspotTracker:
         """The last committed cycle's ids by tracked number."""
         return dict(self._ids)
 
-    def begin(self, shape: tuple[int, int]) -> None:
-        """Start a cycle on a map of `shape` (a different shape than last cycle: no history)."""
-        if self._label is not None and self._label.shape != tuple(shape):
+    def begin(self, shape: tuple[int, int], origin: tuple[int, int] = (0, 0), map_shape: tuple[int, int] | None = None) -> None:
+        """Start a cycle whose label rasters are `shape`: the whole map, or a block of a map of
+        `map_shape` whose first cell is `origin` (row, col). A map of a different shape than
+        last cycle's: no history."""
+        map_shape = tuple(map_shape) if map_shape is not None else tuple(shape)
+        if self._label is not None and self._map_shape != map_shape:
             self._label = None
         self._new_label = np.zeros(shape, dtype=np.int32)
+        self._new_origin, self._new_map_shape = (int(origin[0]), int(origin[1])), map_shape
         self._new_ids, self._new_centroid, self._claimed = {}, {}, set()
 
     def name(self, lab: np.ndarray, valid: np.ndarray, cen_r: np.ndarray, cen_c: np.ndarray, predicted: bool,
@@ -65,10 +83,11 @@ class HotspotTracker:
         n = len(valid)
         num = np.full(n, -1, dtype=np.int64)
         if self._label is not None and n:
-            both = (lab > 0) & (self._label > 0)
+            new_part, old_part = overlap(lab, self._new_origin, self._label, self._origin)
+            both = (new_part > 0) & (old_part > 0)
             if both.any():
                 width = int(self._label.max()) + 1
-                key = (lab[both].astype(np.int64) - 1) * width + self._label[both]
+                key = (new_part[both].astype(np.int64) - 1) * width + old_part[both]
                 pairs, counts = np.unique(key, return_counts=True)  # sorted: ties break on (region, number)
                 for i in np.argsort(-counts, kind="stable").tolist():
                     k, t = divmod(int(pairs[i]), width)
@@ -110,7 +129,8 @@ class HotspotTracker:
         if self._new_label is None:
             return
         self._label, self._ids, self._centroid = self._new_label, self._new_ids, self._new_centroid
+        self._origin, self._map_shape = self._new_origin, self._new_map_shape
         self._new_label = None
 
 
-__all__ = ["HOTSPOT_PREFIX", "HotspotTracker"]
+__all__ = ["HOTSPOT_PREFIX", "HotspotTracker", "overlap"]
