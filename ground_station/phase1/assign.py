@@ -62,6 +62,7 @@ from ground_station.phase1.costs import (
     build_problem,
     finite_inputs,
     pair_cost,
+    pair_cost_matrix,
     place_extras,
     slots,
 )
@@ -206,22 +207,80 @@ class LsapDistributor:
         held: list[list[int]] | None,
     ) -> list[tuple[int, int]]:
         """One LSAP round over agents `rows` x `slots`; returns feasible (agent, slot) pairs."""
-        if rows.size * slots.size <= self.cfg.dense_max_pairs:
+        pairs = rows.size * slots.size
+        if pairs <= self.cfg.dense_max_pairs or (
+                min(rows.size, slots.size) <= self.cfg.dense_short_side and pairs <= 8 * self.cfg.dense_max_pairs):
             return self._solve_dense(p, origin, rows, slots, slot_act, bonus, held)
         return self._solve_sparse(p, origin, rows, slots, slot_act, bonus, held)
 
     def _solve_dense(self, p, origin, rows, slots, slot_act, bonus, held) -> list[tuple[int, int]]:
+        # Slots down, agents across: an activity's slots share its row of C(a, w) (computed
+        # once per activity), and the solver wants the shorter side first (it would copy a
+        # transpose otherwise). The matrix is the agents x slots one transposed, value for value.
         acts = slot_act[slots]
-        cost = self._pair_cost(p, origin, rows[:, None], acts[None, :]) - bonus[slots][None, :]
-        bad = p.group[rows][:, None] < p.act_min[acts][None, :]
+        uacts, inv = np.unique(acts, return_inverse=True)
+        cand = self._cheapest_rows(p, origin, rows, uacts, slots.size) if held is None else None
+        if cand is None:
+            cm = pair_cost_matrix(self.cfg, p, origin, rows, uacts)
+            bad_u = (np.arange(len(Group))[None, :] < p.act_min[uacts][:, None])[:, p.group[rows]]
+        else:
+            ri, ui = cand
+            keep, ri = np.unique(ri, return_inverse=True)
+            rows = rows[keep]
+            cm = np.zeros((uacts.size, rows.size))
+            cm[ui, ri] = pair_cost(self.cfg, p, origin, rows[ri], uacts[ui])
+            bad_u = np.ones((uacts.size, rows.size), dtype=bool)
+            bad_u[ui, ri] = False
+        cost = cm[inv]
+        cost -= bonus[slots][:, None]
+        bad = bad_u[inv]
         if held is not None:
-            for r, i in enumerate(rows):
+            for r, i in enumerate(rows.tolist()):
                 if held[i]:
-                    bad[r] |= np.isin(acts, held[i])
+                    bad[:, r] |= np.isin(acts, held[i])
         cost[bad] = _FORBIDDEN
-        ri, ci = linear_sum_assignment(cost)
-        ok = ~bad[ri, ci]
-        return [(int(rows[a]), int(slots[b])) for a, b in zip(ri[ok], ci[ok])]
+        si, ri = linear_sum_assignment(cost)
+        ok = ~bad[si, ri]
+        si, ri = si[ok], ri[ok]
+        order = np.argsort(ri, kind="stable")  # by agent, as an agents x slots solve lists them
+        return list(zip(rows[ri[order]].tolist(), slots[si[order]].tolist()))
+
+    def _cheapest_rows(self, p: Problem, origin, rows, uacts, n_slots: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """Candidate (position in rows, position in uacts) pairs that hold an optimum, or None
+        when they would not be much fewer than all pairs.
+
+        With S slots in all, some optimum gives every slot one of its S cheapest capable
+        agents: were a slot's agent dearer than S others, one of those is free (the other
+        S - 1 slots hold at most S - 1 of them) and taking it costs no more. Within a group
+        C(a, w) grows with the distance (same speed, same capability penalty) except for the
+        stickiness bonus, so each activity's S nearest agents of every capable group plus the
+        previous pairs contain its S cheapest: 3 x 172 pairs per activity instead of 3000
+        (the distances, not the solver, were most of a 3000 x 172 dense solve)."""
+        grp = p.group[rows]
+        n_g = np.bincount(grp, minlength=len(Group))
+        per_act = np.minimum(n_slots, np.cumsum(n_g[::-1])[::-1])  # by min_group: capable agents, capped at S
+        if per_act.max() * 2 > rows.size:
+            return None
+        out_r: list[np.ndarray] = []
+        out_u: list[np.ndarray] = []
+        for g in Group:
+            ai = np.flatnonzero(grp == g)
+            uj = np.flatnonzero(p.act_min[uacts] <= g)
+            if ai.size == 0 or uj.size == 0:
+                continue
+            k = min(n_slots, ai.size)
+            _, nn = cKDTree(origin[rows[ai]]).query(p.act_pos[uacts[uj]], k=list(range(1, k + 1)))
+            out_r.append(ai[nn.ravel()])
+            out_u.append(np.repeat(uj, k))
+        # previous pairs (the stickiness bonus can make a farther agent the cheaper one)
+        col = np.full(p.m + 1, -1, dtype=np.int64)
+        col[uacts] = np.arange(uacts.size)
+        pu = col[p.prev[rows]]
+        sticky = np.flatnonzero(pu >= 0)
+        sticky = sticky[grp[sticky] >= p.act_min[uacts[pu[sticky]]]]
+        out_r.append(sticky)
+        out_u.append(pu[sticky])
+        return np.concatenate(out_r), np.concatenate(out_u)
 
     def _solve_sparse(self, p, origin, rows, slots, slot_act, bonus, held) -> list[tuple[int, int]]:
         cfg = self.cfg

@@ -62,6 +62,11 @@ class AssignConfig:
     """Cost of each extra agent already on an activity, for agents beyond sum r(w)."""
     dense_max_pairs: int = 250_000
     """Agents x slots up to which the lsap distributor uses the exact dense solver."""
+    dense_short_side: int = 400
+    """Also dense when the shorter side (agents or slots) is at most this and agents x slots is
+    at most 8 x dense_max_pairs: the dense solver's time grows with short^2 x long, so 3000
+    agents x 172 slots solve exactly in ~3 ms, less than building the sparse graph takes.
+    (dense_max_pairs = 0 still means never dense.)"""
     lp_max_pairs: int = 200_000
     """With kappa > 1, feasible agent x activity pairs up to which lsap uses the exact flow LP."""
     knn_activities: int = 12
@@ -139,6 +144,24 @@ def pair_cost(cfg: CostParams, p: Problem, origin: np.ndarray, i: np.ndarray, j:
     return c - cfg.stickiness_bonus_s * (p.prev[i] == j)
 
 
+def pair_cost_matrix(cfg: CostParams, p: Problem, origin: np.ndarray, rows: np.ndarray, acts: np.ndarray) -> np.ndarray:
+    """C(a, w) for every activity of `acts` (distinct) x agent of `rows`, activities down:
+    `pair_cost(cfg, p, origin, rows[None, :], acts[:, None])` to the bit, in fewer passes over
+    the matrix -- the capability penalty is read from an (activity, group) table and the
+    stickiness bonus is taken off the previous pairs only (elsewhere it subtracts 0.0)."""
+    o = origin[rows]
+    d = np.hypot(o[None, :, 0] - p.act_pos[acts, 0][:, None], o[None, :, 1] - p.act_pos[acts, 1][:, None])
+    c = d / p.speed[rows][None, :]
+    table = cfg.overcapability_penalty_s * np.maximum(0, np.arange(_SPEED.size)[None, :] - p.act_min[acts][:, None])
+    c += table[:, p.group[rows]]
+    col = np.full(p.m + 1, -1, dtype=np.int64)  # activity -> its row in c; index -1 (no previous) -> -1
+    col[acts] = np.arange(acts.size)
+    ja = col[p.prev[rows]]
+    r = np.flatnonzero(ja >= 0)
+    c[ja[r], r] -= cfg.stickiness_bonus_s
+    return c
+
+
 def slots(p: Problem) -> tuple[np.ndarray, np.ndarray]:
     """Each activity's r(w) slots (their activity index) and each slot's fill reward: it
     dominates travel, and favours first slots and complex activities when agents are
@@ -189,39 +212,53 @@ def staffing_objective(cfg: CostParams, p: Problem, held: Sequence[Sequence[int]
 
 def place_extras(cfg: CostParams, p: Problem, held: list[list[int]]) -> None:
     """Agents still without an activity join the nearest feasible activity as extras, load
-    balanced: every extra already on an activity costs `extra_balance_s` of travel time."""
-    idle = np.array([i for i, h in enumerate(held) if not h], dtype=np.int64)
+    balanced: every extra already on an activity costs `extra_balance_s` of travel time.
+    Closest agents choose first (they are the ones an activity benefits from soonest), each the
+    first of its candidates with the least travel + balance cost given the choices before it."""
+    idle = np.flatnonzero(np.fromiter((not h for h in held), dtype=bool, count=len(held)))
     if idle.size == 0:
         return
-    cand_list: list[np.ndarray] = []
-    base_list: list[np.ndarray] = []
+    k = min(cfg.extra_candidates, p.m)
+    cand_rows: list[np.ndarray] = []
+    base_rows: list[np.ndarray] = []
     who: list[np.ndarray] = []
     for g in Group:
         ai = idle[p.group[idle] == g]
         aj = np.flatnonzero(p.act_min <= g)
         if ai.size == 0 or aj.size == 0:
             continue  # no feasible activity: these agents stay idle ([])
-        k = min(cfg.extra_candidates, aj.size)
-        _, nn = cKDTree(p.act_pos[aj]).query(p.pos[ai], k=list(range(1, k + 1)))
+        kg = min(cfg.extra_candidates, aj.size)
+        _, nn = cKDTree(p.act_pos[aj]).query(p.pos[ai], k=list(range(1, kg + 1)))
         cj = aj[nn]
-        cand_list.extend(cj)
-        base_list.extend(pair_cost(cfg, p, p.pos, ai[:, None], cj))
+        base = pair_cost(cfg, p, p.pos, ai[:, None], cj)
+        if kg < k:  # fewer feasible activities than candidates elsewhere: pad with never-chosen ones
+            cj = np.pad(cj, ((0, 0), (0, k - kg)), mode="edge")
+            base = np.pad(base, ((0, 0), (0, k - kg)), constant_values=np.inf)
+        cand_rows.append(cj)
+        base_rows.append(base)
         who.append(ai)
     if not who:
         return
     agents = np.concatenate(who)
-    nearest = np.array([b.min() for b in base_list])
-    # Closest agents choose first: they are the ones an activity benefits from soonest.
-    # Plain Python on short lists (8 candidates): numpy per agent costs more than it saves.
-    count = [0] * len(p.req)
+    cand = np.concatenate(cand_rows)
+    base = np.concatenate(base_rows)
+    nearest = base.min(axis=1)
+    order = np.lexsort((agents, nearest))
+    cand, base, agents = cand[order], base[order], agents[order]
+    # Plain Python over lists (k candidates each): per agent, numpy calls cost more than they save.
+    count = [0] * p.m
     bal = cfg.extra_balance_s
-    owner = agents.tolist()
-    for t in np.lexsort((agents, nearest)).tolist():
-        cj, base = cand_list[t].tolist(), base_list[t].tolist()
-        vals = [b + bal * count[j] for j, b in zip(cj, base)]
-        choice = cj[vals.index(min(vals))]  # the first of equal values, as argmin
-        held[owner[t]].append(choice)
-        count[choice] += 1
+    choice: list[int] = []
+    for cj, bs in zip(cand.tolist(), base.tolist()):
+        best, best_v = cj[0], bs[0] + bal * count[cj[0]]
+        for j, b in zip(cj, bs):
+            v = b + bal * count[j]
+            if v < best_v:  # strictly: the first of equal values, as argmin
+                best, best_v = j, v
+        choice.append(best)
+        count[best] += 1
+    for i, j in zip(agents.tolist(), choice):
+        held[i].append(j)
 
 
 def backbone_matching(p: Problem, origin: np.ndarray, rows: np.ndarray, slots: np.ndarray, slot_act: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -256,5 +293,6 @@ def backbone_matching(p: Problem, origin: np.ndarray, rows: np.ndarray, slots: n
 
 __all__ = [
     "FILL_S", "PRIORITY_S", "AssignConfig", "CostParams", "backbone_matching", "Problem", "Objective", "finite_inputs", "build_problem", "pair_cost",
+    "pair_cost_matrix",
     "slots", "slot_start", "staffing_objective", "place_extras",
 ]
