@@ -221,24 +221,33 @@ class LsapDistributor:
         uacts, inv = np.unique(acts, return_inverse=True)
         cand = self._cheapest_rows(p, origin, rows, uacts, slots.size) if held is None else None
         if cand is None:
-            cm = pair_cost_matrix(self.cfg, p, origin, rows, uacts)
-            bad_u = (np.arange(len(Group))[None, :] < p.act_min[uacts][:, None])[:, p.group[rows]]
+            cost = pair_cost_matrix(self.cfg, p, origin, rows, uacts)[inv]
+            cost -= bonus[slots][:, None]
+            bad = (np.arange(len(Group))[None, :] < p.act_min[acts][:, None])[:, p.group[rows]]
+            if held is not None:
+                for r, i in enumerate(rows.tolist()):
+                    if held[i]:
+                        bad[:, r] |= np.isin(acts, held[i])
+            cost[bad] = _FORBIDDEN
         else:
+            # only the candidates' agents, and only candidate pairs priced (the rest forbidden)
             ri, ui = cand
-            keep, ri = np.unique(ri, return_inverse=True)
+            mark = np.zeros(rows.size, dtype=bool)
+            mark[ri] = True
+            keep = np.flatnonzero(mark)
+            ri = (np.cumsum(mark) - 1)[ri]
             rows = rows[keep]
-            cm = np.zeros((uacts.size, rows.size))
-            cm[ui, ri] = pair_cost(self.cfg, p, origin, rows[ri], uacts[ui])
-            bad_u = np.ones((uacts.size, rows.size), dtype=bool)
-            bad_u[ui, ri] = False
-        cost = cm[inv]
-        cost -= bonus[slots][:, None]
-        bad = bad_u[inv]
-        if held is not None:
-            for r, i in enumerate(rows.tolist()):
-                if held[i]:
-                    bad[:, r] |= np.isin(acts, held[i])
-        cost[bad] = _FORBIDDEN
+            c = pair_cost(self.cfg, p, origin, rows[ri], uacts[ui])
+            # each candidate pair on every slot of its activity (slots sorted by activity)
+            by_act = np.argsort(inv, kind="stable")
+            n_open = np.bincount(inv, minlength=uacts.size)
+            first = np.r_[0, np.cumsum(n_open)][:-1]
+            reps = n_open[ui]
+            within = np.arange(reps.sum()) - np.repeat(np.cumsum(reps) - reps, reps)
+            ss = by_act[np.repeat(first[ui], reps) + within]
+            cost = np.full((slots.size, rows.size), _FORBIDDEN)
+            cost[ss, np.repeat(ri, reps)] = np.repeat(c, reps) - bonus[slots][ss]
+            bad = cost >= _FORBIDDEN
         si, ri = linear_sum_assignment(cost)
         ok = ~bad[si, ri]
         si, ri = si[ok], ri[ok]
@@ -257,10 +266,9 @@ class LsapDistributor:
         previous pairs contain its S cheapest: 3 x 172 pairs per activity instead of 3000
         (the distances, not the solver, were most of a 3000 x 172 dense solve)."""
         grp = p.group[rows]
-        n_g = np.bincount(grp, minlength=len(Group))
-        per_act = np.minimum(n_slots, np.cumsum(n_g[::-1])[::-1])  # by min_group: capable agents, capped at S
-        if per_act.max() * 2 > rows.size:
-            return None
+        n_g = np.minimum(n_slots, np.bincount(grp, minlength=len(Group)))
+        if np.cumsum(n_g[::-1])[::-1][p.act_min[uacts]].sum() * 2 > uacts.size * rows.size:
+            return None  # not much fewer than all pairs: the plain matrix is as quick
         out_r: list[np.ndarray] = []
         out_u: list[np.ndarray] = []
         for g in Group:

@@ -62,11 +62,13 @@ class AssignConfig:
     """Cost of each extra agent already on an activity, for agents beyond sum r(w)."""
     dense_max_pairs: int = 250_000
     """Agents x slots up to which the lsap distributor uses the exact dense solver."""
-    dense_short_side: int = 400
+    dense_short_side: int = 200
     """Also dense when the shorter side (agents or slots) is at most this and agents x slots is
-    at most 8 x dense_max_pairs: the dense solver's time grows with short^2 x long, so 3000
-    agents x 172 slots solve exactly in ~3 ms, less than building the sparse graph takes.
-    (dense_max_pairs = 0 still means never dense.)"""
+    at most 8 x dense_max_pairs (dense_max_pairs = 0 still means never dense): the dense
+    solve's time grows with short^2 x long, and on each activity's nearest agents
+    (`LsapDistributor._cheapest_rows`) 3000 agents x 178 slots solve exactly in ~40 ms CPU
+    against ~60 ms for the sparse graph; at ~250 slots the two cost the same (measured on this
+    2-core machine, 2026-12-18)."""
     lp_max_pairs: int = 200_000
     """With kappa > 1, feasible agent x activity pairs up to which lsap uses the exact flow LP."""
     knn_activities: int = 12
