@@ -9,7 +9,9 @@ a frame every 30 s, on the station's default 160 x 160 map (4.8 km, 30 m cells) 
 1024 x 1024 map (30.7 km: the forecaster runs on the fire's window, not the map). `--release`: a
 `train-forecaster` release; without it an untrained network of the default size is exported
 (the time does not depend on the weights). ONNX Runtime on 1 thread, as the station runs it.
-Timings are medians of `--repeats` warm calls.
+Timings are medians of `--repeats` warm calls: `*_ms` wall time, `*_cpu_ms` the process CPU
+time of the same calls (on a machine shared with other jobs wall time grows with the load, CPU
+time much less; the load average before and after the run is in the JSON and printed).
 """
 
 from __future__ import annotations
@@ -84,14 +86,16 @@ def reports(n: int, centre: float) -> dict[str, SensorReport]:
             for i, g in enumerate(fleet_groups(n))}
 
 
-def median_ms(fn, repeats: int) -> float:
+def median_ms(fn, repeats: int) -> tuple[float, float]:
+    """(median wall ms, median CPU ms) of `repeats` warm calls."""
     fn()  # warm
-    ts = []
+    ts, cs = [], []
     for _ in range(repeats):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         fn()
         ts.append((time.perf_counter() - t) * 1e3)
-    return statistics.median(ts)
+        cs.append((time.process_time() - c) * 1e3)
+    return statistics.median(ts), statistics.median(cs)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -116,15 +120,18 @@ def main(argv: list[str] | None = None) -> int:
         now = 30.0 * (len(frames) - 1)
         f = fc.forecast(fm, now)
         assert f is not None
-        rows = {"forecast_ms": median_ms(lambda: fc.forecast(fm, now), a.repeats)}
+        rows = dict(zip(("forecast_ms", "forecast_cpu_ms"), median_ms(lambda: fc.forecast(fm, now), a.repeats)))
         centre = (offset + 80) * 30.0
         dist = make_distributor("lsap")
         for n in [int(x) for x in a.agents.split(",")]:
             reps = reports(n, centre)
-            rows[f"cycle_threshold_{n}_ms"] = median_ms(lambda: plan_round(fm, reps, {}, dist, now), a.repeats)
-            rows[f"cycle_forecast_{n}_ms"] = median_ms(lambda: plan_round(fm, reps, {}, dist, now, forecaster=fc), a.repeats)
+            for mode, kw in (("threshold", {}), ("forecast", {"forecaster": fc})):
+                wall, cpu = median_ms(lambda kw=kw: plan_round(fm, reps, {}, dist, now, **kw), a.repeats)
+                rows[f"cycle_{mode}_{n}_ms"], rows[f"cycle_{mode}_{n}_cpu_ms"] = wall, cpu
         res["maps"][f"{side}x{side}"] = rows
         print(f"map {side}x{side}: " + ", ".join(f"{k} {v:.1f}" for k, v in rows.items()), flush=True)
+    res["load_after"] = round(os.getloadavg()[0], 2)
+    print(f"load average {res['machine'].rsplit(' ', 1)[-1]} before, {res['load_after']:.1f} after")
     a.out.parent.mkdir(parents=True, exist_ok=True)
     a.out.write_text(json.dumps(res, indent=1))
     print(f"wrote {a.out}")

@@ -219,7 +219,7 @@ class LsapDistributor:
         # transpose otherwise). The matrix is the agents x slots one transposed, value for value.
         acts = slot_act[slots]
         uacts, inv = np.unique(acts, return_inverse=True)
-        cand = self._cheapest_rows(p, origin, rows, uacts, slots.size) if held is None else None
+        cand = self._cheapest_rows(p, origin, rows, uacts, slots.size) if held is None and self.cfg.dense_candidates else None
         if cand is None:
             cost = pair_cost_matrix(self.cfg, p, origin, rows, uacts)[inv]
             cost -= bonus[slots][:, None]

@@ -18,6 +18,7 @@ It deliberately shares no code with `assign.py`: a bug there must not hide here.
 from __future__ import annotations
 
 import logging
+from collections import Counter
 from dataclasses import dataclass, field
 from typing import Mapping, Sequence
 
@@ -59,7 +60,8 @@ def max_coverage(activities: Sequence[Activity], agents: Sequence[AgentInfo], ka
     if not activities or not agents:
         return 0
     groups = sorted({int(g) for g in Group})
-    n_g = np.array([sum(1 for a in agents if int(a.group) == g) for g in groups], dtype=np.int64)
+    per_group = Counter(int(a.group) for a in agents)  # one pass over the fleet, not one per group
+    n_g = np.array([per_group.get(g, 0) for g in groups], dtype=np.int64)
     m = len(activities)
     g_n = len(groups)
     src, sink = 0, 1 + g_n + m

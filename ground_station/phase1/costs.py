@@ -69,6 +69,9 @@ class AssignConfig:
     (`LsapDistributor._cheapest_rows`) 3000 agents x 178 slots solve exactly in ~40 ms CPU
     against ~60 ms for the sparse graph; at ~250 slots the two cost the same (measured on this
     2-core machine, 2026-12-18)."""
+    dense_candidates: bool = True
+    """Dense solves on each activity's nearest agents of every group (exact: see
+    `LsapDistributor._cheapest_rows`) where that is much less than every pair; False: every pair."""
     lp_max_pairs: int = 200_000
     """With kappa > 1, feasible agent x activity pairs up to which lsap uses the exact flow LP."""
     knn_activities: int = 12
