@@ -20,8 +20,12 @@ LsapDistributor, step by step:
    capabilities allow (with a priority on first slots and on complex activities when there
    are not enough agents) and only then minimises travel. Infeasible pairs (agent group <
    min_group) are forbidden.
-   Small problems go to scipy.optimize.linear_sum_assignment on the dense matrix. Large
-   ones (thousands of agents and slots, where the dense solver takes seconds, and far longer
+   Small problems go to scipy.optimize.linear_sum_assignment on the dense matrix, and so do
+   long thin ones (one side at most `dense_short_side`: 3000 agents round a young fire with
+   ~170 slots), whose dense solve is quick; there the matrix holds only each activity's S
+   nearest agents of every group and the previous pairs (S = the number of slots), which
+   contain an optimum (`_cheapest_rows`), so it stays exact at a fraction of the distances.
+   Large ones (thousands of agents and slots, where the dense solver takes seconds, and far longer
    when all drones start from one base) go to scipy's sparse LSAP solver (LAPJVsp) on a
    candidate graph: each agent's nearest feasible activities, each activity's nearest
    agents of every capable group, the pairs a coarse transportation plan (an LP over

@@ -13,7 +13,9 @@ Two kinds of activity come out:
   dangerous segments ask for MEDIUM drones while there are medium/large drones to spare.
 
 Everything is numpy / scipy.ndimage over the raster; the only Python loop is the one that
-builds one `Activity` per result, which is inherent.
+builds one `Activity` per result, which is inherent. The raster is the fire's box of the map
+(`_window`), not the whole map: on a 1024 x 1024 map with a fire in one corner the whole-map
+passes cost ~90 ms a cycle, the box's a few.
 """
 
 from __future__ import annotations
