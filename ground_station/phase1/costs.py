@@ -62,6 +62,15 @@ class AssignConfig:
     """Cost of each extra agent already on an activity, for agents beyond sum r(w)."""
     dense_max_pairs: int = 250_000
     """Agents x slots up to which the lsap distributor uses the exact dense solver."""
+    lp_max_pairs: int = 200_000
+    """With kappa > 1, feasible agent x activity pairs up to which lsap uses the exact flow LP."""
+    knn_activities: int = 12
+    knn_agents_per_group: int = 8
+    transport_tiles: int = 8
+    """Tiles per side of the coarse transport plan that guides the sparse solver."""
+    transport_knn: int = 6
+    extra_candidates: int = 8
+    # (new fields go last: positional construction stays as it was)
     dense_short_side: int = 200
     """Also dense when the shorter side (agents or slots) is at most this and agents x slots is
     at most 8 x dense_max_pairs (dense_max_pairs = 0 still means never dense): the dense
@@ -72,14 +81,6 @@ class AssignConfig:
     dense_candidates: bool = True
     """Dense solves on each activity's nearest agents of every group (exact: see
     `LsapDistributor._cheapest_rows`) where that is much less than every pair; False: every pair."""
-    lp_max_pairs: int = 200_000
-    """With kappa > 1, feasible agent x activity pairs up to which lsap uses the exact flow LP."""
-    knn_activities: int = 12
-    knn_agents_per_group: int = 8
-    transport_tiles: int = 8
-    """Tiles per side of the coarse transport plan that guides the sparse solver."""
-    transport_knn: int = 6
-    extra_candidates: int = 8
 
 
 @dataclass
