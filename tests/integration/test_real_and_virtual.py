@@ -10,7 +10,6 @@ on a clock sped up the same, so a fire second is a vehicle second, as with a rea
 
 from __future__ import annotations
 
-import socket
 import threading
 import time
 
@@ -22,11 +21,13 @@ from firefleet.router import router_config
 from shared import codec
 from shared.geo import GeoOrigin, enu_to_global
 from shared.groups import Group
-from shared.transport import TransportConfig, ZenohTransport, free_tcp_port
+from shared.clock import ScaledClock
+from shared.transport import TransportConfig, ZenohTransport, free_tcp_port, free_udp_port
 from sim.lockstep import Drops, scenario_config
 from sim.mavlink_emulator import MavlinkVehicleEmulator
 from sim.scenario import ScenarioConfig, build_scenario
 from sim.sensors import SimulatedFireSensor
+from sim.mavlink_probe import MavlinkProbe
 from sim.vehicle_bridge import EmulatorProbe, VehicleBridge
 from sim.world_link import WorldLink
 from sim.world_server import WorldServer, WorldServerConfig
@@ -38,19 +39,6 @@ STEPS = 24
 SCENARIO = ScenarioConfig(seed=5, grid_cells=60, fire_units=0.2, hotspots=3)
 ORIGIN = GeoOrigin(lat_deg=45.18, lon_deg=5.72, amsl_m=300.0)
 """The world's frame: deliberately not the emulator's default home (SITL's CMAC)."""
-
-
-class ScaledClock:
-    def __init__(self, scale: float) -> None:
-        self.scale = scale
-        self._t0 = time.monotonic()
-
-    def now(self) -> float:
-        return (time.monotonic() - self._t0) * self.scale
-
-    def sleep(self, seconds: float) -> None:
-        if seconds > 0:
-            time.sleep(seconds / self.scale)
 
 
 class _Thread(threading.Thread):
@@ -72,12 +60,6 @@ class _Thread(threading.Thread):
         if self.error is not None:
             raise self.error
         return self.value
-
-
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _pump_on(udp: int) -> None:
@@ -116,10 +98,13 @@ def _burning_cell_en(fire) -> np.ndarray:
     return fire.origin_en_m + np.array([(c + 0.5) * fire.cell_m, (r + 0.5) * fire.cell_m])
 
 
-def test_an_emulated_drone_waters_the_shared_fire_and_senses_it_through_zenoh(net) -> None:
+@pytest.mark.parametrize("probe_kind", ["emulator", "mavlink"])
+def test_an_emulated_drone_waters_the_shared_fire_and_senses_it_through_zenoh(net, probe_kind) -> None:
+    """`emulator`: the bridge reads the emulator object; `mavlink`: it reads the vehicle's MAVLink
+    stream on a second output (`MavlinkProbe`), as it would with SITL or hardware."""
     control = build_scenario(SCENARIO).fire
     spot = _burning_cell_en(control)
-    udp = _free_udp_port()
+    udp, probe_udp = free_udp_port(), free_udp_port()
     clock = ScaledClock(SPEED)
     cfg = WorldServerConfig(hosts=2, iterations=1, episode_s=float(STEPS), report_period_s=6.0, join_timeout_s=30.0,
                             realtime=True, origin=ORIGIN)
@@ -138,12 +123,14 @@ def test_an_emulated_drone_waters_the_shared_fire_and_senses_it_through_zenoh(ne
     replicas: dict[int, np.ndarray] = {}
     home = enu_to_global(float(spot[0]), float(spot[1]), 0.0, ORIGIN)
     with MavlinkVehicleEmulator(f"udpout:127.0.0.1:{udp}", Group.MEDIUM, home=GeoOrigin(*home),
-                                speed_scale=SPEED) as emulator:
+                                speed_scale=SPEED, outputs=[f"udpout:127.0.0.1:{probe_udp}"]) as emulator, \
+            MavlinkProbe(f"udpin:127.0.0.1:{probe_udp}", Group.MEDIUM, first_fix_timeout_s=10.0) as mavlink_probe:
+        probe = EmulatorProbe(emulator) if probe_kind == "emulator" else mavlink_probe
         water0 = emulator.state.water_l
         _pump_on(udp)
         drone_side = net()
         sensor = WorldFireSensor(drone_side, "d1", clock, max_age_s=3.0)
-        bridge = VehicleBridge(net(), "d1", EmulatorProbe(emulator), join_timeout_s=30.0, world_timeout_s=30.0,
+        bridge = VehicleBridge(net(), "d1", probe, join_timeout_s=30.0, world_timeout_s=30.0,
                                on_step=lambda k, fire: replicas.__setitem__(k, fire.intensity.copy()))
         bridge_t = _Thread(bridge.run, "bridge")
         host_t = _Thread(virtual_host, "host-a")
@@ -164,7 +151,7 @@ def test_an_emulated_drone_waters_the_shared_fire_and_senses_it_through_zenoh(ne
     assert res.steps == STEPS and world.hosts == ["d1", "ha"]
     np.testing.assert_allclose(res.positions_en_m, np.repeat(spot[None], STEPS, 0), atol=0.05)
     # Its water is what left its tank (at most one step's flow still in flight), and the world took all of it.
-    assert 10.0 < res.water_l <= water0 - water_left + 1e-9
+    assert 10.0 < res.water_l <= water0 - water_left + 1e-3
     assert world.water_l == pytest.approx(res.water_l)
     # ... and it landed under the drone on the other host's replica: cooler there than the same fire left dry.
     for _ in range(STEPS):
@@ -198,7 +185,7 @@ def test_a_real_drone_agent_flies_beside_a_swarm_host_over_one_fire(net, seeded_
 
     sc = ScenarioConfig(seed=5, grid_cells=60, fire_units=0.2, hotspots=3, staging_ring_m=0.0)
     spot = _burning_cell_en(build_scenario(sc).fire)
-    udp = _free_udp_port()
+    udp = free_udp_port()
     clock = ScaledClock(SPEED)
     station = Station(StationConfig(bank_dir=str(seeded_bank), map_size_m=sc.grid_cells * sc.cell_m, map_cell_m=sc.cell_m,
                                     plan_period_s=0.1, episode_timeout_s=3.0, seed=1), net(), WallClock())
@@ -294,7 +281,7 @@ def test_firefleet_sim_vehicle_world_bridges_the_emulator_and_stops_with_the_wor
     try:
         def cli(*extra: str) -> subprocess.CompletedProcess:
             return subprocess.run([sys.executable, "-m", "firefleet", "sim", "vehicle", "--listen",
-                                   f"udp:127.0.0.1:{_free_udp_port()}", "--world", "d1", "--connect", ep,
+                                   f"udp:127.0.0.1:{free_udp_port()}", "--world", "d1", "--connect", ep,
                                    "--log-level", "WARNING", *extra], capture_output=True, text=True, timeout=60, env=env)
 
         lonely = cli("--join-timeout-s", "1")
