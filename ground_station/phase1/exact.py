@@ -107,14 +107,16 @@ class ExactConfig:
     negative pairs than this many per slot, solve once densely (scipy's LAPJV on every
     capable agent x slot pair) ..."""
     dense_sample: int = 8
-    """... pricing every dense_sample-th activity for that test (a warm call that carried
-    `warm_carry_share` of the slots over tests its full first pricing instead) ..."""
+    """... pricing every dense_sample-th activity for that test ..."""
     warm_carry_share: float = 0.9
+    """... except in a warm call that kept at least this share of the slots' seats (same
+    ids): it tests its full first pricing, which it runs anyway ..."""
     crowded_share: float = 0.05
     """... and the next call solves densely at once while more than this share of the
     optimal seats lies outside the cold nearest-neighbour lists."""
     dense_max_entries: int = 6_000_000
-    """... when agents x slots is at most this (a float64 matrix of 8 bytes each)."""
+    """... when agents x slots is at most this (float64, 8 bytes each; twice that at the peak
+    of building it: ~96 MB at 6M)."""
     repair_rounds: int = 400
     """Label-correcting rounds (`duals.settle`, with negative-cycle cancelling) allowed to
     make a staffing optimal that was not solved on its current arcs -- the previous call's,
