@@ -22,8 +22,9 @@ Times: `ms` is wall time per call, `cpu_ms` the process CPU time of the same cal
 machine shared with other jobs wall time grows with the load, CPU time much less: both are
 printed, with the load average before and after the run, so runs compare honestly).
 `exact parts` are the exact distributor's own phases (wall) and its `rounds` (proofs),
-`solves` (solver calls: 0 when last cycle's staffing was repaired) and `cancelled`
-(negative cycles cancelled by the repair), medians over the warm cycles.
+`solves` (solver calls: 0 when last cycle's staffing was repaired), `cancelled`
+(negative cycles cancelled by the repair) and `dense` (1: the crowded route, one dense LSAP),
+medians over the warm cycles.
 """
 
 from __future__ import annotations
@@ -122,7 +123,8 @@ def run_size(n: int, cycles: int, seed: int, only: set[str] | None = None, repea
             rows[k]["violations"] += check_assignment(acts, agents, outs[k]).total
         es = dists["exact"].stats
         exact_parts.append({part: 1000.0 * s for part, s in es.seconds.items()}
-                           | {"rounds": es.rounds, "solves": getattr(es, "solves", 1), "cancelled": getattr(es, "cancelled", 0)})
+                           | {"rounds": es.rounds, "solves": getattr(es, "solves", 1), "cancelled": getattr(es, "cancelled", 0),
+                              "dense": int(getattr(es, "dense", False))})
         best = objective(acts, agents, outs["exact"], previous)
         for k in names:
             o = objective(acts, agents, outs[k], previous)
