@@ -51,6 +51,9 @@ class EnvSpec:
     name: str
     kwargs: dict[str, Any]
     max_steps: int
+    settings_as: str | None = None
+    """Which `envs` entry of configs/*.yaml sets its batch (None: `name`'s); the fire world on
+    another scenario ("firefleet_scenario") takes the fire world's ("firefleet")."""
 
     def task(self) -> ParallelEnvTask:
         return ParallelEnvTask(self.name, {"factory": FACTORIES[self.name], "kwargs": dict(self.kwargs), "max_steps": self.max_steps})
@@ -66,7 +69,7 @@ def experiment_config(settings: dict, env: EnvSpec, algorithm: str, total_frames
     optimiser steps (Rashid's 200 episodes would otherwise never update the target)."""
     cfg = ExperimentConfig.get_from_yaml()
     exp = dict(settings["experiment"])
-    per_env = settings["envs"][env.name]
+    per_env = settings["envs"][env.settings_as or env.name]
     for key in ("minibatches", "buffer_episodes", "batch_episodes", "optimizer_steps_per_episode"):
         exp.pop(key, None)
     for k, v in exp.items():
@@ -131,8 +134,11 @@ def evaluate_act(env: EnvSpec, act: Act, seeds: Sequence[int]) -> list[float]:
     return out
 
 
-def policy_act(policy, agents: Sequence[str]) -> Act:
-    """A BenchMARL/torchrl policy as an Act (deterministic: the mode / the greedy action)."""
+def policy_act(policy, agents: Sequence[str], deterministic: bool = True) -> Act:
+    """A BenchMARL/torchrl policy as an Act: deterministic (the mode / the greedy action), or
+    sampled (`deterministic=False`: the policy's distribution; QMIX: epsilon-greedy at the
+    collector's current epsilon), from torch's global generator."""
+    exploration = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
 
     def act(obs: dict, infos: dict) -> dict:
         n = len(agents)
@@ -141,7 +147,7 @@ def policy_act(policy, agents: Sequence[str]) -> Act:
         if "action_mask" in infos.get(agents[0], {}):
             group["action_mask"] = torch.as_tensor(np.stack([infos[a]["action_mask"] for a in agents]), dtype=torch.bool)
         td = TensorDict({GROUP: TensorDict(group, [n])}, [])  # the actors read no global state
-        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        with torch.no_grad(), set_exploration_type(exploration):
             out = policy(td)
         actions = out.get((GROUP, "action")).numpy()
         return {a: int(actions[i]) for i, a in enumerate(agents)}
@@ -204,6 +210,10 @@ class ArmResult:
     """Per evaluation seed, the return after the last iteration."""
     wall_s: float = 0.0
     eval_s: float = 0.0
+    policy: Any = field(default=None, repr=False, compare=False)
+    """The trained BenchMARL policy (`policy_act(policy, agents)` flies it)."""
+    agents: list[str] = field(default_factory=list)
+    """The group's agents, in the order the policy reads them."""
 
 
 def train_arm(algorithm: str, env: EnvSpec, seed: int, total_frames: int, eval_seeds: Sequence[int], eval_every: int,
@@ -221,7 +231,8 @@ def train_arm(algorithm: str, env: EnvSpec, seed: int, total_frames: int, eval_s
     cb.curve.append((0, float(np.mean(evaluate_act(env, policy_act(exp.policy, agents), eval_seeds)))))
     exp.run()
     final = evaluate_act(env, policy_act(exp.policy, agents), eval_seeds)
-    return ArmResult(algorithm, env.name, seed, cb._frames, cb.curve, cb.train_return, final, time.monotonic() - t0, cb.eval_s)
+    return ArmResult(algorithm, env.name, seed, cb._frames, cb.curve, cb.train_return, final, time.monotonic() - t0, cb.eval_s,
+                     exp.policy, list(agents))
 
 
 def random_returns(env: EnvSpec, seeds: Sequence[int], n_actions: int, rng_seed: int = 0) -> list[float]:

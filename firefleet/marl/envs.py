@@ -98,6 +98,15 @@ def firefleet(**kwargs: Any) -> CriticFeatures:
     return CriticFeatures(parallel_env(**kwargs), rows=True)
 
 
+def firefleet_scenario(**kwargs: Any) -> CriticFeatures:
+    """`firefleet.marl.scenario_env.scenario_env(**kwargs)` (the fire world on a given scenario,
+    e.g. the scalability tiles) with each agent's critic-state row, as `firefleet`."""
+    from firefleet.marl.scenario_env import scenario_env
+
+    kwargs = {**kwargs, "state": True}
+    return CriticFeatures(scenario_env(**kwargs), rows=True)
+
+
 def simple_spread(**kwargs: Any) -> CriticFeatures:
     """mpe2 `simple_spread_v3.parallel_env(**kwargs)` (discrete actions), critic = global state."""
     from mpe2 import simple_spread_v3
@@ -106,7 +115,8 @@ def simple_spread(**kwargs: Any) -> CriticFeatures:
     return CriticFeatures(simple_spread_v3.parallel_env(**kwargs), rows=False)
 
 
-FACTORIES = {"firefleet": "firefleet.marl.envs:firefleet", "simple_spread": "firefleet.marl.envs:simple_spread"}
+FACTORIES = {"firefleet": "firefleet.marl.envs:firefleet", "simple_spread": "firefleet.marl.envs:simple_spread",
+             "firefleet_scenario": "firefleet.marl.envs:firefleet_scenario"}
 """Env name -> the `module:callable` string BenchMARL's task builds it from."""
 
 
