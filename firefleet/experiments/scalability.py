@@ -252,6 +252,8 @@ def qmix_limit(ladder: list[int], embed: int, memory: int) -> tuple[int | None, 
 def marl_fleet(name: str, args: argparse.Namespace, ladder: list[int]) -> ScaleFleet:
     """A BenchMARL baseline trained at each fleet size on the tiles, then flown (module docstring)."""
     try:
+        import benchmarl  # noqa: F401  (first: firefleet.marl.bench may be imported already)
+
         from firefleet.marl.bench import EnvSpec, Say, load_settings, policy_act, train_arm
     except ImportError as e:
         raise ValueError(f"the MARL fleets need BenchMARL ({e.name} missing): pip install torch==2.13.0 -e '.[marl]'") from e
