@@ -10,4 +10,5 @@ validation task); `task`, `mappo`, `settings` and `bench` need benchmarl/torchrl
   value loss and agent-specific critic input (BenchMARL hard-codes or lacks these).
 - `settings`: the per-algorithm YAML files in `configs/` (each value beside the paper's).
 - `bench`: train one (algorithm, env, seed) arm, with evaluation checkpoints on fixed episodes.
+- `scenario_env`: `sim.env`'s fire world on a scenario the caller builds (the scalability tiles).
 """
