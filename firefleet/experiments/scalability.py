@@ -195,7 +195,7 @@ class MarlBudget:
 
 def marl_budget(args: argparse.Namespace) -> MarlBudget:
     q = bool(getattr(args, "quick", False))
-    b = MarlBudget(frames=args.marl_frames or (24 if q else 480), batch=args.marl_batch or (12 if q else 240),
+    b = MarlBudget(frames=args.marl_frames or (24 if q else 2400), batch=args.marl_batch or (12 if q else 240),
                    episode=args.marl_episode or (12 if q else 60), budget_s=args.marl_budget_s)
     if b.frames < b.batch or b.batch < b.episode or b.episode < 1 or b.budget_s <= 0:
         raise ValueError("MARL fleets need --marl-frames >= --marl-batch >= --marl-episode >= 1 and --marl-budget-s > 0")
@@ -361,13 +361,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fleets", nargs="+", default=["two-phase"], choices=list(FLEETS),
                    help="fleets to fly (default two-phase; mappo, ma-a2c, qmix need the `marl` extra)")
     p.add_argument("--marl-frames", type=int, default=None,
-                   help="MARL fleets: training env steps per fleet size (default 480; quick: 24)")
+                   help="MARL fleets: training env steps per fleet size (default 2400, the algorithms comparison's; quick: 24)")
     p.add_argument("--marl-batch", type=int, default=None, help="MARL fleets: frames per update (default 240; quick: 12)")
     p.add_argument("--marl-episode", type=int, default=None,
                    help="MARL fleets: decision steps (5 s) per training episode (default 60; quick: 12)")
-    p.add_argument("--marl-budget-s", type=float, default=900.0,
+    p.add_argument("--marl-budget-s", type=float, default=600.0,
                    help="MARL fleets: skip a size whose training is predicted (from the s per frame measured at the "
-                        "sizes trained so far) to take longer than this (default 900)")
+                        "sizes trained so far) to take longer than this (default 600)")
     p.add_argument("--max-wall-s", type=float, default=None,
                    help="skip a fleet size whose run is predicted (linearly from the last one) to take longer; the table gives the prediction")
 
