@@ -383,22 +383,29 @@ def fit(xs: list[float], ys: list[float]) -> dict:
 
 
 def plot(rows: list[dict], fits: dict[str, dict], out: Path) -> Path:
+    """The runs and fits; beside them the same up to the largest size every fleet ran, where a
+    fleet stopped early (its points would otherwise sit on the axis)."""
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(6.5, 4.2))
-    ax = fig.add_subplot(1, 1, 1)
-    for k, (fleet, f) in enumerate(fits.items()):
-        pts = [r for r in rows if r["fleet"] == fleet and r["status"] == "ran"]
-        xs, ys = [r["agents"] for r in pts], [r["fought_fu"] for r in pts]
-        ax.plot(xs, ys, "o", color=f"C{k}", label=f"{fleet} (runs)")
-        if math.isfinite(f["slope"]):
-            grid = np.linspace(0, max(xs), 50)
-            ax.plot(grid, f["intercept"] + f["slope"] * grid, "-", color=f"C{k}",
-                    label=f"{fleet} fit: {f['slope']:.4g} fu/agent, R² = {f['r2']:.3f}")
-    ax.set_xlabel("agents (one hotspot each)")
-    ax.set_ylabel("total area fought (put out), fire units")
-    ax.set_title("Figure 8: area fought against fleet size", fontsize=10)
-    ax.legend(fontsize=8)
+    ran = {fleet: [r for r in rows if r["fleet"] == fleet and r["status"] == "ran"] for fleet in fits}
+    tops = [max(r["agents"] for r in pts) for pts in ran.values() if pts]
+    zoom = min(tops) if tops and min(tops) < max(tops) else None
+    fig = Figure(figsize=(11.0 if zoom else 6.5, 4.2))
+    axes = [fig.add_subplot(1, 2 if zoom else 1, k + 1) for k in range(2 if zoom else 1)]
+    for ax, limit in zip(axes, [None, zoom]):
+        for k, (fleet, f) in enumerate(fits.items()):
+            pts = [r for r in ran[fleet] if limit is None or r["agents"] <= limit]
+            xs, ys = [r["agents"] for r in pts], [r["fought_fu"] for r in pts]
+            ax.plot(xs, ys, "o", color=f"C{k}", label=f"{fleet} (runs)")
+            if math.isfinite(f["slope"]) and xs:
+                grid = np.linspace(0, max(xs), 50)
+                ax.plot(grid, f["intercept"] + f["slope"] * grid, "-", color=f"C{k}",
+                        label=f"{fleet} fit: {f['slope']:.4g} fu/agent, R² = {f['r2']:.3f}")
+        ax.set_xlabel("agents (one hotspot each)")
+        ax.set_ylabel("total area fought (put out), fire units")
+        ax.set_title("Figure 8: area fought against fleet size" if limit is None else f"the same, up to {limit} agents",
+                     fontsize=10)
+        ax.legend(fontsize=8)
     fig.tight_layout()
     path = out / f"{NAME}.png"
     fig.savefig(path, dpi=100)
