@@ -298,14 +298,14 @@ def marl_fleet(name: str, args: argparse.Namespace, ladder: list[int]) -> ScaleF
         return Prepared(r.frames, r.curve[0][1], float(np.mean(r.final)), resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20)
 
     def stop_before(n: int) -> str | None:
-        if not per_frame:
-            return None
         xs, ys = [p[0] for p in per_frame], [p[1] for p in per_frame]
-        if len(set(xs)) >= 2:  # linear in the agents through the sizes measured
-            slope, icpt = np.polyfit(xs, ys, 1)
-            pred, how = max(float(icpt + slope * n), ys[-1]), "linear fit in the agents"
-        else:
-            pred, how = ys[-1] * n / xs[-1], "proportional to the agents"
+        if len(set(xs)) < 2:
+            # the first two sizes always train: a cost per frame measured at one size says
+            # nothing of its growth (the fixed cost dominates at 5 agents: MAPPO measured 0.0345
+            # s per frame at 5 and 0.0599 at 25, where proportional extrapolation gives 0.17)
+            return None
+        slope, icpt = np.polyfit(xs, ys, 1)  # linear in the agents through the sizes measured
+        pred, how = max(float(icpt + slope * n), ys[-1]), "linear fit in the agents"
         train = pred * budget.frames
         if train <= budget.budget_s:
             return None

@@ -109,17 +109,17 @@ def test_the_qmix_mixer_size_is_counted_and_limits_the_ladder() -> None:
 @needs_marl
 def test_quick_mappo_trains_flies_and_stops_on_its_measured_cost(tmp_path: Path) -> None:
     out = tmp_path / "s"
-    # a budget no training meets: 5 agents trains (nothing measured yet), 10 is predicted over it
-    assert main(["scalability", "--quick", "--fleets", "mappo", "--agents", "5", "10", "--steps", "60",
+    # a budget no training meets: 5 and 6 agents train (a fit needs two sizes), 10 is predicted over it
+    assert main(["scalability", "--quick", "--fleets", "mappo", "--agents", "5", "6", "10", "--steps", "60",
                  "--marl-budget-s", "0.001", "--out", str(out)]) == 0
     rows = list(csv.DictReader(open(out / "scalability.csv")))
-    assert [(r["agents"], r["status"][:7]) for r in rows] == [("5", "ran"), ("10", "not run")]
+    assert [(r["agents"], r["status"][:7]) for r in rows] == [("5", "ran"), ("6", "ran"), ("10", "not run")]
     r = rows[0]
     assert int(r["train_frames"]) == 24 and float(r["train_wall_s"]) > 0
     assert float(r["fought_fu"]) >= 0 and float(r["water_l"]) >= 0 and float(r["fought_sampled_fu"]) >= 0
     assert math.isfinite(float(r["return_before"])) and math.isfinite(float(r["return_after"]))
     assert float(r["burning_end_fu"]) + float(r["fought_fu"]) + float(r["burnt_out_fu"]) > 0  # the fires were there
-    assert "measured s per training frame" in rows[1]["status"] and "at 5 agents" in rows[1]["status"]
+    assert "measured s per training frame" in rows[2]["status"] and "at 5, " in rows[2]["status"] and "at 6 agents" in rows[2]["status"]
     assert (out / "marl" / "mappo_5").is_dir()
     md = (out / "scalability.md").read_text()
     assert "| mappo | 5 | 1 |" in md and "firefleet.marl.scenario_env" in md
