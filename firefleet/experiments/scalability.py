@@ -273,6 +273,8 @@ def marl_fleet(name: str, args: argparse.Namespace, ladder: list[int]) -> ScaleF
                        settings_as="firefleet")
 
     def prepare(n: int) -> Prepared:
+        import resource
+
         try:
             r = train_arm(algorithm, spec(n), 0, budget.frames, [TRAIN_EVAL_SEED], budget.frames, out / f"{name}_{n}",
                           Say(f"scalability {name} {n} agents"), frames_per_batch=budget.batch)
@@ -286,15 +288,14 @@ def marl_fleet(name: str, args: argparse.Namespace, ladder: list[int]) -> ScaleF
                 if algorithm == "qmix":  # BenchMARL allocates the whole replay buffer at its first write
                     from shared.critic_state import STATE_DIM
 
-                    size = int(load_settings("qmix")["experiment"]["buffer_episodes"]) * budget.episode
-                    where = (f" (QMIX's replay buffer holds {size} transitions, {budget.episode}-step episodes x 5000; "
+                    episodes = int(load_settings("qmix")["experiment"]["buffer_episodes"])
+                    size = episodes * budget.episode
+                    where = (f" (QMIX's replay buffer holds {size} transitions, {episodes} episodes of {budget.episode} steps; "
                              f"the global state alone, {STATE_DIM}x{n} float32 per transition, is {size * STATE_DIM * n * 4 / 1e9:.1f} GB)")
                 raise FleetStops(f"out of memory training {name} at {n} agents, measured: {msg[:160]}{where}") from e
             raise
         trained[n] = r
         per_frame.append((n, (r.wall_s - r.eval_s) / max(1, r.frames)))
-        import resource
-
         return Prepared(r.frames, r.curve[0][1], float(np.mean(r.final)), resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20)
 
     def stop_before(n: int) -> str | None:
