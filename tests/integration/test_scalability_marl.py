@@ -123,3 +123,20 @@ def test_quick_mappo_trains_flies_and_stops_on_its_measured_cost(tmp_path: Path)
     assert (out / "marl" / "mappo_5").is_dir()
     md = (out / "scalability.md").read_text()
     assert "| mappo | 5 | 1 |" in md and "firefleet.marl.scenario_env" in md
+
+
+@needs_marl
+def test_an_allocation_the_machine_refuses_stops_a_marl_fleet_with_its_message(tmp_path: Path, monkeypatch) -> None:
+    import firefleet.marl.bench as bench
+
+    def refused(*a, **k):  # what torch raises when the kernel refuses an allocation
+        raise RuntimeError("[enforce fail at alloc_cpu.cpp:127] err == 0. DefaultCPUAllocator: can't allocate memory: "
+                           "you tried to allocate 31680000000 bytes. Error code 12 (Cannot allocate memory)")
+
+    monkeypatch.setattr(bench, "train_arm", refused)
+    assert main(["scalability", "--quick", "--fleets", "qmix", "--agents", "5", "10", "--out", str(tmp_path)]) == 0
+    rows = list(csv.DictReader(open(tmp_path / "scalability.csv")))
+    assert rows[0]["status"].startswith("not run: out of memory training qmix at 5 agents, measured: can't allocate memory: "
+                                        "you tried to allocate 31680000000 bytes")
+    assert "replay buffer holds 60000 transitions" in rows[0]["status"]  # 5000 episodes of the quick 12 steps
+    assert rows[1]["status"] == "not run: qmix stopped at 5 agents (the row above)"
