@@ -488,7 +488,11 @@ def run(args: argparse.Namespace, out: Path) -> Section:
     wall = time.monotonic() - t0
     fits = {name: fit([r["agents"] for r in rows if r["fleet"] == name and r["status"] == "ran"],
                       [r["fought_fu"] for r in rows if r["fleet"] == name and r["status"] == "ran"]) for name in args.fleets}
-    fit_rows = [{"fleet": k, **v} for k, v in fits.items()]
+    # the MARL fleets' second flight (sampled actions) gets its own line, beside the fits the plot draws
+    sampled = {f"{name} (sampled actions)": fit([r["agents"] for r in rows if r["fleet"] == name and r["status"] == "ran"],
+                                                [r["fought_sampled_fu"] for r in rows if r["fleet"] == name and r["status"] == "ran"])
+               for name in marl}
+    fit_rows = [{"fleet": k, **v} for k, v in {**fits, **sampled}.items()]
     files = [write_rows(out / f"{NAME}.csv", rows), write_rows(out / f"{NAME}_fit.csv", fit_rows), plot(rows, fits, out)]
     lines = ["| fleet | agents | seeds | area fought, fu | per agent, fu | still burning at the end, fu | water, L | wall per run, s | "
              "CPU per run, s | trained first: frames, wall s, CPU s, peak RSS GiB | training-length return before → after | "
@@ -510,7 +514,7 @@ def run(args: argparse.Namespace, out: Path) -> Section:
                          f"{mean('burning_end_fu'):.4f} | {mean('water_l'):.0f} | {mean('wall_s'):.1f} | {mean('cpu_s'):.1f} | "
                          f"{trained} | {rets} | {'—' if math.isnan(r0['fought_sampled_fu']) else format(mean('fought_sampled_fu'), '.4f')} |")
     fit_lines = [f"- `{k}`: slope {v['slope']:.4g} fu per agent (± {v['stderr']:.2g}), intercept {v['intercept']:.4g} fu, "
-                 f"R² = {v['r2']:.4f} (scipy.stats.linregress over every run)" for k, v in fits.items()]
+                 f"R² = {v['r2']:.4f} (scipy.stats.linregress over every run)" for k, v in {**fits, **sampled}.items()]
     who = []
     if "two-phase" in args.fleets:
         who.append(f"the two-phase fleet flies {note} through `firefleet.world.World` (phase 1 every report round)")

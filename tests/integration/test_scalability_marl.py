@@ -123,6 +123,9 @@ def test_quick_mappo_trains_flies_and_stops_on_its_measured_cost(tmp_path: Path)
     assert (out / "marl" / "mappo_5").is_dir()
     md = (out / "scalability.md").read_text()
     assert "| mappo | 5 | 1 |" in md and "firefleet.marl.scenario_env" in md
+    fits = {f["fleet"]: f for f in csv.DictReader(open(out / "scalability_fit.csv"))}
+    assert set(fits) == {"mappo", "mappo (sampled actions)"} and math.isfinite(float(fits["mappo (sampled actions)"]["slope"]))
+    assert "- `mappo (sampled actions)`: slope" in md
 
 
 @needs_marl
