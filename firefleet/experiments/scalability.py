@@ -32,6 +32,7 @@ counted on built mixers), and the table gives the numbers.
 from __future__ import annotations
 
 import argparse
+import csv
 import math
 import sys
 import time
@@ -369,6 +370,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--marl-budget-s", type=float, default=600.0,
                    help="MARL fleets: skip a size whose training is predicted (from the s per frame measured at the "
                         "sizes trained so far) to take longer than this (default 600)")
+    p.add_argument("--rows", nargs="+", type=Path, default=None, metavar="CSV",
+                   help="fly nothing: rebuild the section from earlier runs' scalability.csv (a fleet's rows from the last "
+                        "file that has it; each run's wall time and command from the scalability.md beside it); pass "
+                        "those runs' --steps and --marl-* flags, which the text states")
     p.add_argument("--max-wall-s", type=float, default=None,
                    help="skip a fleet size whose run is predicted (linearly from the last one) to take longer; the table gives the prediction")
 
@@ -413,8 +418,64 @@ def plot(rows: list[dict], fits: dict[str, dict], out: Path) -> Path:
     return path
 
 
+ROW_COLUMNS = {"seed": "", "fought_fu": "nan", "fought_per_agent_fu": "nan", "burning_end_fu": "nan", "burnt_out_fu": "nan",
+               "water_l": "nan", "wall_s": "nan", "cpu_s": "nan", "train_frames": "0", "train_wall_s": "nan",
+               "train_cpu_s": "nan", "return_before": "nan", "return_after": "nan", "fought_sampled_fu": "nan",
+               "peak_rss_gib": "nan"}
+"""The CSV's columns beside fleet, agents and status, with the value a run before it had them reads as."""
+
+
+def load_rows(paths: list[Path]) -> tuple[list[dict], str]:
+    """Rows of earlier runs' scalability.csv (a fleet's from the last file that has it) and a
+    Markdown list of where they came from (each run's "Wall time ... Command" line)."""
+    per_file: list[tuple[Path, list[dict]]] = []
+    for path in paths:
+        if not path.is_file():
+            raise ValueError(f"--rows {path}: no such file")
+        rows = []
+        with open(path, newline="") as f:
+            for k, r in enumerate(csv.DictReader(f), start=2):
+                try:
+                    d = {"fleet": r["fleet"], "agents": int(r["agents"]), "status": r["status"]}
+                    for col, empty in ROW_COLUMNS.items():
+                        v = r.get(col) or empty
+                        d[col] = v if col == "seed" else int(float(v)) if col == "train_frames" else float(v)
+                except (KeyError, TypeError, ValueError) as e:
+                    raise ValueError(f"--rows {path} line {k}: not a scalability.csv row ({e})") from e
+                rows.append(d)
+        per_file.append((path, rows))
+    source = {fleet: path for path, rows in per_file for fleet in dict.fromkeys(r["fleet"] for r in rows)}
+    out = [r for path, rows in per_file for r in rows if source[r["fleet"]] == path]
+    lines = []
+    for path, _ in per_file:
+        used = [f for f, p in source.items() if p == path]
+        if not used:
+            continue
+        md = path.with_suffix(".md")
+        line = next((ln for ln in md.read_text().splitlines() if ln.startswith("Wall time")), None) if md.is_file() else None
+        lines.append(f"- {', '.join(f'`{f}`' for f in used)}: `{path}`: {line or '(no scalability.md beside it)'}")
+    return out, "The rows come from these runs:\n\n" + "\n".join(lines) + "\n\n"
+
+
+def rebuild(args: argparse.Namespace, out: Path) -> Section:
+    t0 = time.monotonic()
+    rows, provenance = load_rows(args.rows)
+    if not rows:
+        raise ValueError("--rows: no rows in those files")
+    fleets = list(dict.fromkeys(r["fleet"] for r in rows))
+    ladder = sorted({r["agents"] for r in rows})
+    counts = [sum(1 for r in rows if (r["fleet"], r["agents"], r["status"]) == (f, n, "ran")) for f in fleets for n in ladder]
+    note = f"the policy bank `{args.bank}` (its served versions)" if args.bank else "the bank in its run's command (below)"
+    marl = [f for f in fleets if f in MARL_ALGORITHMS]
+    return _section(args, out, rows, fleets, ladder, args.steps or 2000, max(counts) or 1, note,
+                    marl_budget(args) if marl else None, time.monotonic() - t0, provenance)
+
+
 def run(args: argparse.Namespace, out: Path) -> Section:
     from firefleet.experiments.containment import RECOMMENDED_TRAIN, Scale, seed_bank
+
+    if args.rows:
+        return rebuild(args, out)
 
     ladder = sorted(set(args.agents or (QUICK_LADDER if args.quick else FULL_LADDER)))
     steps = args.steps or (300 if args.quick else 2000)
@@ -485,9 +546,14 @@ def run(args: argparse.Namespace, out: Path) -> Section:
                              "return_before": prep.return_before, "return_after": prep.return_after,
                              "fought_sampled_fu": r.fought_sampled_fu, "peak_rss_gib": prep.peak_rss_gib})
                 last = (n, wall)
-    wall = time.monotonic() - t0
+    return _section(args, out, rows, list(args.fleets), ladder, steps, seeds, note, budget, time.monotonic() - t0)
+
+
+def _section(args: argparse.Namespace, out: Path, rows: list[dict], fleets: list[str], ladder: list[int], steps: int,
+             seeds: int, note: str, budget: MarlBudget | None, wall: float, provenance: str = "") -> Section:
+    marl = [f for f in fleets if f in MARL_ALGORITHMS]
     fits = {name: fit([r["agents"] for r in rows if r["fleet"] == name and r["status"] == "ran"],
-                      [r["fought_fu"] for r in rows if r["fleet"] == name and r["status"] == "ran"]) for name in args.fleets}
+                      [r["fought_fu"] for r in rows if r["fleet"] == name and r["status"] == "ran"]) for name in fleets}
     # the MARL fleets' second flight (sampled actions) gets its own line, beside the fits the plot draws
     sampled = {f"{name} (sampled actions)": fit([r["agents"] for r in rows if r["fleet"] == name and r["status"] == "ran"],
                                                 [r["fought_sampled_fu"] for r in rows if r["fleet"] == name and r["status"] == "ran"])
@@ -498,10 +564,12 @@ def run(args: argparse.Namespace, out: Path) -> Section:
              "CPU per run, s | trained first: frames, wall s, CPU s, peak RSS GiB | training-length return before → after | "
              "area fought with sampled actions, fu |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
-    for name in args.fleets:
+    for name in fleets:
         for n in ladder:
             rs = [r for r in rows if r["fleet"] == name and r["agents"] == n]
             ran = [r for r in rs if r["status"] == "ran"]
+            if not rs:
+                continue
             if not ran:
                 lines.append(f"| {name} | {n} | — | {rs[0]['status']} | | | | | | | | |")
                 continue
@@ -516,7 +584,7 @@ def run(args: argparse.Namespace, out: Path) -> Section:
     fit_lines = [f"- `{k}`: slope {v['slope']:.4g} fu per agent (± {v['stderr']:.2g}), intercept {v['intercept']:.4g} fu, "
                  f"R² = {v['r2']:.4f} (scipy.stats.linregress over every run)" for k, v in {**fits, **sampled}.items()]
     who = []
-    if "two-phase" in args.fleets:
+    if "two-phase" in fleets:
         who.append(f"the two-phase fleet flies {note} through `firefleet.world.World` (phase 1 every report round)")
     if marl:
         assert budget is not None
@@ -542,6 +610,7 @@ def run(args: argparse.Namespace, out: Path) -> Section:
           f"{' (--quick)' if args.quick else ''}\n\n" + "\n".join(lines) + "\n\n" + "\n".join(fit_lines) + "\n\n"
           "The paper (Figure 8) shows the two-phase fleet's area growing with the fleet to 3000 agents and the MARL "
           "baselines stopping near 25-30 agents; its slope is not printed. Where a fleet stops here, the row says why "
-          "with the numbers measured in this run.\n"
-          f"\n![scalability]({NAME}.png)\n\nWall time {wall:.0f} s on {machine_line()}. Command: `{args.command_line}`.\n")
+          "with the numbers measured in its run.\n"
+          f"\n![scalability]({NAME}.png)\n\n" + (provenance or "") +
+          f"{'This section: ' if provenance else ''}Wall time {wall:.0f} s on {machine_line()}. Command: `{args.command_line}`.\n")
     return Section(NAME, md, files)

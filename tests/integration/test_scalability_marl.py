@@ -143,3 +143,27 @@ def test_an_allocation_the_machine_refuses_stops_a_marl_fleet_with_its_message(t
                                         "you tried to allocate 31680000000 bytes")
     assert "replay buffer holds 60000 transitions" in rows[0]["status"]  # 5000 episodes of the quick 12 steps
     assert rows[1]["status"] == "not run: qmix stopped at 5 agents (the row above)"
+
+
+def test_the_section_is_rebuilt_from_earlier_runs_rows_a_fleet_from_its_last_run(tmp_path: Path, monkeypatch) -> None:
+    calls: list[int] = []
+    monkeypatch.setitem(scalability.FLEETS, "mappo", lambda args, bank, ladder: _fake_fleet(10, calls))
+    monkeypatch.setitem(scalability.FLEETS, "qmix", lambda args, bank, ladder: _fake_fleet(99, calls))
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert main(["scalability", "--fleets", "mappo", "qmix", "--agents", "5", "10", "--steps", "10", "--out", str(a)]) == 0
+    assert main(["scalability", "--fleets", "mappo", "--agents", "5", "--steps", "10", "--out", str(b)]) == 0
+    calls.clear()
+    out = tmp_path / "c"
+    assert main(["scalability", "--rows", str(a / "scalability.csv"), str(b / "scalability.csv"), "--steps", "10",
+                 "--out", str(out)]) == 0
+    assert calls == []  # nothing flown
+    rows = list(csv.DictReader(open(out / "scalability.csv")))
+    # mappo from b (its last run: 5 agents only), qmix from a (5 and 10)
+    assert [(r["fleet"], r["agents"], r["status"]) for r in rows] == [("qmix", "5", "ran"), ("qmix", "10", "ran"),
+                                                                        ("mappo", "5", "ran")]
+    md = (out / "scalability.md").read_text()
+    assert f"- `qmix`: `{a / 'scalability.csv'}`: Wall time" in md and f"- `mappo`: `{b / 'scalability.csv'}`: Wall time" in md
+    assert "--fleets mappo --agents 5 --steps 10" in md and "This section: Wall time" in md
+    bad = tmp_path / "bad.csv"
+    bad.write_text("fleet,agents\nmappo,five\n")
+    assert main(["scalability", "--rows", str(bad), "--out", str(out)]) == 2
