@@ -70,8 +70,13 @@ def _pump_on(udp: int) -> None:
     try:
         assert conn.wait_heartbeat(timeout=10) is not None, "no heartbeat from the emulator"
         conn.mav.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_DO_SET_SERVO, 0, 9, 1900, 0, 0, 0, 0, 0)
-        ack = conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=10)
-        assert ack is not None and ack.result == 0
+        # Match the command: the emulator sends on all its links, so a MavlinkProbe's own
+        # SET_MESSAGE_INTERVAL acks can reach this client first.
+        deadline = time.monotonic() + 10.0
+        ack = None
+        while time.monotonic() < deadline and (ack is None or ack.command != mavutil.mavlink.MAV_CMD_DO_SET_SERVO):
+            ack = conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=1.0)
+        assert ack is not None and ack.command == mavutil.mavlink.MAV_CMD_DO_SET_SERVO and ack.result == 0
     finally:
         conn.close()
 

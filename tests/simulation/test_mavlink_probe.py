@@ -31,7 +31,12 @@ def _gcs(port: int):
 def _command(conn, command: int, *params: float) -> None:
     p = list(params) + [0.0] * (7 - len(params))
     conn.mav.command_long_send(1, 1, command, 0, *p)
-    ack = conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=10)
+    # The emulator sends every message on all its links, so the probe's own SET_MESSAGE_INTERVAL
+    # acks reach this client too (a MAVSDK client also matches acks by command).
+    deadline = time.monotonic() + 10.0
+    ack = None
+    while time.monotonic() < deadline and (ack is None or ack.command != command):
+        ack = conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=1.0)
     assert ack is not None and ack.command == command and ack.result == 0, ack
 
 
