@@ -188,16 +188,20 @@ class FireFleetParallelEnv(ParallelEnv):
         return self.action_spaces[agent]
 
     # -- episode -------------------------------------------------------------------------------
+    def _scenario_for(self, fire_seed: int):
+        """The episode's fire: a training fire of the configured size (a subclass flies others,
+        e.g. firefleet.marl.scenario_env's tiles)."""
+        c = self.config
+        return training_scenario(fire_seed, c.size, c.hotspots, c.grid_cells)
+
     def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[dict[str, np.ndarray], dict[str, dict]]:
         if seed is not None:
             self._rng = np.random.default_rng(seed)
             self._next_fire_seed = int(seed)
         fire_seed = self._next_fire_seed
         self._next_fire_seed = fire_seed if self.config.fixed_fire else int(self._rng.integers(0, HELD_OUT_SEED_BASE))
-        c = self.config
-        self._source = _GivenActions(c.agents)
-        self._world = World(training_scenario(fire_seed, c.size, c.hotspots, c.grid_cells), self._source,
-                            self._world_config(fire_seed))
+        self._source = _GivenActions(self.config.agents)
+        self._world = World(self._scenario_for(fire_seed), self._source, self._world_config(fire_seed))
         self.fire_seed = fire_seed
         self._cycles = 0
         self.agents = list(self.possible_agents)
