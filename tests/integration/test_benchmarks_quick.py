@@ -97,8 +97,10 @@ def test_swarm_benchmark_quick_mode(tmp_path: Path) -> None:
     assert r["episodes_trained"] == 2 and len(r["per_iteration"]) == 2 and r["swarm_late_rounds"] == 0
     assert r["sim_s_per_wall_s"] > 0 and r["decision_steps_per_s"] > 0 and r["station_msgs_per_s"]["received"] > 0
     assert r["cycle_ms"]["idle"]["steps"] > 0 and r["peak_rss_mb"] > 0
+    # Every active agent reports the served version in the first round after each training
+    # (issue 10 item 6): the host waits for the trained versions before its next round.
     shares = [s["share"] for s in r["on_latest_after_training"]]
-    assert len(shares) == 2 and all(s is not None and 0 < s <= 1 for s in shares)
+    assert shares == [1.0, 1.0], r["on_latest_after_training"]
     assert r["inboxes"]["station/report_batches"]["received"] >= 9 and r["inboxes"]["station/report_batches"]["dropped"] == 0
     assert set(r["host_wall_s"]) >= {"round_wait", "train_wait", "decide", "fire_step", "fly_and_spray", "other"}
 
@@ -123,8 +125,10 @@ def test_swarm_benchmark_two_hosts_through_a_router(tmp_path: Path) -> None:
     assert r["host_msgs_per_s"]["put"] > 0 and r["peak_rss_mb"] > 0 and len(r["host_wall_s_per_host"]) == 2
     for parts in r["host_wall_s_per_host"]:
         assert set(parts) >= {"round_wait", "train_wait", "decide", "world_send", "world_wait", "fire_step", "other"}
+    # Every active agent reports the served version in the first round after each training
+    # (issue 10 item 6): the host waits for the trained versions before its next round.
     shares = [s["share"] for s in r["on_latest_after_training"]]
-    assert len(shares) == 2 and all(s is not None and 0 < s <= 1 for s in shares)
+    assert shares == [1.0, 1.0], r["on_latest_after_training"]
     for box in ("host/assignment_batches", "host1/assignment_batches"):
         assert r["inboxes"][box]["received"] > 0 and r["inboxes"][box]["dropped"] == 0
 
