@@ -62,6 +62,16 @@ def station_and_agent(zenoh_pair, seeded_bank, trust):
     stop.set()
     th.join(timeout=10)
 
+def _has_marl_extra() -> bool:
+    import importlib.util
+
+    return all(importlib.util.find_spec(m) is not None for m in ("benchmarl", "torchrl", "mpe2"))
+
+
+needs_marl = pytest.mark.skipif(not _has_marl_extra(), reason="the `marl` extra (benchmarl, torchrl, mpe2) is not installed: "
+                                "pip install torch==2.13.0 -e '.[marl]'")
+"""Tests of the MARL baselines (BenchMARL) skip, saying so, where the `marl` extra is missing."""
+
 
 def wait_until(cond: Callable[[], bool], timeout_s: float = 10.0, poll: Callable[[], None] | None = None) -> bool:
     """Poll `cond` until true or the wall-clock timeout passes (tests only)."""

@@ -13,21 +13,10 @@ import numpy as np
 import pytest
 
 from firefleet.experiments.cli import main
+from tests.conftest import needs_marl
 
 pytestmark = pytest.mark.timeout(600)
 
-
-def _has_benchmarl() -> bool:
-    try:
-        import benchmarl  # noqa: F401
-        import mpe2  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
-needs_marl = pytest.mark.skipif(not _has_benchmarl(), reason="the `marl` extra (benchmarl, torchrl, mpe2) is not installed: "
-                                "pip install torch==2.13.0 -e '.[marl]'")
 
 
 def test_without_benchmarl_the_command_exits_2_naming_the_extra(tmp_path: Path, monkeypatch, capsys) -> None:

@@ -13,23 +13,13 @@ import pytest
 
 from firefleet.experiments import scalability
 from firefleet.experiments.cli import main
+from tests.conftest import needs_marl
 from firefleet.experiments.scalability import (FleetStops, Prepared, ScaleFleet, ScaleResult, hotspot_tiles)
 from shared.critic_state import STATE_DIM
 from sim.scenario import HELD_OUT_SEED_BASE
 
 pytestmark = pytest.mark.timeout(600)
 
-
-def _has_benchmarl() -> bool:
-    try:
-        import benchmarl  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
-needs_marl = pytest.mark.skipif(not _has_benchmarl(), reason="the `marl` extra (benchmarl, torchrl, mpe2) is not installed: "
-                                "pip install torch==2.13.0 -e '.[marl]'")
 
 TILES = "firefleet.experiments.scalability:hotspot_tiles"
 
