@@ -3,6 +3,8 @@ fire through a router, against the same agents on one host, each as real process
 
     python benchmarks/bench_multi_host.py [--agents-per-host 150] [--hosts 2] [--episode-s 150]
                                           [--iterations 1] [--grid-cells 200] [--seed 1]
+                                          [--fire-units 1] [--hotspots 10] [--training wait]
+                                          [--configs one_host multi_host]
                                           [--out benchmarks/results/multi_host.json]
 
 What runs, each a `python -m firefleet` subprocess on 127.0.0.1: `firefleet router`; a bank is
@@ -117,7 +119,7 @@ def run(args: argparse.Namespace, tmp: Path) -> dict:
             raise RuntimeError("the router did not start: " + (tmp / "router.log").read_text()[-500:])
         time.sleep(0.1)
     scen = ["--seed", str(args.seed), "--grid-cells", str(args.grid_cells), "--iterations", str(args.iterations),
-            "--episode-s", str(args.episode_s)]
+            "--episode-s", str(args.episode_s), "--fire-units", str(args.fire_units), "--hotspots", str(args.hotspots)]
     n, h = args.agents_per_host, args.hosts
     sim_s = args.episode_s * args.iterations
     result: dict = {}
@@ -127,11 +129,12 @@ def run(args: argparse.Namespace, tmp: Path) -> dict:
             _wait_seeded(ep, 600.0)
         finally:
             _stop(st)
-        for config in ("one_host", "multi_host"):
+        for config in args.configs:
             bank = tmp / f"bank-{config}"
             shutil.copytree(seeded, bank)
             pub = str(bank / "keys" / "station.pub")
-            swarm_common = ["--connect", ep, "--station-public-key", pub, "--station-timeout-s", "120"]
+            swarm_common = ["--connect", ep, "--station-public-key", pub, "--station-timeout-s", "120",
+                            "--training", args.training]
             st = _station(tmp, f"station-{config}", bank, ep, args.grid_cells)
             try:
                 before = _status(ep, lambda s: len(s.policy_versions) >= 6, 120.0)
@@ -150,6 +153,7 @@ def run(args: argparse.Namespace, tmp: Path) -> dict:
                                                       *scen], tmp / "single.log"))], 3600.0)
                     wall = time.monotonic() - t0
                     extra = {"hosts": 1}
+                late_policies = sum(r.get("late_policies", 0) for r in got.values())
                 result[config] = {
                     **extra, "agents": n * h, "wall_s": wall, "sim_s_per_wall_s": sim_s / wall,
                     "agent_decisions_per_s": n * h * sim_s / DECISION_PERIOD_S / wall,
@@ -158,6 +162,7 @@ def run(args: argparse.Namespace, tmp: Path) -> dict:
                     "water_used_l": sum(r["water_used_l"] for r in got.values()),
                     "late_rounds": sum(r["late_rounds"] for r in got.values()),
                     "late_trainings": sum(r["late_trainings"] for r in got.values()),
+                    "late_policies": late_policies,
                     "assignments_received": sum(r["assignments_received"] for r in got.values()),
                     **_passes(ep, before),
                 }
@@ -176,6 +181,12 @@ def main() -> int:
     ap.add_argument("--iterations", type=int, default=1)
     ap.add_argument("--grid-cells", type=int, default=200)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--fire-units", type=float, default=1.0, help="initial burning area, km^2 (default 1)")
+    ap.add_argument("--hotspots", type=int, default=10)
+    ap.add_argument("--training", choices=("wait", "overlap"), default="wait",
+                    help="the swarm hosts' --training (sim.swarm: wait for each training, or fly on) (default wait)")
+    ap.add_argument("--configs", nargs="+", choices=("one_host", "multi_host"), default=["one_host", "multi_host"],
+                    help="which configurations to run (default both)")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "multi_host.json")
     ap.add_argument("--workdir", type=Path, default=None, help="keep the bank and every process's log here")
     args = ap.parse_args()

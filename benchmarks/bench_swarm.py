@@ -141,6 +141,8 @@ class RunSpec:
     """The station's per-update budget (`phase2.budget`); None: StationConfig's defaults."""
     distributor: str = "lsap"
     """The station's phase-1 distributor (`StationConfig.distributor`)."""
+    training: str = "wait"
+    """The hosts' `SwarmConfig.training`: "wait" or "overlap"."""
 
 
 def host_shares(agents: int, hosts: int) -> list[int]:
@@ -254,7 +256,7 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
     args = build_parser("bench").parse_args([
         "--agents", str(spec.agents), "--iterations", str(spec.iterations), "--episode-s", str(spec.episode_s),
         "--seed", str(spec.seed), "--grid-cells", str(spec.grid_cells), "--fire-units", str(spec.fire_units),
-        "--hotspots", str(spec.hotspots), "--no-progress", "--no-record"])
+        "--hotspots", str(spec.hotspots), "--training", spec.training, "--no-progress", "--no-record"])
     scenario = scenario_from_args(args)
     budget = {k: v for k, v in (("update_max_transitions", spec.update_max_transitions),
                                 ("update_max_seconds", spec.update_max_seconds)) if v is not None}
@@ -333,12 +335,10 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
                 except TimeoutError:
                     latest_share[-1]["share_next_round"] = None
 
-        def counted_train(now_s, result, train_round=train_round, timers=timers, mark=mark, host=host,
-                          first=(i == 0), i=i) -> None:
+        def counted_train(now_s, result, last=True, train_round=train_round, timers=timers, mark=mark, host=host,
+                          first=(i == 0)) -> None:
             t0 = time.monotonic()
-            train_round(now_s, result)
-            with share_lock:
-                after_training["trained"].add(i)
+            train_round(now_s, result, last)
             if not first:
                 return
             now = time.monotonic()
@@ -349,8 +349,14 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
                                   "active_agents": fleet_active()})
             mark["wall"], mark["round_wait"] = now, rw
 
+        def counted_trained(episode, trained=host._trained, i=i) -> None:
+            trained(episode)  # this host holds the episode's versions: its next round's reports fly them
+            with share_lock:
+                after_training["trained"].add(i)
+
         host._report_round = counted_round  # type: ignore[method-assign]
         host._train_round = counted_train  # type: ignore[method-assign]
+        host._trained = counted_trained  # type: ignore[method-assign]
         rt = host.runtime
 
         def counted_prepare(now_s, prepare=rt.prepare):
@@ -460,7 +466,7 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
     hp = (sum(t.counters.puts for _, t in hosts) - c0[2], sum(t.counters.received for _, t in hosts) - c0[3])
     out = {
         "agents": spec.agents, "hosts": spec.hosts, "agents_per_host": [h.cfg.agents for h, _ in hosts],
-        "distributor": scfg.distributor, "iterations": spec.iterations, "episode_s": spec.episode_s,
+        "distributor": scfg.distributor, "training": spec.training, "iterations": spec.iterations, "episode_s": spec.episode_s,
         "update_max_transitions": scfg.update_max_transitions, "update_max_seconds": scfg.update_max_seconds,
         "grid_cells": spec.grid_cells, "fire_units": spec.fire_units, "hotspots": spec.hotspots, "cell_m": scenario.config.cell_m, "decision_period_s": host0.cfg.decision_period_s,
         "setup_s": round(setup_s, 1), "wall_s": round(wall, 2), "sim_s": res.sim_seconds,
@@ -532,7 +538,7 @@ def child(spec: RunSpec, soak: bool, timeout_s: float) -> dict:
 
 def summary_line(r: dict) -> str:
     share = [s["share"] for s in r["on_latest_after_training"]]
-    return (f"{r['agents']:5d} agents x{r['hosts']} host, {r['distributor']}: {r['sim_s']:.0f} sim s in {r['wall_s']:.1f} s = "
+    return (f"{r['agents']:5d} agents x{r['hosts']} host, {r['distributor']}, training {r.get('training', 'wait')}: {r['sim_s']:.0f} sim s in {r['wall_s']:.1f} s = "
             f"{r['sim_s_per_wall_s']:.1f}x real time (CPU {r['cpu_ms_per_sim_s']:.0f} ms per sim s); {r['decision_steps_per_s']} decision steps/s, "
             f"{r['agent_steps_per_s']} agent-s/s; station msgs/s put {r['station_msgs_per_s']['put']} "
             f"recv {r['station_msgs_per_s']['received']}; passes/round {r['passes_per_round']}; "
@@ -550,6 +556,9 @@ def main() -> None:
     p.add_argument("--distributor", default="lsap",
                    help="the station's phase-1 task distributor, a name in ground_station.phase1.assign.DISTRIBUTORS "
                         "(default lsap)")
+    p.add_argument("--training", choices=("wait", "overlap"), default="wait",
+                   help="the hosts' SwarmConfig.training: wait (time stops while the station trains) or overlap "
+                        "(the next episode flies on; agents swap versions when announced) (default wait)")
     p.add_argument("--iterations", type=int, default=2)
     p.add_argument("--episode-s", type=float, default=150.0)
     p.add_argument("--grid-cells", type=int, default=1024, help="fire grid side in 30 m cells (default 1024)")
@@ -594,7 +603,7 @@ def main() -> None:
         for n in a.agents:
             bank = str(a.bank) if a.bank else str(Path(tmp) / f"bank{n}")
             r = child(RunSpec(n, a.iterations, a.episode_s, a.grid_cells, a.fire_units, a.hotspots, a.seed, a.hosts, bank,
-                              a.update_max_transitions, a.update_max_seconds, a.distributor), a.soak, a.timeout_s)
+                              a.update_max_transitions, a.update_max_seconds, a.distributor, a.training), a.soak, a.timeout_s)
             print(summary_line(r), flush=True)
             runs.append(r)
     scaling = None

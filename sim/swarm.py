@@ -12,6 +12,16 @@ waiting for training, a new station incarnation (`boot_id`) gets the agents' una
 uploads re-sent by the link and a fresh `training_timeout_s`; an episode the station marks
 lost counts as done.
 
+Training, waited for or overlapped (`SwarmConfig.training`): "wait" stops simulated time after
+each episode until the station has trained on it, so the next episode flies the new versions
+from its first step (the paper's iteration). "overlap" starts the next episode at once, as a
+real fleet would (the fire does not stop while the station trains): the host checks at every
+report round whether the station has trained its uploaded episodes, and its agents fly the new
+versions from the first decision after the announcement reaches them. The recorder cuts a
+segment where the version changes, so every transition is uploaded with the version that flew
+it and PPO's importance ratio uses that version's recorded log-probabilities. The last episode
+is always waited for, so a run ends on the versions trained on all of it.
+
 One fire, many hosts (issue 10 item 4): given a `sim.world_link.WorldLink`, the host's fire is a
 replica of the simulation world's (`sim.world_server`): every fire step its drones' water goes to
 the world and the world's merge of every host's water is what lands on the replica before it
@@ -21,6 +31,7 @@ steps. Without one (the default) the host owns its fire, exactly as before.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -49,6 +60,20 @@ from sim.world_link import WorldLink
 
 log = logging.getLogger(__name__)
 
+TRAINING_MODES = ("wait", "overlap")
+
+
+@dataclass
+class _Uploaded:
+    """An uploaded episode whose training the host has not yet seen through."""
+
+    episode: int
+    deadline: float
+    """Wall clock by which the station must have trained it (renewed by a station restart)."""
+    target: dict[str, int] | None = None
+    """The versions the status that acknowledged it serves: held, the episode is settled."""
+    hold_deadline: float = 0.0
+
 
 @dataclass
 class SwarmConfig:
@@ -64,6 +89,9 @@ class SwarmConfig:
     """Wall seconds to wait for a round's assignments before flying on with the old ones."""
     training_timeout_s: float = 600.0
     station_timeout_s: float = 30.0
+    training: str = "wait"
+    """"wait" (simulated time stops while the station trains on an episode) or "overlap" (the
+    next episode flies on, agents swap versions mid-episode on the announcement): module doc."""
     seed: int = 1
     reward: str = "onboard"
     """The drones' training reward: "onboard" (the paper's, from each drone's sensing) or
@@ -129,6 +157,8 @@ class SwarmHost:
         homes = scenario.staging(groups)
         self.vehicles = SimulatedVehicleArray.from_groups(groups, homes)
         self.store = PolicyStore(trust=StationTrust.parse(cfg.station_public_key))
+        if cfg.training not in TRAINING_MODES:
+            raise ValueError(f"swarm training must be one of {TRAINING_MODES}, got {cfg.training!r}")
         if cfg.reward not in ("onboard", "threat"):
             raise ValueError(f"swarm reward must be 'onboard' or 'threat', got {cfg.reward!r}")
         self.credit = ThreatReward(scenario.fire, cfg.agents) if cfg.reward == "threat" else None
@@ -143,6 +173,10 @@ class SwarmHost:
         """The number the next episode gets (from the station's status at connect)."""
         self.episodes: list[int] = []
         """The episode numbers this run used."""
+        self.trained: list[int] = []
+        """The episodes whose training this host saw through (versions held), in order."""
+        self._uploaded: list[_Uploaded] = []
+        self._restarts_seen = 0
         if cfg.agents > 0:
             self.link = AgentLink(transport, self.runtime, self.store, id_prefix=cfg.id_prefix)
 
@@ -186,7 +220,8 @@ class SwarmHost:
             log.warning("round %.0f s: %d agents got no assignment in time", now_s,
                         int(np.sum(rt.last_round_s < now_s - 1e-6)))
 
-    def _train_round(self, now_s: float, result: SwarmResult) -> None:
+    def _train_round(self, now_s: float, result: SwarmResult, last: bool = True) -> None:
+        """Upload the episode just flown; wait for its training unless overlapping (and not `last`)."""
         assert self.link is not None
         link = self.link
         episode = link.usable_episode(self.next_episode)
@@ -195,46 +230,66 @@ class SwarmHost:
         result.transitions += link.rt.recorder.transitions
         link.send_trajectories(episode, now_s)
         result.timeline.end_iteration(now_s, self._episode_returns(episode))
-        restarts = link.station_restarts
-        deadline = time.monotonic() + self.cfg.training_timeout_s
+        self._uploaded.append(_Uploaded(episode, time.monotonic() + self.cfg.training_timeout_s))
+        self._settle(result, block=self.cfg.training == "wait" or last)
 
-        def done() -> bool:
-            nonlocal restarts, deadline
+    def _settle(self, result: SwarmResult, block: bool) -> None:
+        """See the uploaded episodes' trainings through, oldest first: at once (`block`: until
+        each is trained and its versions held, or its own deadline passed) or as far as they are."""
+        if block:
+            self._wait(lambda: self._settle_step(result), math.inf)  # every episode has its own deadline
+        elif self.link is not None:
+            self.link.poll()
+            self._settle_step(result)
+
+    def _settle_step(self, result: SwarmResult) -> bool:
+        assert self.link is not None
+        if self.link.station_restarts != self._restarts_seen:
+            # A new station: the link re-sent our uploads to it; give it the full time.
+            self._restarts_seen = self.link.station_restarts
+            result.station_restarts += 1
+            for u in self._uploaded:
+                u.deadline = time.monotonic() + self.cfg.training_timeout_s
+                log.warning("episode %d: the station restarted while training; waiting for the new one", u.episode)
+        while self._uploaded and self._settled(self._uploaded[0], result):
+            self._uploaded.pop(0)
+        return not self._uploaded
+
+    def _settled(self, u: _Uploaded, result: SwarmResult) -> bool:
+        assert self.link is not None
+        link, now = self.link, time.monotonic()
+        if u.target is None:
             st = link.latest_station
-            if link.station_restarts != restarts:
-                # A new station: the link re-sent our uploads to it; give it the full time.
-                restarts = link.station_restarts
-                deadline = time.monotonic() + self.cfg.training_timeout_s
-                result.station_restarts += 1
-                log.warning("episode %d: the station restarted while training; waiting for the new one", episode)
-            return st is not None and (episode in st.episodes_trained or episode in st.episodes_lost)
-
-        while not self._wait(done, deadline - time.monotonic()):
-            if time.monotonic() >= deadline:  # not moved on by a restart meanwhile
+            if st is not None and (u.episode in st.episodes_trained or u.episode in st.episodes_lost):
+                if u.episode in st.episodes_lost:
+                    result.episodes_lost += 1
+                    log.warning("episode %d: the station marked it lost (it restarted and did not get it again)", u.episode)
+                # announcements trigger fetches in poll(); settled once we hold what it serves
+                u.target, u.hold_deadline = dict(st.policy_versions), now + self.cfg.station_timeout_s
+            elif now > u.deadline:
                 result.late_trainings += 1
-                log.warning("episode %d: the station did not finish training in time", episode)
-                return
-        st = link.latest_station
-        assert st is not None
-        if episode in st.episodes_lost:
-            result.episodes_lost += 1
-            log.warning("episode %d: the station marked it lost (it restarted and did not get it again)", episode)
-        # announcements trigger fetches in poll(); wait until we hold what the station serves
-        target = st.policy_versions
-
-        def holding() -> bool:
-            have = self.store.versions()
-            return all(have.get(k, 0) >= v for k, v in target.items())
-
-        # Every host waits here, not only the one whose upload finished the episode: its next
-        # round's reports (built right after) must fly what the status acknowledging it serves.
-        if not self._wait(holding, self.cfg.station_timeout_s):
+                log.warning("episode %d: the station did not finish training in time", u.episode)
+                return True
+            else:
+                return False
+        # Every host waits for the versions, not only the one whose upload finished the episode:
+        # its next round's reports must fly what the status acknowledging the episode serves.
+        have = self.store.versions()
+        if any(have.get(k, 0) < v for k, v in u.target.items()):
+            if now <= u.hold_deadline:
+                return False
             result.late_policies += 1
             link.fetch_all_latest()
             have = self.store.versions()
-            missing = {k: v for k, v in target.items() if have.get(k, 0) < v}
-            log.warning("episode %d: the station's new versions not all held within %.0f s; fetched them%s", episode,
+            missing = {k: v for k, v in u.target.items() if have.get(k, 0) < v}
+            log.warning("episode %d: the station's new versions not all held within %.0f s; fetched them%s", u.episode,
                         self.cfg.station_timeout_s, f", still missing {missing}" if missing else "")
+        self._trained(u.episode)
+        return True
+
+    def _trained(self, episode: int) -> None:
+        """`episode`'s training is through: its versions are in the store, flown from the next decision."""
+        self.trained.append(episode)
 
     def _episode_returns(self, episode: int) -> dict[str, float]:
         """Returns per (group, activity) of what this host just uploaded for `episode`, read back
@@ -300,6 +355,8 @@ class SwarmHost:
             for k in range(steps_per_episode):
                 now = self.clock.now()
                 if self.link is not None and k % report_every == 0:
+                    if self._uploaded:  # overlapping: an earlier episode's training may be through
+                        self._settle(result, block=False)
                     self._report_round(now, result)
                 if k % report_every == 0:
                     self._sample(now, result)
@@ -322,7 +379,7 @@ class SwarmHost:
             result.fire_intensity.append(fire.total_intensity())
             if self.link is not None:
                 self.progress(f"iteration {it + 1}/{cfg.iterations}: station training", (it + 1) / cfg.iterations)
-                self._train_round(self.clock.now(), result)
+                self._train_round(self.clock.now(), result, last=it == cfg.iterations - 1)
             else:
                 result.timeline.end_iteration(self.clock.now(), {})
         if self.link is not None:

@@ -1,0 +1,98 @@
+"""`SwarmConfig.training`: "wait" stops simulated time for each training, "overlap" flies on and
+swaps versions mid-episode (sim/swarm.py, issue 10: the training wait was half the 3000-agent wall).
+
+A real `Station` on its own thread and a `SwarmHost` over a loopback Zenoh pair. Each report round
+of the host is slowed by a fixed wall-clock sleep, so an episode lasts long enough in wall time for
+the station to train the previous one while it is flown: in "overlap" the swap then falls inside
+the episode, in "wait" it never can.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import defaultdict
+
+import numpy as np
+import pytest
+
+from ground_station.config import StationConfig
+from ground_station.station import Station
+from shared.clock import WallClock
+from shared.messages import TrajectoryBatch
+from shared.transport import ZenohTransport, loopback_pair_configs
+from sim.scenario import ScenarioConfig, build_scenario
+from sim.swarm import SwarmConfig, SwarmHost
+
+ROUND_SLEEP_S = 0.4
+ITERATIONS = 3
+
+
+def _run(mode: str, bank, signer) -> tuple[SwarmHost, object, dict[int, list[TrajectoryBatch]], Station]:
+    st_c, sw_c = loopback_pair_configs()
+    with ZenohTransport(st_c) as st_t, ZenohTransport(sw_c) as sw_t:
+        station = Station(StationConfig(bank_dir=str(bank), map_size_m=64 * 30.0, map_cell_m=30.0, round_timeout_s=2.0,
+                                        status_period_s=0.2, min_transitions=1, plan_period_s=0.1),
+                          st_t, WallClock(), signer=signer)
+        stop = threading.Event()
+        loop = threading.Thread(target=station.run, args=(stop,), daemon=True)
+        loop.start()
+        try:
+            sc = build_scenario(ScenarioConfig(seed=3, grid_cells=64, cell_m=30.0, fire_units=0.3, hotspots=3))
+            host = SwarmHost(sc, SwarmConfig(agents=12, iterations=ITERATIONS, episode_s=90.0, round_timeout_s=5.0,
+                                             training_timeout_s=60.0, station_timeout_s=30.0, seed=3, training=mode,
+                                             station_public_key=signer.public_hex), sw_t)
+            uploads: dict[int, list[TrajectoryBatch]] = {}
+            end_episode, report_round = host.runtime.end_episode, host._report_round
+
+            def recorded(episode, now_s):
+                uploads[episode] = end_episode(episode, now_s)
+                return uploads[episode]
+
+            def slowed(now_s, result):
+                report_round(now_s, result)
+                time.sleep(ROUND_SLEEP_S)
+
+            host.runtime.end_episode = recorded  # type: ignore[method-assign]
+            host._report_round = slowed  # type: ignore[method-assign]
+            result = host.run()
+        finally:
+            stop.set()
+            loop.join(timeout=20)
+    return host, result, uploads, station
+
+
+def _versions_per_line(batches: list[TrajectoryBatch]) -> dict[tuple[str, str, str], set[int]]:
+    """(agent, group, activity) -> the policy versions its segments of one episode were flown with."""
+    out: dict[tuple[str, str, str], set[int]] = defaultdict(set)
+    for b in batches:
+        if b.actions.shape[0] > 0:
+            out[(b.agent_id, b.group.key, b.activity_type.key)].add(int(b.policy_version))
+    return out
+
+
+@pytest.mark.timeout(240)
+@pytest.mark.parametrize("mode", ["wait", "overlap"])
+def test_every_episode_is_trained_and_only_overlap_swaps_versions_mid_episode(mode, seeded_bank, station_signer) -> None:
+    host, result, uploads, station = _run(mode, seeded_bank, station_signer)
+    assert result.late_trainings == 0 and result.late_policies == 0 and result.late_rounds == 0
+    assert sorted(uploads) == host.episodes and len(host.episodes) == ITERATIONS
+    # every uploaded episode's training was seen through, in order, the last one before the run ended
+    assert host.trained == host.episodes
+    assert set(host.episodes) <= set(station.stats.episodes_trained)
+    # the run ends holding the versions trained on its last episode (always waited for)
+    last = {u["policy"]: int(u["version"]) for u in station.stats.updates if u["episode"] == host.episodes[-1]}
+    assert last and all(host.store.versions().get(k, 0) >= v for k, v in last.items()), (host.store.versions(), last)
+    spans = {e: [v for v in _versions_per_line(uploads[e]).values() if len(v) > 1] for e in host.episodes}
+    if mode == "wait":
+        # time stopped for every training: an episode is flown on one version per line
+        assert not any(spans.values()), spans
+    else:
+        # a later episode was flown partly on the version before the training and partly on the new one
+        mixed = [v for e in host.episodes[1:] for v in spans[e]]
+        assert mixed, {e: _versions_per_line(uploads[e]) for e in host.episodes}
+        trained_versions = {int(u["version"]) for u in station.stats.updates}
+        assert any(max(v) in trained_versions for v in mixed), (mixed, trained_versions)
+        # the station learned from the mixed episodes too (each segment with its own version)
+        assert host.episodes[1] in station.stats.episodes_trained
+    assert np.isfinite(result.water_used_l) and result.water_used_l > 0
