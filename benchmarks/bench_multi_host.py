@@ -4,7 +4,7 @@ fire through a router, against the same agents on one host, each as real process
     python benchmarks/bench_multi_host.py [--agents-per-host 150] [--hosts 2] [--episode-s 150]
                                           [--iterations 1] [--grid-cells 200] [--seed 1]
                                           [--fire-units 1] [--hotspots 10] [--training wait]
-                                          [--configs one_host multi_host]
+                                          [--configs one_host multi_host] [--station-set KEY=VALUE ...]
                                           [--out benchmarks/results/multi_host.json]
 
 What runs, each a `python -m firefleet` subprocess on 127.0.0.1: `firefleet router`; a bank is
@@ -83,11 +83,11 @@ def _finish(procs: list[tuple[str, subprocess.Popen]], timeout_s: float) -> dict
     return out
 
 
-def _station(tmp: Path, name: str, bank: Path, ep: str, grid_cells: int) -> subprocess.Popen:
+def _station(tmp: Path, name: str, bank: Path, ep: str, grid_cells: int, extra: list[str] | None = None) -> subprocess.Popen:
     from shared.transport import free_tcp_port
 
     toml = tmp / f"{name}.toml"
-    toml.write_text(f'bank_dir = "{bank}"\nplan_period_s = 0.1\nmap_size_m = {grid_cells * 30.0}\n')
+    toml.write_text(f'bank_dir = "{bank}"\nplan_period_s = 0.1\nmap_size_m = {grid_cells * 30.0}\n' + "".join(f"{x}\n" for x in extra or []))
     return _spawn(["ground", "--config", str(toml), "--listen", f"tcp/127.0.0.1:{free_tcp_port()}", "--connect", ep,
                    "--log-level", "INFO"], tmp / f"{name}.log")
 
@@ -135,7 +135,7 @@ def run(args: argparse.Namespace, tmp: Path) -> dict:
             pub = str(bank / "keys" / "station.pub")
             swarm_common = ["--connect", ep, "--station-public-key", pub, "--station-timeout-s", "120",
                             "--training", args.training]
-            st = _station(tmp, f"station-{config}", bank, ep, args.grid_cells)
+            st = _station(tmp, f"station-{config}", bank, ep, args.grid_cells, args.station_set)
             try:
                 before = _status(ep, lambda s: len(s.policy_versions) >= 6, 120.0)
                 t0 = time.monotonic()
@@ -187,6 +187,8 @@ def main() -> int:
                     help="the swarm hosts' --training (sim.swarm: wait for each training, or fly on) (default wait)")
     ap.add_argument("--configs", nargs="+", choices=("one_host", "multi_host"), default=["one_host", "multi_host"],
                     help="which configurations to run (default both)")
+    ap.add_argument("--station-set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a TOML line added to the measured stations' config, e.g. update_max_minibatches=16 (repeatable)")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "multi_host.json")
     ap.add_argument("--workdir", type=Path, default=None, help="keep the bank and every process's log here")
     args = ap.parse_args()

@@ -204,6 +204,11 @@ class StationConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     update_max_seconds: float = 20.0
     """Most wall seconds of gradient steps in one policy update: PPO/A2C/DQN stop their
     epochs there and the steps done are stored as the new version (`data/deadline_stop`)."""
+    update_max_minibatches: int = 32
+    """Most PPO gradient steps per epoch of one update (`PPOConfig.max_minibatches`): above
+    32 x 256 transitions a line's minibatches grow instead of multiplying, so a 3000-drone
+    episode trains in seconds, not tens (docs/benchmarks.md, "Swarm"). 300 drones over a 300 s
+    episode stay at or near 256 per step."""
     train_queue_max: int = 4
     """Finished episodes waiting for the training worker; a full queue keeps the next one
     open (its trajectories are not lost) until the worker takes it."""
@@ -284,6 +289,7 @@ def load_station_config(path: Path | None, overrides: dict | None = None) -> Sta
     if cfg.min_transitions < 0:
         raise ConfigError(f"{src}: `min_transitions` must be >= 0, got {cfg.min_transitions}")
     for name, lo, hi in (("update_max_transitions", 1, 10_000_000), ("train_queue_max", 1, 1000), ("train_threads", 1, 256),
+                         ("update_max_minibatches", 1, 1_000_000),
                          ("seed_steps", 1, 10_000_000)):
         v = getattr(cfg, name)
         if not lo <= v <= hi:

@@ -207,7 +207,7 @@ class Station:
         self._staged: dict[tuple[Group, ActivityType], StagedCandidate] = {}
         """Lines with a candidate on a share of their agents (promotion = "staged"); not kept
         across a restart: the candidate stays stored, unserved, and the next update stages anew."""
-        self.learner = SharedLearner(self.bank, PPOConfig(seed=cfg.seed), MergeStrategy.parse(cfg.merge), cfg.merge_n,
+        self.learner = SharedLearner(self.bank, PPOConfig(seed=cfg.seed, max_minibatches=cfg.update_max_minibatches), MergeStrategy.parse(cfg.merge), cfg.merge_n,
                                      budget=UpdateBudget(cfg.update_max_transitions, cfg.update_max_seconds),
                                      once_per_episode=True)
         # The worker's thread owns the learner from its first episode on; started at once so that

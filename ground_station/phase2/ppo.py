@@ -48,6 +48,12 @@ class PPOConfig:
     """Passes over the merged batch per update (fewer if `target_kl` stops them)."""
     minibatch_size: int = 256
     """Transitions per gradient step (a smaller batch is one minibatch)."""
+    max_minibatches: int | None = None
+    """Most gradient steps per epoch: a merged batch of more than `max_minibatches` x
+    `minibatch_size` transitions is cut into that many larger minibatches (CleanRL's and
+    MAPPO's fixed number of minibatches), so the cost of an update stops growing with the fleet
+    (3000 drones record ~20 000 transitions per line and episode: 85 steps of 256 per epoch).
+    None: every minibatch is `minibatch_size`. The station sets it (`update_max_minibatches`)."""
     learning_rate: float = 3e-4
     """Adam step size of the first update (version index 0)."""
     lr_decay: float = 0.05
@@ -93,6 +99,8 @@ class PPOConfig:
     """Seed of the minibatch shuffling; combined with the version index, so an update is reproducible."""
 
     def __post_init__(self) -> None:
+        if self.max_minibatches is not None and self.max_minibatches < 1:
+            raise ValueError(f"max_minibatches must be >= 1 or None, got {self.max_minibatches}")
         if self.critic_replay_updates < 0 or self.critic_refit_epochs < 0 or self.critic_warmup_epochs < 0:
             raise ValueError("critic_replay_updates, critic_refit_epochs and critic_warmup_epochs must be >= 0")
         if self.critic_replay_updates and not self.critic_refit_epochs:
@@ -136,6 +144,14 @@ def make_optimizer(actor: Actor, critic: Critic, lr: float = PPOConfig.learning_
     return torch.optim.Adam([*actor.parameters(), *critic.parameters()], lr=lr, eps=eps)
 
 
+def minibatch_size_for(cfg: PPOConfig, n: int) -> int:
+    """Transitions per gradient step for a merged batch of `n`: `minibatch_size`, larger when
+    `max_minibatches` of it would not cover the batch."""
+    if cfg.max_minibatches is None:
+        return cfg.minibatch_size
+    return max(cfg.minibatch_size, -(-n // cfg.max_minibatches))
+
+
 def fit_critic(critic: Critic, optimizer: torch.optim.Optimizer, segments: Sequence[Segment], weights: Sequence[float],
                cfg: PPOConfig, value_norm: ValueNorm | None, epochs: int, rng: np.random.Generator,
                should_stop: Callable[[], bool] | None = None) -> float:
@@ -160,7 +176,7 @@ def fit_critic(critic: Critic, optimizer: torch.optim.Optimizer, segments: Seque
         t_ret = torch.as_tensor(target, dtype=torch.float32, device=device)
         t_w = torch.as_tensor(b.weight, device=device)
         critic.train()
-        for mb_np in minibatches(b.size, cfg.minibatch_size, rng):
+        for mb_np in minibatches(b.size, minibatch_size_for(cfg, b.size), rng):
             if steps > 0 and should_stop is not None and should_stop():
                 break
             steps += 1
@@ -251,7 +267,7 @@ def ppo_update(
     for _epoch in range(cfg.update_epochs):
         epochs_run += 1
         epoch_steps = 0
-        for mb_np in minibatches(b.size, cfg.minibatch_size, rng):
+        for mb_np in minibatches(b.size, minibatch_size_for(cfg, b.size), rng):
             if n_mb > 0 and should_stop is not None and should_stop():
                 out_of_time = True
                 epochs_run -= int(epoch_steps == 0)

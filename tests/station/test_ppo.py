@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from ground_station.phase2.nets import Actor, Critic
-from ground_station.phase2.ppo import PPOConfig, Segment, make_optimizer, ppo_update
+from ground_station.phase2.ppo import PPOConfig, Segment, make_optimizer, minibatch_size_for, ppo_update
 from ground_station.phase2.returns import ValueNorm, compute_gae, minibatches
 from ground_station.phase2.seed import sample_observations
 from shared.action import N_ACTIONS, N_MOTIONS, motion_towards
@@ -97,6 +97,35 @@ def test_ppo_update_raises_expected_reward() -> None:
         assert np.isfinite(list(stats.values())).all()
     after = expected_reward(actor, held_out)
     assert after > 3 * before and after > 0.15, (before, after)
+
+
+def test_max_minibatches_bounds_the_steps_of_a_large_batch_and_still_learns() -> None:
+    # at or under max_minibatches x minibatch_size nothing changes; above it minibatches grow
+    cfg = PPOConfig(max_minibatches=4, target_kl=None, learning_rate=1e-3, lr_decay=0.0)
+    assert [minibatch_size_for(cfg, n) for n in (100, 1024, 1025, 5000)] == [256, 256, 257, 1250]
+    assert minibatch_size_for(PPOConfig(), 5000) == 256
+    with pytest.raises(ValueError, match="max_minibatches"):
+        PPOConfig(max_minibatches=0)
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    held_out = sample_observations(2000, np.random.default_rng(1))
+    steps = {}
+    for name, c in (("capped", cfg), ("uncapped", PPOConfig(target_kl=None, learning_rate=1e-3, lr_decay=0.0))):
+        torch.manual_seed(0)
+        actor, critic = Actor(OBS_DIM, N_ACTIONS), Critic(OBS_DIM)
+        optimizer = make_optimizer(actor, critic)
+        before = expected_reward(actor, held_out)
+        value_norm = ValueNorm()  # one per policy, as the learner keeps it
+        segs = collect(actor, rng, 5000)
+        stats = ppo_update(actor, critic, optimizer, segs, [1] * len(segs), c, 0, value_norm=value_norm)
+        steps[name] = stats["data/minibatches"]
+        if name == "capped":
+            assert stats["data/epochs"] == c.update_epochs and steps[name] == c.update_epochs * 4
+            for k in range(1, 10):  # as many steps as the test above, of 4x larger minibatches: it learns
+                segs = collect(actor, rng, 4096)
+                ppo_update(actor, critic, optimizer, segs, [1] * len(segs), c, k, value_norm=value_norm)
+            assert expected_reward(actor, held_out) > 3 * before
+    assert steps["uncapped"] == 4 * len(list(minibatches(5000, 256, rng))) == 80, steps
 
 
 def test_weights_select_rows_and_lr_decays() -> None:

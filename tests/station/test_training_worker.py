@@ -156,10 +156,10 @@ def _send_episode(ag_t: ZenohTransport, episode: int, steps: int = 4000, parts: 
 @pytest.mark.timeout(180)
 def test_rounds_are_planned_while_an_episode_trains_and_the_version_is_announced_after(zenoh_pair, seeded_bank: Path) -> None:
     st_t, ag_t = zenoh_pair
-    # No transition cap: 8 agents x 4 parts x 4000 = 128 000 transitions, so the update always
-    # outlasts TRAIN_S (the default 50 000 cap finished inside 3 s on an idle machine once the
-    # worker stopped paying its torch imports in the first update).
-    st = _station(seeded_bank, st_t, update_max_transitions=1_000_000)
+    # No transition or step cap: 8 agents x 4 parts x 4000 = 128 000 transitions in 500 steps per
+    # epoch, so the update always outlasts TRAIN_S (the default 50 000 cap finished inside 3 s on an
+    # idle machine once the worker stopped paying its torch imports in the first update).
+    st = _station(seeded_bank, st_t, update_max_transitions=1_000_000, update_max_minibatches=1_000_000)
     announcements = ag_t.inbox(keys.policy_latest(G, A))
     stop = threading.Event()
     loop = threading.Thread(target=st.run, args=(stop,), name="station-under-test", daemon=True)
