@@ -445,9 +445,9 @@ def _markdown(sc: Scale, args: argparse.Namespace, rows: list[dict], vrows: list
     if vrows:
         md.append(f"\n![validation]({NAME}_validation.png)\n")
     runs = (out_dir / f"{NAME}_runs.txt").read_text().strip().splitlines() if (out_dir / f"{NAME}_runs.txt").exists() else []
-    md.append(f"\nMachine: {m['host']} ({m['platform']}, {m['cpus']} CPUs, a shared machine under load from other work; "
-              f"Python {m['python']}), 2026-12-17. The runs whose CSVs this section reads (wall time, 1-min load average at "
-              "their end):\n\n" + "".join(f"- {r}\n" for r in runs)
+    md.append(f"\nMachine: {m['host']} ({m['platform']}, {m['cpus']} CPUs, Python {m['python']}); report written "
+              f"{time.strftime('%Y-%m-%d')}. The runs whose CSVs this section reads (wall time, 1-min load average at "
+              "their end, what else ran beside them):\n\n" + "".join(f"- {r}\n" for r in runs)
               + f"\nThis section: `{args.command_line}` (commit {m['commit']}).\n")
     return "".join(md)
 
