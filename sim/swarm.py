@@ -230,6 +230,8 @@ class SwarmHost:
         result.transitions += link.rt.recorder.transitions
         link.send_trajectories(episode, now_s)
         result.timeline.end_iteration(now_s, self._episode_returns(episode))
+        if not self._uploaded:  # count the station restarts seen while some training is awaited
+            self._restarts_seen = link.station_restarts
         self._uploaded.append(_Uploaded(episode, time.monotonic() + self.cfg.training_timeout_s))
         self._settle(result, block=self.cfg.training == "wait" or last)
 
