@@ -180,6 +180,9 @@ def check_bounds(msg: Message) -> None:
                 raise BadMessage(BAD_VALUE, f"fire patch cell_m {f.cell_m}")
             if _cells(f.intensity) > limits.MAX_FIRE_PATCH_CELLS:
                 raise BadMessage(TOO_LARGE, f"fire patch {f.intensity.shape}")
+            a = f.intensity  # the contract: a uint8 raster whose bytes fill its shape (what fusion reads)
+            if a.dtype != "uint8" or len(a.shape) != 2 or len(a.data) != _cells(a):
+                raise BadMessage(BAD_ARRAY, f"fire patch intensity {a.dtype!r} {a.shape} with {len(a.data)} bytes")
         if len(msg.detections) > limits.MAX_DETECTIONS:
             raise BadMessage(TOO_LARGE, f"{len(msg.detections)} detections")
     elif isinstance(msg, TrajectoryBatch):

@@ -342,8 +342,10 @@ def structural(rng: random.Random, seed: bytes) -> bytes:
                 if k in doc:
                     doc[k] = rng.choice(_KEY_IDS)
             for items in ("reports", "statuses", "assignments"):  # one item of a batch claims another id
-                if isinstance(doc.get(items), list) and doc[items] and isinstance(doc[items][0], dict):
-                    item = dict(rng.choice(doc[items]))
+                # only items still dicts: an earlier walk (op 4) may have turned others into scalars
+                dicts = [it for it in doc[items] if isinstance(it, dict)] if isinstance(doc.get(items), list) else []
+                if dicts:
+                    item = dict(rng.choice(dicts))
                     item[rng.choice(["agent_id", "sender", "host_id"])] = rng.choice(_KEY_IDS)
                     doc[items] = [*doc[items], item]
     try:
