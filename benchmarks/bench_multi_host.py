@@ -174,6 +174,7 @@ def run(args: argparse.Namespace, tmp: Path) -> dict:
 
 
 def main() -> int:
+    from sim.swarm import TRAINING_MODES  # the one list of modes
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--agents-per-host", type=int, default=150)
     ap.add_argument("--hosts", type=int, default=2)
@@ -183,7 +184,7 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--fire-units", type=float, default=1.0, help="initial burning area, km^2 (default 1)")
     ap.add_argument("--hotspots", type=int, default=10)
-    ap.add_argument("--training", choices=("wait", "overlap"), default="wait",
+    ap.add_argument("--training", choices=TRAINING_MODES, default="wait",
                     help="the swarm hosts' --training (sim.swarm: wait for each training, or fly on) (default wait)")
     ap.add_argument("--configs", nargs="+", choices=("one_host", "multi_host"), default=["one_host", "multi_host"],
                     help="which configurations to run (default both)")

@@ -547,6 +547,7 @@ def summary_line(r: dict) -> str:
 
 
 def main() -> None:
+    from sim.swarm import TRAINING_MODES  # the one list of modes
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true", help=f"{QUICK_AGENTS[0]} agents, 2 episodes of {QUICK_EPISODE_S:.0f} s, "
                                                          f"{QUICK_GRID}^2 fire (CI)")
@@ -556,7 +557,7 @@ def main() -> None:
     p.add_argument("--distributor", default="lsap",
                    help="the station's phase-1 task distributor, a name in ground_station.phase1.assign.DISTRIBUTORS "
                         "(default lsap)")
-    p.add_argument("--training", choices=("wait", "overlap"), default="wait",
+    p.add_argument("--training", choices=TRAINING_MODES, default="wait",
                    help="the hosts' SwarmConfig.training: wait (time stops while the station trains) or overlap "
                         "(the next episode flies on; agents swap versions when announced) (default wait)")
     p.add_argument("--iterations", type=int, default=2)
