@@ -3,7 +3,7 @@ fire through a router, against the same agents on one host, each as real process
 
     python benchmarks/bench_multi_host.py [--agents-per-host 150] [--hosts 2] [--episode-s 150]
                                           [--iterations 1] [--grid-cells 200] [--seed 1]
-                                          [--fire-units 1] [--hotspots 10] [--training wait]
+                                          [--fire-units 1] [--hotspots 10] [--training wait] [--assignments at_report]
                                           [--configs one_host multi_host] [--station-set KEY=VALUE ...]
                                           [--out benchmarks/results/multi_host.json]
 
@@ -134,7 +134,8 @@ def run(args: argparse.Namespace, tmp: Path) -> dict:
             shutil.copytree(seeded, bank)
             pub = str(bank / "keys" / "station.pub")
             swarm_common = ["--connect", ep, "--station-public-key", pub, "--station-timeout-s", "120",
-                            "--training", args.training]
+                            "--training", args.training,
+                            "--assignments", args.assignments]
             st = _station(tmp, f"station-{config}", bank, ep, args.grid_cells, args.station_set)
             try:
                 before = _status(ep, lambda s: len(s.policy_versions) >= 6, 120.0)
@@ -174,7 +175,7 @@ def run(args: argparse.Namespace, tmp: Path) -> dict:
 
 
 def main() -> int:
-    from sim.swarm import TRAINING_MODES  # the one list of modes
+    from sim.swarm import ASSIGNMENT_MODES, TRAINING_MODES  # the one list of modes
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--agents-per-host", type=int, default=150)
     ap.add_argument("--hosts", type=int, default=2)
@@ -186,6 +187,9 @@ def main() -> int:
     ap.add_argument("--hotspots", type=int, default=10)
     ap.add_argument("--training", choices=TRAINING_MODES, default="wait",
                     help="the swarm hosts' --training (sim.swarm: wait for each training, or fly on) (default wait)")
+    ap.add_argument("--assignments", choices=ASSIGNMENT_MODES, default="at_report",
+                    help="the swarm hosts' --assignments (sim.swarm: a round's plan flown from the report instant or "
+                         "from the next decision) (default at_report)")
     ap.add_argument("--configs", nargs="+", choices=("one_host", "multi_host"), default=["one_host", "multi_host"],
                     help="which configurations to run (default both)")
     ap.add_argument("--station-set", action="append", default=[], metavar="KEY=VALUE",

@@ -22,8 +22,12 @@ may be planned on its own) and host rounds planned; after each training, the sha
 agents (those with an activity) that report the latest served version of their line, taken from
 the status after the first plan after it (with several hosts: once every host has had its first
 round planned after the training); peak RSS (`ru_maxrss`) and RSS sampled every second; where the host's
-wall time went (waiting for plans, waiting for training, deciding, flying and spraying, the
-fire, the rest); drops and inbox high-water marks.
+wall time went (building and sending the reports, waiting for plans, waiting for training,
+deciding, flying and spraying, the fire, the rest); drops and inbox high-water marks.
+
+`--assignments next_decision` (sim.swarm): a round's plan is awaited one decision period after
+its reports went out, as the edge agent flies it; "round_wait" is then what is left of the
+station's planning after that period's flight.
 
 `--soak`: one long run (default 3000 agents, 3600 simulated s in episodes of `--episode-s`)
 that also reports RSS growth from the end of the first training to the end, every counted
@@ -143,6 +147,8 @@ class RunSpec:
     """The station's phase-1 distributor (`StationConfig.distributor`)."""
     training: str = "wait"
     """The hosts' `SwarmConfig.training`: "wait" or "overlap"."""
+    assignments: str = "at_report"
+    """The hosts' `SwarmConfig.assignments`: "at_report" or "next_decision"."""
 
 
 def host_shares(agents: int, hosts: int) -> list[int]:
@@ -256,7 +262,8 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
     args = build_parser("bench").parse_args([
         "--agents", str(spec.agents), "--iterations", str(spec.iterations), "--episode-s", str(spec.episode_s),
         "--seed", str(spec.seed), "--grid-cells", str(spec.grid_cells), "--fire-units", str(spec.fire_units),
-        "--hotspots", str(spec.hotspots), "--training", spec.training, "--no-progress", "--no-record"])
+        "--hotspots", str(spec.hotspots), "--training", spec.training,
+        "--assignments", spec.assignments, "--no-progress", "--no-record"])
     scenario = scenario_from_args(args)
     budget = {k: v for k, v in (("update_max_transitions", spec.update_max_transitions),
                                 ("update_max_seconds", spec.update_max_seconds)) if v is not None}
@@ -299,15 +306,24 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
     for i, (host, sw_t) in enumerate(hosts):
         timers = Timers()
         all_timers.append(timers)
-        report_round = timers.timed("round_wait", host._report_round)
+        # A round is its send and its await (SwarmHost._send_round / _await_round): together with
+        # --assignments at_report, one decision period apart with next_decision.
+        await_round = timers.timed("round_wait", host._await_round)
+        send_round = timers.timed("report_send", host._send_round)
         train_round = timers.timed("train_wait", host._train_round)
         mark = {"wall": time.monotonic(), "round_wait": 0.0}
+        active_at: dict[float, int] = {}
 
-        def counted_round(now_s, result, report_round=report_round, first=(i == 0), sw_t=sw_t, i=i) -> None:
+        def counted_send(now_s, send_round=send_round, first=(i == 0), active_at=active_at) -> None:
             if first:  # rounds are the fleet's: every host sends each one; count the first host's
                 rounds["sent"] += 1
-            active = fleet_active()  # what this round's reports say they fly
-            report_round(now_s, result)
+            active_at[now_s] = fleet_active()  # what this round's reports say they fly
+            send_round(now_s)
+
+        def counted_round(now_s, result, await_round=await_round, first=(i == 0), sw_t=sw_t, i=i,
+                          active_at=active_at) -> None:
+            await_round(now_s, result)
+            active = active_at.pop(now_s, 0)
             with share_lock:
                 if i in after_training["trained"]:
                     after_training["planned"].add(i)
@@ -354,7 +370,8 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
             with share_lock:
                 after_training["trained"].add(i)
 
-        host._report_round = counted_round  # type: ignore[method-assign]
+        host._send_round = counted_send  # type: ignore[method-assign]
+        host._await_round = counted_round  # type: ignore[method-assign]
         host._train_round = counted_train  # type: ignore[method-assign]
         host._trained = counted_trained  # type: ignore[method-assign]
         rt = host.runtime
@@ -466,7 +483,7 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
     hp = (sum(t.counters.puts for _, t in hosts) - c0[2], sum(t.counters.received for _, t in hosts) - c0[3])
     out = {
         "agents": spec.agents, "hosts": spec.hosts, "agents_per_host": [h.cfg.agents for h, _ in hosts],
-        "distributor": scfg.distributor, "training": spec.training, "iterations": spec.iterations, "episode_s": spec.episode_s,
+        "distributor": scfg.distributor, "training": spec.training, "assignments": spec.assignments, "iterations": spec.iterations, "episode_s": spec.episode_s,
         "update_max_transitions": scfg.update_max_transitions, "update_max_seconds": scfg.update_max_seconds,
         "grid_cells": spec.grid_cells, "fire_units": spec.fire_units, "hotspots": spec.hotspots, "cell_m": scenario.config.cell_m, "decision_period_s": host0.cfg.decision_period_s,
         "setup_s": round(setup_s, 1), "wall_s": round(wall, 2), "sim_s": res.sim_seconds,
@@ -538,7 +555,7 @@ def child(spec: RunSpec, soak: bool, timeout_s: float) -> dict:
 
 def summary_line(r: dict) -> str:
     share = [s["share"] for s in r["on_latest_after_training"]]
-    return (f"{r['agents']:5d} agents x{r['hosts']} host, {r['distributor']}, training {r.get('training', 'wait')}: {r['sim_s']:.0f} sim s in {r['wall_s']:.1f} s = "
+    return (f"{r['agents']:5d} agents x{r['hosts']} host, {r['distributor']}, training {r.get('training', 'wait')}, assignments {r.get('assignments', 'at_report')}: {r['sim_s']:.0f} sim s in {r['wall_s']:.1f} s = "
             f"{r['sim_s_per_wall_s']:.1f}x real time (CPU {r['cpu_ms_per_sim_s']:.0f} ms per sim s); {r['decision_steps_per_s']} decision steps/s, "
             f"{r['agent_steps_per_s']} agent-s/s; station msgs/s put {r['station_msgs_per_s']['put']} "
             f"recv {r['station_msgs_per_s']['received']}; passes/round {r['passes_per_round']}; "
@@ -547,7 +564,7 @@ def summary_line(r: dict) -> str:
 
 
 def main() -> None:
-    from sim.swarm import TRAINING_MODES  # the one list of modes
+    from sim.swarm import ASSIGNMENT_MODES, TRAINING_MODES  # the one list of modes
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true", help=f"{QUICK_AGENTS[0]} agents, 2 episodes of {QUICK_EPISODE_S:.0f} s, "
                                                          f"{QUICK_GRID}^2 fire (CI)")
@@ -560,6 +577,9 @@ def main() -> None:
     p.add_argument("--training", choices=TRAINING_MODES, default="wait",
                    help="the hosts' SwarmConfig.training: wait (time stops while the station trains) or overlap "
                         "(the next episode flies on; agents swap versions when announced) (default wait)")
+    p.add_argument("--assignments", choices=ASSIGNMENT_MODES, default="at_report",
+                   help="the hosts' SwarmConfig.assignments: at_report (a round's plan flown from the report instant) or "
+                        "next_decision (from the decision after it, as the edge agent flies it) (default at_report)")
     p.add_argument("--iterations", type=int, default=2)
     p.add_argument("--episode-s", type=float, default=150.0)
     p.add_argument("--grid-cells", type=int, default=1024, help="fire grid side in 30 m cells (default 1024)")
@@ -604,7 +624,8 @@ def main() -> None:
         for n in a.agents:
             bank = str(a.bank) if a.bank else str(Path(tmp) / f"bank{n}")
             r = child(RunSpec(n, a.iterations, a.episode_s, a.grid_cells, a.fire_units, a.hotspots, a.seed, a.hosts, bank,
-                              a.update_max_transitions, a.update_max_seconds, a.distributor, a.training), a.soak, a.timeout_s)
+                              a.update_max_transitions, a.update_max_seconds, a.distributor, a.training,
+                              a.assignments), a.soak, a.timeout_s)
             print(summary_line(r), flush=True)
             runs.append(r)
     scaling = None

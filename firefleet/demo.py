@@ -28,7 +28,7 @@ from shared.errors import ConfigError, TransportError
 from shared.geo import SITL_HOME
 from shared.signing import StationSigner
 from shared.transport import ZenohTransport, loopback_pair_configs
-from sim.cli import add_scenario_args, add_training_arg, scenario_from_args, swarm_config_from_args
+from sim.cli import add_pacing_args, add_scenario_args, scenario_from_args, swarm_config_from_args
 from sim.swarm import SwarmHost
 
 log = logging.getLogger(__name__)
@@ -44,7 +44,7 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
         "same fire without drones, and the fire map), OUT/fire_final.png, the policy bank OUT/bank and the recording "
         "OUT/run.mcap; a later run with the same OUT continues learning from that bank."))
     add_scenario_args(p)
-    add_training_arg(p)
+    add_pacing_args(p)
     p.add_argument("--out", type=Path, default=Path("runs/demo"), help="output directory (default runs/demo)")
     p.add_argument("--merge", default="weighted", choices=["best", "hybrid", "weighted"], help="trajectory merge strategy (default weighted)")
     p.add_argument("--record", type=Path, default=None, metavar="FILE",

@@ -18,7 +18,7 @@ from shared.signing import StationTrust
 from shared.transport import TransportConfig, ZenohTransport
 from sim.scenario import ScenarioConfig, build_scenario
 from sim.lockstep import scenario_config
-from sim.swarm import TRAINING_MODES, SwarmConfig, SwarmHost
+from sim.swarm import ASSIGNMENT_MODES, TRAINING_MODES, SwarmConfig, SwarmHost
 from sim.world_link import WorldLink, WorldLost
 
 DEFAULT_STATION_PUB = "runs/bank/keys/station.pub"
@@ -39,12 +39,16 @@ def add_scenario_args(p: argparse.ArgumentParser, agents_default: int = 300) -> 
                    help="grid: the fast stochastic grid fire; rothermel: Rothermel spread, weather, energy-balance water (default grid)")
 
 
-def add_training_arg(p: argparse.ArgumentParser) -> None:
-    """A swarm host's `SwarmConfig.training` (not the world's: it never waits for training)."""
+def add_pacing_args(p: argparse.ArgumentParser) -> None:
+    """A swarm host's `SwarmConfig.training` and `.assignments` (not the world's: it waits for neither)."""
     p.add_argument("--training", default="wait", choices=list(TRAINING_MODES),
                    help="wait: simulated time stops while the station trains on an episode (the next one flies the new "
                         "versions from its start); overlap: the next episode flies on and agents swap to the new versions "
                         "when they are announced, as a real fleet would (default wait)")
+    p.add_argument("--assignments", default="at_report", choices=list(ASSIGNMENT_MODES),
+                   help="at_report: a round's plan is flown from the decision at the report instant (the host waits for "
+                        "it before deciding); next_decision: from the decision after it, as the edge agent flies it "
+                        "(the station plans while the host flies one decision period) (default at_report)")
 
 
 def scenario_from_args(args: argparse.Namespace):
@@ -60,7 +64,8 @@ def swarm_config_from_args(args: argparse.Namespace, prefix: str = "sw1") -> Swa
     if args.reward == "threat" and args.fire_model != "grid":
         raise ConfigError("--reward threat needs --fire-model grid (it reads the grid fire's spread kernel)")
     return SwarmConfig(agents=args.agents, iterations=args.iterations, episode_s=args.episode_s,
-                       seed=args.seed, id_prefix=prefix, reward=args.reward, training=args.training)
+                       seed=args.seed, id_prefix=prefix, reward=args.reward, training=args.training,
+                       assignments=args.assignments)
 
 
 def transport_config_from_args(args: argparse.Namespace) -> TransportConfig:
@@ -86,7 +91,7 @@ def main(argv: list[str] | None = None, prog: str = "firefleet swarm") -> int:
         "Run a swarm of virtual drones against a running ground station. Each drone is the real "
         "edge-agent runtime flying a simulated vehicle over a simulated fire, on simulated time."))
     add_scenario_args(p)
-    add_training_arg(p)
+    add_pacing_args(p)
     p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
                    help="Zenoh endpoint of the station or router (default tcp/127.0.0.1:7447 without --zenoh-config)")
     p.add_argument("--zenoh-config", type=Path,

@@ -6,6 +6,15 @@ over Zenoh. Simulated time is paced by the station where the protocol needs an a
 after each 15 s report round the host waits (bounded, in wall time) for that round's
 assignments, and after each episode for the station to finish training on it.
 
+When a round's assignments are flown (`SwarmConfig.assignments`): "at_report" waits for them
+right after sending the reports, so the decision at the report instant already flies the new
+plan (a station that plans in no time). "next_decision" is the edge agent's own timing
+(`edge_agent/agent.py`: it sends its report and decides in the same tick, so the plan of round
+t, which reaches it a fraction of a second later, is first flown at the decision after t): the
+host sends the reports, flies one decision period on the plan it holds, and waits for round t's
+assignments only before that next decision. Simulated time is identical either way (the wait
+is at a fixed simulated instant); the station plans while the host flies.
+
 Crash and restart (docs/reliability.md): episodes are numbered from the station's
 `next_episode` at connect, so a restarted swarm never reuses one the station trained. While
 waiting for training, a new station incarnation (`boot_id`) gets the agents' unacknowledged
@@ -61,6 +70,7 @@ from sim.world_link import WorldLink
 log = logging.getLogger(__name__)
 
 TRAINING_MODES = ("wait", "overlap")
+ASSIGNMENT_MODES = ("at_report", "next_decision")
 
 
 @dataclass
@@ -92,6 +102,9 @@ class SwarmConfig:
     training: str = "wait"
     """"wait" (simulated time stops while the station trains on an episode) or "overlap" (the
     next episode flies on, agents swap versions mid-episode on the announcement): module doc."""
+    assignments: str = "at_report"
+    """"at_report" (a round's plan flown from the decision at the report instant) or
+    "next_decision" (from the decision after it, as the edge agent flies it): module doc."""
     seed: int = 1
     reward: str = "onboard"
     """The drones' training reward: "onboard" (the paper's, from each drone's sensing) or
@@ -159,6 +172,8 @@ class SwarmHost:
         self.store = PolicyStore(trust=StationTrust.parse(cfg.station_public_key))
         if cfg.training not in TRAINING_MODES:
             raise ValueError(f"swarm training must be one of {TRAINING_MODES}, got {cfg.training!r}")
+        if cfg.assignments not in ASSIGNMENT_MODES:
+            raise ValueError(f"swarm assignments must be one of {ASSIGNMENT_MODES}, got {cfg.assignments!r}")
         if cfg.reward not in ("onboard", "threat"):
             raise ValueError(f"swarm reward must be 'onboard' or 'threat', got {cfg.reward!r}")
         self.credit = ThreatReward(scenario.fire, cfg.agents) if cfg.reward == "threat" else None
@@ -212,13 +227,22 @@ class SwarmHost:
         link.send_status("start")
 
     def _report_round(self, now_s: float, result: SwarmResult) -> None:
+        """A whole round: the reports out, then wait for its assignments."""
+        self._send_round(now_s)
+        self._await_round(now_s, result)
+
+    def _send_round(self, now_s: float) -> None:
         assert self.link is not None
         self.link.send_reports(now_s)
+
+    def _await_round(self, round_s: float, result: SwarmResult) -> None:
+        """Wait (bounded) until every agent holds the assignments of the round reported at `round_s`."""
+        assert self.link is not None
         rt = self.runtime
-        if not self._wait(lambda: bool(np.all(rt.last_round_s >= now_s - 1e-6)), self.cfg.round_timeout_s):
+        if not self._wait(lambda: bool(np.all(rt.last_round_s >= round_s - 1e-6)), self.cfg.round_timeout_s):
             result.late_rounds += 1
-            log.warning("round %.0f s: %d agents got no assignment in time", now_s,
-                        int(np.sum(rt.last_round_s < now_s - 1e-6)))
+            log.warning("round %.0f s: %d agents got no assignment in time", round_s,
+                        int(np.sum(rt.last_round_s < round_s - 1e-6)))
 
     def _train_round(self, now_s: float, result: SwarmResult, last: bool = True) -> None:
         """Upload the episode just flown; wait for its training unless overlapping (and not `last`)."""
@@ -353,13 +377,23 @@ class SwarmHost:
         decide_every = int(round(cfg.decision_period_s / cfg.fire_dt_s))
         total = steps_per_episode * cfg.iterations
         block = self._world_block_steps(decide_every, report_every)
+        pipelined = cfg.assignments == "next_decision"
+        pending: float | None = None
+        """next_decision: the report round whose assignments the next decision waits for."""
         for it in range(cfg.iterations):
             for k in range(steps_per_episode):
                 now = self.clock.now()
+                if self.link is not None and pending is not None and k % decide_every == 0:
+                    self._await_round(pending, result)
+                    pending = None
                 if self.link is not None and k % report_every == 0:
                     if self._uploaded:  # overlapping: an earlier episode's training may be through
                         self._settle(result, block=False)
-                    self._report_round(now, result)
+                    if pipelined:
+                        self._send_round(now)
+                        pending = now
+                    else:
+                        self._report_round(now, result)
                 if k % report_every == 0:
                     self._sample(now, result)
                 if self.world is not None:
@@ -377,6 +411,9 @@ class SwarmHost:
                 done = it * steps_per_episode + k + 1
                 if done % 30 == 0:
                     self.progress(f"iteration {it + 1}/{cfg.iterations}", done / total)
+            if pending is not None:  # a round reported after the episode's last decision
+                self._await_round(pending, result)
+                pending = None
             result.fire_area.append(m2_to_fire_units(fire.burning_area_m2()))
             result.fire_intensity.append(fire.total_intensity())
             if self.link is not None:

@@ -71,11 +71,11 @@ def test_the_swarm_flags_choose_the_reward_and_refuse_it_on_a_fire_it_cannot_rea
     import pytest
 
     from shared.errors import ConfigError
-    from sim.cli import add_scenario_args, add_training_arg, swarm_config_from_args
+    from sim.cli import add_pacing_args, add_scenario_args, swarm_config_from_args
 
     p = argparse.ArgumentParser()
     add_scenario_args(p)
-    add_training_arg(p)
+    add_pacing_args(p)
     assert swarm_config_from_args(p.parse_args([])).reward == "onboard"
     assert swarm_config_from_args(p.parse_args([])).training == "wait"
     assert swarm_config_from_args(p.parse_args(["--training", "overlap"])).training == "overlap"
