@@ -17,7 +17,10 @@ for the plans and for training included); `host_run_wall_s` is each host's own `
 (from connecting to the station to the end, so without process start and imports). Per run: wall s, simulated s per wall s, agent decisions
 per wall s (agents × simulated s / 5 s decision period / wall), late rounds, assignments received,
 the station's planning passes and host rounds planned, and for the world its digest rounds and
-divergences. Prints and writes JSON.
+divergences; sampled beside the run every 0.5 s (`_Watch`): each process's peak RSS (Linux
+`VmHWM`), the station's largest loop step (`cycle_max_ms` of its statuses) and, after each
+training, the share of the fleet that flies the latest versions two plans later (the station's
+`agents_on_latest_policy` over its `known_agents`). Prints and writes JSON.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ import platform
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -92,6 +96,79 @@ def _station(tmp: Path, name: str, bank: Path, ep: str, grid_cells: int, extra: 
                    "--log-level", "INFO"], tmp / f"{name}.log")
 
 
+def _peak_rss_mb(pid: int) -> float | None:
+    """The process's peak resident set so far (Linux `VmHWM`), MiB; None once it is gone."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        return None
+    return None
+
+
+class _Watch(threading.Thread):
+    """Beside a run, every `period_s`: each process's peak RSS, and the station's status (queried
+    through the router): its largest loop step (`cycle_max_ms`) and, after each training, the share
+    of the fleet on the latest versions at the first status two plans later (the hosts' next round
+    reports what they fly once they hold the new versions, and that round is then planned), or
+    for a training at the very end (one last round follows it) at the last status (`at_end`)."""
+
+    def __init__(self, ep: str, pids: dict[str, int], period_s: float = 0.5) -> None:
+        super().__init__(daemon=True)
+        self.ep, self.pids, self.period_s = ep, dict(pids), period_s
+        self.peak_rss_mb: dict[str, float] = {}
+        self.cycle_max_ms = 0.0
+        self.on_latest: list[dict] = []
+        self._stop_ev = threading.Event()
+
+    def add(self, name: str, pid: int) -> None:
+        self.pids[name] = pid
+
+    def _rss(self) -> None:
+        for name, pid in list(self.pids.items()):
+            mb = _peak_rss_mb(pid)
+            if mb is not None:
+                self.peak_rss_mb[name] = round(max(mb, self.peak_rss_mb.get(name, 0.0)), 1)
+
+    def run(self) -> None:
+        from shared import codec, keys
+        from shared.messages import StationStatus
+        from shared.transport import TransportConfig, ZenohTransport
+
+        trained: set[int] | None = None
+        waiting: list[tuple[int, int]] = []  # (episode, the plans made when its training was seen)
+        def share(e: int, st: StationStatus, at_end: bool) -> dict:
+            return {"episode": e, "on_latest": st.agents_on_latest_policy, "known": st.known_agents,
+                    "share": round(st.agents_on_latest_policy / max(1, st.known_agents), 4), "at_end": at_end}
+
+        last: StationStatus | None = None
+        with ZenohTransport(TransportConfig(mode="client", connect=[self.ep])) as t:
+            stopping = False
+            while not stopping:
+                stopping = self._stop_ev.wait(self.period_s)  # one more status after the stop
+                self._rss()
+                for _, payload in t.get(keys.station_status("gs1"), timeout_s=1.0):
+                    st = last = codec.decode_ingress(payload, StationStatus)
+                    self.cycle_max_ms = max(self.cycle_max_ms, st.cycle_max_ms)
+                    now = set(st.episodes_trained)
+                    if trained is not None:
+                        waiting += [(e, st.rounds_planned) for e in sorted(now - trained)]
+                    trained = now
+                    for e, r in [w for w in waiting if st.rounds_planned >= w[1] + 2]:
+                        waiting.remove((e, r))
+                        self.on_latest.append(share(e, st, False))
+            # a training at the run's end is followed by one last round only: its status then
+            self.on_latest += [share(e, last, True) for e, _ in waiting if last is not None]
+
+    def stop(self) -> dict:
+        self._stop_ev.set()
+        self.join(10)
+        self._rss()
+        return {"peak_rss_mb": self.peak_rss_mb, "station_cycle_max_ms": round(self.cycle_max_ms, 1),
+                "on_latest_after_training": self.on_latest}
+
+
 def _stop(*procs: subprocess.Popen) -> None:
     for p in procs:
         p.terminate()
@@ -139,19 +216,27 @@ def run(args: argparse.Namespace, tmp: Path) -> dict:
             st = _station(tmp, f"station-{config}", bank, ep, args.grid_cells, args.station_set)
             try:
                 before = _status(ep, lambda s: len(s.policy_versions) >= 6, 120.0)
+                watch = _Watch(ep, {"station": st.pid})
+                watch.start()
                 t0 = time.monotonic()
                 if config == "multi_host":
                     world = _spawn(["sim", "world", "--connect", ep, "--hosts", str(h), *scen], tmp / "world.log")
-                    got = _finish([(f"host{i}", _spawn(["swarm", "--world", "--prefix", f"h{chr(97 + i)}", "--agents", str(n),
-                                                         *swarm_common], tmp / f"host{i}.log")) for i in range(h)], 3600.0)
+                    watch.add("world", world.pid)
+                    hosts = [(f"host{i}", _spawn(["swarm", "--world", "--prefix", f"h{chr(97 + i)}", "--agents", str(n),
+                                                  *swarm_common], tmp / f"host{i}.log")) for i in range(h)]
+                    for name, p in hosts:
+                        watch.add(name, p.pid)
+                    got = _finish(hosts, 3600.0)
                     wall = time.monotonic() - t0
                     w = _finish([("world", world)], 120.0)["world"]
                     extra = {"hosts": h, "agents_per_host": n,
                              "world": {k: w[k] for k in ("steps", "digest_rounds", "divergences", "gone", "water_l",
                                                          "wall_seconds")}}
                 else:
-                    got = _finish([("single", _spawn(["swarm", "--prefix", "s1", "--agents", str(n * h), *swarm_common,
-                                                      *scen], tmp / "single.log"))], 3600.0)
+                    single = _spawn(["swarm", "--prefix", "s1", "--agents", str(n * h), *swarm_common, *scen],
+                                    tmp / "single.log")
+                    watch.add("single", single.pid)
+                    got = _finish([("single", single)], 3600.0)
                     wall = time.monotonic() - t0
                     extra = {"hosts": 1}
                 late_policies = sum(r.get("late_policies", 0) for r in got.values())
@@ -166,6 +251,7 @@ def run(args: argparse.Namespace, tmp: Path) -> dict:
                     "late_policies": late_policies,
                     "assignments_received": sum(r["assignments_received"] for r in got.values()),
                     **_passes(ep, before),
+                    **watch.stop(),
                 }
             finally:
                 _stop(st)
