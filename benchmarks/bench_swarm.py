@@ -294,6 +294,8 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
     rounds = {"sent": 0}
     latest_share: list[dict] = []
     after_training: dict = {"trained": set(), "planned": set()}
+    first_trained: dict = {}
+    """The simulated time at which a host first held a training's versions (the soak's RSS base)."""
     """Hosts that have trained and not yet had a round planned since: when the last of them has,
     every host's agents had one plan after the training, and the status says who flies the latest."""
     share_lock = threading.Lock()
@@ -365,8 +367,9 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
                                   "active_agents": fleet_active()})
             mark["wall"], mark["round_wait"] = now, rw
 
-        def counted_trained(episode, trained=host._trained, i=i) -> None:
+        def counted_trained(episode, trained=host._trained, i=i, host=host) -> None:
             trained(episode)  # this host holds the episode's versions: its next round's reports fly them
+            first_trained.setdefault("sim_s", host.clock.now())
             with share_lock:
                 after_training["trained"].add(i)
 
@@ -525,8 +528,9 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
         out["world"] = world_out
     if soak:
         # growth from the end of the first training (one-time imports, caches and buffers are in
-        # by then) to the end of the run
-        first_train_end = next((s for s in samples if s["sim_s"] > spec.episode_s), samples[0] if samples else None)
+        # by then; with --training overlap that is later than the first episode's end) to the end
+        base_sim_s = first_trained.get("sim_s", spec.episode_s)
+        first_train_end = next((s for s in samples if s["sim_s"] > base_sim_s), samples[0] if samples else None)
         if first_train_end is not None and samples:
             base, end = first_train_end["rss_mb"], samples[-1]["rss_mb"]
             out["rss_growth_pct"] = round(100 * (end - base) / base, 2)

@@ -29,7 +29,11 @@ report round whether the station has trained its uploaded episodes, and its agen
 versions from the first decision after the announcement reaches them. The recorder cuts a
 segment where the version changes, so every transition is uploaded with the version that flew
 it and PPO's importance ratio uses that version's recorded log-probabilities. The last episode
-is always waited for, so a run ends on the versions trained on all of it.
+is always waited for, so a run ends on the versions trained on all of it. The overlap is bounded
+(`SwarmConfig.overlap_depth`, 1): once more episodes than that are uploaded and untrained, the
+host waits for the oldest, so a station that trains slower than the fleet flies (an idle fleet
+after the fire is out flies an episode in a few seconds) gets backpressure, not an ever-longer
+queue of stale episodes (the soak's training queue grew to 5 and RSS by 22 % without it).
 
 One fire, many hosts (issue 10 item 4): given a `sim.world_link.WorldLink`, the host's fire is a
 replica of the simulation world's (`sim.world_server`): every fire step its drones' water goes to
@@ -102,6 +106,9 @@ class SwarmConfig:
     training: str = "wait"
     """"wait" (simulated time stops while the station trains on an episode) or "overlap" (the
     next episode flies on, agents swap versions mid-episode on the announcement): module doc."""
+    overlap_depth: int = 1
+    """"overlap": uploaded episodes that may still be training when the next upload is made;
+    beyond it the host waits for the oldest (backpressure: the station's queue stays bounded)."""
     assignments: str = "at_report"
     """"at_report" (a round's plan flown from the decision at the report instant) or
     "next_decision" (from the decision after it, as the edge agent flies it): module doc."""
@@ -172,6 +179,8 @@ class SwarmHost:
         self.store = PolicyStore(trust=StationTrust.parse(cfg.station_public_key))
         if cfg.training not in TRAINING_MODES:
             raise ValueError(f"swarm training must be one of {TRAINING_MODES}, got {cfg.training!r}")
+        if cfg.overlap_depth < 0:
+            raise ValueError(f"swarm overlap_depth must be >= 0, got {cfg.overlap_depth}")
         if cfg.assignments not in ASSIGNMENT_MODES:
             raise ValueError(f"swarm assignments must be one of {ASSIGNMENT_MODES}, got {cfg.assignments!r}")
         if cfg.reward not in ("onboard", "threat"):
@@ -257,13 +266,15 @@ class SwarmHost:
         if not self._uploaded:  # count the station restarts seen while some training is awaited
             self._restarts_seen = link.station_restarts
         self._uploaded.append(_Uploaded(episode, time.monotonic() + self.cfg.training_timeout_s))
-        self._settle(result, block=self.cfg.training == "wait" or last)
+        every = self.cfg.training == "wait" or last
+        self._settle(result, block=True, keep=0 if every else self.cfg.overlap_depth)
 
-    def _settle(self, result: SwarmResult, block: bool) -> None:
-        """See the uploaded episodes' trainings through, oldest first: at once (`block`: until
-        each is trained and its versions held, or its own deadline passed) or as far as they are."""
-        if block:
-            self._wait(lambda: self._settle_step(result), math.inf)  # every episode has its own deadline
+    def _settle(self, result: SwarmResult, block: bool, keep: int = 0) -> None:
+        """See the uploaded episodes' trainings through, oldest first: at once (`block`: until at
+        most `keep` are left, each trained and its versions held or its own deadline passed) or as
+        far as they are."""
+        if block:  # every episode has its own deadline
+            self._wait(lambda: self._settle_step(result) or len(self._uploaded) <= keep, math.inf)
         elif self.link is not None:
             self.link.poll()
             self._settle_step(result)

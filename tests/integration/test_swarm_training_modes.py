@@ -96,3 +96,53 @@ def test_every_episode_is_trained_and_only_overlap_swaps_versions_mid_episode(mo
         # the station learned from the mixed episodes too (each segment with its own version)
         assert host.episodes[1] in station.stats.episodes_trained
     assert np.isfinite(result.water_used_l) and result.water_used_l > 0
+
+
+TRAIN_SLEEP_S = 2.0
+
+
+@pytest.mark.timeout(240)
+def test_overlap_waits_for_the_oldest_training_beyond_its_depth(seeded_bank, station_signer) -> None:
+    """A station that trains slower than the fleet flies: with `overlap_depth` 1 the host never has
+    more than one uploaded episode untrained when it flies on, so the station's queue stays short
+    (without the bound it would hold every episode flown meanwhile)."""
+    st_c, sw_c = loopback_pair_configs()
+    with ZenohTransport(st_c) as st_t, ZenohTransport(sw_c) as sw_t:
+        station = Station(StationConfig(bank_dir=str(seeded_bank), map_size_m=64 * 30.0, map_cell_m=30.0,
+                                        round_timeout_s=2.0, status_period_s=0.2, min_transitions=1,
+                                        plan_period_s=0.1), st_t, WallClock(), signer=station_signer)
+        train = station.trainer._train
+
+        def slow_train(job):
+            time.sleep(TRAIN_SLEEP_S)  # each episode trains longer than the host flies one
+            return train(job)
+
+        station.trainer._train = slow_train  # type: ignore[method-assign]
+        stop = threading.Event()
+        loop = threading.Thread(target=station.run, args=(stop,), daemon=True)
+        loop.start()
+        try:
+            sc = build_scenario(ScenarioConfig(seed=3, grid_cells=64, cell_m=30.0, fire_units=0.3, hotspots=3))
+            host = SwarmHost(sc, SwarmConfig(agents=12, iterations=5, episode_s=30.0, round_timeout_s=5.0,
+                                             training_timeout_s=60.0, station_timeout_s=30.0, seed=3,
+                                             training="overlap", overlap_depth=1,
+                                             station_public_key=station_signer.public_hex), sw_t)
+            untrained: list[int] = []
+            queued: list[int] = []
+            train_round = host._train_round
+
+            def watched(now_s, result, last=True):
+                train_round(now_s, result, last)
+                untrained.append(len(host._uploaded))
+                queued.append(len(station.trainer.in_flight))
+
+            host._train_round = watched  # type: ignore[method-assign]
+            result = host.run()
+        finally:
+            stop.set()
+            loop.join(timeout=20)
+    assert result.late_trainings == 0 and result.late_policies == 0
+    assert host.trained == host.episodes and len(host.episodes) == 5
+    # flying on after each upload (the last one waited for in full), never more than one behind
+    assert untrained[:-1] and max(untrained[:-1]) == 1 and untrained[-1] == 0, untrained
+    assert max(queued) <= 2, queued
