@@ -1,7 +1,8 @@
 """A whole swarm against a live station, faster than real time: how fast, and where the time goes.
 
     python benchmarks/bench_swarm.py [--quick] [--agents 300 1000 3000] [--hosts 1]
-                                     [--distributor lsap] [--iterations 2] [--episode-s 150] [--grid-cells 1024]
+                                     [--distributor lsap] [--station thread] [--training wait]
+                                     [--assignments at_report] [--iterations 2] [--episode-s 150] [--grid-cells 1024]
                                      [--out benchmarks/results/swarm.json]
     python benchmarks/bench_swarm.py --soak [--soak-sim-s 3600] [--episode-s 300] [--agents 3000]
 
@@ -48,6 +49,13 @@ breakdown and `host_wall_s_per_host` every host's.
 
 `--distributor NAME` (a name in `ground_station.phase1.assign.DISTRIBUTORS`, default "lsap"):
 the station's phase-1 task distributor (`StationConfig.distributor`).
+
+`--station process` (benchmarks/swarm_station.py): the same `Station` in a spawned process of its
+own, as `firefleet ground` and `firefleet swarm` are deployed, instead of a thread of the run's
+process (one interpreter, so one GIL for the station's loop, its trainer and the hosts). Its
+figures (messages, plans, cycles, drops, inboxes, CPU, peak RSS) come back through a pipe at the
+end; CPU is then both processes', `peak_rss_mb` the hosts' process and `station_peak_rss_mb` the
+station's; `station_reports_of_this_round` is not known (None).
 """
 
 from __future__ import annotations
@@ -58,6 +66,7 @@ import math
 import os
 import platform
 import resource
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -149,6 +158,8 @@ class RunSpec:
     """The hosts' `SwarmConfig.training`: "wait" or "overlap"."""
     assignments: str = "at_report"
     """The hosts' `SwarmConfig.assignments`: "at_report" or "next_decision"."""
+    station: str = "thread"
+    """Where the station runs: "thread" (of the run's process) or "process" (its own; swarm_station)."""
 
 
 def host_shares(agents: int, hosts: int) -> list[int]:
@@ -252,9 +263,8 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
     from firefleet.demo import DEMO_PLAN_PERIOD_S, build_parser
     from firefleet.router import router_config
     from ground_station.config import StationConfig
-    from ground_station.station import Station
-    from shared.clock import WallClock
     from shared.signing import StationSigner
+    from swarm_station import LocalStation, StationProcess
     from shared.transport import TransportConfig, ZenohTransport, free_tcp_port, loopback_pair_configs
     from sim.cli import scenario_from_args
 
@@ -279,11 +289,9 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
         router = ZenohTransport(router_config([ep])).open()
         st_c = TransportConfig(mode="client", connect=[ep])
         host_cfgs = [TransportConfig(mode="client", connect=[ep]) for _ in range(spec.hosts + 1)]  # world + hosts
-    st_t = ZenohTransport(st_c).open()
-    station = Station(scfg, st_t, WallClock(), signer=signer)
-    stop = threading.Event()
-    loop = threading.Thread(target=station.run, args=(stop,), name="station", daemon=True)
-    loop.start()
+    key_dir = tempfile.mkdtemp(prefix="bench-swarm-keys-")
+    station = (StationProcess(scfg, st_c, signer, key_dir) if spec.station == "process"
+               else LocalStation(scfg, st_c, signer))
     hosts, world = start_hosts(spec, args, scenario, signer.public_hex, host_cfgs)
     host0, sw_t0 = hosts[0]
     setup_s = time.monotonic() - t_setup
@@ -335,9 +343,10 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
                     after_training["planned"].clear()
             if last:  # every host's first plan after a training: who flies the latest version?
                 try:
-                    st = status_after_plans(sw_t, scfg.station_id, now_s, station.planner.counters.rounds_planned)
-                    # the station's latest report per agent: how many are this round's (the rest are a round old)
-                    fresh = sum(1 for r in list(station.fleet.values()) if abs(r.sent_s - now_s) < 1e-6)
+                    st = status_after_plans(sw_t, scfg.station_id, now_s, station.rounds_planned())
+                    # the station's latest report per agent: how many are this round's (the rest are a
+                    # round old); None with the station in its own process
+                    fresh = station.fresh_reports(now_s)
                     latest_share.append({"sim_s": now_s, "active": active, "on_latest": st.agents_on_latest_policy,
                                          "share": round(st.agents_on_latest_policy / active, 4) if active else None,
                                          "station_reports_of_this_round": fresh})
@@ -348,7 +357,7 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
                 # one fleet round later: a share below 1 that is a round's lag shows here as 1
                 after_training["next_from"] = None
                 try:
-                    st = status_after_plans(sw_t, scfg.station_id, now_s, station.planner.counters.rounds_planned)
+                    st = status_after_plans(sw_t, scfg.station_id, now_s, station.rounds_planned())
                     latest_share[-1]["share_next_round"] = round(st.agents_on_latest_policy / active, 4) if active else None
                 except TimeoutError:
                     latest_share[-1]["share_next_round"] = None
@@ -403,19 +412,9 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
         return fly_timed[id(t)](*a, **k)
 
     swarm_mod.fly_and_spray = fly_dispatch
-    sampler = Sampler(lambda: host0.clock.now(), lambda: len(station.trainer.in_flight))
-    cycle_max_ms = {"v": 0.0}
-    status = station.status
-
-    def watched_status():
-        st = status()
-        cycle_max_ms["v"] = max(cycle_max_ms["v"], st.cycle_max_ms)
-        return st
-
-    station.status = watched_status  # type: ignore[method-assign]
-    station.cycles.reset()
-    c0 = (st_t.counters.puts, st_t.counters.received,
-          sum(t.counters.puts for _, t in hosts), sum(t.counters.received for _, t in hosts))
+    sampler = Sampler(lambda: host0.clock.now(), station.train_depth)
+    station.begin()
+    c0 = (sum(t.counters.puts for _, t in hosts), sum(t.counters.received for _, t in hosts))
     sampler.start()
     for mark in marks:
         mark["wall"] = time.monotonic()
@@ -446,8 +445,7 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
     finally:
         swarm_mod.fly_and_spray = fly
         sampler.stop()
-        stop.set()
-        loop.join(30)
+        sf = station.finish()
     world_out = None
     if world is not None:
         server, world_t, world_th, world_res = world
@@ -461,7 +459,7 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
     res = results[0]
     wall = max(r.wall_seconds for r in results)
     ru1 = resource.getrusage(resource.RUSAGE_SELF)
-    cpu_s = (ru1.ru_utime - ru0.ru_utime) + (ru1.ru_stime - ru0.ru_stime)
+    cpu_s = (ru1.ru_utime - ru0.ru_utime) + (ru1.ru_stime - ru0.ru_stime) + (sf["cpu_s"] or 0.0)
     decide_steps = sum(h.cfg.agents * t.calls.get("decide", 0) for (h, _), t in zip(hosts, all_timers))
 
     def parts_of(t: Timers, r) -> dict:
@@ -477,13 +475,12 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
     host_boxes: dict = {}
     for i, (h, _) in enumerate(hosts):
         host_boxes.update(boxes("host" if i == 0 else f"host{i}", h))
-    inboxes = {name: {"received": box.received, "dropped": box.dropped, "high_water": box.high_water,
-                      "high_water_mb": round(box.high_water_bytes / 2**20, 2), "max_messages": box.max_messages}
-               for name, box in (("station/reports", station.reports_in), ("station/report_batches", station.report_batches_in),
-                                 ("station/trajectories", station.traj_in), ("station/statuses", station.status_in),
-                                 ("station/status_batches", station.status_batches_in), *host_boxes.items())}
+    inboxes = {**sf["inboxes"], **{name: {"received": box.received, "dropped": box.dropped, "high_water": box.high_water,
+                                          "high_water_mb": round(box.high_water_bytes / 2**20, 2),
+                                          "max_messages": box.max_messages}
+                                   for name, box in host_boxes.items()}}
     samples = sampler.samples
-    hp = (sum(t.counters.puts for _, t in hosts) - c0[2], sum(t.counters.received for _, t in hosts) - c0[3])
+    hp = (sum(t.counters.puts for _, t in hosts) - c0[0], sum(t.counters.received for _, t in hosts) - c0[1])
     out = {
         "agents": spec.agents, "hosts": spec.hosts, "agents_per_host": [h.cfg.agents for h, _ in hosts],
         "distributor": scfg.distributor, "training": spec.training, "assignments": spec.assignments, "iterations": spec.iterations, "episode_s": spec.episode_s,
@@ -497,30 +494,31 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
         "decision_steps_per_s": round(decide_steps / wall),
         "policy_decisions_per_s": round(acting["n"] / wall),
         "agent_steps_per_s": round(spec.agents * res.sim_seconds / wall),
-        "station_msgs_per_s": {"put": round((st_t.counters.puts - c0[0]) / wall), "received": round((st_t.counters.received - c0[1]) / wall)},
+        "station": station.where,
+        "station_msgs_per_s": {"put": round(sf["puts"] / wall), "received": round(sf["received"] / wall)},
         "host_msgs_per_s": {"put": round(hp[0] / wall), "received": round(hp[1] / wall)},
         "reports_per_s": round(spec.agents * rounds["sent"] / wall),
-        "assignments_per_s": round(station.stats.assignments_sent / wall),
-        "report_rounds": rounds["sent"], "planning_passes": station.planner.counters.planning_passes,
-        "rounds_planned": station.planner.counters.rounds_planned, "late_reports": station.planner.counters.late_reports,
-        "passes_per_round": round(station.planner.counters.planning_passes / rounds["sent"], 3) if rounds["sent"] else None,
-        "passes_per_host_round": (round(station.planner.counters.planning_passes / (rounds["sent"] * spec.hosts), 3)
+        "assignments_per_s": round(sf["assignments_sent"] / wall),
+        "report_rounds": rounds["sent"], "planning_passes": sf["planning_passes"],
+        "rounds_planned": sf["rounds_planned"], "late_reports": sf["late_reports"],
+        "passes_per_round": round(sf["planning_passes"] / rounds["sent"], 3) if rounds["sent"] else None,
+        "passes_per_host_round": (round(sf["planning_passes"] / (rounds["sent"] * spec.hosts), 3)
                                   if rounds["sent"] else None),
         "swarm_late_rounds": sum(r.late_rounds for r in results), "swarm_late_trainings": sum(r.late_trainings for r in results),
         "swarm_late_policies": sum(r.late_policies for r in results),
         "assignments_received_per_host": [r.assignments_received for r in results],
-        "episodes_trained": len(station.stats.episodes_trained), "updates": len(station.stats.updates),
-        "cycle_ms": {k: {m: round(v, 2) if isinstance(v, float) else v for m, v in d.items()}
-                     for k, d in station.cycles.summary().items()},
-        "status_cycle_max_ms": round(cycle_max_ms["v"], 1),
+        "episodes_trained": sf["episodes_trained"], "updates": sf["updates"],
+        "cycle_ms": sf["cycle_ms"], "status_cycle_max_ms": sf["status_cycle_max_ms"],
         "on_latest_after_training": latest_share,
         "host_wall_s": parts_of(all_timers[0], res), "host_calls": dict(all_timers[0].calls), "per_iteration": per_iteration,
         "peak_rss_mb": round(peak_rss_mb(), 1), "peak_rss_of": "the whole child process" + (
-            " (station, router, world and every host)" if spec.hosts > 1 else " (station and host)"),
+            (" (router, world and every host)" if spec.hosts > 1 else " (the host)") if sf["peak_rss_mb"] is not None else
+            (" (station, router, world and every host)" if spec.hosts > 1 else " (station and host)")),
+        "station_peak_rss_mb": None if sf["peak_rss_mb"] is None else round(sf["peak_rss_mb"], 1),
         "rss_mb_start": samples[0]["rss_mb"] if samples else None, "rss_mb_end": samples[-1]["rss_mb"] if samples else None,
-        "drops": {"station": station.drops.snapshot(), "host_link": sum(h.link.drops.total for h, _ in hosts),
+        "drops": {"station": sf["drops"], "host_link": sum(h.link.drops.total for h, _ in hosts),
                   "swarm_messages_dropped": sum(r.messages_dropped for r in results)},
-        "inboxes": inboxes, "train_queue_max": sampler.train_queue_max, "train_queue_cap": station.cfg.train_queue_max,
+        "inboxes": inboxes, "train_queue_max": sampler.train_queue_max, "train_queue_cap": scfg.train_queue_max,
     }
     if spec.hosts > 1:
         out["host_wall_s_per_host"] = [parts_of(t, r) for t, r in zip(all_timers, results)]
@@ -540,7 +538,8 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
         t.close()
     if world is not None:
         world[1].close()
-    st_t.close()
+    station.close()
+    shutil.rmtree(key_dir, ignore_errors=True)
     if router is not None:
         router.close()
     return out
@@ -559,12 +558,14 @@ def child(spec: RunSpec, soak: bool, timeout_s: float) -> dict:
 
 def summary_line(r: dict) -> str:
     share = [s["share"] for s in r["on_latest_after_training"]]
-    return (f"{r['agents']:5d} agents x{r['hosts']} host, {r['distributor']}, training {r.get('training', 'wait')}, assignments {r.get('assignments', 'at_report')}: {r['sim_s']:.0f} sim s in {r['wall_s']:.1f} s = "
+    return (f"{r['agents']:5d} agents x{r['hosts']} host, {r['distributor']}, training {r.get('training', 'wait')}, assignments {r.get('assignments', 'at_report')}, station in a {r.get('station', 'thread')}: {r['sim_s']:.0f} sim s in {r['wall_s']:.1f} s = "
             f"{r['sim_s_per_wall_s']:.1f}x real time (CPU {r['cpu_ms_per_sim_s']:.0f} ms per sim s); {r['decision_steps_per_s']} decision steps/s, "
             f"{r['agent_steps_per_s']} agent-s/s; station msgs/s put {r['station_msgs_per_s']['put']} "
             f"recv {r['station_msgs_per_s']['received']}; passes/round {r['passes_per_round']}; "
             f"cycle p50 {r['cycle_ms']['idle'].get('p50_ms')} ms max {r['status_cycle_max_ms']} ms; "
-            f"on latest after training {share}; peak RSS {r['peak_rss_mb']:.0f} MiB; host wall {r['host_wall_s']}")
+            f"on latest after training {share}; peak RSS {r['peak_rss_mb']:.0f} MiB"
+            + (f" (station process {r['station_peak_rss_mb']:.0f} MiB)" if r.get("station_peak_rss_mb") else "")
+            + f"; host wall {r['host_wall_s']}")
 
 
 def main() -> None:
@@ -584,6 +585,9 @@ def main() -> None:
     p.add_argument("--assignments", choices=ASSIGNMENT_MODES, default="at_report",
                    help="the hosts' SwarmConfig.assignments: at_report (a round's plan flown from the report instant) or "
                         "next_decision (from the decision after it, as the edge agent flies it) (default at_report)")
+    p.add_argument("--station", choices=("thread", "process"), default="thread",
+                   help="where the station runs: a thread of the run's process (one interpreter, one GIL for station, "
+                        "trainer and hosts) or a process of its own, as `firefleet ground` is deployed (default thread)")
     p.add_argument("--iterations", type=int, default=2)
     p.add_argument("--episode-s", type=float, default=150.0)
     p.add_argument("--grid-cells", type=int, default=1024, help="fire grid side in 30 m cells (default 1024)")
@@ -629,7 +633,7 @@ def main() -> None:
             bank = str(a.bank) if a.bank else str(Path(tmp) / f"bank{n}")
             r = child(RunSpec(n, a.iterations, a.episode_s, a.grid_cells, a.fire_units, a.hotspots, a.seed, a.hosts, bank,
                               a.update_max_transitions, a.update_max_seconds, a.distributor, a.training,
-                              a.assignments), a.soak, a.timeout_s)
+                              a.assignments, a.station), a.soak, a.timeout_s)
             print(summary_line(r), flush=True)
             runs.append(r)
     scaling = None

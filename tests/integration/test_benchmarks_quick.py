@@ -84,15 +84,19 @@ def test_assign_benchmark_quick_mode(tmp_path: Path) -> None:
 
 
 @pytest.mark.timeout(300)
-def test_swarm_benchmark_quick_mode(tmp_path: Path) -> None:
+@pytest.mark.parametrize("station", ["thread", "process"])
+def test_swarm_benchmark_quick_mode(tmp_path: Path, station: str) -> None:
     """A 60-agent swarm host against a live station over loopback Zenoh, 2 episodes: every
-    report round planned once, both episodes trained, every figure written."""
+    report round planned once, both episodes trained, every figure written -- with the station
+    on a thread of the run's process or in its own (`--station process`, the station's figures
+    sent back from there)."""
     out = tmp_path / "swarm.json"
-    subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_swarm.py"), "--quick", "--out", str(out)],
-                   check=True, cwd=ROOT, timeout=280, capture_output=True)
+    subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_swarm.py"), "--quick", "--station", station,
+                    "--out", str(out)], check=True, cwd=ROOT, timeout=280, capture_output=True)
     res = json.loads(out.read_text())
     (r,) = res["runs"]
-    assert r["agents"] == 60 and r["hosts"] == 1 and r["sim_s"] == 120.0
+    assert r["agents"] == 60 and r["hosts"] == 1 and r["sim_s"] == 120.0 and r["station"] == station
+    assert (r["station_peak_rss_mb"] is None) == (station == "thread") and r["cpu_s"] > 0
     assert r["report_rounds"] == 9 and r["planning_passes"] == r["report_rounds"] and r["passes_per_round"] == 1.0
     assert r["episodes_trained"] == 2 and len(r["per_iteration"]) == 2 and r["swarm_late_rounds"] == 0
     assert r["sim_s_per_wall_s"] > 0 and r["decision_steps_per_s"] > 0 and r["station_msgs_per_s"]["received"] > 0
