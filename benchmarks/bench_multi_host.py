@@ -18,7 +18,7 @@ for the plans and for training included); `host_run_wall_s` is each host's own `
 per wall s (agents × simulated s / 5 s decision period / wall), late rounds, assignments received,
 the station's planning passes and host rounds planned, and for the world its digest rounds and
 divergences; sampled beside the run every 0.5 s (`_Watch`): each process's peak RSS (Linux
-`VmHWM`), the station's largest loop step (`cycle_max_ms` of its statuses) and, after each
+`VmHWM`; `NAME/children`: the sum of its children's, e.g. the station's training process), the station's largest loop step (`cycle_max_ms` of its statuses) and, after each
 training, the share of the fleet that flies the latest versions two plans later (the station's
 `agents_on_latest_policy` over its `known_agents`). Prints and writes JSON.
 """
@@ -107,6 +107,17 @@ def _peak_rss_mb(pid: int) -> float | None:
     return None
 
 
+def _children_peak_rss_mb(pid: int) -> float | None:
+    """The sum of the process's children's peaks (the station's training process with
+    `train_process = true`): an upper bound of their joint peak; None without children."""
+    try:
+        kids = [int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+    except OSError:
+        return None
+    peaks = [mb for mb in (_peak_rss_mb(k) for k in kids) if mb is not None]
+    return sum(peaks) if peaks else None
+
+
 class _Watch(threading.Thread):
     """Beside a run, every `period_s`: each process's peak RSS, and the station's status (queried
     through the router): its largest loop step (`cycle_max_ms`) and, after each training, the share
@@ -127,9 +138,9 @@ class _Watch(threading.Thread):
 
     def _rss(self) -> None:
         for name, pid in list(self.pids.items()):
-            mb = _peak_rss_mb(pid)
-            if mb is not None:
-                self.peak_rss_mb[name] = round(max(mb, self.peak_rss_mb.get(name, 0.0)), 1)
+            for key, mb in ((name, _peak_rss_mb(pid)), (f"{name}/children", _children_peak_rss_mb(pid))):
+                if mb is not None:
+                    self.peak_rss_mb[key] = round(max(mb, self.peak_rss_mb.get(key, 0.0)), 1)
 
     def run(self) -> None:
         from shared import codec, keys

@@ -160,6 +160,8 @@ class RunSpec:
     """The hosts' `SwarmConfig.assignments`: "at_report" or "next_decision"."""
     station: str = "thread"
     """Where the station runs: "thread" (of the run's process) or "process" (its own; swarm_station)."""
+    train_process: bool = False
+    """The station's `train_process`: its training worker in a process of its own."""
 
 
 def host_shares(agents: int, hosts: int) -> list[int]:
@@ -264,7 +266,7 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
     from firefleet.router import router_config
     from ground_station.config import StationConfig
     from shared.signing import StationSigner
-    from swarm_station import LocalStation, StationProcess
+    from swarm_station import LocalStation, StationProcess, cpu_mark, cpu_s_since
     from shared.transport import TransportConfig, ZenohTransport, free_tcp_port, loopback_pair_configs
     from sim.cli import scenario_from_args
 
@@ -278,7 +280,8 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
     budget = {k: v for k, v in (("update_max_transitions", spec.update_max_transitions),
                                 ("update_max_seconds", spec.update_max_seconds)) if v is not None}
     scfg = StationConfig(bank_dir=spec.bank_dir, map_size_m=scenario.extent_m, map_cell_m=scenario.config.cell_m,
-                         seed=spec.seed, plan_period_s=DEMO_PLAN_PERIOD_S, distributor=spec.distributor, **budget)
+                         seed=spec.seed, plan_period_s=DEMO_PLAN_PERIOD_S, distributor=spec.distributor,
+                         train_process=spec.train_process, **budget)
     signer = StationSigner.generate()
     router = None
     if spec.hosts == 1:
@@ -418,7 +421,7 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
     sampler.start()
     for mark in marks:
         mark["wall"] = time.monotonic()
-    ru0 = resource.getrusage(resource.RUSAGE_SELF)
+    ru0 = cpu_mark()
     results: list = [None] * len(hosts)
     errors: list = []
 
@@ -458,8 +461,7 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
                                             "wall_s": round(w.wall_seconds, 2)}
     res = results[0]
     wall = max(r.wall_seconds for r in results)
-    ru1 = resource.getrusage(resource.RUSAGE_SELF)
-    cpu_s = (ru1.ru_utime - ru0.ru_utime) + (ru1.ru_stime - ru0.ru_stime) + (sf["cpu_s"] or 0.0)
+    cpu_s = cpu_s_since(ru0) + (sf["cpu_s"] or 0.0)  # with a training process: its CPU too, once joined
     decide_steps = sum(h.cfg.agents * t.calls.get("decide", 0) for (h, _), t in zip(hosts, all_timers))
 
     def parts_of(t: Timers, r) -> dict:
@@ -483,7 +485,7 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
     hp = (sum(t.counters.puts for _, t in hosts) - c0[0], sum(t.counters.received for _, t in hosts) - c0[1])
     out = {
         "agents": spec.agents, "hosts": spec.hosts, "agents_per_host": [h.cfg.agents for h, _ in hosts],
-        "distributor": scfg.distributor, "training": spec.training, "assignments": spec.assignments, "iterations": spec.iterations, "episode_s": spec.episode_s,
+        "distributor": scfg.distributor, "training": spec.training, "assignments": spec.assignments, "train_process": spec.train_process, "iterations": spec.iterations, "episode_s": spec.episode_s,
         "update_max_transitions": scfg.update_max_transitions, "update_max_seconds": scfg.update_max_seconds,
         "grid_cells": spec.grid_cells, "fire_units": spec.fire_units, "hotspots": spec.hotspots, "cell_m": scenario.config.cell_m, "decision_period_s": host0.cfg.decision_period_s,
         "setup_s": round(setup_s, 1), "wall_s": round(wall, 2), "sim_s": res.sim_seconds,
@@ -515,6 +517,8 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
             (" (router, world and every host)" if spec.hosts > 1 else " (the host)") if sf["peak_rss_mb"] is not None else
             (" (station, router, world and every host)" if spec.hosts > 1 else " (station and host)")),
         "station_peak_rss_mb": None if sf["peak_rss_mb"] is None else round(sf["peak_rss_mb"], 1),
+        "training_process_peak_rss_mb": (round(sf["children_peak_rss_mb"] or resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0, 1)
+                                         if spec.train_process else None),
         "rss_mb_start": samples[0]["rss_mb"] if samples else None, "rss_mb_end": samples[-1]["rss_mb"] if samples else None,
         "drops": {"station": sf["drops"], "host_link": sum(h.link.drops.total for h, _ in hosts),
                   "swarm_messages_dropped": sum(r.messages_dropped for r in results)},
@@ -558,7 +562,7 @@ def child(spec: RunSpec, soak: bool, timeout_s: float) -> dict:
 
 def summary_line(r: dict) -> str:
     share = [s["share"] for s in r["on_latest_after_training"]]
-    return (f"{r['agents']:5d} agents x{r['hosts']} host, {r['distributor']}, training {r.get('training', 'wait')}, assignments {r.get('assignments', 'at_report')}, station in a {r.get('station', 'thread')}: {r['sim_s']:.0f} sim s in {r['wall_s']:.1f} s = "
+    return (f"{r['agents']:5d} agents x{r['hosts']} host, {r['distributor']}, training {r.get('training', 'wait')}, assignments {r.get('assignments', 'at_report')}, station in a {r.get('station', 'thread')}{', training in a process' if r.get('train_process') else ''}: {r['sim_s']:.0f} sim s in {r['wall_s']:.1f} s = "
             f"{r['sim_s_per_wall_s']:.1f}x real time (CPU {r['cpu_ms_per_sim_s']:.0f} ms per sim s); {r['decision_steps_per_s']} decision steps/s, "
             f"{r['agent_steps_per_s']} agent-s/s; station msgs/s put {r['station_msgs_per_s']['put']} "
             f"recv {r['station_msgs_per_s']['received']}; passes/round {r['passes_per_round']}; "
@@ -588,6 +592,8 @@ def main() -> None:
     p.add_argument("--station", choices=("thread", "process"), default="thread",
                    help="where the station runs: a thread of the run's process (one interpreter, one GIL for station, "
                         "trainer and hosts) or a process of its own, as `firefleet ground` is deployed (default thread)")
+    p.add_argument("--train-process", action="store_true",
+                   help="the station's train_process: its training worker in a process of its own (phase2.worker_process)")
     p.add_argument("--iterations", type=int, default=2)
     p.add_argument("--episode-s", type=float, default=150.0)
     p.add_argument("--grid-cells", type=int, default=1024, help="fire grid side in 30 m cells (default 1024)")
@@ -633,7 +639,7 @@ def main() -> None:
             bank = str(a.bank) if a.bank else str(Path(tmp) / f"bank{n}")
             r = child(RunSpec(n, a.iterations, a.episode_s, a.grid_cells, a.fire_units, a.hotspots, a.seed, a.hosts, bank,
                               a.update_max_transitions, a.update_max_seconds, a.distributor, a.training,
-                              a.assignments, a.station), a.soak, a.timeout_s)
+                              a.assignments, a.station, a.train_process), a.soak, a.timeout_s)
             print(summary_line(r), flush=True)
             runs.append(r)
     scaling = None

@@ -22,8 +22,23 @@ LIVE_PERIOD_S = 0.01
 """How often the station process copies its live counters into shared memory."""
 
 
+def cpu_s_since(ru0: tuple) -> float:
+    """CPU seconds of this process and its ended children (a training process, once joined) since `ru0`."""
+    return sum(_cpu(who) for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)) - sum(ru0)
+
+
+def cpu_mark() -> tuple[float, float]:
+    return (_cpu(resource.RUSAGE_SELF), _cpu(resource.RUSAGE_CHILDREN))
+
+
+def _cpu(who) -> float:
+    ru = resource.getrusage(who)
+    return ru.ru_utime + ru.ru_stime
+
+
 def station_figures(station, transport, c0: tuple[int, int], ru0, cycle_max_ms: float) -> dict[str, Any]:
-    """What a run's summary needs from the station, counted from the run's start (`c0`, `ru0`)."""
+    """What a run's summary needs from the station, counted from the run's start (`c0`, `ru0`:
+    `cpu_mark()`); call it after the station stopped (its training process then counts)."""
     ru1 = resource.getrusage(resource.RUSAGE_SELF)
     boxes = (("station/reports", station.reports_in), ("station/report_batches", station.report_batches_in),
              ("station/trajectories", station.traj_in), ("station/statuses", station.status_in),
@@ -42,8 +57,9 @@ def station_figures(station, transport, c0: tuple[int, int], ru0, cycle_max_ms: 
         "inboxes": {name: {"received": box.received, "dropped": box.dropped, "high_water": box.high_water,
                            "high_water_mb": round(box.high_water_bytes / 2**20, 2), "max_messages": box.max_messages}
                     for name, box in boxes},
-        "cpu_s": (ru1.ru_utime - ru0.ru_utime) + (ru1.ru_stime - ru0.ru_stime),
+        "cpu_s": cpu_s_since(ru0),
         "peak_rss_mb": ru1.ru_maxrss / 1024.0,
+        "children_peak_rss_mb": (resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0) or None,
     }
 
 
@@ -82,7 +98,7 @@ class LocalStation:
         """The measured run starts now."""
         self.station.cycles.reset()
         self._c0 = (self.t.counters.puts, self.t.counters.received)
-        self._ru0 = resource.getrusage(resource.RUSAGE_SELF)
+        self._ru0 = cpu_mark()
 
     def rounds_planned(self) -> int:
         return self.station.planner.counters.rounds_planned
@@ -101,6 +117,7 @@ class LocalStation:
         out = station_figures(self.station, self.t, self._c0, self._ru0, self._cycle_max["v"])
         out["cpu_s"] = None  # counted once, by the caller, for the shared process
         out["peak_rss_mb"] = None
+        out["children_peak_rss_mb"] = None
         return out
 
     def close(self) -> None:
@@ -133,7 +150,7 @@ def _station_main(conn, scfg, transport_cfg, key_path: str, live) -> None:
         assert conn.recv() == "begin"
         station.cycles.reset()
         c0 = (t.counters.puts, t.counters.received)
-        ru0 = resource.getrusage(resource.RUSAGE_SELF)
+        ru0 = cpu_mark()
         assert conn.recv() == "finish"
         stop.set()
         loop.join(30)
@@ -157,7 +174,7 @@ class StationProcess:
         self._live = ctx.Array("q", 2, lock=False)  # rounds planned, episodes queued for training
         self._conn, child = ctx.Pipe()
         self._proc = ctx.Process(target=_station_main, args=(child, scfg, transport_cfg, str(priv), self._live),
-                                 name="bench-station", daemon=True)
+                                 name="bench-station")  # not daemonic: it may start a training process
         self._proc.start()
         if not self._conn.poll(start_timeout_s):
             raise RuntimeError(f"the station process did not start within {start_timeout_s:.0f} s")

@@ -215,6 +215,11 @@ class StationConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     train_threads: int = 1
     """torch intra-op threads of the training worker. 1 leaves the other core of a 2-core
     station to the loop that ingests reports and plans rounds."""
+    train_process: bool = False
+    """Run the training worker in a process of its own (`phase2.worker_process`) instead of a
+    thread: the loop then never waits for the GIL behind gradient steps (a 3000-drone fleet
+    keeps the trainer busy most of the time), for ~3 s of start-up and each episode pickled
+    across. Off: the thread (phase2.worker)."""
     seed_steps: int = 1500
     """Gradient steps of behaviour cloning for a fresh bank's seed policies
     (`phase2.seed.SeedConfig.steps`)."""

@@ -82,10 +82,7 @@ from ground_station.phase1.fusion import FireMap
 from ground_station.phase1.periodic import PeriodicConfig, PeriodicPlanner, PlanInput
 from ground_station.phase1.planner import plan_round
 from ground_station.phase2.bank import PolicyBank, bank_key
-from ground_station.phase2.budget import UpdateBudget
 from ground_station.phase2.learner import SharedLearner
-from ground_station.phase2.merge import MergeStrategy
-from ground_station.phase2.ppo import PPOConfig
 from ground_station.phase2.export import VerifiedExport
 from ground_station.phase2.nets import Actor
 from ground_station.phase2.seed import seed_actor
@@ -94,6 +91,7 @@ from ground_station.phase2.seeder import BankSeeder, SeedingResult
 from ground_station.phase2.rollout import PROMOTE, REJECT, StagedCandidate, cohort, judge
 from ground_station.phase2.similarity import PolicyMatcher
 from ground_station.phase2.worker import EpisodeOutcome, TrainingJob, TrainingWorker
+from ground_station.phase2.worker_process import ProcessTrainingWorker, station_learner
 from ground_station.loop_stats import CycleStats
 from shared import batch, codec, keys, limits
 from shared.activities import ActivityType
@@ -207,12 +205,15 @@ class Station:
         self._staged: dict[tuple[Group, ActivityType], StagedCandidate] = {}
         """Lines with a candidate on a share of their agents (promotion = "staged"); not kept
         across a restart: the candidate stays stored, unserved, and the next update stages anew."""
-        self.learner = SharedLearner(self.bank, PPOConfig(seed=cfg.seed, max_minibatches=cfg.update_max_minibatches), MergeStrategy.parse(cfg.merge), cfg.merge_n,
-                                     budget=UpdateBudget(cfg.update_max_transitions, cfg.update_max_seconds),
-                                     once_per_episode=True)
-        # The worker's thread owns the learner from its first episode on; started at once so that
-        # it pre-imports what the first update needs; see phase2.worker for who owns what.
-        self.trainer = TrainingWorker(self.learner, self.bank, cfg.promotion, cfg.train_queue_max, cfg.train_threads)
+        # The worker owns the learner from its first episode on; started at once so that it
+        # pre-imports what the first update needs; see phase2.worker for who owns what. With
+        # train_process the learner lives in the worker's process (phase2.worker_process).
+        self.learner: SharedLearner | None = None
+        if cfg.train_process:
+            self.trainer: TrainingWorker | ProcessTrainingWorker = ProcessTrainingWorker(cfg)
+        else:
+            self.learner = station_learner(cfg, self.bank)
+            self.trainer = TrainingWorker(self.learner, self.bank, cfg.promotion, cfg.train_queue_max, cfg.train_threads)
         self.trainer.start()  # now, not at the first episode: its thread pre-imports what updates need (warm_imports)
         self.ledger = EpisodeLedger.load(Path(cfg.bank_dir), floor=self.bank.highest_trained_episode() + 1)
         self.stats.episodes_trained = list(self.ledger.trained)

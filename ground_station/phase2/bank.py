@@ -13,12 +13,18 @@ manifest does. A crash mid-write leaves a directory without a manifest, which lo
 skips. A version whose ONNX bytes no longer hash to its manifest is skipped too. Skipped
 versions are logged once and left on disk for inspection (never deleted), and the
 previous good version is served instead; their numbers are never reused.
+
+Several processes may open one bank (the station, its training process with
+`train_process = true`, `firefleet ground bank`): every read and write holds `_BankLock`, a
+thread lock plus an exclusive `flock` on `root/.bank.lock`, so a version number is taken and a
+served pointer moved by one writer at a time.
 """
 
 from __future__ import annotations
 
 import copy
 import errno
+import fcntl
 import io
 import json
 import logging
@@ -169,13 +175,49 @@ def _os_cause(e: OSError) -> str:
     return (e.strerror or str(e)).lower()
 
 
+class _BankLock:
+    """Re-entrant within a process (a thread lock), exclusive between processes (`flock` on a
+    file in the bank, taken at the outermost entry, released at the last exit). Where the file
+    cannot be opened (a read-only bank) the thread lock alone is held."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self._thread = threading.RLock()
+        self._depth = 0
+        self._fd: int | None = None
+
+    def __enter__(self) -> "_BankLock":
+        self._thread.acquire()
+        if self._depth == 0:
+            try:
+                self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+                fcntl.flock(self._fd, fcntl.LOCK_EX)
+            except OSError as e:
+                if self._fd is not None:
+                    os.close(self._fd)
+                self._fd = None
+                log.debug("bank lock %s not held (%s): this process's threads only", self.path, _os_cause(e))
+        self._depth += 1
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._depth -= 1
+        if self._depth == 0 and self._fd is not None:
+            fd, self._fd = self._fd, None
+            fcntl.flock(fd, fcntl.LOCK_UN)
+            os.close(fd)
+        self._thread.release()
+
+
 class PolicyBank:
-    """Versions per (group, activity) under `root`; safe to share between threads."""
+    """Versions per (group, activity) under `root`; safe to share between threads and processes."""
+
+    LOCK_FILE = ".bank.lock"
 
     def __init__(self, root: Path) -> None:
         self.root = Path(root)
         self.root.mkdir(parents=True, exist_ok=True)
-        self._lock = threading.RLock()
+        self._lock = _BankLock(self.root / self.LOCK_FILE)
         self._warned: set[Path] = set()
 
     # -- reading -----------------------------------------------------------------------

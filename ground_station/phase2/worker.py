@@ -33,7 +33,10 @@ Zenoh session's Rust threads do not survive a fork), the episodes pickled across
 bank's in-process lock would have to become a file lock (promotion on one side, new
 versions on the other, `firefleet ground bank` as a third writer). The seam is
 `TrainingWorker`: a process behind the same submit/collect/stop changes nothing in the
-station, should a heavier learner ever need it.
+station. At 300 agents the thread is the better trade; at 3000 the trainer is busy ~90 % of
+the time and the loop's plans wait behind it, so `train_process = true` runs this same worker
+inside a spawned process (`phase2.worker_process.ProcessTrainingWorker`; the bank's lock is now
+also a file lock, phase2.bank).
 
 torch's intra-op thread count is process-wide: `train_threads` sets it when the worker
 starts (1 leaves the second core to the loop, which plans with numpy/scipy).

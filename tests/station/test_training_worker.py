@@ -154,12 +154,21 @@ def _send_episode(ag_t: ZenohTransport, episode: int, steps: int = 4000, parts: 
 
 
 @pytest.mark.timeout(180)
-def test_rounds_are_planned_while_an_episode_trains_and_the_version_is_announced_after(zenoh_pair, seeded_bank: Path) -> None:
+@pytest.mark.parametrize("train_process", [False, True], ids=["thread", "process"])
+def test_rounds_are_planned_while_an_episode_trains_and_the_version_is_announced_after(zenoh_pair, seeded_bank: Path,
+                                                                                       train_process: bool) -> None:
+    """With the worker on a thread or in its own process (`train_process`, phase2.worker_process:
+    the version is written by the other process's bank and read back by the station's)."""
     st_t, ag_t = zenoh_pair
-    # No transition or step cap: 8 agents x 4 parts x 4000 = 128 000 transitions in 500 steps per
-    # epoch, so the update always outlasts TRAIN_S (the default 50 000 cap finished inside 3 s on an
-    # idle machine once the worker stopped paying its torch imports in the first update).
-    st = _station(seeded_bank, st_t, update_max_transitions=1_000_000, update_max_minibatches=1_000_000)
+    # No transition or step cap: 8 agents x 4 parts x 2000 = 64 000 transitions (each agent under
+    # limits.MAX_TRANSITIONS_PER_AGENT_EPISODE, so the final parts arrive and the episode is due at
+    # once) in 250 steps per epoch, so the update always outlasts TRAIN_S (the default 50 000 cap
+    # finished inside 3 s on an idle machine once the worker stopped paying its torch imports in the
+    # first update). 4 x 4000 was sent before: the cap dropped each agent's last two parts, and the
+    # episode was only handed over at episode_timeout_s, 30 s, as long as the wait below.
+    st = _station(seeded_bank, st_t, update_max_transitions=1_000_000, update_max_minibatches=1_000_000,
+                  train_process=train_process)
+    assert (st.learner is None) == train_process
     announcements = ag_t.inbox(keys.policy_latest(G, A))
     stop = threading.Event()
     loop = threading.Thread(target=st.run, args=(stop,), name="station-under-test", daemon=True)
@@ -167,7 +176,7 @@ def test_rounds_are_planned_while_an_episode_trains_and_the_version_is_announced
     try:
         _send_round(ag_t, 15.0)
         assert wait_until(lambda: st.stats.planning_passes >= 1 and set(st.fleet) == set(AGENTS), 15.0)
-        _send_episode(ag_t, 0, parts=4)
+        _send_episode(ag_t, 0, steps=2000, parts=4)
         assert wait_until(lambda: st.trainer.busy_since is not None, 30.0), "the episode never started training"
         planned_at_start = st.stats.planning_passes
         sent_s, planned_while_training = 30.0, []
