@@ -18,7 +18,9 @@ for the plans and for training included); `host_run_wall_s` is each host's own `
 per wall s (agents × simulated s / 5 s decision period / wall), late rounds, assignments received,
 the station's planning passes and host rounds planned, and for the world its digest rounds and
 divergences; sampled beside the run every 0.5 s (`_Watch`): each process's peak RSS (Linux
-`VmHWM`; `NAME/children`: the sum of its children's, e.g. the station's training process), the station's largest loop step (`cycle_max_ms` of its statuses) and, after each
+`VmHWM`; `NAME/children`: the sum of its children's, e.g. the station's training process) and its
+RSS growth from the first training's end to its last sample (`rss_growth`: the soak's figure with
+`--iterations 12 --episode-s 300`), the station's largest loop step (`cycle_max_ms` of its statuses) and, after each
 training, the share of the fleet that flies the latest versions two plans later (the station's
 `agents_on_latest_policy` over its `known_agents`). Prints and writes JSON.
 """
@@ -96,26 +98,34 @@ def _station(tmp: Path, name: str, bank: Path, ep: str, grid_cells: int, extra: 
                    "--log-level", "INFO"], tmp / f"{name}.log")
 
 
-def _peak_rss_mb(pid: int) -> float | None:
-    """The process's peak resident set so far (Linux `VmHWM`), MiB; None once it is gone."""
+def _status_mb(pid: int, field: str) -> float | None:
+    """A size from /proc/PID/status (`VmHWM`: the peak resident set so far, `VmRSS`: now), MiB;
+    None once the process is gone."""
     try:
         for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmHWM:"):
+            if line.startswith(field + ":"):
                 return int(line.split()[1]) / 1024.0
     except OSError:
         return None
     return None
 
 
-def _children_peak_rss_mb(pid: int) -> float | None:
-    """The sum of the process's children's peaks (the station's training process with
-    `train_process = true`): an upper bound of their joint peak; None without children."""
+def _peak_rss_mb(pid: int) -> float | None:
+    return _status_mb(pid, "VmHWM")
+
+
+def _children(pid: int) -> list[int]:
     try:
-        kids = [int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+        return [int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
     except OSError:
-        return None
-    peaks = [mb for mb in (_peak_rss_mb(k) for k in kids) if mb is not None]
-    return sum(peaks) if peaks else None
+        return []
+
+
+def _children_mb(pid: int, field: str) -> float | None:
+    """The sum over the process's children (the station's training process with
+    `train_process = true`; for peaks an upper bound of their joint peak); None without children."""
+    sizes = [mb for mb in (_status_mb(k, field) for k in _children(pid)) if mb is not None]
+    return sum(sizes) if sizes else None
 
 
 class _Watch(threading.Thread):
@@ -129,6 +139,11 @@ class _Watch(threading.Thread):
         super().__init__(daemon=True)
         self.ep, self.pids, self.period_s = ep, dict(pids), period_s
         self.peak_rss_mb: dict[str, float] = {}
+        self.rss_mb: dict[str, list[tuple[float, float]]] = {}
+        """Per process (and NAME/children): (seconds since the watch began, resident MiB) samples."""
+        self.first_trained_s: float | None = None
+        """When a status first listed a trained episode: RSS growth is counted from there."""
+        self.t0 = time.monotonic()
         self.cycle_max_ms = 0.0
         self.on_latest: list[dict] = []
         self._stop_ev = threading.Event()
@@ -137,10 +152,24 @@ class _Watch(threading.Thread):
         self.pids[name] = pid
 
     def _rss(self) -> None:
+        now = round(time.monotonic() - self.t0, 2)
         for name, pid in list(self.pids.items()):
-            for key, mb in ((name, _peak_rss_mb(pid)), (f"{name}/children", _children_peak_rss_mb(pid))):
-                if mb is not None:
-                    self.peak_rss_mb[key] = round(max(mb, self.peak_rss_mb.get(key, 0.0)), 1)
+            for key, peak, cur in ((name, _peak_rss_mb(pid), _status_mb(pid, "VmRSS")),
+                                   (f"{name}/children", _children_mb(pid, "VmHWM"), _children_mb(pid, "VmRSS"))):
+                if peak is not None:
+                    self.peak_rss_mb[key] = round(max(peak, self.peak_rss_mb.get(key, 0.0)), 1)
+                if cur is not None:
+                    self.rss_mb.setdefault(key, []).append((now, round(cur, 1)))
+
+    def growth(self) -> dict[str, dict]:
+        """Per process: resident MiB at the first training's end and at its last sample, and the
+        growth between them in % (the soak's figure, issue 10 item 7)."""
+        out = {}
+        for key, samples in self.rss_mb.items():
+            after = [mb for t, mb in samples if self.first_trained_s is not None and t >= self.first_trained_s]
+            if len(after) >= 2:
+                out[key] = {"from_mb": after[0], "to_mb": after[-1], "growth_pct": round(100 * (after[-1] - after[0]) / after[0], 2)}
+        return out
 
     def run(self) -> None:
         from shared import codec, keys
@@ -163,6 +192,8 @@ class _Watch(threading.Thread):
                     st = last = codec.decode_ingress(payload, StationStatus)
                     self.cycle_max_ms = max(self.cycle_max_ms, st.cycle_max_ms)
                     now = set(st.episodes_trained)
+                    if now and self.first_trained_s is None:
+                        self.first_trained_s = time.monotonic() - self.t0
                     if trained is not None:
                         waiting += [(e, st.rounds_planned) for e in sorted(now - trained)]
                     trained = now
@@ -176,8 +207,8 @@ class _Watch(threading.Thread):
         self._stop_ev.set()
         self.join(10)
         self._rss()
-        return {"peak_rss_mb": self.peak_rss_mb, "station_cycle_max_ms": round(self.cycle_max_ms, 1),
-                "on_latest_after_training": self.on_latest}
+        return {"peak_rss_mb": self.peak_rss_mb, "rss_growth": self.growth(),
+                "station_cycle_max_ms": round(self.cycle_max_ms, 1), "on_latest_after_training": self.on_latest}
 
 
 def _stop(*procs: subprocess.Popen) -> None:
