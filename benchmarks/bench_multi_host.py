@@ -208,6 +208,8 @@ class _Watch(threading.Thread):
         self.join(10)
         self._rss()
         return {"peak_rss_mb": self.peak_rss_mb, "rss_growth": self.growth(),
+                "first_trained_s": self.first_trained_s and round(self.first_trained_s, 2),
+                "rss_samples": {k: v[:: max(1, len(v) // 100)] for k, v in self.rss_mb.items()},
                 "station_cycle_max_ms": round(self.cycle_max_ms, 1), "on_latest_after_training": self.on_latest}
 
 
