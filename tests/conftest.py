@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import time
 from collections.abc import Callable, Iterator
 
@@ -135,3 +136,27 @@ def seeded_bank(_seeded_bank_template, tmp_path):
     dst = tmp_path / "bank"
     shutil.copytree(_seeded_bank_template, dst)
     return dst
+
+
+@contextlib.contextmanager
+def swarm_test_station(bank, signer, transport: ZenohTransport) -> Iterator:
+    """A real `Station` on its own thread, configured for the small swarm-host tests (a 64-cell
+    map of 30 m, short round and status periods, every transition trained); stopped and joined
+    on exit."""
+    import threading
+
+    from ground_station.config import StationConfig
+    from ground_station.station import Station
+    from shared.clock import WallClock
+
+    station = Station(StationConfig(bank_dir=str(bank), map_size_m=64 * 30.0, map_cell_m=30.0, round_timeout_s=2.0,
+                                    status_period_s=0.2, min_transitions=1, plan_period_s=0.1),
+                      transport, WallClock(), signer=signer)
+    stop = threading.Event()
+    loop = threading.Thread(target=station.run, args=(stop,), daemon=True)
+    loop.start()
+    try:
+        yield station
+    finally:
+        stop.set()
+        loop.join(timeout=20)

@@ -102,6 +102,19 @@ def warm_imports() -> None:
     import torch._dynamo  # noqa: F401
 
 
+def drain_outcomes(outcomes, in_flight: set[int]) -> list[EpisodeOutcome]:
+    """Every outcome queued now (a `queue` or `multiprocessing` queue), each episode taken out of
+    `in_flight`."""
+    out: list[EpisodeOutcome] = []
+    while True:
+        try:
+            o = outcomes.get_nowait()
+        except queue.Empty:
+            return out
+        in_flight.discard(o.episode)
+        out.append(o)
+
+
 class TrainingWorker:
     """Runs `SharedLearner.update` for queued episodes on its own thread."""
 
@@ -149,14 +162,7 @@ class TrainingWorker:
 
     def collect(self) -> list[EpisodeOutcome]:
         """The outcomes finished since the last call, in the order the episodes were submitted."""
-        out: list[EpisodeOutcome] = []
-        while True:
-            try:
-                o = self._outcomes.get_nowait()
-            except queue.Empty:
-                return out
-            self.in_flight.discard(o.episode)
-            out.append(o)
+        return drain_outcomes(self._outcomes, self.in_flight)
 
     def stop(self, timeout_s: float = 10.0) -> bool:
         """Stop taking episodes, end a running update at its next minibatch, join.

@@ -27,7 +27,7 @@ from ground_station.phase2.budget import UpdateBudget
 from ground_station.phase2.learner import SharedLearner
 from ground_station.phase2.merge import MergeStrategy
 from ground_station.phase2.ppo import PPOConfig
-from ground_station.phase2.worker import EpisodeOutcome, TrainingJob, TrainingWorker
+from ground_station.phase2.worker import EpisodeOutcome, TrainingJob, TrainingWorker, drain_outcomes
 
 log = logging.getLogger(__name__)
 
@@ -117,14 +117,7 @@ class ProcessTrainingWorker:
         return not self._stopped and len(self.in_flight) <= self.cfg.train_queue_max
 
     def collect(self) -> list[EpisodeOutcome]:
-        out: list[EpisodeOutcome] = []
-        while True:
-            try:
-                o = self._outcomes.get_nowait()
-            except queue.Empty:
-                return out
-            self.in_flight.discard(o.episode)
-            out.append(o)
+        return drain_outcomes(self._outcomes, self.in_flight)
 
     def stop(self, timeout_s: float = 10.0) -> bool:
         """Stop taking episodes; the process ends its running update at its next minibatch."""

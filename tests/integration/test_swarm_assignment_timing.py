@@ -9,17 +9,14 @@ which rounds its agents' assignments came from.
 
 from __future__ import annotations
 
-import threading
 
 import numpy as np
 import pytest
 
-from ground_station.config import StationConfig
-from ground_station.station import Station
-from shared.clock import WallClock
 from shared.transport import ZenohTransport, loopback_pair_configs
 from sim.scenario import ScenarioConfig, build_scenario
 from sim.swarm import SwarmConfig, SwarmHost
+from tests.conftest import swarm_test_station
 
 EPISODE_S = 60.0
 
@@ -27,31 +24,21 @@ EPISODE_S = 60.0
 def _decisions(mode: str, bank, signer) -> tuple[list[tuple[float, float, float]], object]:
     """(decision time, oldest and newest round any agent's assignment is from) per decision."""
     st_c, sw_c = loopback_pair_configs()
-    with ZenohTransport(st_c) as st_t, ZenohTransport(sw_c) as sw_t:
-        station = Station(StationConfig(bank_dir=str(bank), map_size_m=64 * 30.0, map_cell_m=30.0, round_timeout_s=2.0,
-                                        status_period_s=0.2, min_transitions=1, plan_period_s=0.1),
-                          st_t, WallClock(), signer=signer)
-        stop = threading.Event()
-        loop = threading.Thread(target=station.run, args=(stop,), daemon=True)
-        loop.start()
-        try:
-            sc = build_scenario(ScenarioConfig(seed=3, grid_cells=64, cell_m=30.0, fire_units=0.3, hotspots=3))
-            host = SwarmHost(sc, SwarmConfig(agents=12, iterations=1, episode_s=EPISODE_S, round_timeout_s=5.0,
-                                             training_timeout_s=60.0, station_timeout_s=30.0, seed=3,
-                                             assignments=mode, station_public_key=signer.public_hex), sw_t)
-            seen: list[tuple[float, float, float]] = []
-            decide = host.runtime.decide
+    with ZenohTransport(st_c) as st_t, ZenohTransport(sw_c) as sw_t, swarm_test_station(bank, signer, st_t):
+        sc = build_scenario(ScenarioConfig(seed=3, grid_cells=64, cell_m=30.0, fire_units=0.3, hotspots=3))
+        host = SwarmHost(sc, SwarmConfig(agents=12, iterations=1, episode_s=EPISODE_S, round_timeout_s=5.0,
+                                         training_timeout_s=60.0, station_timeout_s=30.0, seed=3,
+                                         assignments=mode, station_public_key=signer.public_hex), sw_t)
+        seen: list[tuple[float, float, float]] = []
+        decide = host.runtime.decide
 
-            def recorded(now_s):
-                rounds = host.runtime.last_round_s
-                seen.append((now_s, float(rounds.min()), float(rounds.max())))
-                return decide(now_s)
+        def recorded(now_s):
+            rounds = host.runtime.last_round_s
+            seen.append((now_s, float(rounds.min()), float(rounds.max())))
+            return decide(now_s)
 
-            host.runtime.decide = recorded  # type: ignore[method-assign]
-            result = host.run()
-        finally:
-            stop.set()
-            loop.join(timeout=20)
+        host.runtime.decide = recorded  # type: ignore[method-assign]
+        result = host.run()
     return seen, result
 
 

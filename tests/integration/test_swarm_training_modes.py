@@ -9,56 +9,43 @@ the episode, in "wait" it never can.
 
 from __future__ import annotations
 
-import threading
 import time
 from collections import defaultdict
 
 import numpy as np
 import pytest
 
-from ground_station.config import StationConfig
-from ground_station.station import Station
-from shared.clock import WallClock
 from shared.messages import TrajectoryBatch
 from shared.transport import ZenohTransport, loopback_pair_configs
 from sim.scenario import ScenarioConfig, build_scenario
 from sim.swarm import SwarmConfig, SwarmHost
+from tests.conftest import swarm_test_station
 
 ROUND_SLEEP_S = 0.4
 ITERATIONS = 3
 
 
-def _run(mode: str, bank, signer) -> tuple[SwarmHost, object, dict[int, list[TrajectoryBatch]], Station]:
+def _run(mode: str, bank, signer) -> tuple[SwarmHost, object, dict[int, list[TrajectoryBatch]], object]:
     st_c, sw_c = loopback_pair_configs()
-    with ZenohTransport(st_c) as st_t, ZenohTransport(sw_c) as sw_t:
-        station = Station(StationConfig(bank_dir=str(bank), map_size_m=64 * 30.0, map_cell_m=30.0, round_timeout_s=2.0,
-                                        status_period_s=0.2, min_transitions=1, plan_period_s=0.1),
-                          st_t, WallClock(), signer=signer)
-        stop = threading.Event()
-        loop = threading.Thread(target=station.run, args=(stop,), daemon=True)
-        loop.start()
-        try:
-            sc = build_scenario(ScenarioConfig(seed=3, grid_cells=64, cell_m=30.0, fire_units=0.3, hotspots=3))
-            host = SwarmHost(sc, SwarmConfig(agents=12, iterations=ITERATIONS, episode_s=90.0, round_timeout_s=5.0,
-                                             training_timeout_s=60.0, station_timeout_s=30.0, seed=3, training=mode,
-                                             station_public_key=signer.public_hex), sw_t)
-            uploads: dict[int, list[TrajectoryBatch]] = {}
-            end_episode, report_round = host.runtime.end_episode, host._report_round
+    with ZenohTransport(st_c) as st_t, ZenohTransport(sw_c) as sw_t, swarm_test_station(bank, signer, st_t) as station:
+        sc = build_scenario(ScenarioConfig(seed=3, grid_cells=64, cell_m=30.0, fire_units=0.3, hotspots=3))
+        host = SwarmHost(sc, SwarmConfig(agents=12, iterations=ITERATIONS, episode_s=90.0, round_timeout_s=5.0,
+                                         training_timeout_s=60.0, station_timeout_s=30.0, seed=3, training=mode,
+                                         station_public_key=signer.public_hex), sw_t)
+        uploads: dict[int, list[TrajectoryBatch]] = {}
+        end_episode, report_round = host.runtime.end_episode, host._report_round
 
-            def recorded(episode, now_s):
-                uploads[episode] = end_episode(episode, now_s)
-                return uploads[episode]
+        def recorded(episode, now_s):
+            uploads[episode] = end_episode(episode, now_s)
+            return uploads[episode]
 
-            def slowed(now_s, result):
-                report_round(now_s, result)
-                time.sleep(ROUND_SLEEP_S)
+        def slowed(now_s, result):
+            report_round(now_s, result)
+            time.sleep(ROUND_SLEEP_S)
 
-            host.runtime.end_episode = recorded  # type: ignore[method-assign]
-            host._report_round = slowed  # type: ignore[method-assign]
-            result = host.run()
-        finally:
-            stop.set()
-            loop.join(timeout=20)
+        host.runtime.end_episode = recorded  # type: ignore[method-assign]
+        host._report_round = slowed  # type: ignore[method-assign]
+        result = host.run()
     return host, result, uploads, station
 
 
@@ -107,40 +94,31 @@ def test_overlap_waits_for_the_oldest_training_beyond_its_depth(seeded_bank, sta
     more than one uploaded episode untrained when it flies on, so the station's queue stays short
     (without the bound it would hold every episode flown meanwhile)."""
     st_c, sw_c = loopback_pair_configs()
-    with ZenohTransport(st_c) as st_t, ZenohTransport(sw_c) as sw_t:
-        station = Station(StationConfig(bank_dir=str(seeded_bank), map_size_m=64 * 30.0, map_cell_m=30.0,
-                                        round_timeout_s=2.0, status_period_s=0.2, min_transitions=1,
-                                        plan_period_s=0.1), st_t, WallClock(), signer=station_signer)
-        train = station.trainer._train
+    with (ZenohTransport(st_c) as st_t, ZenohTransport(sw_c) as sw_t,
+          swarm_test_station(seeded_bank, station_signer, st_t) as station):
+        train = station.trainer._train  # looked up per job: patched before the first episode
 
         def slow_train(job):
             time.sleep(TRAIN_SLEEP_S)  # each episode trains longer than the host flies one
             return train(job)
 
         station.trainer._train = slow_train  # type: ignore[method-assign]
-        stop = threading.Event()
-        loop = threading.Thread(target=station.run, args=(stop,), daemon=True)
-        loop.start()
-        try:
-            sc = build_scenario(ScenarioConfig(seed=3, grid_cells=64, cell_m=30.0, fire_units=0.3, hotspots=3))
-            host = SwarmHost(sc, SwarmConfig(agents=12, iterations=5, episode_s=30.0, round_timeout_s=5.0,
-                                             training_timeout_s=60.0, station_timeout_s=30.0, seed=3,
-                                             training="overlap", overlap_depth=1,
-                                             station_public_key=station_signer.public_hex), sw_t)
-            untrained: list[int] = []
-            queued: list[int] = []
-            train_round = host._train_round
+        sc = build_scenario(ScenarioConfig(seed=3, grid_cells=64, cell_m=30.0, fire_units=0.3, hotspots=3))
+        host = SwarmHost(sc, SwarmConfig(agents=12, iterations=5, episode_s=30.0, round_timeout_s=5.0,
+                                         training_timeout_s=60.0, station_timeout_s=30.0, seed=3,
+                                         training="overlap", overlap_depth=1,
+                                         station_public_key=station_signer.public_hex), sw_t)
+        untrained: list[int] = []
+        queued: list[int] = []
+        train_round = host._train_round
 
-            def watched(now_s, result, last=True):
-                train_round(now_s, result, last)
-                untrained.append(len(host._uploaded))
-                queued.append(len(station.trainer.in_flight))
+        def watched(now_s, result, last=True):
+            train_round(now_s, result, last)
+            untrained.append(len(host._uploaded))
+            queued.append(len(station.trainer.in_flight))
 
-            host._train_round = watched  # type: ignore[method-assign]
-            result = host.run()
-        finally:
-            stop.set()
-            loop.join(timeout=20)
+        host._train_round = watched  # type: ignore[method-assign]
+        result = host.run()
     assert result.late_trainings == 0 and result.late_policies == 0
     assert host.trained == host.episodes and len(host.episodes) == 5
     # flying on after each upload (the last one waited for in full), never more than one behind
