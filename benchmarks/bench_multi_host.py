@@ -19,7 +19,8 @@ per wall s (agents × simulated s / 5 s decision period / wall), late rounds, as
 the station's planning passes and host rounds planned, and for the world its digest rounds and
 divergences; sampled beside the run every 0.5 s (`_Watch`): each process's peak RSS (Linux
 `VmHWM`; `NAME/children`: the sum of its children's, e.g. the station's training process) and its
-RSS growth from the first training's end to its last sample (`rss_growth`: the soak's figure with
+RSS growth from the first training's end to its last sample (`rss_growth`: `growth_pct`) and of its floor, the lowest
+RSS between successive trainings (`floors_mb`, `floor_growth_pct`: `benchmarks/rss_floor.py`; the soak's figures with
 `--iterations 12 --episode-s 300`), the station's largest loop step (`cycle_max_ms` of its statuses) and, after each
 training, the share of the fleet that flies the latest versions two plans later (the station's
 `agents_on_latest_policy` over its `known_agents`). Prints and writes JSON.
@@ -40,6 +41,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from rss_floor import floor_growth_pct, floors  # noqa: E402 -- beside this script
 
 DECISION_PERIOD_S = 5.0
 
@@ -143,6 +146,8 @@ class _Watch(threading.Thread):
         """Per process (and NAME/children): (seconds since the watch began, resident MiB) samples."""
         self.first_trained_s: float | None = None
         """When a status first listed a trained episode: RSS growth is counted from there."""
+        self.trained_at: list[float] = []
+        """When a status first listed each further trained episode: the floors' intervals."""
         self.t0 = time.monotonic()
         self.cycle_max_ms = 0.0
         self.on_latest: list[dict] = []
@@ -166,9 +171,12 @@ class _Watch(threading.Thread):
         growth between them in % (the soak's figure, issue 10 item 7)."""
         out = {}
         for key, samples in self.rss_mb.items():
-            after = [mb for t, mb in samples if self.first_trained_s is not None and t >= self.first_trained_s]
+            after = [(t, mb) for t, mb in samples if self.first_trained_s is not None and t >= self.first_trained_s]
             if len(after) >= 2:
-                out[key] = {"from_mb": after[0], "to_mb": after[-1], "growth_pct": round(100 * (after[-1] - after[0]) / after[0], 2)}
+                first, last = after[0][1], after[-1][1]
+                out[key] = {"from_mb": first, "to_mb": last, "growth_pct": round(100 * (last - first) / first, 2),
+                            "floors_mb": floors(after, self.trained_at),
+                            "floor_growth_pct": floor_growth_pct(after, self.trained_at)}
         return out
 
     def run(self) -> None:
@@ -194,6 +202,8 @@ class _Watch(threading.Thread):
                     now = set(st.episodes_trained)
                     if now and self.first_trained_s is None:
                         self.first_trained_s = time.monotonic() - self.t0
+                    if now - (trained or set()):
+                        self.trained_at.append(time.monotonic() - self.t0)
                     if trained is not None:
                         waiting += [(e, st.rounds_planned) for e in sorted(now - trained)]
                     trained = now

@@ -190,6 +190,7 @@ def start_hosts(spec: RunSpec, args, scenario, signer_pub: str, transport_cfgs: 
     if spec.hosts == 1:
         sw_cfg = swarm_config_from_args(args)
         sw_cfg.station_public_key = signer_pub
+        sw_cfg.release_heap = spec.station == "process"  # the host alone in this process, as `firefleet swarm`
         t = ZenohTransport(transport_cfgs[0]).open()
         return [(SwarmHost(scenario, sw_cfg, t), t)], None
     world_t = ZenohTransport(transport_cfgs[0]).open()
@@ -529,6 +530,8 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
         out["host_run_wall_s"] = [round(r.wall_seconds, 2) for r in results]
         out["world"] = world_out
     if soak:
+        from rss_floor import floor_growth_pct, floors
+
         # growth from the end of the first training (one-time imports, caches and buffers are in
         # by then; with --training overlap that is later than the first episode's end) to the end
         base_sim_s = first_trained.get("sim_s", spec.episode_s)
@@ -536,6 +539,10 @@ def run_one(spec: RunSpec, soak: bool) -> dict:
         if first_train_end is not None and samples:
             base, end = first_train_end["rss_mb"], samples[-1]["rss_mb"]
             out["rss_growth_pct"] = round(100 * (end - base) / base, 2)
+            after = [(s["sim_s"], s["rss_mb"]) for s in samples if s["sim_s"] >= first_train_end["sim_s"]]
+            ends = [first_train_end["sim_s"] + k * spec.episode_s for k in range(spec.iterations + 1)]
+            out["rss_floors_mb"] = floors(after, ends)  # the lowest RSS within each episode (benchmarks/rss_floor.py)
+            out["rss_floor_growth_pct"] = floor_growth_pct(after, ends)
             out["rss_growth_from"] = first_train_end
         out["rss_samples"] = samples[:: max(1, len(samples) // 200)]
     for _, t in hosts:

@@ -98,7 +98,9 @@ class AgentLink:
                  id_prefix: str | None = None, fetch_timeout_s: float = 5.0, clock: Clock | None = None,
                  radio: "RadioFallback | None" = None, detectors: "DetectorStore | None" = None,
                  trust: StationTrust | None = None, retention: RetentionConfig | None = None,
-                 command_seq_path: Path | None = None, host_id: str | None = None) -> None:
+                 command_seq_path: Path | None = None, host_id: str | None = None,
+                 inbox_max_messages: int = limits.AGENT_INBOX_MAX_MESSAGES,
+                 inbox_max_bytes: int = limits.AGENT_INBOX_MAX_BYTES) -> None:
         self.t = transport
         self.host_id = self._host_id(runtime, host_id, id_prefix)
         """This process's host id: its one liveliness token and the `host_id` of what it sends."""
@@ -114,14 +116,14 @@ class AgentLink:
         self.store = store
         self.fetch_timeout_s = fetch_timeout_s
         self.drops = codec.DropCounter()
-        self.assignments_in = Inbox()
-        self.policy_in = Inbox()
-        self.station_in = Inbox()
-        self.commands_in = Inbox()
+        self.assignments_in = self._inbox("assignment", inbox_max_messages, inbox_max_bytes)
+        self.policy_in = self._inbox("policy_announcement", inbox_max_messages, inbox_max_bytes)
+        self.station_in = self._inbox("station_status", inbox_max_messages, inbox_max_bytes)
+        self.commands_in = self._inbox("agent_command", inbox_max_messages, inbox_max_bytes)
         self.radio = radio
         self.detectors = detectors
         """The drone's fire detector (None: no camera, detector releases are ignored)."""
-        self.detector_in = Inbox()
+        self.detector_in = self._inbox("detector_announcement", inbox_max_messages, inbox_max_bytes)
         self._detector_refetch = False
         self._policy_refetch = False
         self._staged_tried: dict[tuple, float] = {}
@@ -145,7 +147,7 @@ class AgentLink:
         """Status events noted since the last flush (a batching host coalesces them)."""
         self.status_events_coalesced = 0
         """Status events that went out inside another event's batch instead of on their own."""
-        self.assignment_batches_in = Inbox()
+        self.assignment_batches_in = self._inbox("assignment_batch", inbox_max_messages, inbox_max_bytes)
         # Presence changes arrive on Zenoh threads; poll() applies them on the owner's thread.
         self._presence_in: queue.SimpleQueue[tuple[str, bool]] = queue.SimpleQueue()
         self.stations_alive: set[str] = set()
@@ -169,6 +171,12 @@ class AgentLink:
             transport.inbox(keys.detector_latest(), self.detector_in)
         transport.declare_alive(keys.host_alive(self.host_id))
         transport.watch_alive(keys.ALL_STATION_ALIVE, lambda key, alive: self._presence_in.put((key, alive)))
+
+    def _inbox(self, kind: str, max_messages: int, max_bytes: int) -> Inbox:
+        """A bounded inbox: the freshest samples win (a newer plan, status or command supersedes a
+        queued one); every eviction is a counted "<kind>/inbox_full" drop."""
+        return Inbox(max_messages, max_bytes, "drop_oldest",
+                     on_drop=lambda key: self.drops.drop(kind, codec.INBOX_FULL, key))
 
     @staticmethod
     def _host_id(runtime: AgentRuntime, host_id: str | None, id_prefix: str | None) -> str:

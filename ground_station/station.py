@@ -99,6 +99,7 @@ from shared.clock import Clock, WallClock
 from shared.signing import StationSigner, load_or_create_signer
 from shared.errors import BadMessage, ConfigError
 from shared.groups import Group
+from shared.heap import release_free_heap
 from shared.messages import (
     AgentCommand,
     AgentStatus,
@@ -699,6 +700,8 @@ class Station:
             return False
         self._queue_full_logged.discard(episode)
         del self._episodes[episode]
+        if self.cfg.train_process:  # the episode's uploads went to the training process (shared.heap)
+            release_free_heap()
         return True
 
     def _collect_training(self) -> None:

@@ -92,6 +92,14 @@ BATCH_INBOX_MAX_BYTES = 256 * 1024 * 1024
 TRAJECTORY_INBOX_MAX_MESSAGES = 50_000
 TRAJECTORY_INBOX_MAX_BYTES = 512 * 1024 * 1024
 
+# An agent's (a drone's or a swarm host's) inboxes: drained every tick, bounded all the same, so a
+# flood on a key the agent listens to costs it counted drops ("<kind>/inbox_full"), not memory.
+AGENT_INBOX_MAX_MESSAGES = 16_384
+"""Per inbox: a few report rounds of per-agent singles for a 3000-agent host (a batching station
+sends it one assignment batch per round; the 3000-agent soak's high-water mark was 15)."""
+AGENT_INBOX_MAX_BYTES = 4 * MAX_PAYLOAD_BYTES["assignment_batch"]
+"""Per inbox: four assignment batches at their payload cap."""
+
 MAX_PENDING_ROUNDS = 8
 """Episodes the station keeps open at once (collecting uploads, or waiting for the training
 queue); beyond it a new episode's uploads are dropped as "trajectory/too_large". (Report rounds

@@ -93,8 +93,8 @@ def loopback_pair_configs(port: int | None = None) -> tuple[TransportConfig, Tra
 class Inbox:
     """Samples (key, payload bytes) queued by Zenoh threads, drained by the owner's loop.
 
-    Bounded by `max_messages` and `max_bytes` (None: unbounded, for the agent side that
-    drains every tick). When a push would exceed a bound, `policy` decides what goes:
+    Bounded by `max_messages` and `max_bytes` (None: unbounded, for tests and tools; the
+    station's and the agent's inboxes set both, `shared.limits`). When a push would exceed a bound, `policy` decides what goes:
     "drop_oldest" (fresh data matters: reports) evicts queued samples from the front,
     "drop_newest" (order matters: trajectory parts) refuses the new one. Every sample
     dropped is counted in `dropped`; `on_drop(key)` is called for each (outside the lock).

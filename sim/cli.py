@@ -129,6 +129,7 @@ def main(argv: list[str] | None = None, prog: str = "firefleet swarm") -> int:
     except ContractError as e:
         return fail(prog, e)
     scfg = swarm_config_from_args(args, args.prefix)
+    scfg.release_heap = True  # this process is the host alone
     scfg.station_public_key = args.station_public_key
     scfg.station_timeout_s = args.station_timeout_s
     tcfg = transport_config_from_args(args)

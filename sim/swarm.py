@@ -59,6 +59,7 @@ from shared import codec
 from shared.activities import ActivityType
 from shared.clock import ManualClock
 from shared.groups import Group, fleet_groups
+from shared.heap import release_free_heap
 from shared.ids import swarm_agent_id
 from shared.messages import TrajectoryBatch
 from shared.signing import StationTrust
@@ -112,6 +113,10 @@ class SwarmConfig:
     assignments: str = "at_report"
     """"at_report" (a round's plan flown from the decision at the report instant) or
     "next_decision" (from the decision after it, as the edge agent flies it): module doc."""
+    release_heap: bool = False
+    """Give freed heap back at each episode's end (`shared.heap`): for a host that is a process of
+    its own (`firefleet swarm` sets it). Beside a station in one process (the demo, in-process
+    benchmarks) it would trim the station's heap too, and cost ~15 % of throughput there."""
     seed: int = 1
     reward: str = "onboard"
     """The drones' training reward: "onboard" (the paper's, from each drone's sensing) or
@@ -268,6 +273,8 @@ class SwarmHost:
         self._uploaded.append(_Uploaded(episode, time.monotonic() + self.cfg.training_timeout_s))
         every = self.cfg.training == "wait" or last
         self._settle(result, block=True, keep=0 if every else self.cfg.overlap_depth)
+        if self.cfg.release_heap:  # the episode's recording and its encoding are freed
+            release_free_heap()
 
     def _settle(self, result: SwarmResult, block: bool, keep: int = 0) -> None:
         """See the uploaded episodes' trainings through, oldest first: at once (`block`: until at

@@ -54,6 +54,7 @@ from ground_station.phase2.bank import PolicyBank
 from ground_station.phase2.learner import SharedLearner, UpdateResult
 from shared.activities import ActivityType
 from shared.groups import Group
+from shared.heap import release_free_heap
 from shared.messages import TrajectoryBatch
 
 log = logging.getLogger(__name__)
@@ -119,7 +120,7 @@ class TrainingWorker:
     """Runs `SharedLearner.update` for queued episodes on its own thread."""
 
     def __init__(self, learner: SharedLearner, bank: PolicyBank, promotion: str = "newest",
-                 queue_max: int = 4, torch_threads: int | None = 1) -> None:
+                 queue_max: int = 4, torch_threads: int | None = 1, release_heap: bool = False) -> None:
         if promotion not in PROMOTIONS:
             raise ValueError(f"promotion must be one of {PROMOTIONS}, got {promotion!r}")
         if queue_max < 1:
@@ -128,6 +129,9 @@ class TrainingWorker:
         self.bank = bank
         self.promotion = promotion
         self.torch_threads = torch_threads
+        self.release_heap = release_heap
+        """Give the freed heap back after each episode (`shared.heap`): for a process that only
+        trains; a thread beside the station's loop would trim the heap the loop allocates from."""
         self._jobs: queue.Queue[TrainingJob | None] = queue.Queue(maxsize=queue_max)
         self._outcomes: queue.SimpleQueue[EpisodeOutcome] = queue.SimpleQueue()
         self._stop = threading.Event()
@@ -208,6 +212,9 @@ class TrainingWorker:
                 self._outcomes.put(self._train(job))
             finally:
                 self.busy_since = None
+            job = None  # the episode's batches are garbage now: give their pages back (shared.heap)
+            if self.release_heap:
+                release_free_heap()
 
     def _train(self, job: TrainingJob) -> EpisodeOutcome:
         t0 = time.monotonic()

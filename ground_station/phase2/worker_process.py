@@ -55,7 +55,8 @@ def _train_main(cfg: StationConfig, jobs, outcomes, busy) -> None:
     """The training process: the thread worker over this process's own bank instance."""
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s train-process %(name)s: %(message)s")
     bank = PolicyBank(Path(cfg.bank_dir))
-    worker = TrainingWorker(station_learner(cfg, bank), bank, cfg.promotion, cfg.train_queue_max, cfg.train_threads)
+    worker = TrainingWorker(station_learner(cfg, bank), bank, cfg.promotion, cfg.train_queue_max, cfg.train_threads,
+                            release_heap=True)
     worker.start()
     waiting: list[TrainingJob] = []  # taken from the pipe, not yet in the thread worker's queue
     stopping = False

@@ -141,3 +141,18 @@ def test_swarm_benchmark_refuses_an_unknown_distributor() -> None:
     p = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_swarm.py"), "--distributor", "nope"],
                        cwd=ROOT, timeout=60, capture_output=True, text=True)
     assert p.returncode == 2 and "--distributor" in p.stderr and "lsap" in p.stderr
+
+
+def test_the_soaks_rss_floor_ignores_an_episodes_sawtooth_and_sees_a_leak() -> None:
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        from rss_floor import floor_growth_pct, floors
+    finally:
+        sys.path.remove(str(ROOT / "benchmarks"))
+    t = [i * 0.5 for i in range(240)]
+    ends = [10.0 * k for k in range(12)]  # an episode ends every 10 s; its peak grows with the workload
+    sawtooth = [(s, 400.0 + (20.0 + s / 2) * ((s % 10.0) / 10.0)) for s in t]
+    assert floors(sawtooth, ends) == [400.0] * 12 and floor_growth_pct(sawtooth, ends) == 0.0
+    leak = [(s, mb + 0.25 * s) for s, mb in sawtooth]  # the same, plus 0.25 MiB per second
+    assert floor_growth_pct(leak, ends) == pytest.approx(100 * 0.25 * 110 / 400.0, abs=0.01)  # rounded to 0.01 %
+    assert floor_growth_pct(leak, ends[:1]) is None

@@ -212,3 +212,28 @@ def test_an_agent_cannot_flood_an_episode(station) -> None:
     # a part whose key does not say its episode/part is refused
     t.put(keys.agent_trajectory("sw1-00001", 5, 0), codec.encode(traj), keys.QOS_TRAJECTORY)
     assert wait_until(lambda: st.drops.snapshot().get("trajectory/sender_mismatch", 0) == 1, 10.0, poll=st.step)
+
+
+@pytest.mark.timeout(60)
+def test_a_flood_on_an_agents_key_is_bounded_and_counted(zenoh_pair) -> None:
+    """The agent side's inboxes are bounded too: the freshest samples stay, the evicted ones are
+    counted as "<kind>/inbox_full" drops (here commands, before the agent's loop drains them)."""
+    from edge_agent.link import AgentLink
+    from edge_agent.policy.store import PolicyStore
+    from edge_agent.runtime import AgentRuntime
+    from edge_agent.sensors import NullEnvironmentSensor, NullFireSensor
+    from edge_agent.vehicle.simulated import SimulatedVehicleArray
+    from shared.groups import Group
+
+    station, agent = zenoh_pair
+    v = SimulatedVehicleArray.from_groups([Group.MEDIUM], np.zeros((1, 2)))
+    rt = AgentRuntime(["cmd-00001"], [Group.MEDIUM], v, NullFireSensor(), NullEnvironmentSensor(), PolicyStore(),
+                      np.random.default_rng(0))
+    link = AgentLink(agent, rt, PolicyStore(), clock=ManualClock(), inbox_max_messages=8)
+    time.sleep(0.5)  # the subscriber reaches the other session
+    for i in range(50):
+        station.put(keys.agent_command("cmd-00001"), b"flood %02d" % i, keys.QOS_COMMAND)
+    assert wait_until(lambda: link.commands_in.received == 50, 10.0)
+    assert link.commands_in.high_water == 8
+    assert link.drops.snapshot() == {f"agent_command/{codec.INBOX_FULL}": 42}
+    assert [p for _, p in link.commands_in.drain()] == [b"flood %02d" % i for i in range(42, 50)]
