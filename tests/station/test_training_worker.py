@@ -133,7 +133,7 @@ def test_station_budget_keys_are_range_checked(tmp_path: Path) -> None:
 # -- the station over real Zenoh -------------------------------------------------------------
 AGENTS = [f"ag-{i:05d}" for i in range(8)]
 TRAIN_S = 3.0
-"""The update's time budget: an episode of 8 x 2 x 4000 transitions takes longer than this."""
+"""The update's time budget (the planning-while-training test does not rely on reaching it)."""
 
 
 def _station(seeded_bank: Path, st_t: ZenohTransport, **over) -> Station:
@@ -162,10 +162,12 @@ def test_rounds_are_planned_while_an_episode_trains_and_the_version_is_announced
     st_t, ag_t = zenoh_pair
     # No transition or step cap: 8 agents x 4 parts x 2000 = 64 000 transitions (each agent under
     # limits.MAX_TRANSITIONS_PER_AGENT_EPISODE, so the final parts arrive and the episode is due at
-    # once) in 250 steps per epoch, so the update always outlasts TRAIN_S (the default 50 000 cap
-    # finished inside 3 s on an idle machine once the worker stopped paying its torch imports in the
-    # first update). 4 x 4000 was sent before: the cap dropped each agent's last two parts, and the
-    # episode was only handed over at episode_timeout_s, 30 s, as long as the wait below.
+    # once). 4 x 4000 was sent before: the cap dropped each agent's last two parts, and the episode
+    # was only handed over at episode_timeout_s, 30 s, as long as the wait below. The batches'
+    # uniform log-probabilities are far from the seeded policy's, so PPO stops at its first
+    # minibatch on KL: the update's length is the critic's warm-up over the merged 32 000, ~2-4 s
+    # here, which may or may not reach TRAIN_S; so what ended it is not asserted here (the budget's
+    # deadline is, in test_the_time_budget_stops_an_update_early_and_still_stores_a_valid_version).
     st = _station(seeded_bank, st_t, update_max_transitions=1_000_000, update_max_minibatches=1_000_000,
                   train_process=train_process)
     assert (st.learner is None) == train_process
@@ -192,7 +194,7 @@ def test_rounds_are_planned_while_an_episode_trains_and_the_version_is_announced
         assert wait_until(lambda: 0 in st.stats.episodes_trained, 60.0)
         assert st.stats.episodes_trained == [0] and st.stats.updates_failed == 0
         (update,) = st.stats.updates
-        assert update["version"] == 2 and update["data/deadline_stop"] == 1.0
+        assert update["version"] == 2 and update["data/transitions"] > 0
         assert wait_until(lambda: len(announcements) > 0, 10.0)
         ann = codec.decode_ingress(announcements.drain()[-1][1], PolicyAnnouncement)
         assert ann.manifest.version == 2 and st.bank.served(G, A).manifest.version == 2
