@@ -100,6 +100,7 @@ from shared.signing import StationSigner, load_or_create_signer
 from shared.errors import BadMessage, ConfigError
 from shared.groups import Group
 from shared.heap import release_free_heap
+from shared.lru import BoundedLru
 from shared.messages import (
     AgentCommand,
     AgentStatus,
@@ -118,6 +119,12 @@ from shared.messages import (
 from shared.transport import Inbox, ZenohTransport
 
 log = logging.getLogger(__name__)
+
+_SERVED_CACHE_ENTRIES = 64
+"""Signed policy blobs (and signed manifests) kept built: the six lines' served and newest
+versions with room for staged candidates and stragglers; an older version is rebuilt if asked."""
+_DETECTOR_CACHE_ENTRIES = 4
+"""Signed detector blobs kept built (a few MB each; agents ask for the latest)."""
 
 
 @dataclass
@@ -172,8 +179,7 @@ class Station:
         self.cfg = cfg
         self.plan_clock: Clock = plan_clock if plan_clock is not None else WallClock()
         self.signer = signer if signer is not None else station_signer(cfg)
-        self._signed_manifests: dict[tuple[str, int], object] = {}
-        self._sign_lock = threading.Lock()
+        self._signed_manifests: BoundedLru[tuple[str, int], object] = BoundedLru(_SERVED_CACHE_ENTRIES)
         self._command_seq = time.time_ns() // 1000
         """Commands' header seq: microseconds since the epoch at start, then +1 per command, so
         a restarted station continues above what agents have seen."""
@@ -255,7 +261,7 @@ class Station:
         self._episodes: dict[int, _Episode] = {}
         self._round_s = -1.0
         self._seq = 0
-        self._blob_cache: dict[tuple[str, int], bytes] = {}
+        self._blob_cache: BoundedLru[tuple[str, int], bytes] = BoundedLru(_SERVED_CACHE_ENTRIES)
         self._failures_logged: set[str] = set()
         self.reports_in = transport.inbox(keys.ALL_REPORTS, Inbox(
             limits.REPORT_INBOX_MAX_MESSAGES, limits.REPORT_INBOX_MAX_BYTES, "drop_oldest",
@@ -282,8 +288,7 @@ class Station:
             self._on_alive(key, True)
         transport.queryable(keys.ALL_POLICY_BLOBS, self._serve_policy)
         self.detectors: DetectorReleases | None = None
-        self._detector_blobs: dict[int, bytes] = {}
-        self._detector_lock = threading.Lock()
+        self._detector_blobs: BoundedLru[int, bytes] = BoundedLru(_DETECTOR_CACHE_ENTRIES)
         if cfg.detector_dir:
             self.detectors = DetectorReleases(Path(cfg.detector_dir))
             self.detectors.scan()  # before the queryable and the liveliness token: no empty answers at start
@@ -426,22 +431,15 @@ class Station:
 
     def _blob(self, entry) -> bytes:
         cache_key = (f"{entry.manifest.group.key}/{entry.manifest.activity_type.key}", entry.manifest.version)
-        blob = self._blob_cache.get(cache_key)
-        if blob is None:
-            blob = codec.encode(PolicyBlob(**header(self.cfg.station_id, 0, self.clock.now()),
-                                           manifest=self._signed(entry.manifest), onnx=entry.onnx))
-            self._blob_cache[cache_key] = blob
-        return blob
+        return self._blob_cache.get_or_make(cache_key, lambda: codec.encode(PolicyBlob(
+            **header(self.cfg.station_id, 0, self.clock.now()), manifest=self._signed(entry.manifest), onnx=entry.onnx)))
 
     def _signed(self, manifest):
         """The manifest with the station's signature (cached per artifact and version)."""
         k = (f"{type(manifest).__name__}/{getattr(manifest, 'group', '')}/{getattr(manifest, 'activity_type', '')}",
              manifest.version)
-        with self._sign_lock:
-            signed = self._signed_manifests.get(k)
-            if signed is None or signed.sha256 != manifest.sha256:
-                signed = self._signed_manifests[k] = self.signer.sign(manifest)
-        return signed
+        return self._signed_manifests.get_or_make(k, lambda: self.signer.sign(manifest),
+                                                  still_valid=lambda signed: signed.sha256 == manifest.sha256)
 
     def _announce(self, manifest) -> None:
         self._served = None  # what is served may have changed: read the bank anew
@@ -487,14 +485,8 @@ class Station:
         return [(reply_key, self._detector_blob(rel))]
 
     def _detector_blob(self, rel: DetectorRelease) -> bytes:
-        v = rel.manifest.version
-        with self._detector_lock:
-            blob = self._detector_blobs.get(v)
-            if blob is None:
-                blob = codec.encode(DetectorBlob(**header(self.cfg.station_id, 0, self.clock.now()),
-                                                 manifest=self.signer.sign(rel.manifest), onnx=rel.onnx))
-                self._detector_blobs[v] = blob
-        return blob
+        return self._detector_blobs.get_or_make(rel.manifest.version, lambda: codec.encode(DetectorBlob(
+            **header(self.cfg.station_id, 0, self.clock.now()), manifest=self.signer.sign(rel.manifest), onnx=rel.onnx)))
 
     # -- ingress -----------------------------------------------------------------------------
     def _ingest_reports(self) -> None:

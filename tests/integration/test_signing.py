@@ -22,7 +22,7 @@ from edge_agent.perception.detector_store import DetectorStore
 from edge_agent.perception.fire_detector import DetectorRejected
 from edge_agent.policy.store import PolicyStore
 from ground_station.config import StationConfig
-from ground_station.phase2.bank import PolicyBank
+from ground_station.phase2.bank import PolicyBank, parse_bank_key
 from ground_station.station import Station
 from shared import codec, keys, signing
 from shared.activities import ActivityType
@@ -187,6 +187,45 @@ def test_a_station_without_a_configured_key_makes_one_in_its_bank_and_keeps_it(z
     assert stat.S_IMODE(os.stat(bank / "keys" / "station.key").st_mode) == 0o600
     assert (bank / "keys" / "station.pub").read_text().strip() == first.signer.public_hex
     assert signing.load_or_create_signer(bank / "keys").public_hex == first.signer.public_hex
+
+
+@pytest.mark.timeout(120)
+def test_the_stations_signed_blob_cache_is_bounded_and_an_evicted_version_is_served_again(
+        zenoh_pair, seeded_bank, trust, monkeypatch) -> None:
+    """A long run trains many versions; the station keeps only the most recently asked-for
+    signed blobs built (it held every version before) and rebuilds an evicted one, equal to the first."""
+    import ground_station.station as station_mod
+
+    monkeypatch.setattr(station_mod, "_SERVED_CACHE_ENTRIES", 2)
+    st_t, _ = zenoh_pair
+    station = Station(StationConfig(bank_dir=str(seeded_bank)), st_t, ManualClock())
+    try:
+        _check_bounded_blob_cache(station, trust)
+    finally:
+        station.close()
+
+
+def _check_bounded_blob_cache(station: Station, trust: StationTrust) -> None:
+    line = next(iter(station.bank.versions()))
+    group, activity = parse_bank_key(line)
+    source = station.bank.served(group, activity)
+    versions = [source.manifest.version] + [station.bank.adopt(group, activity, source, "test").version
+                                            for _ in range(3)]
+
+    def fetch(version: int) -> PolicyBlob:
+        [(key, payload)] = station._serve_policy(keys.policy_blob(group, activity, version), "")
+        assert key == keys.policy_blob(group, activity, version)
+        blob = codec.decode(payload)
+        trust.verify(blob.manifest)
+        assert blob.manifest.version == version and blob.onnx == source.onnx
+        return blob
+
+    first = fetch(versions[0])
+    for v in versions[1:]:
+        fetch(v)
+    assert len(station._blob_cache) == 2 and len(station._signed_manifests) == 2
+    assert station._blob_cache.evicted == 2
+    assert fetch(versions[0]).manifest == first.manifest  # rebuilt after eviction, the same signed manifest
 
 
 # -- over Zenoh: a rogue peer on the network ----------------------------------------------------
