@@ -21,7 +21,8 @@ divergences; sampled beside the run every 0.5 s (`_Watch`): each process's peak 
 `VmHWM`; `NAME/children`: the sum of its children's, e.g. the station's training process) and its
 RSS growth from the first training's end to its last sample (`rss_growth`: `growth_pct`) and of its floor, the lowest
 RSS between successive trainings (`floors_mb`, `floor_growth_pct`: `benchmarks/rss_floor.py`; the soak's figures with
-`--iterations 12 --episode-s 300`), the station's largest loop step (`cycle_max_ms` of its statuses) and, after each
+`--iterations 12 --episode-s 300`; `NAME/anon`: the same of RssAnon, without shared libraries' code), and what
+each process logged right after each episode's heap release (`rss_at_release`, `shared.heap`), the station's largest loop step (`cycle_max_ms` of its statuses) and, after each
 training, the share of the fleet that flies the latest versions two plans later (the station's
 `agents_on_latest_policy` over its `known_agents`). Prints and writes JSON.
 """
@@ -42,7 +43,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from rss_floor import floor_growth_pct, floors  # noqa: E402 -- beside this script
+from rss_floor import at_release, floor_growth_pct, floors  # noqa: E402 -- beside this script
 
 DECISION_PERIOD_S = 5.0
 
@@ -143,7 +144,8 @@ class _Watch(threading.Thread):
         self.ep, self.pids, self.period_s = ep, dict(pids), period_s
         self.peak_rss_mb: dict[str, float] = {}
         self.rss_mb: dict[str, list[tuple[float, float]]] = {}
-        """Per process (and NAME/children): (seconds since the watch began, resident MiB) samples."""
+        """Per process (and NAME/children; NAME/anon, NAME/children/anon: the anonymous part):
+        (seconds since the watch began, resident MiB) samples."""
         self.first_trained_s: float | None = None
         """When a status first listed a trained episode: RSS growth is counted from there."""
         self.trained_at: list[float] = []
@@ -159,8 +161,12 @@ class _Watch(threading.Thread):
     def _rss(self) -> None:
         now = round(time.monotonic() - self.t0, 2)
         for name, pid in list(self.pids.items()):
+            # RssAnon apart: VmRSS also counts the shared libraries' code as it is first run
+            # (libtorch is ~0.5 GB of it), pages that are neither allocated nor leaked.
             for key, peak, cur in ((name, _peak_rss_mb(pid), _status_mb(pid, "VmRSS")),
-                                   (f"{name}/children", _children_mb(pid, "VmHWM"), _children_mb(pid, "VmRSS"))):
+                                   (f"{name}/anon", None, _status_mb(pid, "RssAnon")),
+                                   (f"{name}/children", _children_mb(pid, "VmHWM"), _children_mb(pid, "VmRSS")),
+                                   (f"{name}/children/anon", None, _children_mb(pid, "RssAnon"))):
                 if peak is not None:
                     self.peak_rss_mb[key] = round(max(peak, self.peak_rss_mb.get(key, 0.0)), 1)
                 if cur is not None:
@@ -309,6 +315,10 @@ def run(args: argparse.Namespace, tmp: Path) -> dict:
                 }
             finally:
                 _stop(st)
+            # each process's own figure after every episode's heap release (shared.heap)
+            logs = [tmp / f"station-{config}.log", *sorted(tmp.glob("host*.log")), tmp / "single.log"]
+            result[config]["rss_at_release"] = {who: v for log_path in logs if log_path.exists()
+                                                for who, v in at_release(log_path.read_text(errors="replace")).items()}
     finally:
         _stop(router)
     return result

@@ -120,9 +120,10 @@ from shared.transport import Inbox, ZenohTransport
 
 log = logging.getLogger(__name__)
 
-_SERVED_CACHE_ENTRIES = 64
-"""Signed policy blobs (and signed manifests) kept built: the six lines' served and newest
-versions with room for staged candidates and stragglers; an older version is rebuilt if asked."""
+_SERVED_CACHE_ENTRIES = 16
+"""Signed policy blobs (and signed manifests) kept built: the six lines' served versions and
+their staged candidates, with room for stragglers; an older version is rebuilt if asked (a
+blob is ~140 kB: a soak's 72 versions held 10 MiB of the station before this bound)."""
 _DETECTOR_CACHE_ENTRIES = 4
 """Signed detector blobs kept built (a few MB each; agents ask for the latest)."""
 
@@ -693,7 +694,7 @@ class Station:
         self._queue_full_logged.discard(episode)
         del self._episodes[episode]
         if self.cfg.train_process:  # the episode's uploads went to the training process (shared.heap)
-            release_free_heap()
+            release_free_heap(f"station {self.cfg.station_id}")
         return True
 
     def _collect_training(self) -> None:

@@ -34,9 +34,35 @@ def _malloc_trim():
     return trim
 
 
-def release_free_heap() -> bool:
+def resident_mib() -> tuple[float, float] | None:
+    """(VmRSS, RssAnon) of this process in MiB from /proc/self/status: all resident pages, and
+    the anonymous ones (heap, arenas, stacks: what a leak grows, without the shared libraries'
+    code); None where there is no /proc."""
+    sizes: dict[str, float] = {}
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                if key in ("VmRSS", "RssAnon"):
+                    sizes[key] = int(value.split()[0]) / 1024.0
+    except (OSError, ValueError):
+        return None
+    return (sizes["VmRSS"], sizes["RssAnon"]) if len(sizes) == 2 else None
+
+
+RELEASED_LOG = "%s: free heap released; resident %.1f MiB (anonymous %.1f MiB)"
+"""The INFO line `release_free_heap(who)` logs: the process's retained memory at its quiet point,
+once per episode (the soak benchmarks read it from the logs)."""
+
+
+def release_free_heap(who: str | None = None) -> bool:
     """Return the heap's free pages to the OS; True if the C library released any. Thread-safe
     (glibc locks each arena); costs milliseconds on a heap of hundreds of MiB, so call it once
-    per episode, not per message."""
+    per episode, not per message. With `who`, logs what stays resident (`RELEASED_LOG`)."""
     trim = _malloc_trim()
-    return bool(trim(0)) if trim is not None else False
+    released = bool(trim(0)) if trim is not None else False
+    if who is not None:
+        sizes = resident_mib()
+        if sizes is not None:
+            log.info(RELEASED_LOG, who, *sizes)
+    return released

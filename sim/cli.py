@@ -114,6 +114,9 @@ def main(argv: list[str] | None = None, prog: str = "firefleet swarm") -> int:
     p.add_argument("--log-level", default="WARNING", type=str.upper, choices=LOG_LEVELS, help="logging level (default WARNING)")
     args = p.parse_args(argv)
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    # One line per episode, what the host keeps resident after it (shared.heap), at any level:
+    # the memory trend of a long run, without the agents' INFO lines (thousands per episode).
+    logging.getLogger("shared.heap").setLevel(min(logging.INFO, logging.getLevelName(args.log_level)))
     try:
         check_id(args.prefix, "--prefix")
         try:

@@ -274,7 +274,7 @@ class SwarmHost:
         every = self.cfg.training == "wait" or last
         self._settle(result, block=True, keep=0 if every else self.cfg.overlap_depth)
         if self.cfg.release_heap:  # the episode's recording and its encoding are freed
-            release_free_heap()
+            release_free_heap(f"swarm host {self.cfg.id_prefix}")
 
     def _settle(self, result: SwarmResult, block: bool, keep: int = 0) -> None:
         """See the uploaded episodes' trainings through, oldest first: at once (`block`: until at

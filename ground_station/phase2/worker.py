@@ -214,7 +214,7 @@ class TrainingWorker:
                 self.busy_since = None
             job = None  # the episode's batches are garbage now: give their pages back (shared.heap)
             if self.release_heap:
-                release_free_heap()
+                release_free_heap("training process")
 
     def _train(self, job: TrainingJob) -> EpisodeOutcome:
         t0 = time.monotonic()

@@ -32,6 +32,12 @@ from ground_station.phase2.worker import EpisodeOutcome, TrainingJob, TrainingWo
 log = logging.getLogger(__name__)
 
 POLL_S = 0.02
+
+_RELEASE = "release"
+"""Put after each job: multiprocessing.Queue's feeder thread keeps the last item it sent (the
+pickled episode, 20-30 MiB at 3000 agents) referenced until the next item comes, so the station
+held one episode's pickle from one episode to the next (seen with tracemalloc in the soak, issue
+10 item 7); this few-byte item takes its place at once. The training process skips it."""
 """How often the training process hands finished outcomes back while it waits for jobs."""
 
 
@@ -67,7 +73,7 @@ def _train_main(cfg: StationConfig, jobs, outcomes, busy) -> None:
             job = False
         if job is None:
             stopping = True
-        elif job is not False:
+        elif job is not False and job != _RELEASE:
             waiting.append(job)
         while waiting and worker.submit(waiting[0]):
             waiting.pop(0)
@@ -110,6 +116,7 @@ class ProcessTrainingWorker:
             return False
         self.start()
         self._jobs.put(job)
+        self._jobs.put(_RELEASE)
         self.in_flight.add(job.episode)
         return True
 

@@ -156,3 +156,32 @@ def test_the_soaks_rss_floor_ignores_an_episodes_sawtooth_and_sees_a_leak() -> N
     leak = [(s, mb + 0.25 * s) for s, mb in sawtooth]  # the same, plus 0.25 MiB per second
     assert floor_growth_pct(leak, ends) == pytest.approx(100 * 0.25 * 110 / 400.0, abs=0.01)  # rounded to 0.01 %
     assert floor_growth_pct(leak, ends[:1]) is None
+
+
+def test_a_processs_heap_release_line_is_read_back_per_process(caplog: pytest.LogCaptureFixture) -> None:
+    """What `release_free_heap(who)` logs is what the soak benchmark reads: per process, in order."""
+    import logging
+
+    from shared.heap import release_free_heap, resident_mib
+
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        from rss_floor import at_release
+    finally:
+        sys.path.remove(str(ROOT / "benchmarks"))
+    if resident_mib() is None:
+        pytest.skip("no /proc/self/status here")
+    with caplog.at_level(logging.INFO, logger="shared.heap"):
+        release_free_heap("station gs1")
+        ballast = bytearray(64 * 2**20)  # 64 MiB, written: resident until freed
+        ballast[:: 4096] = b"\x01" * len(ballast[:: 4096])
+        release_free_heap("swarm host s1")
+        release_free_heap("station gs1")
+    got = at_release("\n".join(f"2026-12-18 INFO x {r.name}: {r.getMessage()}" for r in caplog.records))
+    assert set(got) == {"station gs1", "swarm host s1"}
+    st = got["station gs1"]
+    assert len(st["rss_mb"]) == len(st["anon_mb"]) == 2
+    assert st["anon_mb"][1] - st["anon_mb"][0] > 50  # the 64 MiB still held at the second release
+    assert st["growth_pct"] == pytest.approx(100 * (st["rss_mb"][1] - st["rss_mb"][0]) / st["rss_mb"][0], abs=0.01)
+    assert got["swarm host s1"]["growth_pct"] is None  # one release: no growth to state
+    del ballast

@@ -262,3 +262,32 @@ def test_stopping_the_station_joins_the_worker_mid_update(zenoh_pair, seeded_ban
         loop.join(30.0)
     assert not loop.is_alive() and not st.trainer.alive
     assert time.monotonic() - t0 < 15.0  # the update ended at its next minibatch, not after its 600 s
+
+
+@pytest.mark.timeout(180)
+def test_the_training_process_pipe_keeps_no_episode_after_sending_it(seeded_bank: Path) -> None:
+    """multiprocessing.Queue's feeder thread references the last item it pickled until the next
+    one; the worker follows each episode with a small item, so the station does not hold an
+    episode's pickle (tens of MiB at 3000 agents) until the next episode."""
+    import tracemalloc
+
+    from ground_station.phase2.worker import TrainingJob
+    from ground_station.phase2.worker_process import ProcessTrainingWorker
+
+    worker = ProcessTrainingWorker(StationConfig(bank_dir=str(seeded_bank), train_process=True, update_max_seconds=1.0))
+    batches = [_batch(aid, 0, 2000, seed=i) for i, aid in enumerate(AGENTS)]
+    job = TrainingJob(episode=0, groups=[(G, A, batches)], now_s=300.0)
+    pickled_mib = sum(len(msgspec.msgpack.encode(b)) for b in batches) / 2**20
+    tracemalloc.start()
+    try:
+        assert worker.submit(job)
+        outcomes: list = []
+        assert wait_until(lambda: bool(outcomes.extend(worker.collect()) or outcomes), timeout_s=120)
+        held = sum(s.size for s in tracemalloc.take_snapshot().statistics("filename")
+                   if "multiprocessing" in s.traceback[0].filename)
+    finally:
+        tracemalloc.stop()
+        worker.stop()
+    assert outcomes[0].episode == 0 and outcomes[0].error is None
+    assert pickled_mib > 2  # the episode is big enough to see
+    assert held < 0.25 * pickled_mib * 2**20, f"{held / 2**20:.1f} MiB still held by multiprocessing (the episode: {pickled_mib:.1f} MiB)"
