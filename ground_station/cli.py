@@ -15,7 +15,11 @@ from ground_station.station import Station, station_signer
 from shared.clock import WallClock
 from shared.cliutil import LOG_LEVELS, OneLineParser, fail, positive_float, stop_on_signals
 from shared.errors import ConfigError, TransportError
+from shared.heap import fix_mmap_threshold
 from shared.transport import TransportConfig, ZenohTransport
+
+STATION_MMAP_THRESHOLD = 1 << 20
+"""With `train_process`: blocks of 1 MiB or more get their own mapping (shared.heap.fix_mmap_threshold)."""
 
 
 def build_parser(prog: str = "firefleet ground") -> argparse.ArgumentParser:
@@ -121,6 +125,10 @@ def main(argv: list[str] | None = None, prog: str = "firefleet ground") -> int:
     listen = args.listen if args.listen is not None else ([] if args.zenoh_config else ["tcp/127.0.0.1:7447"])
     tcfg = TransportConfig(listen=listen, connect=args.connect,
                            config_file=str(args.zenoh_config) if args.zenoh_config else None)
+    if cfg.train_process:
+        # The station alone in its process (its trainer in another): big buffers mapped apart,
+        # so that each episode's heap release returns them (shared.heap). Before Zenoh's threads.
+        fix_mmap_threshold(STATION_MMAP_THRESHOLD)
     stop = stop_on_signals()
     try:
         transport = ZenohTransport(tcfg).open()

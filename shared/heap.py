@@ -9,7 +9,16 @@ at 3000 agents (issue 10 item 7, `docs/benchmarks.md` "Soak") that ratchet was 9
 while tracemalloc showed the Python heap flat. `malloc_trim(0)` (glibc >= 2.8 releases free pages
 inside the heap as well, with madvise) once per episode brings each process back to its live set.
 
-Elsewhere (musl, macOS, Windows) there is no `malloc_trim` and `release_free_heap` does nothing.
+The station needs one more step (`fix_mmap_threshold`): glibc raises its mmap threshold to the size
+of each large block freed (up to 32 MiB), after which an episode's big buffers (a 1.8 MiB report
+batch, a 20-30 MiB pickled job for the training process) come from the thread arenas, where live
+small blocks pin their pages: the trim cannot return those. With the threshold fixed at 1 MiB
+every such buffer is its own mapping, unmapped when freed. Measured (docs/benchmarks.md, "Soak"):
+the station's retained memory over a burning hour +9.5-10.8 % with the trim alone, +1.4 % with
+both. Not for processes that allocate large arrays at a high rate (a swarm host's fire grid, the
+trainer's tensors): mapping and faulting in every one of them costs throughput there.
+
+Elsewhere (musl, macOS, Windows) there is no `malloc_trim`/`mallopt` and both do nothing.
 """
 
 from __future__ import annotations
@@ -32,6 +41,23 @@ def _malloc_trim():
     trim.argtypes = [ctypes.c_size_t]
     trim.restype = ctypes.c_int
     return trim
+
+
+_M_MMAP_THRESHOLD = -3
+"""glibc's <malloc.h> parameter number."""
+
+
+def fix_mmap_threshold(nbytes: int) -> bool:
+    """Serve every allocation of `nbytes` or more by its own mmap from now on, and stop glibc's
+    dynamic raising of that threshold (module docstring); process-wide, so call it once, early,
+    in a process that is one service. True if the C library took it."""
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError, TypeError):
+        return False
+    mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
+    mallopt.restype = ctypes.c_int
+    return mallopt(_M_MMAP_THRESHOLD, int(nbytes)) == 1
 
 
 def resident_mib() -> tuple[float, float] | None:
