@@ -31,12 +31,19 @@ log = logging.getLogger(__name__)
 
 
 @functools.cache
-def _malloc_trim():
-    """The C library's malloc_trim, or None where it has none (loaded once per process)."""
+def _libc() -> ctypes.CDLL | None:
+    """The process's C library (loaded once), or None where ctypes cannot open it."""
     try:
-        libc = ctypes.CDLL(None)
-        trim = libc.malloc_trim
-    except (OSError, AttributeError, TypeError):
+        return ctypes.CDLL(None)
+    except (OSError, TypeError):
+        return None
+
+
+@functools.cache
+def _malloc_trim():
+    """The C library's malloc_trim, or None where it has none."""
+    trim = getattr(_libc(), "malloc_trim", None)
+    if trim is None:
         return None
     trim.argtypes = [ctypes.c_size_t]
     trim.restype = ctypes.c_int
@@ -51,9 +58,8 @@ def fix_mmap_threshold(nbytes: int) -> bool:
     """Serve every allocation of `nbytes` or more by its own mmap from now on, and stop glibc's
     dynamic raising of that threshold (module docstring); process-wide, so call it once, early,
     in a process that is one service. True if the C library took it."""
-    try:
-        mallopt = ctypes.CDLL(None).mallopt
-    except (OSError, AttributeError, TypeError):
+    mallopt = getattr(_libc(), "mallopt", None)
+    if mallopt is None:
         return False
     mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
     mallopt.restype = ctypes.c_int

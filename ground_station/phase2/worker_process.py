@@ -32,13 +32,13 @@ from ground_station.phase2.worker import EpisodeOutcome, TrainingJob, TrainingWo
 log = logging.getLogger(__name__)
 
 POLL_S = 0.02
+"""How often the training process hands finished outcomes back while it waits for jobs."""
 
 _RELEASE = "release"
 """Put after each job: multiprocessing.Queue's feeder thread keeps the last item it sent (the
 pickled episode, 20-30 MiB at 3000 agents) referenced until the next item comes, so the station
 held one episode's pickle from one episode to the next (seen with tracemalloc in the soak, issue
 10 item 7); this few-byte item takes its place at once. The training process skips it."""
-"""How often the training process hands finished outcomes back while it waits for jobs."""
 
 
 def station_learner(cfg: StationConfig, bank: PolicyBank) -> SharedLearner:

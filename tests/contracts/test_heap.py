@@ -11,10 +11,9 @@ from shared import heap
 
 
 def _rss_mib() -> float:
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    raise AssertionError("no VmRSS in /proc/self/status")
+    sizes = heap.resident_mib()
+    assert sizes is not None, "no VmRSS in /proc/self/status"
+    return sizes[0]
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux") or heap._malloc_trim() is None,
