@@ -4,11 +4,14 @@
   what the drones sense (wind within +-10 % and +-10 deg, fire intensities within +-0.02):
   mean over observations of KL(pi(.|o) || pi(.|o')) for the served policies.
 - **Adaptation KL**: how far the policies moved to re-stabilise after a *major* change (the
-  wind turned by 90 deg): mean KL(pi_before(.|o) || pi_after(.|o)) over observations of the
-  changed world, pi_before the policies served at the change, pi_after those served after
-  re-training on the changed world.
-- **Adaptation iterations**: phase-1 -> phase-2 cycles after the change until the validation
-  score on the changed world is back at the pre-change score (None: not within the budget).
+  run's `firefleet.shift.Shift`: the wind turned by 90 deg, optionally stronger and the fuel
+  drier): mean KL(pi_before(.|o) || pi_after(.|o)) over observations of the changed world,
+  pi_before the policies served at the change, pi_after those served after re-training on it.
+- **Adaptation iterations**: phase-1 -> phase-2 cycles after the change until the fleet is back
+  at its pre-change effectiveness (None: not within the budget). Effectiveness is the validation
+  growth *relative to the same validation fires flown without drones* (in the world of the
+  time), so a change that makes every fire grow faster (or slower) is divided out: without
+  that, a turn that makes the fires easier reads as "0 iterations" and a harder one never ends.
 
 Observations come from flying the held-out scenarios (the same featurizer as the drones);
 the policies are evaluated with ONNX Runtime, as the drones run them.
@@ -19,13 +22,14 @@ from __future__ import annotations
 import csv
 import json
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from edge_agent.policy.store import PolicyStore
 from firefleet.evaluate import EvalScenario
+from firefleet.shift import NO_SHIFT, Shift
 from firefleet.world import PolicySource, World, WorldConfig
 from ground_station.phase2.bank import parse_bank_key
 from shared.codec import unpack_array
@@ -123,17 +127,22 @@ def policy_kl(before: PolicyStore, after: PolicyStore, observations: Observation
     return out
 
 
-def shifted(cfg: ScenarioConfig, degrees: float = 90.0) -> ScenarioConfig:
-    """The same scenario with the wind turned by `degrees` (the major change)."""
-    return replace(cfg, wind_to_deg=(cfg.wind_to_deg + degrees) % 360.0)
-
-
-def adaptation_iterations(pre_change_growth: float, post_change_curve: Sequence[tuple[int, float]]) -> int | None:
-    """Cycles after the change until validation growth is back at (or below) the pre-change value."""
+def adaptation_iterations(pre_change: float, post_change_curve: Sequence[tuple[int, float]]) -> int | None:
+    """Cycles after the change until the (relative) validation growth is back at or below its
+    pre-change value; None when it never is within the curve."""
     for it, growth in post_change_curve:
-        if growth <= pre_change_growth:
+        if growth <= pre_change:
             return it
     return None
+
+
+def no_drone_growth(vset: Sequence[EvalScenario], grid_cells: int, cap_s: float, shift: Shift = NO_SHIFT) -> float:
+    """Mean growth (km²) of the validation fires flown without drones: the yardstick that
+    divides a shift's change of difficulty out of the adaptation iterations."""
+    from firefleet.evaluate import Arm, evaluate
+
+    rows = evaluate([Arm("none", "none")], vset, 0, cap_s, grid_cells=grid_cells, shift=shift)
+    return float(np.mean([r.growth_km2 for r in rows]))
 
 
 class AdaptationError(ValueError):
@@ -166,12 +175,20 @@ def measure_run(run: Path, agents: int = 300, validation_fires: int = 2, duratio
         raise AdaptationError("curve.csv lacks the validations around the shift")
     before = store_from_bank(bank, versions=json.loads(pre[0]["versions"]))
     after = store_from_bank(bank, versions=json.loads(post[-1]["served"]))
-    vset = validation_set(cfg)[:validation_fires]
+    shift = cfg.shift()
+    full_vset = validation_set(cfg)
+    vset = full_vset[:validation_fires]
     n = min(agents, cfg.agents)
     obs_normal = collect_observations(after, [s.config(cfg.grid_cells) for s in vset], n, duration_s)
-    obs_shift = collect_observations(after, [shifted(s.config(cfg.grid_cells), cfg.wind_shift_deg) for s in vset], n, duration_s)
-    iters = adaptation_iterations(float(pre[0]["growth_km2"]),
-                                  [(int(r["iteration"]) - cfg.shift_at, float(r["growth_km2"])) for r in post])
+    obs_shift = collect_observations(after, [shift.apply(s.config(cfg.grid_cells)) for s in vset], n, duration_s)
+    none_pre = no_drone_growth(full_vset, cfg.grid_cells, cfg.eval_cap_s)
+    none_post = no_drone_growth(full_vset, cfg.grid_cells, cfg.eval_cap_s, shift)
+    if none_pre <= 0 or none_post <= 0:
+        raise AdaptationError(f"the validation fires do not grow without drones ({none_pre:.4g} / {none_post:.4g} km² "
+                              "before / after the shift): no yardstick for the adaptation iterations")
+    pre_rel = float(pre[0]["growth_km2"]) / none_pre
+    post_rel = [(int(r["iteration"]) - cfg.shift_at, float(r["growth_km2"]) / none_post) for r in post]
+    iters = adaptation_iterations(pre_rel, post_rel)
     return {
         "run": str(run),
         "merge": cfg.merge,
@@ -181,5 +198,9 @@ def measure_run(run: Path, agents: int = 300, validation_fires: int = 2, duratio
         "post_shift_iterations": cfg.iterations - cfg.shift_at,
         "pre_change_growth_km2": float(pre[0]["growth_km2"]),
         "post_change_growth_km2": [float(r["growth_km2"]) for r in post],
+        "no_drone_growth_km2": [none_pre, none_post],
+        "pre_change_relative_growth": pre_rel,
+        "post_change_relative_growth": [g for _, g in post_rel],
+        "shift": shift.describe(),
         "observations": obs_normal.size + obs_shift.size,
     }

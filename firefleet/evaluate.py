@@ -35,6 +35,7 @@ from scipy import stats as sstats
 
 from edge_agent.policy.store import PolicyStore
 from firefleet.baseline import NearestFireController
+from firefleet.shift import NO_SHIFT, Shift
 from firefleet.world import PolicySource, RunResult, TeacherPolicies, World, WorldConfig, returns_by_policy
 from ground_station.phase1.assign import DISTRIBUTORS
 from ground_station.phase1.decompose import EDGE_MODES
@@ -206,12 +207,10 @@ the time series and the final fire of some episodes this way)."""
 
 
 def run_episode(arm: Arm, policies: PolicySource, sc: EvalScenario, agents: int, cap_s: float,
-                grid_cells: int = 200, wind_shift_deg: float = 0.0, on_episode: EpisodeHook | None = None,
+                grid_cells: int = 200, shift: Shift = NO_SHIFT, on_episode: EpisodeHook | None = None,
                 forecaster_dir: str = "") -> EpisodeMetrics:
     n = 0 if arm.kind == "none" else agents
-    cfg = sc.config(grid_cells)
-    if wind_shift_deg:
-        cfg = replace(cfg, wind_to_deg=(cfg.wind_to_deg + wind_shift_deg) % 360.0)
+    cfg = shift.apply(sc.config(grid_cells))
     controller = NearestFireController() if arm.kind == "nearest" else None
     world = World(cfg, policies, arm.world_config(agents=n, greedy=arm.greedy, seed=sc.seed, forecaster_dir=forecaster_dir), controller=controller)
     initial_km2 = float(world.ever_burning.sum()) * world.fire.cell_area_m2 / 1e6
@@ -229,7 +228,7 @@ def run_episode(arm: Arm, policies: PolicySource, sc: EvalScenario, agents: int,
 
 def evaluate(arms: Sequence[Arm], scenarios: Sequence[EvalScenario], agents: int, cap_s: float,
              progress: Callable[[str, float], None] | None = None, grid_cells: int = 200,
-             policies: dict[str, PolicySource] | None = None, wind_shift_deg: float = 0.0,
+             policies: dict[str, PolicySource] | None = None, shift: Shift = NO_SHIFT,
              on_episode: EpisodeHook | None = None, forecaster_dir: str = "") -> list[EpisodeMetrics]:
     """Every arm on every scenario; `policies` overrides what an arm flies (by arm name);
     `forecaster_dir` is the forecaster release an arm with `+hotspots=forecast` flies."""
@@ -240,7 +239,7 @@ def evaluate(arms: Sequence[Arm], scenarios: Sequence[EvalScenario], agents: int
         for j, sc in enumerate(scenarios):
             if progress is not None:
                 progress(f"{arm.name} {sc.name} seed {sc.seed}", (i * len(scenarios) + j) / total)
-            out.append(run_episode(arm, pol, sc, agents, cap_s, grid_cells, wind_shift_deg, on_episode, forecaster_dir))
+            out.append(run_episode(arm, pol, sc, agents, cap_s, grid_cells, shift, on_episode, forecaster_dir))
     if progress is not None:
         progress("done", 1.0)
     return out

@@ -31,6 +31,7 @@ import msgspec
 import torch
 
 from firefleet.evaluate import FIRE_SIZES_FU, HELD_OUT_SEED_BASE, Arm, EvalScenario, evaluate, mean_ci, paired_change, store_from_bank, training_scenario
+from firefleet.shift import NO_SHIFT, Shift
 from firefleet.world import StagedPolicies, World, WorldConfig, returns_by_policy
 from ground_station.phase2.rollout import compare_rollout
 from ground_station.phase1.assign import DISTRIBUTORS
@@ -93,9 +94,14 @@ class TrainConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     promoted only if its live mean reward per step is not worse)."""
     rollout_share: float = 0.25
     shift_at: int = 0
-    """After this many iterations the wind turns by `wind_shift_deg` in every training and
-    validation fire (the major change of the adaptation metrics); 0: never."""
+    """After this many iterations every training and validation fire is shifted (`shift()`:
+    the major change of the adaptation metrics, firefleet.shift); 0: never."""
     wind_shift_deg: float = 90.0
+    """The shift turns the wind by this much..."""
+    wind_shift_speed_factor: float = 1.0
+    """...multiplies its speed by this..."""
+    moisture_shift: float = 0.0
+    """...and moves the fuel's ambient moisture by this (fraction of dry mass; negative = drier)."""
     ppo: dict = msgspec.field(default_factory=dict)
     """PPOConfig fields (ground_station/phase2/ppo.py); unknown names are errors. Its
     reward_scale and reward_clip apply to every algorithm."""
@@ -103,6 +109,9 @@ class TrainConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     """A2CConfig fields (ground_station/phase2/a2c.py)."""
     dqn: dict = msgspec.field(default_factory=dict)
     """DQNConfig fields (ground_station/phase2/dqn.py)."""
+
+    def shift(self) -> Shift:
+        return Shift(self.wind_shift_deg, self.wind_shift_speed_factor, self.moisture_shift)
 
     def ppo_config(self) -> PPOConfig:
         return _dataclass_from_table(PPOConfig, self.ppo, "ppo")
@@ -141,6 +150,8 @@ class TrainConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
         need(self.reward_region in (*REGIONS, "team", "threat"),
              f"`reward_region` must be one of {(*REGIONS, 'team', 'threat')}, got {self.reward_region!r}")
         need(0 <= self.shift_at <= self.iterations, "`shift_at` must be within 0..iterations")
+        need(self.wind_shift_speed_factor > 0, "`wind_shift_speed_factor` must be > 0")
+        need(-1.0 < self.moisture_shift < 1.0, "`moisture_shift` must be within (-1, 1)")
         need(not self.ppo_config().critic_state or self.algorithm == "ppo", "`ppo.critic_state` (centralised critic) is PPO's only")
         self.a2c_config()
         self.dqn_config()
@@ -238,9 +249,8 @@ def train(cfg: TrainConfig, out: Path, progress=None, argv: list[str] | None = N
     def validate(iteration: int, shifted: bool | None = None) -> None:
         snapshot = dict(newest)
         shifted = is_shifted(iteration) if shifted is None else shifted
-        wind = cfg.wind_shift_deg if shifted else 0.0
         rows = evaluate([Arm("snapshot", "bank", str(bank.root))], vset, cfg.agents, cfg.eval_cap_s, grid_cells=cfg.grid_cells,
-                        policies={"snapshot": store_from_bank(bank, versions=snapshot)}, wind_shift_deg=wind)
+                        policies={"snapshot": store_from_bank(bank, versions=snapshot)}, shift=cfg.shift() if shifted else NO_SHIFT)
         growth = mean_ci(r.growth_km2 for r in rows)
         score = -growth.mean
         per_seed = {(r.scenario, r.seed): r.growth_km2 for r in rows}
@@ -256,7 +266,7 @@ def train(cfg: TrainConfig, out: Path, progress=None, argv: list[str] | None = N
                 continue  # served versions change only by their live returns
             if shifted and iteration == cfg.shift_at:
                 # Scores of the old world do not rank policies for the new one: start over.
-                bank.promote(g, a, v, f"wind shifted by {cfg.wind_shift_deg} deg: re-baselined")
+                bank.promote(g, a, v, f"world shifted ({cfg.shift().describe()}): re-baselined")
             else:
                 bank.promote_if_better(g, a, v)
         curve.append({"iteration": iteration, "shifted": shifted, "growth_km2": growth.mean, "growth_lo": growth.lo, "growth_hi": growth.hi,
@@ -285,7 +295,7 @@ def train(cfg: TrainConfig, out: Path, progress=None, argv: list[str] | None = N
             hot = cfg.train_hotspots[(it // len(cfg.train_sizes)) % len(cfg.train_hotspots)]
             sc = training_scenario(seed, size, hot, cfg.grid_cells)
             if is_shifted(it):
-                sc = dataclasses.replace(sc, wind_to_deg=(sc.wind_to_deg + cfg.wind_shift_deg) % 360.0)
+                sc = cfg.shift().apply(sc)
             world = World(sc, fleet_policies(),
                           WorldConfig(agents=cfg.agents, seed=seed, greedy=cfg.greedy, distributor=cfg.distributor,
                                       reward_region=cfg.reward_region, critic_state=ppo_cfg.critic_state))

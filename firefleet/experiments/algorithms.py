@@ -50,6 +50,8 @@ PAPER_MPE_BATCH = 3200
 MPE_PUBLISHED = -7.5
 """Yu et al.'s MAPPO on simple_spread (about -120 on the on-policy repository's scale) on
 mpe2's scale (R_mpe2 ~ (R_onpolicy + 75) / 6; ../shared/notes/marl-baselines.md section 4)."""
+MPE_PUBLISHED_FRAMES = 20_000_000
+"""Yu et al.'s MPE budget (num_env_steps of train_mpe_spread.sh)."""
 
 
 @dataclass(frozen=True)
@@ -227,7 +229,7 @@ def _comparison(sc: Scale, arms: list[str], out: Path, first_seed: int = 0) -> N
     seeds = [EVAL_SEED_BASE + k for k in range(sc.eval_fires)]
     rows, curve = [], []
     rnd = random_returns(env, seeds, n_actions=18)
-    rows.append({"arm": "random", "seed": 0, "steps": 0, "eval_return": float(np.mean(rnd)), "wall_s": 0.0, "eval_s": 0.0})
+    rows.append({"arm": "random", "seed": 0, "budget": 0, "steps": 0, "eval_return": float(np.mean(rnd)), "wall_s": 0.0, "eval_s": 0.0})
     for seed in range(first_seed, first_seed + sc.seeds):
         for arm in arms:
             _say(f"seed {seed}: {arm}")
@@ -238,18 +240,24 @@ def _comparison(sc: Scale, arms: list[str], out: Path, first_seed: int = 0) -> N
                 res = {"curve": r.curve, "final": r.final, "wall_s": r.wall_s, "eval_s": r.eval_s, "steps": r.frames}
             else:
                 res = _train_ours(arm, sc, seed, out / "two_phase" / f"{arm}_{seed}", env, _say)
-            rows.append({"arm": arm, "seed": seed, "steps": res["steps"], "eval_return": float(np.mean(res["final"])),
+            rows.append({"arm": arm, "seed": seed, "budget": sc.steps, "steps": res["steps"], "eval_return": float(np.mean(res["final"])),
                          "wall_s": round(res["wall_s"], 1), "eval_s": round(res["eval_s"], 1)})
-            curve += [{"arm": arm, "seed": seed, "steps": f, "eval_return": v} for f, v in res["curve"]]
+            curve += [{"arm": arm, "seed": seed, "budget": sc.steps, "steps": f, "eval_return": v} for f, v in res["curve"]]
             # as it goes: an interrupted full run keeps the seeds it finished; rows of other
-            # (arm, seed) pairs already in OUT (another invocation's --arms) are kept
+            # (arm, seed, budget) triples already in OUT (another invocation's --arms, --steps) are kept
             _merge_rows(out / f"{NAME}.csv", rows)
             _merge_rows(out / f"{NAME}_curve.csv", curve)
 
 
 def _merge_rows(path: Path, rows: list[dict]) -> None:
-    """Write `rows` over the file's rows of the same (arm, seed), keeping the others."""
-    _merge_keyed(path, rows, ("arm", "seed"))
+    """Write `rows` over the file's rows of the same (arm, seed, budget), keeping the others."""
+    _merge_keyed(path, rows, ("arm", "seed", "budget"))
+
+
+def _budget(r: dict) -> int:
+    """A row's training budget; rows written before the budget column were all of the default's."""
+    b = r.get("budget")
+    return int(b) if b not in (None, "") else (0 if r["arm"] == "random" else FULL.steps)
 
 
 def _merge_keyed(path: Path, rows: list[dict], key: tuple[str, ...]) -> None:
@@ -259,7 +267,11 @@ def _merge_keyed(path: Path, rows: list[dict], key: tuple[str, ...]) -> None:
         return tuple(str(r.get(f, "")) for f in key)
 
     mine = {k(r) for r in rows}
-    kept = [r for r in _read(path) if k(r) not in mine]
+    kept = _read(path)
+    if "budget" in key:
+        for r in kept:
+            r["budget"] = str(_budget(r))
+    kept = [r for r in kept if k(r) not in mine]
     if key == ("algorithm", "batch"):  # rows written before the batch column: the paper's batch
         for r in kept:
             if not r.get("batch"):
@@ -286,19 +298,25 @@ def _plots(rows: list[dict], curve: list[dict], vcurve: list[dict], vrows: list[
     from matplotlib.figure import Figure
 
     files = []
-    arms = [a for a in (*OUR_ARMS, *MARL_ARMS) if any(r["arm"] == a for r in rows)]
+    budgets = _budgets(rows)
+    series = [(a, b) for b in budgets for a in (*OUR_ARMS, *MARL_ARMS) if any(r["arm"] == a and _budget(r) == b for r in rows)]
+
+    def name(a: str, b: int) -> str:
+        return LABELS[a] + (f", {b} steps" if len(budgets) > 1 else "")
+
     rnd = [float(r["eval_return"]) for r in rows if r["arm"] == "random"]
-    if arms:
+    if series:
         fig = Figure(figsize=(11, 4.2))
         ax, bx = fig.subplots(1, 2)
-        for a in arms:
+        for a, b in series:
             pts: dict[int, list[float]] = {}
             for r in curve:
-                if r["arm"] == a:
+                if r["arm"] == a and _budget(r) == b:
                     pts.setdefault(int(r["steps"]), []).append(float(r["eval_return"]))
             xs = sorted(pts)
             cis = [mean_ci(pts[x]) for x in xs]
-            ax.plot(xs, [c.mean for c in cis], marker="o", label=LABELS[a])
+            ax.plot(xs, [c.mean for c in cis], marker="o", label=name(a, b), color=f"C{(*OUR_ARMS, *MARL_ARMS).index(a)}",
+                    ls="-" if b == budgets[-1] else "--")
             lo = [c.lo if math.isfinite(c.lo) else c.mean for c in cis]
             hi = [c.hi if math.isfinite(c.hi) else c.mean for c in cis]
             ax.fill_between(xs, lo, hi, alpha=0.15)
@@ -308,13 +326,13 @@ def _plots(rows: list[dict], curve: list[dict], vcurve: list[dict], vrows: list[
         ax.set_ylabel("evaluation return per agent")
         ax.set_title("learning curves (mean, 95 % CI over seeds)")
         ax.legend(fontsize=7)
-        cis = [mean_ci(float(r["eval_return"]) for r in rows if r["arm"] == a) for a in arms]
+        cis = [mean_ci(float(r["eval_return"]) for r in rows if r["arm"] == a and _budget(r) == b) for a, b in series]
         err = [[c.mean - c.lo if math.isfinite(c.lo) else 0 for c in cis], [c.hi - c.mean if math.isfinite(c.hi) else 0 for c in cis]]
-        bx.bar(range(len(arms)), [c.mean for c in cis], yerr=err, capsize=4,
-               color=["C0" if a in OUR_ARMS else "C1" for a in arms])
+        bx.bar(range(len(series)), [c.mean for c in cis], yerr=err, capsize=4,
+               color=["C0" if a in OUR_ARMS else "C1" for a, _ in series])
         if rnd:
             bx.axhline(rnd[0], color="grey", ls="--")
-        bx.set_xticks(range(len(arms)), [LABELS[a].replace(" (BenchMARL)", "") for a in arms], rotation=20, fontsize=8)
+        bx.set_xticks(range(len(series)), [name(a, b).replace(" (BenchMARL)", "") for a, b in series], rotation=25, fontsize=7)
         bx.set_ylabel("final evaluation return per agent")
         bx.set_title("after training (95 % CI over seeds)")
         fig.tight_layout()
@@ -346,58 +364,101 @@ def _plots(rows: list[dict], curve: list[dict], vcurve: list[dict], vrows: list[
     return files
 
 
+def _budgets(rows: list[dict]) -> list[int]:
+    return sorted({_budget(r) for r in rows if r["arm"] != "random"})
+
+
 def _table(rows: list[dict], curve: list[dict]) -> str:
-    arms = [a for a in ("random", *OUR_ARMS, *MARL_ARMS) if any(r["arm"] == a for r in rows)]
     lines = ["| arm | seeds | steps | before training | after training (95 % CI over seeds) | wall s per seed |",
              "|---|---|---|---|---|---|"]
-    for a in arms:
-        rs = [r for r in rows if r["arm"] == a]
-        ci: MeanCI = mean_ci(float(r["eval_return"]) for r in rs)
-        before = [float(c["eval_return"]) for c in curve if c["arm"] == a and int(c["steps"]) == 0]
-        wall = np.mean([float(r["wall_s"]) for r in rs])
-        lines.append(f"| {LABELS[a]} | {len(rs) if a != 'random' else '-'} | {rs[0]['steps']} | "
-                     f"{f'{np.mean(before):.3f}' if before else '-'} | {ci.fmt(3)} | {wall:.0f} |")
+    rnd = [r for r in rows if r["arm"] == "random"]
+    if rnd:
+        lines.append(f"| {LABELS['random']} | - | 0 | - | {float(rnd[0]['eval_return']):.3f} | 0 |")
+    for b in _budgets(rows):
+        for a in (*OUR_ARMS, *MARL_ARMS):
+            rs = [r for r in rows if r["arm"] == a and _budget(r) == b]
+            if not rs:
+                continue
+            ci: MeanCI = mean_ci(float(r["eval_return"]) for r in rs)
+            before = [float(c["eval_return"]) for c in curve if c["arm"] == a and _budget(c) == b and int(c["steps"]) == 0]
+            wall = np.mean([float(r["wall_s"]) for r in rs])
+            lines.append(f"| {LABELS[a]} | {len(rs)} | {b} | {f'{np.mean(before):.3f}' if before else '-'} | {ci.fmt(3)} | {wall:.0f} |")
     return "\n".join(lines) + "\n"
 
 
 def _verdict(rows: list[dict]) -> str:
-    """The paper's Figure 6 claim against these numbers, in words computed from them."""
-    def ci(a: str) -> MeanCI:
-        return mean_ci(float(r["eval_return"]) for r in rows if r["arm"] == a)
+    """The paper's Figure 6 claim against these numbers, per training budget, in words computed from them."""
+    text = ("\nThe paper (Figure 6): the two-phase algorithms significantly outperform MAPPO, MA-A2C and QMIX, PPO the best "
+            "of them, with much wider CIs for the MARL baselines, at budgets of 2 000 to 20 000 steps.")
+    verdicts = []
+    for b in _budgets(rows):
+        def ci(a: str) -> MeanCI:
+            return mean_ci(float(r["eval_return"]) for r in rows if r["arm"] == a and _budget(r) == b)
 
-    ours = [a for a in OUR_ARMS if any(r["arm"] == a for r in rows)]
-    theirs = [a for a in MARL_ARMS if any(r["arm"] == a for r in rows)]
-    if not ours or not theirs:
+        ours = [a for a in OUR_ARMS if ci(a).n]
+        theirs = [a for a in MARL_ARMS if ci(a).n]
+        if not ours or not theirs:
+            continue
+        best_ours = max(ours, key=lambda a: ci(a).mean)
+        best_theirs = max(theirs, key=lambda a: ci(a).mean)
+        worst_ours = min(ours, key=lambda a: ci(a).mean)
+        o, t = ci(worst_ours), ci(best_theirs)
+        every = o.mean > t.mean
+        sep = o.n >= 2 and t.n >= 2 and math.isfinite(o.lo) and math.isfinite(t.hi) and o.lo > t.hi
+        verdicts.append(every)
+        text += (f" At {b} steps ({', '.join(LABELS[a] for a in ours)} against {', '.join(LABELS[a] for a in theirs)}): "
+                 f"every two-phase arm {'is above' if every else 'is not above'} the best MARL baseline "
+                 f"({LABELS[best_theirs]}, {t.fmt(3)}; the weakest two-phase arm, {LABELS[worst_ours]}: {o.fmt(3)})"
+                 + (", with non-overlapping 95 % CIs" if sep else ", CIs not separable at these seed counts" if every else "")
+                 + f"; the best two-phase arm is {LABELS[best_ours]}.")
+    if not verdicts:
         return ""
-    best_ours = max(ours, key=lambda a: ci(a).mean)
-    best_theirs = max(theirs, key=lambda a: ci(a).mean)
-    worst_ours = min(ours, key=lambda a: ci(a).mean)
-    o, t = ci(worst_ours), ci(best_theirs)
-    every = o.mean > t.mean
-    sep = o.n >= 2 and t.n >= 2 and math.isfinite(o.lo) and math.isfinite(t.hi) and o.lo > t.hi
-    text = (f"\nThe paper (Figure 6): the two-phase algorithms significantly outperform MAPPO, MA-A2C and QMIX, PPO the best "
-            f"of them, with much wider CIs for the MARL baselines. Here: every two-phase arm "
-            f"{'is above' if every else 'is not above'} the best MARL baseline ({LABELS[best_theirs]}, {t.fmt(3)}; the "
-            f"weakest two-phase arm, {LABELS[worst_ours]}: {o.fmt(3)})"
-            + (", with non-overlapping 95 % CIs" if sep else ", CIs not separable at these seed counts" if every else "")
-            + f"; the best two-phase arm is {LABELS[best_ours]}. ")
-    text += ("At this budget most of the gap is the two-phase fleet's start: its Π⁰ (the 'before training' column) is "
+    text += (" Much of the gap is the two-phase fleet's start: its Π⁰ (the 'before training' column) is "
              "cloned from the scripted teacher, and phase 1 gives each drone a target, while the MARL baselines start "
              "from scratch; a deterministic evaluation of a barely trained MARL policy sends every drone the same "
              "way (its mode), which can score 0. "
-             + ("The claim's direction is confirmed at this small budget, not at the paper's scale.\n" if every else
-                "The claim is not confirmed at this budget.\n"))
+             + ("The claim's direction is confirmed at every budget run here.\n" if all(verdicts) else
+                "The claim is not confirmed at every budget run here.\n"))
     return text
 
 
+def _vverdict(vrows: list[dict], vcurve: list[dict]) -> str:
+    """What the longest paper-batch MAPPO run says about the baseline, in words computed from it."""
+    rnd = next((float(r["eval_return"]) for r in vrows if r["algorithm"] == "random"), None)
+    runs = [r for r in vrows if r["algorithm"] == "mappo" and int(r.get("batch") or PAPER_MPE_BATCH) == PAPER_MPE_BATCH]
+    if rnd is None or not runs:
+        return ""
+    r = max(runs, key=lambda r: int(r["frames"]))
+    frames, ret, wall = int(r["frames"]), float(r["eval_return"]), float(r["wall_s"])
+    pts = sorted((int(c["frames"]), float(c["eval_return"])) for c in vcurve
+                 if c["algorithm"] == "mappo" and int(c.get("batch") or PAPER_MPE_BATCH) == PAPER_MPE_BATCH)
+    half = min(pts, key=lambda p: abs(p[0] - frames / 2)) if pts else None
+    text = (f"\nThe longest run at the paper's batch: {frames} frames ({100.0 * frames / MPE_PUBLISHED_FRAMES:.1f} % of the "
+            f"paper's 20M), evaluation return {ret:.2f}, {_gap_closed(ret, rnd):.0f} % of the way from random ({rnd:.2f}) to "
+            f"the published ≈ {MPE_PUBLISHED}")
+    if half is not None and half[0] < frames:
+        text += f"; at {half[0]} frames it was {half[1]:.2f} ({_gap_closed(half[1], rnd):.0f} %)"
+    if wall > 0 and frames > 0:
+        text += f". At this run's {wall / frames * 1e4:.0f} s per 10 000 frames the paper's budget would take {wall / frames * MPE_PUBLISHED_FRAMES / 3600:.0f} h per seed"
+    return text + ".\n"
+
+
+def _gap_closed(ret: float, random_ret: float) -> float:
+    """Share (%) of the way from the random policy's return to the published MAPPO return."""
+    return 100.0 * (ret - random_ret) / (MPE_PUBLISHED - random_ret)
+
+
 def _vtable(vrows: list[dict]) -> str:
-    lines = ["| policy | frames per update | frames | evaluation return per agent | wall s |", "|---|---|---|---|---|"]
+    rnd = next((float(r["eval_return"]) for r in vrows if r["algorithm"] == "random"), None)
+    lines = ["| policy | frames per update | frames | evaluation return per agent | random → published gap closed, % | wall s |",
+             "|---|---|---|---|---|---|"]
     for r in vrows:
         b = r.get("batch") or ("0" if r["algorithm"] == "random" else str(PAPER_MPE_BATCH))
+        gap = f"{_gap_closed(float(r['eval_return']), rnd):.0f}" if rnd is not None and r["algorithm"] != "random" else "-"
         lines.append(f"| {LABELS[r['algorithm']]} | {b if b != '0' else '-'} | {r['frames']} | {float(r['eval_return']):.2f} | "
-                     f"{float(r['wall_s']):.0f} |")
+                     f"{gap} | {float(r['wall_s']):.0f} |")
     lines.append(f"| Yu et al. 2022 MAPPO, 20M steps (≈ −120 on the on-policy scale) | {PAPER_MPE_BATCH} | 20 000 000 | "
-                 f"≈ {MPE_PUBLISHED} | - |")
+                 f"≈ {MPE_PUBLISHED} | 100 | - |")
     return "\n".join(lines) + "\n"
 
 
@@ -436,12 +497,13 @@ def _markdown(sc: Scale, args: argparse.Namespace, rows: list[dict], vrows: list
     md.append("\n**Validation** of the MARL baselines on mpe2 `simple_spread_v3` (N = 3, local_ratio 0.5, 25 steps, "
               f"discrete actions): MAPPO with the paper's settings, its batch of {PAPER_MPE_BATCH} frames (128 threads × 25) "
               "and, where a row says so, a smaller batch (more updates in the same frames), 10 epochs, 1 minibatch, one "
-              "seed, at a budget far below the paper's 20M steps (≈ 13 h per seed on 2 idle cores); evaluated with "
+              "seed, at a budget below the paper's 20M steps; evaluated with "
               f"deterministic actions on {sc.mpe_eval} fixed episodes (seeds {MPE_EVAL_SEED_BASE}…), the mean per-agent return. "
               "The published figure is converted to mpe2's scale as in `../shared/notes/marl-baselines.md` §4 "
               "(R_mpe2 ≈ (R_onpolicy + 75) / 6).\n\n")
     vrows = sorted(vrows, key=lambda r: (r["algorithm"] != "random", r["algorithm"], -int(r.get("batch") or 0)))
     md.append(_vtable(vrows) if vrows else "(validation not run: `--part validation`)\n")
+    md.append(_vverdict(vrows, _read(out_dir / f"{NAME}_validation_curve.csv")))
     if vrows:
         md.append(f"\n![validation]({NAME}_validation.png)\n")
     runs = (out_dir / f"{NAME}_runs.txt").read_text().strip().splitlines() if (out_dir / f"{NAME}_runs.txt").exists() else []

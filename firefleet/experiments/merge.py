@@ -7,7 +7,7 @@ and seeds (only `merge` differs), then
   policies (v1, the same for every strategy of a training seed), paired over the same
   held-out fires (`firefleet.evaluate.evaluate`), and a one-way ANOVA over the per-episode
   improvements of the three strategies (scipy.stats.f_oneway);
-- Table 1: stability KL, adaptation KL and adaptation iterations after the 90° wind shift of
+- Table 1: stability KL, adaptation KL and adaptation iterations after the shift (firefleet.shift) of
   the same runs (`firefleet.adaptation.measure_run`, what `firefleet eval --adaptation` prints).
 
 A run whose OUT/train/STRATEGY-seedK holds the same resolved config.toml and a curve is reused
@@ -38,8 +38,9 @@ PAPER_TABLE1 = {"weighted": (0.0181, 0.0681, 8), "hybrid": (0.0323, 0.0776, 11),
 QUICK_TRAIN = {"iterations": 2, "shift_at": 1, "agents": 20, "grid_cells": 40, "episode_s": 45.0, "seed_steps": 50,
                "train_sizes": ["small"], "train_hotspots": [10], "eval_every": 1, "eval_sizes": ["small"],
                "eval_hotspots": [10], "eval_seeds": 1, "eval_cap_s": 60.0, "min_transitions": 8,
-               "reward_region": "threat"}
-"""CI-sized training: 20 drones, two 45 s iterations, the wind turned after the first."""
+               "reward_region": "threat", "wind_shift_deg": 90.0, "wind_shift_speed_factor": 2.0, "moisture_shift": -0.03}
+"""CI-sized training: 20 drones, two 45 s iterations, the world shifted after the first (as in
+the default config: the wind turned by 90°, twice as strong, the fuel drier)."""
 QUICK_OBSERVE_S = 60.0
 """--quick: simulated seconds flown per fire to collect the KLs' observations (full: 300)."""
 
@@ -143,7 +144,10 @@ def run(args: argparse.Namespace, out: Path) -> Section:
                          "adaptation_iterations": "" if m["adaptation_iterations"] is None else m["adaptation_iterations"],
                          "post_shift_iterations": m["post_shift_iterations"],
                          "pre_change_growth_km2": m["pre_change_growth_km2"],
-                         "post_change_growth_km2": json.dumps(m["post_change_growth_km2"])})
+                         "post_change_growth_km2": json.dumps(m["post_change_growth_km2"]),
+                         "no_drone_growth_km2": json.dumps(m["no_drone_growth_km2"]),
+                         "pre_change_relative_growth": m["pre_change_relative_growth"],
+                         "post_change_relative_growth": json.dumps(m["post_change_relative_growth"])})
     wall = time.monotonic() - t0
     groups = {s: [e["containment_improvement_pct"] for e in episodes if e["arm"] == s] for s in STRATEGIES}
     if all(len(set(g)) <= 1 for g in groups.values()) and len({g[0] for g in groups.values() if g}) <= 1:
@@ -165,7 +169,7 @@ def run(args: argparse.Namespace, out: Path) -> Section:
                         "paper_stability_kl": PAPER_TABLE1[s][0], "paper_adaptation_kl": PAPER_TABLE1[s][1],
                         "paper_adaptation_iterations": PAPER_TABLE1[s][2], "anova_F": f, "anova_p": p})
     files = [write_rows(out / f"{NAME}.csv", episodes), write_rows(out / f"{NAME}_runs.csv", runs),
-             write_rows(out / f"{NAME}_summary.csv", summary), *plots(summary, out)]
+             write_rows(out / f"{NAME}_summary.csv", summary), *plots(summary, out, cfg0.shift().describe())]
     return Section(NAME, markdown(args, summary, runs, imp, f, p, cfg0, n_train, sizes, hotspots, seeds, cap_s, wall,
                                   sum(r["train_wall_s"] for r in runs)), files)
 
@@ -223,7 +227,7 @@ def markdown(args, summary, runs, imp, f, p, cfg, n_train, sizes, hotspots, seed
              f"`{'a built-in tiny config (--quick)' if args.quick and args.config is None else (args.config or DEFAULT_CONFIG)}` "
              f"with only `merge` changed: {cfg.agents} agents, {cfg.iterations} iterations of {cfg.episode_s:.0f} s, "
              f"algorithm {cfg.algorithm}, reward {cfg.reward_region}, N = {cfg.merge_n or 'a quarter of the reporting agents'}, "
-             f"the wind turned by {cfg.wind_shift_deg:.0f}° after {cfg.shift_at} iterations, validated every iteration on "
+             f"the world shifted after {cfg.shift_at} iterations ({cfg.shift().describe()}), validated every iteration on "
              f"{cfg.eval_seeds} {cfg.eval_sizes} fire(s). Containment: the policies at the shift ({cfg.shift_at} iterations, the "
              f"same budget for all) against the frozen seed policies v1, held-out set v{EVAL_SET_VERSION} {sizes} × {hotspots} × "
              f"{seeds} seeds, {cfg.agents} agents, cap {cap_s:.0f} s; improvement = (v1 − strategy) / v1 per episode, "
@@ -241,7 +245,8 @@ def markdown(args, summary, runs, imp, f, p, cfg, n_train, sizes, hotspots, seed
     lines.append("")
     lines.append(f"One-way ANOVA: ours F = {f:.3g}, p = {p:.3g}; the paper's F = {PAPER_FIG7['F']}, p = {PAPER_FIG7['p']:.3g} "
                  f"(Weighted-N ≈ {PAPER_FIG7['weighted_improvement_pct']:.0f} %). Adaptation iterations: post-shift "
-                 f"iterations until the validation growth is back at the pre-shift value (> {post}: not within the budget). "
+                 "iterations until the validation growth, divided by the same validation fires' growth without drones in "
+                 f"the world of the time, is back at its pre-shift value (> {post}: not within the budget). "
                  "KLs are means over training seeds, in nats (firefleet/adaptation.py).\n")
     lines += ["- " + v for v in verdicts(summary, imp, f, p)]
     lines.append(f"\n![improvement]({NAME}_improvement.png) ![table 1]({NAME}_table1.png)\n")
@@ -250,7 +255,7 @@ def markdown(args, summary, runs, imp, f, p, cfg, n_train, sizes, hotspots, seed
     return "\n".join(lines)
 
 
-def plots(summary: list[dict], out: Path) -> list[Path]:
+def plots(summary: list[dict], out: Path, shift_words: str) -> list[Path]:
     from matplotlib.figure import Figure
 
     labels = [LABEL[s["strategy"]] for s in summary]
@@ -288,7 +293,7 @@ def plots(summary: list[dict], out: Path) -> list[Path]:
         ax.bar(i + 0.2, s["paper_adaptation_iterations"], 0.4, color="C1")
     ax.set_xticks(range(len(summary)), labels, fontsize=8)
     ax.set_title("adaptation iterations\n(ours: dots, one per seed; paper: bars)", fontsize=8)
-    fig.suptitle("Table 1 after a 90° wind shift: ours beside the paper's", fontsize=10)
+    fig.suptitle(f"Table 1 after the shift ({shift_words}): ours beside the paper's", fontsize=10)
     fig.tight_layout()
     b = out / f"{NAME}_table1.png"
     fig.savefig(b, dpi=100)

@@ -89,3 +89,38 @@ def test_quick_algorithms_writes_well_formed_results_and_section(tmp_path: Path)
     assert "--quick" in text and "Validation" in text and "MAPPO (BenchMARL)" in text
     assert "The runs whose CSVs this section reads" in text and "algorithms --quick --arms mappo qmix ppo" in text  # provenance
     assert "](img/algorithms_fire.png)" in text and (tmp_path / "img" / "algorithms_fire.png").exists()
+
+
+def _write(path: Path, rows: list[dict]) -> None:
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+
+
+def test_a_second_budget_is_kept_beside_the_first_and_judged_on_its_own(tmp_path: Path) -> None:
+    from firefleet.experiments.algorithms import _merge_rows, _read, _table, _verdict
+
+    # rows written before the budget column (all of the default 2 400 steps): ours above theirs
+    old = [{"arm": "random", "seed": 0, "steps": 0, "eval_return": 1.0, "wall_s": 0.0, "eval_s": 0.0}]
+    old += [{"arm": a, "seed": s, "steps": 2400, "eval_return": v + s, "wall_s": 10.0, "eval_s": 1.0}
+            for a, v in (("ppo", 200.0), ("mappo", 30.0)) for s in (0, 1)]
+    path = tmp_path / "algorithms.csv"
+    _write(path, old)
+    # a 20 000-step run of the same arms and seeds in which MAPPO overtakes
+    new = [{"arm": a, "seed": s, "budget": 20000, "steps": 20000, "eval_return": v + s, "wall_s": 80.0, "eval_s": 1.0}
+           for a, v in (("ppo", 250.0), ("mappo", 300.0)) for s in (0, 1)]
+    _merge_rows(path, new)
+    rows = _read(path)
+    assert sorted((r["arm"], r["budget"]) for r in rows if r["arm"] != "random") == sorted(
+        [("ppo", "2400")] * 2 + [("mappo", "2400")] * 2 + [("ppo", "20000")] * 2 + [("mappo", "20000")] * 2)
+    table = _table(rows, [])
+    assert table.count("| 2400 |") == 2 and table.count("| 20000 |") == 2 and table.count("| random |") == 1
+    text = _verdict(rows)
+    at_low, at_high = text.split("At 2400 steps")[1].split("At 20000 steps")
+    assert "every two-phase arm is above" in at_low and "every two-phase arm is not above" in at_high
+    assert "not confirmed at every budget" in text
+    # the same budget again replaces its rows, the other budget's stay
+    _merge_rows(path, [dict(r, eval_return=0.0) for r in new[:1]])
+    rows = _read(path)
+    assert len(rows) == 9 and sum(float(r["eval_return"]) == 0.0 for r in rows) == 1

@@ -4,12 +4,14 @@ only), the eval harness's per-arm world overrides, and the scalability scenario'
 from __future__ import annotations
 
 import csv
+import json
 import math
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from firefleet.adaptation import adaptation_iterations
 from firefleet.evaluate import ARM_OVERRIDES, HELD_OUT_SEED_BASE, Arm, EvalScenario, evaluate
 from firefleet.experiments.ablation import FULL, ablation_arms, not_selectable, reference
 from firefleet.experiments.cli import main
@@ -84,8 +86,16 @@ def test_quick_merge_and_adaptation_write_table1_beside_the_paper(tmp_path: Path
     assert summary["weighted"]["paper_adaptation_iterations"] == "8"
     runs = list(csv.DictReader(open(out / "merge_runs.csv")))
     assert len(runs) == 3 and len({r["run"] for r in runs}) == 3
+    for r in runs:  # adaptation iterations on the growth relative to the same fires without drones
+        none_pre, none_post = json.loads(r["no_drone_growth_km2"])
+        assert none_post > none_pre > 0  # the quick config's shift (a stronger wind, drier fuel) grows them faster
+        rel = json.loads(r["post_change_relative_growth"])
+        assert rel[0] == pytest.approx(json.loads(r["post_change_growth_km2"])[0] / none_post)
+        want = adaptation_iterations(float(r["pre_change_relative_growth"]), list(enumerate(rel)))
+        assert r["adaptation_iterations"] == ("" if want is None else str(want))
     md = (out / "merge.md").read_text()
     assert "ANOVA" in md and "13.92" in md and "Table 1, lowest stability KL" in md
+    assert "the wind turned by 90°, its speed ×2, fuel moisture −0.03" in md and "without drones" in md
     for png in ("merge_improvement.png", "merge_table1.png"):
         assert (out / png).read_bytes()[:8] == PNG
     # the same command again reuses the three runs instead of training them anew
