@@ -37,14 +37,17 @@ def plot_curve(run: Path, shift_at: int, none_km2: tuple[float, float], out: Pat
     fig = Figure(figsize=(10.0, 3.8))
     for k, (rel, ylabel) in enumerate(((False, "validation growth, km²"), (True, "growth / growth without drones"))):
         ax = fig.add_subplot(1, 2, k + 1)
-        for shifted, style, label, none in (("False", "o-", "before the shift", none_km2[0]),
-                                            ("True", "s--", "after the shift", none_km2[1])):
+        for shifted, style, when, none in (("False", "o-", "before", none_km2[0]), ("True", "s--", "after", none_km2[1])):
+            label = f"{when} the shift"
             pts = [r for r in rows if r["shifted"] == shifted]
             ax.plot([int(r["iteration"]) for r in pts], [float(r["growth_km2"]) / (none if rel else 1.0) for r in pts],
                     style, label=label)
             if not rel:
-                ax.axhline(none, color="C0" if shifted == "False" else "C1", lw=0.8, ls=":",
-                           label=f"no drones, {label.split(' ', 1)[1]}")
+                ax.axhline(none, color="C0" if shifted == "False" else "C1", lw=0.8, ls=":", label=f"no drones, {when} the shift")
+        if rel:  # the level the adaptation iterations count back to
+            pre = [float(r["growth_km2"]) / none_km2[0] for r in rows if r["shifted"] == "False" and int(r["iteration"]) == shift_at]
+            if pre:
+                ax.axhline(pre[0], color="grey", lw=0.8, ls=":", label="pre-shift level")
         ax.axvline(shift_at, color="grey", lw=0.8)
         ax.set_xlabel("training iteration")
         ax.set_ylabel(ylabel)

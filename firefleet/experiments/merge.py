@@ -188,8 +188,9 @@ def _unique_extreme(vals: dict[str, float], pick) -> str | None:
     return winners[0] if len(winners) == 1 else None
 
 
-def verdicts(summary: list[dict], imp: dict[str, MeanCI], f: float, p: float) -> list[str]:
-    """Plain agree/disagree sentences, computed from the numbers."""
+def verdicts(summary: list[dict], imp: dict[str, MeanCI], f: float, p: float, post: int | None = None) -> list[str]:
+    """Plain agree/disagree sentences, computed from the numbers; `post` is the post-shift
+    budget (a run that never adapted counts as post + 1 in the adaptation-iterations mean)."""
     out = []
     by = {s["strategy"]: s for s in summary}
     finite = {s: imp[s].mean for s in STRATEGIES if math.isfinite(imp[s].mean)}
@@ -215,6 +216,18 @@ def verdicts(summary: list[dict], imp: dict[str, MeanCI], f: float, p: float) ->
         low = _unique_extreme(vals, min)
         paper_low = min(STRATEGIES, key=lambda s: PAPER_TABLE1[s][paper_idx])
         out.append(f"Table 1, lowest {label}: the paper's is {LABEL[paper_low]}, ours is "
+                   + (f"{LABEL[low]}: **" + ("agrees" if low == paper_low else "disagrees") + "**." if low
+                      else "none (tied or no data): not testable."))
+    if post is not None:
+        means = {}
+        for st in STRATEGIES:
+            its = [post + 1 if i is None else i for i in json.loads(by[st]["adaptation_iterations"])]
+            if its:
+                means[st] = sum(its) / len(its)
+        low = _unique_extreme(means, min)
+        paper_low = min(STRATEGIES, key=lambda st: PAPER_TABLE1[st][2])
+        out.append(f"Table 1, fewest adaptation iterations: the paper's is {LABEL[paper_low]}, ours (mean over seeds: "
+                   + ", ".join(f"{LABEL[st]} {m:.3g}" for st, m in means.items()) + ") is "
                    + (f"{LABEL[low]}: **" + ("agrees" if low == paper_low else "disagrees") + "**." if low
                       else "none (tied or no data): not testable."))
     return out
@@ -248,7 +261,7 @@ def markdown(args, summary, runs, imp, f, p, cfg, n_train, sizes, hotspots, seed
                  "iterations until the validation growth, divided by the same validation fires' growth without drones in "
                  f"the world of the time, is back at its pre-shift value (> {post}: not within the budget). "
                  "KLs are means over training seeds, in nats (firefleet/adaptation.py).\n")
-    lines += ["- " + v for v in verdicts(summary, imp, f, p)]
+    lines += ["- " + v for v in verdicts(summary, imp, f, p, post)]
     lines.append(f"\n![improvement]({NAME}_improvement.png) ![table 1]({NAME}_table1.png)\n")
     lines.append(f"Wall time {wall:.0f} s ({train_wall:.0f} s of it training; {reused} of {len(runs)} runs reused from "
                  f"`{args.out}/train`) on {machine_line()}. Command: `{args.command_line}`.\n")

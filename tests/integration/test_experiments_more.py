@@ -94,7 +94,7 @@ def test_quick_merge_and_adaptation_write_table1_beside_the_paper(tmp_path: Path
         want = adaptation_iterations(float(r["pre_change_relative_growth"]), list(enumerate(rel)))
         assert r["adaptation_iterations"] == ("" if want is None else str(want))
     md = (out / "merge.md").read_text()
-    assert "ANOVA" in md and "13.92" in md and "Table 1, lowest stability KL" in md
+    assert "ANOVA" in md and "13.92" in md and "Table 1, lowest stability KL" in md and "fewest adaptation iterations" in md
     assert "the wind turned by 90°, its speed ×2, fuel moisture −0.03" in md and "without drones" in md
     for png in ("merge_improvement.png", "merge_table1.png"):
         assert (out / png).read_bytes()[:8] == PNG
@@ -156,3 +156,21 @@ def test_a_forecast_arm_without_a_forecaster_release_is_a_one_line_error(tmp_pat
     assert eval_main(["--arms", "none", f"bank:{bank}+hotspots=forecast", "--forecaster", str(tmp_path / "nothing"),
                       "--no-progress", "--out", str(tmp_path / "o")]) == 2
     assert "no forecaster release there" in capsys.readouterr().err
+
+
+def test_the_adaptation_iterations_verdict_counts_a_run_that_never_adapted_past_the_budget() -> None:
+    from firefleet.evaluate import mean_ci
+    from firefleet.experiments.merge import verdicts
+
+    def row(strategy: str, its: list) -> dict:
+        return {"strategy": strategy, "stability_kl": 0.01, "adaptation_kl": 0.1, "adaptation_iterations": json.dumps(its)}
+
+    imp = {s: mean_ci([1.0, 2.0, 3.0]) for s in ("best", "hybrid", "weighted")}
+    # weighted adapts in 2 + 3 cycles but never in its third run: (2 + 3 + 17) / 3 > best's 5
+    summary = [row("best", [5, 5, 5]), row("hybrid", [9, 9, 9]), row("weighted", [2, 3, None])]
+    line = [v for v in verdicts(summary, imp, 1.0, 0.5, post=16) if "fewest adaptation" in v][0]
+    assert "ours (mean over seeds: Best-N 5, Hybrid-N 9, Weighted-N 7.33) is Best-N: **disagrees**" in line
+    summary[2] = row("weighted", [2, 3, 4])
+    line = [v for v in verdicts(summary, imp, 1.0, 0.5, post=16) if "fewest adaptation" in v][0]
+    assert "is Weighted-N: **agrees**" in line
+    assert not [v for v in verdicts(summary, imp, 1.0, 0.5) if "fewest adaptation" in v]  # no budget given: no line
