@@ -406,11 +406,12 @@ def _verdict(rows: list[dict]) -> str:
         every = o.mean > t.mean
         sep = o.n >= 2 and t.n >= 2 and math.isfinite(o.lo) and math.isfinite(t.hi) and o.lo > t.hi
         verdicts.append(every)
+        pair = f"({LABELS[best_theirs]}, {t.fmt(3)}; the weakest two-phase arm, {LABELS[worst_ours]}: {o.fmt(3)})"
         text += (f" At {b} steps ({', '.join(LABELS[a] for a in ours)} against {', '.join(LABELS[a] for a in theirs)}): "
-                 f"every two-phase arm {'is above' if every else 'is not above'} the best MARL baseline "
-                 f"({LABELS[best_theirs]}, {t.fmt(3)}; the weakest two-phase arm, {LABELS[worst_ours]}: {o.fmt(3)})"
-                 + (", with non-overlapping 95 % CIs" if sep else ", CIs not separable at these seed counts" if every else "")
-                 + f"; the best two-phase arm is {LABELS[best_ours]}.")
+                 + (f"every two-phase arm is above the best MARL baseline {pair}" if every else
+                    f"the best MARL baseline is above the weakest two-phase arm {pair}")
+                 + (", with non-overlapping 95 % CIs" if sep else ", CIs not separable at these seed counts")
+                 + (f"; the best two-phase arm is {LABELS[best_ours]}." if len(ours) > 1 else "."))
     if not verdicts:
         return ""
     text += (" Much of the gap is the two-phase fleet's start: its Π⁰ (the 'before training' column) is "

@@ -118,7 +118,7 @@ def test_a_second_budget_is_kept_beside_the_first_and_judged_on_its_own(tmp_path
     assert table.count("| 2400 |") == 2 and table.count("| 20000 |") == 2 and table.count("| random |") == 1
     text = _verdict(rows)
     at_low, at_high = text.split("At 2400 steps")[1].split("At 20000 steps")
-    assert "every two-phase arm is above" in at_low and "every two-phase arm is not above" in at_high
+    assert "every two-phase arm is above" in at_low and "the best MARL baseline is above the weakest two-phase arm" in at_high
     assert "not confirmed at every budget" in text
     # the same budget again replaces its rows, the other budget's stay
     _merge_rows(path, [dict(r, eval_return=0.0) for r in new[:1]])
