@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import csv
 import json
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -145,16 +145,36 @@ def no_drone_growth(vset: Sequence[EvalScenario], grid_cells: int, cap_s: float,
     return float(np.mean([r.growth_km2 for r in rows]))
 
 
+class NoDroneYardstick:
+    """`no_drone_growth`, flown once per (validation fires, grid, cap, shift) and then remembered.
+
+    The merge experiment measures nine runs whose validation fires and shift are the same; the
+    yardstick is deterministic for them, so flying it again per run only costs time."""
+
+    def __init__(self, measure: Callable[..., float] = no_drone_growth) -> None:
+        self._measure = measure
+        self._known: dict[tuple, float] = {}
+
+    def growth(self, vset: Sequence[EvalScenario], grid_cells: int, cap_s: float, shift: Shift = NO_SHIFT) -> float:
+        key = (tuple(vset), grid_cells, float(cap_s), shift)
+        if key not in self._known:
+            self._known[key] = self._measure(vset, grid_cells, cap_s, shift)
+        return self._known[key]
+
+
 class AdaptationError(ValueError):
     """A training run the adaptation metrics cannot be measured on (one line: what is missing)."""
 
 
-def measure_run(run: Path, agents: int = 300, validation_fires: int = 2, duration_s: float = 300.0) -> dict:
+def measure_run(run: Path, agents: int = 300, validation_fires: int = 2, duration_s: float = 300.0,
+                yardstick: NoDroneYardstick | None = None) -> dict:
     """The three metrics of one `firefleet train` run made with `shift_at > 0`:
 
     pi_before = the versions validated at the shift (curve.csv, the pre-change row), pi_after =
     what the bank served at the last post-shift validation; observations from flying the run's
     first `validation_fires` validation fires (normal and turned wind) with pi_after, `duration_s` each.
+    `yardstick` remembers the no-drone growths across runs of the same validation fires (the
+    merge experiment passes one); without it they are flown here.
     Used by `firefleet eval --adaptation` and `firefleet experiment adaptation|merge`."""
     from firefleet.evaluate import store_from_bank
     from firefleet.train import load_train_config, validation_set
@@ -181,8 +201,9 @@ def measure_run(run: Path, agents: int = 300, validation_fires: int = 2, duratio
     n = min(agents, cfg.agents)
     obs_normal = collect_observations(after, [s.config(cfg.grid_cells) for s in vset], n, duration_s)
     obs_shift = collect_observations(after, [shift.apply(s.config(cfg.grid_cells)) for s in vset], n, duration_s)
-    none_pre = no_drone_growth(full_vset, cfg.grid_cells, cfg.eval_cap_s)
-    none_post = no_drone_growth(full_vset, cfg.grid_cells, cfg.eval_cap_s, shift)
+    yardstick = yardstick or NoDroneYardstick()
+    none_pre = yardstick.growth(full_vset, cfg.grid_cells, cfg.eval_cap_s)
+    none_post = yardstick.growth(full_vset, cfg.grid_cells, cfg.eval_cap_s, shift)
     if none_pre <= 0 or none_post <= 0:
         raise AdaptationError(f"the validation fires do not grow without drones ({none_pre:.4g} / {none_post:.4g} km² "
                               "before / after the shift): no yardstick for the adaptation iterations")

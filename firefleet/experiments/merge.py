@@ -110,7 +110,7 @@ def _fmt(c: MeanCI, digits: int) -> str:
 def run(args: argparse.Namespace, out: Path) -> Section:
     from scipy import stats as sstats
 
-    from firefleet.adaptation import measure_run
+    from firefleet.adaptation import NoDroneYardstick, measure_run
 
     n_train = args.train_seeds or (1 if args.quick else 3)
     if not 1 <= n_train <= 9:
@@ -126,6 +126,7 @@ def run(args: argparse.Namespace, out: Path) -> Section:
     t0 = time.monotonic()
     episodes: list[dict] = []
     runs: list[dict] = []
+    yardstick = NoDroneYardstick()  # every run is validated on the same fires and shift
     for k in range(n_train):
         trained = {s: train_run(args, s, k, out / "train") for s in STRATEGIES}
         v1_bank = trained[STRATEGIES[0]][0] / "bank"
@@ -138,7 +139,7 @@ def run(args: argparse.Namespace, out: Path) -> Section:
             imp = 100.0 * (b.containment_s - r.containment_s) / b.containment_s if r.arm != "v1" else float("nan")
             episodes.append({"train_seed": k, **r.row(), "containment_improvement_pct": imp})
         for s in STRATEGIES:
-            m = measure_run(trained[s][0], cfg0.agents, duration_s=QUICK_OBSERVE_S if args.quick else 300.0)
+            m = measure_run(trained[s][0], cfg0.agents, duration_s=QUICK_OBSERVE_S if args.quick else 300.0, yardstick=yardstick)
             runs.append({"strategy": s, "train_seed": k, "run": str(trained[s][0]), "train_wall_s": round(trained[s][1], 1),
                          "reused": trained[s][2], "stability_kl": m["stability_kl"], "adaptation_kl": m["adaptation_kl"],
                          "adaptation_iterations": "" if m["adaptation_iterations"] is None else m["adaptation_iterations"],

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from firefleet.adaptation import adaptation_iterations, no_drone_growth
+from firefleet.adaptation import NoDroneYardstick, adaptation_iterations, no_drone_growth
 from firefleet.evaluate import held_out_set
 from firefleet.shift import NO_SHIFT, Shift
 from firefleet.train import load_train_config
@@ -49,6 +49,24 @@ def test_evaluation_flies_the_shifted_world_and_a_stronger_drier_wind_grows_the_
     assert no_drone_growth(fires, 60, 240.0, NO_SHIFT) == calm  # deterministic for its seed
     harder = no_drone_growth(fires, 60, 240.0, Shift(90.0, 2.0, -0.03))
     assert calm > 0 and harder > 1.3 * calm
+
+
+def test_the_yardstick_flies_each_world_once_and_tells_shifted_from_calm() -> None:
+    flown: list[Shift] = []
+
+    def counting(vset, grid_cells, cap_s, shift=NO_SHIFT):
+        flown.append(shift)
+        return no_drone_growth(vset, grid_cells, cap_s, shift)
+
+    fires = held_out_set(["small"], [10], 1)
+    ys = NoDroneYardstick(counting)
+    calm = ys.growth(fires, 60, 240.0)
+    harder = ys.growth(fires, 60, 240.0, Shift(90.0, 2.0, -0.03))
+    assert ys.growth(fires, 60, 240, NO_SHIFT) == calm and ys.growth(fires, 60, 240.0, Shift(90.0, 2.0, -0.03)) == harder
+    assert flown == [NO_SHIFT, Shift(90.0, 2.0, -0.03)]  # the repeats came from memory
+    assert harder > calm
+    ys.growth(held_out_set(["small"], [10], 2), 60, 240.0)  # other fires: flown again
+    assert len(flown) == 3
 
 
 def test_adaptation_iterations_count_cycles_until_the_relative_growth_is_back() -> None:
