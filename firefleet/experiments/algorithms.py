@@ -90,7 +90,7 @@ FULL = Scale(agents=25, size="small", hotspots=10, grid_cells=60, max_cycles=30,
 30 decision steps (150 simulated s) on a small fire, 60-cell grid (fast: the machine is 2
 shared cores). The mpe2 validation's 32 000 frames (10 of the paper's batches) are 0.16 % of its 20M."""
 QUICK = Scale(agents=25, size="small", hotspots=10, grid_cells=40, max_cycles=12, steps=48, checkpoints=1, eval_fires=1,
-              seeds=1, seed_steps=200, mpe_frames=100, mpe_algorithms=("mappo",), mpe_eval=1, mpe_batch=50,
+              seeds=1, seed_steps=200, mpe_frames=100, mpe_algorithms=("mappo",), mpe_eval=1, mpe_batch=48,
               dqn=(("gradient_steps", 25), ("target_update_every", 25)), fire_batch=24)
 
 
@@ -100,11 +100,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "section); the section is built from both parts' CSVs in OUT, so the parts can run separately")
     p.add_argument("--steps", type=int, default=None, help="training steps per arm and seed (default 2400; quick: 48)")
     p.add_argument("--arms", nargs="+", choices=(*MARL_ARMS, *OUR_ARMS), default=None, help="arms (default all six)")
-    p.add_argument("--mpe-frames", type=int, default=None, help="validation frames (default 32000; quick: 400)")
+    p.add_argument("--mpe-frames", type=int, default=None, help="validation frames (default 32000; quick: 100)")
     p.add_argument("--first-seed", type=int, default=0,
                    help="training seeds first-seed ... first-seed + seeds - 1 (another invocation's seeds in OUT are kept)")
+    p.add_argument("--resume", action="store_true",
+                   help="validation: go on from the newest checkpoint in OUT (written every 200 000 frames), e.g. "
+                        "towards the paper's 20M frames across several sittings")
     p.add_argument("--mpe-batch", type=int, default=None,
-                   help="validation frames per MAPPO update (default the paper's 3200; quick: 200); a run with another "
+                   help="validation frames per MAPPO update (default the paper's 3200; quick: 48; a multiple of the 8 collecting envs); a run with another "
                         "batch is kept beside the paper-batch one in OUT")
 
 
@@ -203,7 +206,12 @@ def _say(msg: str) -> None:
     print(f"[algorithms] {msg}", flush=True)
 
 
-def _validation(sc: Scale, out: Path) -> None:
+VALIDATION_CHECKPOINT_FRAMES = 200_000
+"""How often the validation writes a checkpoint (about 12 min of MAPPO on simple_spread here), so a
+stopped run loses little and `--resume` can carry it to the paper's 20M frames."""
+
+
+def _validation(sc: Scale, out: Path, resume: bool = False) -> None:
     from firefleet.marl.bench import EnvSpec, Say, random_returns, train_arm
 
     env = EnvSpec("simple_spread", {"N": 3, "max_cycles": 25, "local_ratio": 0.5}, 25)
@@ -214,7 +222,8 @@ def _validation(sc: Scale, out: Path) -> None:
     rows.append({"algorithm": "random", "batch": 0, "seed": 0, "frames": 0, "eval_return": float(np.mean(rnd)), "wall_s": 0.0})
     for algo in sc.mpe_algorithms:
         r = train_arm(algo, env, 0, sc.mpe_frames, seeds, max(1, sc.mpe_frames // 8), out / "benchmarl" / f"mpe_{algo}_{batch}",
-                      Say(f"algorithms simple_spread {algo}"), frames_per_batch=sc.mpe_batch)
+                      Say(f"algorithms simple_spread {algo}"), frames_per_batch=sc.mpe_batch,
+                      checkpoint_every=min(VALIDATION_CHECKPOINT_FRAMES, max(1, sc.mpe_frames // 8)), resume=resume)
         rows.append({"algorithm": algo, "batch": batch, "seed": 0, "frames": r.frames, "eval_return": float(np.mean(r.final)),
                      "wall_s": round(r.wall_s, 1)})
         curve += [{"algorithm": algo, "batch": batch, "seed": 0, "frames": f, "eval_return": v} for f, v in r.curve]
@@ -523,7 +532,7 @@ def run(args: argparse.Namespace, out: Path) -> Section:
     arms = list(args.arms) if args.arms else ["mappo", "qmix", "ppo", "ma_a2c", "a2c", "dqn"]
     t0 = time.monotonic()
     if args.part in ("all", "validation"):
-        _validation(sc, out)
+        _validation(sc, out, args.resume)
     if args.part in ("all", "comparison"):
         if args.first_seed < 0:
             raise ValueError(f"--first-seed must be >= 0, got {args.first_seed}")

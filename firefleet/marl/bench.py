@@ -91,6 +91,9 @@ def experiment_config(settings: dict, env: EnvSpec, algorithm: str, total_frames
         cfg.exploration_anneal_frames = int(min(s["exploration_anneal_frames"], total_frames // 2))
     else:
         frames = frames_per_batch or per_env["frames_per_batch"]
+        if frames % per_env["n_envs"]:
+            # torchrl would round the batch up to whole env steps: what the table says must be what ran
+            raise ValueError(f"{frames} frames per batch is not a multiple of the {per_env['n_envs']} envs that collect them")
         cfg.on_policy_collected_frames_per_batch = frames
         cfg.on_policy_n_envs_per_worker = per_env["n_envs"]
         cfg.on_policy_minibatch_size = frames // s["minibatches"]
@@ -166,7 +169,11 @@ class Say:
 
 
 class _Checkpoints(Callback):
-    """Evaluates the current policy every `every` frames (and at the end)."""
+    """Evaluates the current policy every `every` frames (and at the end).
+
+    Its curve, timers and the Adam states travel in BenchMARL's checkpoint (which keeps the
+    losses, buffers and collector but not the optimisers): a resumed run goes on with the moments
+    it had, not with fresh ones."""
 
     def __init__(self, env: EnvSpec, seeds: Sequence[int], every: int, total: int, progress: Callable[[str], None] | None) -> None:
         super().__init__()
@@ -177,6 +184,10 @@ class _Checkpoints(Callback):
         self._next = every
         self._frames = 0
         self.eval_s = 0.0
+        self.wall_before_s = 0.0
+        """Wall time of the sessions before a resume."""
+        self.resumed = False
+        self._t0 = time.monotonic()
 
     def on_batch_collected(self, batch) -> None:
         self._frames += batch.numel()
@@ -194,6 +205,25 @@ class _Checkpoints(Callback):
                 self._next += self.every
             if self.progress:
                 self.progress(f"{self._frames} frames: eval return {np.mean(rets):.3f}")
+
+    def on_state_dict(self, state_dict: dict[str, Any]) -> None:
+        opt = {g: {name: o.state_dict() for name, o in group.items()} for g, group in self.experiment.optimizers.items()}
+        state_dict["firefleet"] = {"curve": [list(c) for c in self.curve], "train_return": [list(c) for c in self.train_return],
+                                   "next": self._next, "frames": self._frames, "eval_s": self.eval_s,
+                                   "wall_s": self.wall_before_s + time.monotonic() - self._t0, "optimizers": opt}
+
+    def on_load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        mine = state_dict.get("firefleet")
+        if mine is None:
+            raise ValueError("the checkpoint was not written by firefleet.marl.bench (no curve, no optimiser state)")
+        self.curve = [(int(f), float(v)) for f, v in mine["curve"]]
+        self.train_return = [(int(f), float(v)) for f, v in mine["train_return"]]
+        self._next, self._frames, self.eval_s = int(mine["next"]), int(mine["frames"]), float(mine["eval_s"])
+        self.wall_before_s = float(mine["wall_s"])
+        for g, group in mine["optimizers"].items():
+            for name, sd in group.items():
+                self.experiment.optimizers[g][name].load_state_dict(sd)
+        self.resumed = True
 
 
 @dataclass
@@ -216,23 +246,48 @@ class ArmResult:
     """The group's agents, in the order the policy reads them."""
 
 
+def latest_checkpoint(out: Path) -> Path | None:
+    """The checkpoint with the most frames under `out` (BenchMARL writes `<run>/checkpoints/checkpoint_<frames>.pt`)."""
+    found = sorted(out.glob("*/checkpoints/checkpoint_*.pt"), key=lambda p: int(p.stem.rsplit("_", 1)[1]))
+    return found[-1] if found else None
+
+
 def train_arm(algorithm: str, env: EnvSpec, seed: int, total_frames: int, eval_seeds: Sequence[int], eval_every: int,
-              out: Path, progress: Callable[[str], None] | None = None, frames_per_batch: int | None = None) -> ArmResult:
-    """Train `algorithm` on `env` for `total_frames` env steps (rounded down to whole batches)."""
+              out: Path, progress: Callable[[str], None] | None = None, frames_per_batch: int | None = None,
+              checkpoint_every: int = 0, resume: bool = False) -> ArmResult:
+    """Train `algorithm` on `env` for `total_frames` env steps (rounded down to whole batches).
+
+    `checkpoint_every` > 0 writes a checkpoint every that many frames (rounded up to whole
+    batches; the newest two kept); `resume` goes on from the newest checkpoint under `out`
+    (with the same settings; `total_frames` may be larger than the first run's), so a run of
+    many hours survives being stopped. A resumed run is not bit-identical to an unbroken one:
+    the random generators restart from `seed`."""
     t0 = time.monotonic()
     settings = load_settings(algorithm)
     out.mkdir(parents=True, exist_ok=True)
     cfg = experiment_config(settings, env, algorithm, total_frames, out, frames_per_batch)
+    if checkpoint_every > 0:
+        batch = cfg.collected_frames_per_batch(algorithm != "qmix")
+        cfg.checkpoint_interval = -(-checkpoint_every // batch) * batch
+        cfg.keep_checkpoints_num = 2
+    restore = latest_checkpoint(out) if resume else None
+    if resume and restore is None:
+        raise ValueError(f"--resume: no checkpoint under {out} (a run writes them with checkpoint_every > 0)")
+    cfg.restore_file = str(restore) if restore else None
     cb = _Checkpoints(env, eval_seeds, eval_every, cfg.max_n_frames, progress)
     torch.manual_seed(seed)
     exp = Experiment(task=env.task(), algorithm_config=algorithm_config(settings, algorithm), model_config=model_config(settings),
                      critic_model_config=model_config(settings), seed=seed, config=cfg, callbacks=[cb])
     agents = exp.group_map[GROUP]
-    cb.curve.append((0, float(np.mean(evaluate_act(env, policy_act(exp.policy, agents), eval_seeds)))))
+    if cb.resumed:
+        if progress:
+            progress(f"resumed from {restore} at {cb._frames} frames")
+    else:
+        cb.curve.append((0, float(np.mean(evaluate_act(env, policy_act(exp.policy, agents), eval_seeds)))))
     exp.run()
     final = evaluate_act(env, policy_act(exp.policy, agents), eval_seeds)
-    return ArmResult(algorithm, env.name, seed, cb._frames, cb.curve, cb.train_return, final, time.monotonic() - t0, cb.eval_s,
-                     exp.policy, list(agents))
+    return ArmResult(algorithm, env.name, seed, cb._frames, cb.curve, cb.train_return, final,
+                     cb.wall_before_s + time.monotonic() - t0, cb.eval_s, exp.policy, list(agents))
 
 
 def random_returns(env: EnvSpec, seeds: Sequence[int], n_actions: int, rng_seed: int = 0) -> list[float]:

@@ -124,3 +124,41 @@ def test_a_second_budget_is_kept_beside_the_first_and_judged_on_its_own(tmp_path
     _merge_rows(path, [dict(r, eval_return=0.0) for r in new[:1]])
     rows = _read(path)
     assert len(rows) == 9 and sum(float(r["eval_return"]) == 0.0 for r in rows) == 1
+
+
+@needs_marl
+def test_a_stopped_validation_resumes_from_its_checkpoint_with_its_optimiser_state(tmp_path: Path) -> None:
+    import torch
+
+    from firefleet.marl.bench import latest_checkpoint
+
+    out = tmp_path / "out"
+    assert main(["algorithms", "--quick", "--part", "validation", "--out", str(out)]) == 0
+    run_dir = out / "benchmarl" / "mpe_mappo_48"
+    first = latest_checkpoint(run_dir)
+    assert first is not None and first.stem == "checkpoint_96"
+    steps_before = _adam_steps(torch.load(first, weights_only=False))
+    assert steps_before > 0
+    # the same run carried on to twice the frames: one row, one curve from frame 0, the moments kept
+    assert main(["algorithms", "--quick", "--part", "validation", "--resume", "--mpe-frames", "192", "--out", str(out)]) == 0
+    val = [v for v in csv.DictReader(open(out / "algorithms_validation.csv")) if v["algorithm"] == "mappo"]
+    assert len(val) == 1 and int(val[0]["frames"]) == 192
+    frames = [int(c["frames"]) for c in csv.DictReader(open(out / "algorithms_validation_curve.csv"))]
+    assert frames[0] == 0 and frames.count(0) == 1 and frames == sorted(frames) and frames[-1] == 192
+    last = latest_checkpoint(run_dir)
+    assert last.stem == "checkpoint_192" and last.parent == first.parent  # the same BenchMARL run folder
+    assert _adam_steps(torch.load(last, weights_only=False)) == 2 * steps_before  # not restarted from fresh moments
+
+
+@needs_marl
+def test_resume_without_a_checkpoint_is_a_one_line_error(tmp_path: Path, capsys) -> None:
+    assert main(["algorithms", "--quick", "--part", "validation", "--resume", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "no checkpoint" in err and len(err.splitlines()) == 1
+
+
+def _adam_steps(checkpoint: dict) -> int:
+    """Optimiser steps recorded in a firefleet.marl.bench checkpoint (the actor's Adam)."""
+    opts = checkpoint["firefleet"]["optimizers"]
+    states = next(iter(next(iter(opts.values())).values()))["state"]
+    return int(max(float(s["step"]) for s in states.values()))
