@@ -47,6 +47,8 @@ EVAL_SEED_BASE = 9000
 MPE_EVAL_SEED_BASE = 7000
 PAPER_MPE_BATCH = 3200
 """Yu et al.'s MPE batch: 128 rollout threads x 25 steps (configs/mappo.yaml)."""
+PAPER_ROLLOUT_THREADS = 128
+"""The validation collects from this many simple_spread copies in lockstep (fewer where the batch needs it)."""
 MPE_PUBLISHED = -7.5
 """Yu et al.'s MAPPO on simple_spread (about -120 on the on-policy repository's scale) on
 mpe2's scale (R_mpe2 ~ (R_onpolicy + 75) / 6; ../shared/notes/marl-baselines.md section 4)."""
@@ -214,9 +216,10 @@ stopped run loses little and `--resume` can carry it to the paper's 20M frames."
 def _validation(sc: Scale, out: Path, resume: bool = False) -> None:
     from firefleet.marl.bench import EnvSpec, Say, random_returns, train_arm
 
-    env = EnvSpec("simple_spread", {"N": 3, "max_cycles": 25, "local_ratio": 0.5}, 25)
-    seeds = [MPE_EVAL_SEED_BASE + k for k in range(sc.mpe_eval)]
     batch = sc.mpe_batch or PAPER_MPE_BATCH
+    # collected from copies in lockstep, as the paper's rollout threads (3200 = 128 x 25)
+    env = EnvSpec("simple_spread", {"N": 3, "max_cycles": 25, "local_ratio": 0.5}, 25, batched=math.gcd(batch, PAPER_ROLLOUT_THREADS))
+    seeds = [MPE_EVAL_SEED_BASE + k for k in range(sc.mpe_eval)]
     rows, curve = [], []
     rnd = random_returns(env, seeds, n_actions=5)
     rows.append({"algorithm": "random", "batch": 0, "seed": 0, "frames": 0, "eval_return": float(np.mean(rnd)), "wall_s": 0.0})

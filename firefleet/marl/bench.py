@@ -54,9 +54,14 @@ class EnvSpec:
     settings_as: str | None = None
     """Which `envs` entry of configs/*.yaml sets its batch (None: `name`'s); the fire world on
     another scenario ("firefleet_scenario") takes the fire world's ("firefleet")."""
+    batched: int = 0
+    """0: BenchMARL collects from a SerialEnv of the YAML's `n_envs` torchrl wrappers; N > 0: from
+    one `firefleet.marl.batched.SyncedEpisodesEnv` of N copies (fixed-length episodes only; ~5x
+    faster on simple_spread)."""
 
     def task(self) -> ParallelEnvTask:
-        return ParallelEnvTask(self.name, {"factory": FACTORIES[self.name], "kwargs": dict(self.kwargs), "max_steps": self.max_steps})
+        return ParallelEnvTask(self.name, {"factory": FACTORIES[self.name], "kwargs": dict(self.kwargs), "max_steps": self.max_steps,
+                                           "batched": self.batched > 0})
 
 
 def experiment_config(settings: dict, env: EnvSpec, algorithm: str, total_frames: int, out: Path,
@@ -81,7 +86,7 @@ def experiment_config(settings: dict, env: EnvSpec, algorithm: str, total_frames
         episodes = max(1, frames_per_batch // env.max_steps) if frames_per_batch else per_env["episodes_per_batch"]
         frames = episodes * env.max_steps
         cfg.off_policy_collected_frames_per_batch = frames
-        cfg.off_policy_n_envs_per_worker = per_env["n_envs"]
+        cfg.off_policy_n_envs_per_worker = env.batched or per_env["n_envs"]
         cfg.off_policy_n_optimizer_steps = episodes * s["optimizer_steps_per_episode"]
         run_steps = max(1, total_frames // frames) * cfg.off_policy_n_optimizer_steps
         cfg.hard_target_update_frequency = int(max(1, min(s["hard_target_update_frequency"], run_steps // 10)))
@@ -91,11 +96,12 @@ def experiment_config(settings: dict, env: EnvSpec, algorithm: str, total_frames
         cfg.exploration_anneal_frames = int(min(s["exploration_anneal_frames"], total_frames // 2))
     else:
         frames = frames_per_batch or per_env["frames_per_batch"]
-        if frames % per_env["n_envs"]:
+        n_envs = env.batched or per_env["n_envs"]
+        if frames % n_envs:
             # torchrl would round the batch up to whole env steps: what the table says must be what ran
-            raise ValueError(f"{frames} frames per batch is not a multiple of the {per_env['n_envs']} envs that collect them")
+            raise ValueError(f"{frames} frames per batch is not a multiple of the {n_envs} envs that collect them")
         cfg.on_policy_collected_frames_per_batch = frames
-        cfg.on_policy_n_envs_per_worker = per_env["n_envs"]
+        cfg.on_policy_n_envs_per_worker = n_envs
         cfg.on_policy_minibatch_size = frames // s["minibatches"]
     cfg.max_n_frames = max(frames, (total_frames // frames) * frames)
     cfg.max_n_iters = None

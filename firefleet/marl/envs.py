@@ -44,6 +44,8 @@ class CriticFeatures(ParallelEnv):
         self._critic_dim = state_dim // n if rows else state_dim
         crit = spaces.Box(-np.inf, np.inf, (self._critic_dim,), np.float32)
         self.observation_spaces = {a: spaces.Dict({"obs": env.observation_space(a), "critic": crit}) for a in self.possible_agents}
+        self._state: np.ndarray | None = None
+        """The state read after the last reset or step (mpe2 rebuilds it from every agent's observation)."""
         self.action_spaces = {a: env.action_space(a) for a in self.possible_agents}
         self.state_space = env.state_space
 
@@ -55,8 +57,9 @@ class CriticFeatures(ParallelEnv):
 
     def _wrap(self, obs: dict[str, np.ndarray]) -> dict[str, dict[str, np.ndarray]]:
         if not obs:
+            self._state = None
             return {}
-        state = np.asarray(self.env.state(), np.float32)
+        state = self._state = np.asarray(self.env.state(), np.float32)
         out = {}
         for i, a in enumerate(self.possible_agents):
             if a not in obs:
@@ -78,7 +81,7 @@ class CriticFeatures(ParallelEnv):
         return wrapped, rew, term, trunc, infos
 
     def state(self) -> np.ndarray:
-        return np.asarray(self.env.state(), np.float32)
+        return self._state if self._state is not None else np.asarray(self.env.state(), np.float32)
 
     def render(self) -> None:
         return None

@@ -15,6 +15,7 @@ Keys the algorithms see (one group, "agents", all agents in it):
 from __future__ import annotations
 
 import copy
+import itertools
 from collections.abc import Callable
 
 from benchmarl.environments.common import TaskClass
@@ -22,13 +23,17 @@ from torchrl.data import Composite
 from torchrl.envs import EnvBase, PettingZooWrapper
 from torchrl.envs.utils import MarlGroupMapType
 
+from firefleet.marl.batched import SyncedEpisodesEnv
 from firefleet.marl.envs import make
 
 GROUP = "agents"
 
 
 class ParallelEnvTask(TaskClass):
-    """config: {"factory": "module:callable", "kwargs": {...}, "max_steps": int}."""
+    """config: {"factory": "module:callable", "kwargs": {...}, "max_steps": int, "batched": bool (optional)}.
+
+    batched: the copies BenchMARL collects from are one `SyncedEpisodesEnv` (one TensorDict per
+    step for all of them) instead of a SerialEnv of wrappers: for fixed-length episodes only."""
 
     def __init__(self, name: str, config: dict) -> None:
         for key in ("factory", "kwargs", "max_steps"):
@@ -38,10 +43,19 @@ class ParallelEnvTask(TaskClass):
 
     def get_env_fun(self, num_envs: int, continuous_actions: bool, seed: int | None, device) -> Callable[[], EnvBase]:
         cfg = copy.deepcopy(self.config)
+        if cfg.get("batched"):
+            return lambda: SyncedEpisodesEnv(lambda: make(cfg["factory"], **cfg["kwargs"]), num_envs, seed, device)
+
+        built = itertools.count()
 
         def build() -> EnvBase:
+            # BenchMARL's SerialEnv calls this once per copy; the same seed in each made every
+            # copy play the same episodes (8 identical simple_spread layouts per batch), so copy k
+            # gets seed + k (the first, and a one-copy run, keep `seed`)
+            k = next(built)
             env = PettingZooWrapper(env=make(cfg["factory"], **cfg["kwargs"]), categorical_actions=True, return_state=True,
-                                    group_map=MarlGroupMapType.ALL_IN_ONE_GROUP, device=device, seed=seed)
+                                    group_map=MarlGroupMapType.ALL_IN_ONE_GROUP, device=device,
+                                    seed=None if seed is None else seed + k)
             return env
 
         return build
@@ -63,7 +77,7 @@ class ParallelEnvTask(TaskClass):
 
     def observation_spec(self, env: EnvBase) -> Composite:
         """The actor's input: only (agents, observation, obs), never the critic features."""
-        spec = env.observation_spec.clone()
+        spec = env.full_observation_spec_unbatched.clone()
         out = Composite(device=spec.device)
         for group in self.group_map(env):
             inner = spec[group, "observation"]
@@ -72,16 +86,17 @@ class ParallelEnvTask(TaskClass):
 
     def critic_observation_spec(self, env: EnvBase) -> Composite:
         """The MAPPO critic's per-agent input: the whole (agents, observation) = obs + critic."""
-        spec = env.observation_spec.clone()
+        spec = env.full_observation_spec_unbatched.clone()
         return Composite({g: Composite({"observation": spec[g, "observation"]}, shape=spec[g].shape) for g in self.group_map(env)})
 
     def state_spec(self, env: EnvBase) -> Composite | None:
-        if "state" in env.observation_spec.keys():
-            return Composite({"state": env.observation_spec["state"].clone()})
+        spec = env.full_observation_spec_unbatched
+        if "state" in spec.keys():
+            return Composite({"state": spec["state"].clone()})
         return None
 
     def action_mask_spec(self, env: EnvBase) -> Composite | None:
-        spec = env.observation_spec.clone()
+        spec = env.full_observation_spec_unbatched.clone()
         out = Composite()
         for group in self.group_map(env):
             if "action_mask" in spec[group].keys():
@@ -89,7 +104,7 @@ class ParallelEnvTask(TaskClass):
         return None if out.is_empty() else out
 
     def info_spec(self, env: EnvBase) -> Composite | None:
-        spec = env.observation_spec.clone()
+        spec = env.full_observation_spec_unbatched.clone()
         out = Composite()
         for group in self.group_map(env):
             if "info" in spec[group].keys():
@@ -97,7 +112,7 @@ class ParallelEnvTask(TaskClass):
         return None if out.is_empty() else out
 
     def action_spec(self, env: EnvBase) -> Composite:
-        return env.full_action_spec
+        return env.full_action_spec_unbatched
 
     @staticmethod
     def env_name() -> str:
