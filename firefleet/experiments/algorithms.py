@@ -208,6 +208,8 @@ def _say(msg: str) -> None:
     print(f"[algorithms] {msg}", flush=True)
 
 
+VALIDATION_EVAL_FRAMES = 500_000
+"""The validation's curve: an evaluation every eighth of the run, at least every this many frames."""
 VALIDATION_CHECKPOINT_FRAMES = 200_000
 """How often the validation writes a checkpoint (about 12 min of MAPPO on simple_spread here), so a
 stopped run loses little and `--resume` can carry it to the paper's 20M frames."""
@@ -224,7 +226,7 @@ def _validation(sc: Scale, out: Path, resume: bool = False) -> None:
     rnd = random_returns(env, seeds, n_actions=5)
     rows.append({"algorithm": "random", "batch": 0, "seed": 0, "frames": 0, "eval_return": float(np.mean(rnd)), "wall_s": 0.0})
     for algo in sc.mpe_algorithms:
-        r = train_arm(algo, env, 0, sc.mpe_frames, seeds, max(1, sc.mpe_frames // 8), out / "benchmarl" / f"mpe_{algo}_{batch}",
+        r = train_arm(algo, env, 0, sc.mpe_frames, seeds, max(1, min(sc.mpe_frames // 8, VALIDATION_EVAL_FRAMES)), out / "benchmarl" / f"mpe_{algo}_{batch}",
                       Say(f"algorithms simple_spread {algo}"), frames_per_batch=sc.mpe_batch,
                       checkpoint_every=min(VALIDATION_CHECKPOINT_FRAMES, max(1, sc.mpe_frames // 8)), resume=resume)
         rows.append({"algorithm": algo, "batch": batch, "seed": 0, "frames": r.frames, "eval_return": float(np.mean(r.final)),
