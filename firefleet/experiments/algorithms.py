@@ -49,6 +49,9 @@ PAPER_MPE_BATCH = 3200
 """Yu et al.'s MPE batch: 128 rollout threads x 25 steps (configs/mappo.yaml)."""
 PAPER_ROLLOUT_THREADS = 128
 """The validation collects from this many simple_spread copies in lockstep (fewer where the batch needs it)."""
+SAME_SEED_COPIES = "8 serial copies, one seed"
+"""How validation rows written before the `collection` column were collected (before 83b80a2):
+BenchMARL's SerialEnv of 8 wrappers, all seeded alike, so every batch held one layout 8 times."""
 MPE_PUBLISHED = -7.5
 """Yu et al.'s MAPPO on simple_spread (about -120 on the on-policy repository's scale) on
 mpe2's scale (R_mpe2 ~ (R_onpolicy + 75) / 6; ../shared/notes/marl-baselines.md section 4)."""
@@ -229,11 +232,13 @@ def _validation(sc: Scale, out: Path, resume: bool = False) -> None:
         r = train_arm(algo, env, 0, sc.mpe_frames, seeds, max(1, min(sc.mpe_frames // 8, VALIDATION_EVAL_FRAMES)), out / "benchmarl" / f"mpe_{algo}_{batch}",
                       Say(f"algorithms simple_spread {algo}"), frames_per_batch=sc.mpe_batch,
                       checkpoint_every=min(VALIDATION_CHECKPOINT_FRAMES, max(1, sc.mpe_frames // 8)), resume=resume)
+        collection = f"{env.batched} copies in lockstep, own seeds"
         rows.append({"algorithm": algo, "batch": batch, "seed": 0, "frames": r.frames, "eval_return": float(np.mean(r.final)),
-                     "wall_s": round(r.wall_s, 1)})
-        curve += [{"algorithm": algo, "batch": batch, "seed": 0, "frames": f, "eval_return": v} for f, v in r.curve]
-    _merge_keyed(out / f"{NAME}_validation.csv", rows, ("algorithm", "batch"))
-    _merge_keyed(out / f"{NAME}_validation_curve.csv", curve, ("algorithm", "batch"))
+                     "wall_s": round(r.wall_s, 1), "collection": collection})
+        curve += [{"algorithm": algo, "batch": batch, "seed": 0, "frames": f, "eval_return": v, "collection": collection}
+                  for f, v in r.curve]
+    _merge_keyed(out / f"{NAME}_validation.csv", rows, VALIDATION_KEY)
+    _merge_keyed(out / f"{NAME}_validation_curve.csv", curve, VALIDATION_KEY)
 
 
 def _comparison(sc: Scale, arms: list[str], out: Path, first_seed: int = 0) -> None:
@@ -274,6 +279,14 @@ def _budget(r: dict) -> int:
     return int(b) if b not in (None, "") else (0 if r["arm"] == "random" else FULL.steps)
 
 
+VALIDATION_KEY = ("algorithm", "batch", "collection")
+
+
+def _collection(r: dict) -> str:
+    """How a validation row's frames were collected; rows from before the column: `SAME_SEED_COPIES`."""
+    return r.get("collection") or ("-" if r["algorithm"] == "random" else SAME_SEED_COPIES)
+
+
 def _merge_keyed(path: Path, rows: list[dict], key: tuple[str, ...]) -> None:
     import csv
 
@@ -286,10 +299,12 @@ def _merge_keyed(path: Path, rows: list[dict], key: tuple[str, ...]) -> None:
         for r in kept:
             r["budget"] = str(_budget(r))
     kept = [r for r in kept if k(r) not in mine]
-    if key == ("algorithm", "batch"):  # rows written before the batch column: the paper's batch
-        for r in kept:
+    if key == VALIDATION_KEY:  # rows written before the batch / collection columns: the paper's batch, 8 copies
+        for r in rows + kept:
+            r["collection"] = _collection(r)
             if not r.get("batch"):
                 r["batch"] = "0" if r["algorithm"] == "random" else str(PAPER_MPE_BATCH)
+        mine = {k(r) for r in rows}
         kept = [r for r in kept if k(r) not in mine]
     fields = list(dict.fromkeys([f for r in kept + rows for f in r]))
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -359,10 +374,11 @@ def _plots(rows: list[dict], curve: list[dict], vcurve: list[dict], vrows: list[
         def batch(r: dict) -> str:
             return r.get("batch") or str(PAPER_MPE_BATCH)
 
-        for algo, b in sorted({(r["algorithm"], batch(r)) for r in vcurve}):
-            pts = [r for r in vcurve if r["algorithm"] == algo and batch(r) == b]
-            ax.plot([int(r["frames"]) for r in pts], [float(r["eval_return"]) for r in pts], marker="o",
-                    label=f"{LABELS[algo]}, {b} frames/update")
+        for algo, b, c in sorted({(r["algorithm"], batch(r), _collection(r)) for r in vcurve}):
+            pts = sorted((int(r["frames"]), float(r["eval_return"])) for r in vcurve
+                         if r["algorithm"] == algo and batch(r) == b and _collection(r) == c)
+            ax.plot([f for f, _ in pts], [v for _, v in pts], marker="o" if len(pts) < 20 else None,
+                    ls=":" if c == SAME_SEED_COPIES else "-", label=f"{LABELS[algo]}, {b} frames/update, {c}")
         for r in vrows:
             if r["algorithm"] == "random":
                 ax.axhline(float(r["eval_return"]), color="grey", ls="--", label="random")
@@ -443,12 +459,15 @@ def _vverdict(vrows: list[dict], vcurve: list[dict]) -> str:
     runs = [r for r in vrows if r["algorithm"] == "mappo" and int(r.get("batch") or PAPER_MPE_BATCH) == PAPER_MPE_BATCH]
     if rnd is None or not runs:
         return ""
+    # a run whose copies played different episodes, when there is one: the same-seed runs saw 1/8 of the layouts
+    runs = [r for r in runs if _collection(r) != SAME_SEED_COPIES] or runs
     r = max(runs, key=lambda r: int(r["frames"]))
     frames, ret, wall = int(r["frames"]), float(r["eval_return"]), float(r["wall_s"])
     pts = sorted((int(c["frames"]), float(c["eval_return"])) for c in vcurve
-                 if c["algorithm"] == "mappo" and int(c.get("batch") or PAPER_MPE_BATCH) == PAPER_MPE_BATCH)
+                 if c["algorithm"] == "mappo" and int(c.get("batch") or PAPER_MPE_BATCH) == PAPER_MPE_BATCH
+                 and _collection(c) == _collection(r))
     half = min(pts, key=lambda p: abs(p[0] - frames / 2)) if pts else None
-    text = (f"\nThe longest run at the paper's batch: {frames} frames ({100.0 * frames / MPE_PUBLISHED_FRAMES:.1f} % of the "
+    text = (f"\nThe longest run at the paper's batch ({_collection(r)}): {frames} frames ({100.0 * frames / MPE_PUBLISHED_FRAMES:.1f} % of the "
             f"paper's 20M), evaluation return {ret:.2f}, {_gap_closed(ret, rnd):.0f} % of the way from random ({rnd:.2f}) to "
             f"the published ≈ {MPE_PUBLISHED}")
     if half is not None and half[0] < frames:
@@ -465,14 +484,14 @@ def _gap_closed(ret: float, random_ret: float) -> float:
 
 def _vtable(vrows: list[dict]) -> str:
     rnd = next((float(r["eval_return"]) for r in vrows if r["algorithm"] == "random"), None)
-    lines = ["| policy | frames per update | frames | evaluation return per agent | random → published gap closed, % | wall s |",
-             "|---|---|---|---|---|---|"]
+    lines = ["| policy | frames per update | collected from | frames | evaluation return per agent | random → published gap closed, % | wall s |",
+             "|---|---|---|---|---|---|---|"]
     for r in vrows:
         b = r.get("batch") or ("0" if r["algorithm"] == "random" else str(PAPER_MPE_BATCH))
         gap = f"{_gap_closed(float(r['eval_return']), rnd):.0f}" if rnd is not None and r["algorithm"] != "random" else "-"
-        lines.append(f"| {LABELS[r['algorithm']]} | {b if b != '0' else '-'} | {r['frames']} | {float(r['eval_return']):.2f} | "
+        lines.append(f"| {LABELS[r['algorithm']]} | {b if b != '0' else '-'} | {_collection(r)} | {r['frames']} | {float(r['eval_return']):.2f} | "
                      f"{gap} | {float(r['wall_s']):.0f} |")
-    lines.append(f"| Yu et al. 2022 MAPPO, 20M steps (≈ −120 on the on-policy scale) | {PAPER_MPE_BATCH} | 20 000 000 | "
+    lines.append(f"| Yu et al. 2022 MAPPO, 20M steps (≈ −120 on the on-policy scale) | {PAPER_MPE_BATCH} | 128 rollout threads | 20 000 000 | "
                  f"≈ {MPE_PUBLISHED} | 100 | - |")
     return "\n".join(lines) + "\n"
 
@@ -510,7 +529,9 @@ def _markdown(sc: Scale, args: argparse.Namespace, rows: list[dict], vrows: list
     else:
         md.append("\n(comparison not run: `--part comparison`)\n")
     md.append("\n**Validation** of the MARL baselines on mpe2 `simple_spread_v3` (N = 3, local_ratio 0.5, 25 steps, "
-              f"discrete actions): MAPPO with the paper's settings, its batch of {PAPER_MPE_BATCH} frames (128 threads × 25) "
+              f"discrete actions): MAPPO with the paper's settings, its batch of {PAPER_MPE_BATCH} frames (128 threads × 25; "
+              "\"collected from\" says how: since 83b80a2 copies in lockstep, `firefleet.marl.batched`, each with its own seed; "
+              f"before, \"{SAME_SEED_COPIES}\": BenchMARL's serial copies were all seeded alike and played the same episodes) "
               "and, where a row says so, a smaller batch (more updates in the same frames), 10 epochs, 1 minibatch, one "
               "seed, at a budget below the paper's 20M steps; evaluated with "
               f"deterministic actions on {sc.mpe_eval} fixed episodes (seeds {MPE_EVAL_SEED_BASE}…), the mean per-agent return. "

@@ -162,3 +162,27 @@ def _adam_steps(checkpoint: dict) -> int:
     opts = checkpoint["firefleet"]["optimizers"]
     states = next(iter(next(iter(opts.values())).values()))["state"]
     return int(max(float(s["step"]) for s in states.values()))
+
+
+def test_validation_rows_from_same_seed_copies_stay_beside_the_new_ones_and_the_verdict_reads_the_new(tmp_path: Path) -> None:
+    from firefleet.experiments.algorithms import SAME_SEED_COPIES, _merge_keyed, _read, _vtable, _vverdict, VALIDATION_KEY
+
+    path, curve = tmp_path / "algorithms_validation.csv", tmp_path / "algorithms_validation_curve.csv"
+    # written before the collection column: 8 serial copies that all played one layout
+    _write(path, [{"algorithm": "random", "seed": 0, "frames": 0, "eval_return": -28.0, "wall_s": 0.0, "batch": 0},
+                  {"algorithm": "mappo", "seed": 0, "frames": 1_600_000, "eval_return": -16.0, "wall_s": 5800.0, "batch": 3200}])
+    _write(curve, [{"algorithm": "mappo", "seed": 0, "frames": f, "eval_return": v, "batch": 3200} for f, v in ((0, -28.0), (1_600_000, -16.0))])
+    new = {"algorithm": "mappo", "seed": 0, "frames": 800_000, "eval_return": -11.0, "wall_s": 900.0, "batch": 3200,
+           "collection": "128 copies in lockstep, own seeds"}
+    _merge_keyed(path, [new], VALIDATION_KEY)
+    _merge_keyed(curve, [dict(new, frames=f, eval_return=v) for f, v in ((0, -28.0), (400_000, -13.0), (800_000, -11.0))], VALIDATION_KEY)
+    rows = _read(path)
+    assert sorted(r["collection"] for r in rows) == sorted(["-", SAME_SEED_COPIES, "128 copies in lockstep, own seeds"])
+    table = _vtable(rows)
+    assert f"| {SAME_SEED_COPIES} | 1600000 | -16.00 |" in table and "| 128 copies in lockstep, own seeds | 800000 | -11.00 |" in table
+    # the verdict reads the run with its own seeds even though the same-seed one is longer, and its own curve
+    text = _vverdict(rows, _read(curve))
+    assert "(128 copies in lockstep, own seeds): 800000 frames" in text and "at 400000 frames it was -13.00" in text
+    # the same collection again replaces its row, the other stays
+    _merge_keyed(path, [dict(new, frames=1_000_000)], VALIDATION_KEY)
+    assert sorted(int(r["frames"]) for r in _read(path)) == [0, 1_000_000, 1_600_000]
