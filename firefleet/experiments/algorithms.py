@@ -110,7 +110,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="training seeds first-seed ... first-seed + seeds - 1 (another invocation's seeds in OUT are kept)")
     p.add_argument("--resume", action="store_true",
                    help="validation: go on from the newest checkpoint in OUT (written every 200 000 frames), e.g. "
-                        "towards the paper's 20M frames across several sittings")
+                        "towards the paper's 20M frames across several sittings; with --mpe-frames at or below what the "
+                        "checkpoint holds, its policy is evaluated and reported as it is (a snapshot of a running run)")
     p.add_argument("--mpe-batch", type=int, default=None,
                    help="validation frames per MAPPO update (default the paper's 3200; quick: 48; a multiple of the 8 collecting envs); a run with another "
                         "batch is kept beside the paper-batch one in OUT")

@@ -148,6 +148,11 @@ def test_a_stopped_validation_resumes_from_its_checkpoint_with_its_optimiser_sta
     last = latest_checkpoint(run_dir)
     assert last.stem == "checkpoint_192" and last.parent == first.parent  # the same BenchMARL run folder
     assert _adam_steps(torch.load(last, weights_only=False)) == 2 * steps_before  # not restarted from fresh moments
+    # fewer frames than the checkpoint holds: its policy evaluated as it is (a running run's snapshot), nothing trained
+    assert main(["algorithms", "--quick", "--part", "validation", "--resume", "--mpe-frames", "48", "--out", str(out)]) == 0
+    val = [v for v in csv.DictReader(open(out / "algorithms_validation.csv")) if v["algorithm"] == "mappo"]
+    assert len(val) == 1 and int(val[0]["frames"]) == 192
+    assert latest_checkpoint(run_dir) == last and _adam_steps(torch.load(last, weights_only=False)) == 2 * steps_before
 
 
 @needs_marl
