@@ -442,7 +442,8 @@ def _verdict(rows: list[dict]) -> str:
                  + (f"every two-phase arm is above the best MARL baseline {pair}" if every else
                     f"the best MARL baseline is above the weakest two-phase arm {pair}")
                  + (", with non-overlapping 95 % CIs" if sep else ", CIs not separable at these seed counts")
-                 + (f"; the best two-phase arm is {LABELS[best_ours]}." if len(ours) > 1 else "."))
+                 + (f"; the best two-phase arm is {LABELS[best_ours]}" if len(ours) > 1 else "")
+                 + _best_against_best(rows, b, best_ours, best_theirs) + ".")
     if not verdicts:
         return ""
     text += (" Much of the gap is the two-phase fleet's start: its Π⁰ (the 'before training' column) is "
@@ -452,6 +453,22 @@ def _verdict(rows: list[dict]) -> str:
              + ("The claim's direction is confirmed at every budget run here.\n" if all(verdicts) else
                 "The claim is not confirmed at every budget run here.\n"))
     return text
+
+
+def _best_against_best(rows: list[dict], budget: int, ours: str, theirs: str, alpha: float = 0.05) -> str:
+    """The best arm of each side at one budget, by Welch's t-test over training seeds (words)."""
+    from scipy import stats as sstats
+
+    a = [float(r["eval_return"]) for r in rows if r["arm"] == ours and _budget(r) == budget]
+    b = [float(r["eval_return"]) for r in rows if r["arm"] == theirs and _budget(r) == budget]
+    if len(a) < 2 or len(b) < 2:
+        return ""
+    p = float(sstats.ttest_ind(a, b, equal_var=False).pvalue)
+    diff = float(np.mean(a) - np.mean(b))
+    head = f"; best against best, {LABELS[ours]} − {LABELS[theirs]} = {diff:+.1f} (Welch's t-test over seeds, p = {p:.2g}): "
+    if not p < alpha:
+        return head + "no significant difference"
+    return head + ("the two-phase arm significantly above" if diff > 0 else "the MARL baseline significantly above")
 
 
 def _vverdict(vrows: list[dict], vcurve: list[dict]) -> str:

@@ -120,6 +120,8 @@ def test_a_second_budget_is_kept_beside_the_first_and_judged_on_its_own(tmp_path
     at_low, at_high = text.split("At 2400 steps")[1].split("At 20000 steps")
     assert "every two-phase arm is above" in at_low and "the best MARL baseline is above the weakest two-phase arm" in at_high
     assert "not confirmed at every budget" in text
+    assert "the two-phase arm significantly above" in at_low and "the MARL baseline significantly above" in at_high
+    assert "two-phase PPO − MAPPO (BenchMARL) = -50.0" in at_high
     # the same budget again replaces its rows, the other budget's stay
     _merge_rows(path, [dict(r, eval_return=0.0) for r in new[:1]])
     rows = _read(path)
