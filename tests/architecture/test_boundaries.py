@@ -40,13 +40,14 @@ def test_package_imports_respect_the_design(pkg: str, forbidden: tuple[str, ...]
 def test_the_marl_environment_is_the_one_sim_module_on_the_in_process_loop() -> None:
     """sim/env.py runs phase 1 inside the env, through firefleet.world (the in-process loop), not
     by importing ground_station; no other sim module reaches firefleet, and PettingZoo and
-    gymnasium stay in the environment module (DESIGN.md) and the MARL baselines' adapter of it
-    for torchrl (firefleet/marl/envs.py: the critics' per-agent inputs, a gymnasium Dict space)."""
+    gymnasium stay in the environment module (DESIGN.md) and the MARL baselines' adapters of
+    PettingZoo envs for torchrl (firefleet/marl/envs.py: the critics' per-agent inputs, a gymnasium
+    Dict space; firefleet/marl/batched.py: many ParallelEnv copies as one torchrl env)."""
     via_loop = {str(p.relative_to(ROOT)) for p, m in _imports("sim") if m.split(".")[0] == "firefleet"}
     assert via_loop <= {"sim/env.py"}, via_loop
     zoo = {str(p.relative_to(ROOT)) for pkg in ("shared", "edge_agent", "ground_station", "sim", "firefleet")
            for p, m in _imports(pkg) if m.split(".")[0] in ("pettingzoo", "gymnasium")}
-    assert zoo == {"sim/env.py", "firefleet/marl/envs.py"}, zoo
+    assert zoo == {"sim/env.py", "firefleet/marl/envs.py", "firefleet/marl/batched.py"}, zoo
 
 
 def test_zenoh_is_only_imported_by_the_transport_in_shared() -> None:
