@@ -95,15 +95,19 @@ def test_the_time_budget_stops_an_update_early_and_still_stores_a_valid_version(
     bank = PolicyBank(seeded_bank)
     batches = [_batch(f"ag-{i:05d}", 1, 2000, seed=i) for i in range(8)]  # 16 000 transitions
     from ground_station.phase2.a2c import A2CConfig
+    from ground_station.phase2.dqn import DQNConfig
 
+    # Every algorithm is given far more work than 0.5 s holds: DQN's default 250 gradient steps
+    # can end inside 0.5 s on a fast core, which made this test depend on the machine.
     learner = SharedLearner(bank, PPOConfig(update_epochs=50), algorithm=algorithm, a2c_cfg=A2CConfig(update_epochs=50),
+                            dqn_cfg=DQNConfig(gradient_steps=100_000),
                             budget=UpdateBudget(max_transitions=12_000, max_seconds=0.5))
     t0 = time.monotonic()
     result = learner.update(G, A, batches, episode=1, now_s=1.0)
     took = time.monotonic() - t0
     assert result.manifest is not None and result.manifest.version == 2
     assert result.stats["data/deadline_stop"] == 1.0
-    # 50 epochs of 12 000 rows take minutes on this machine; the budget ended them after 0.5 s
+    # 50 epochs of 12 000 rows (or 100 000 DQN steps) take minutes here; the budget ended them after 0.5 s
     # (validation, export and the bank write come on top).
     assert took < 20.0
     assert result.dropped_transitions == 4000 and result.stats["budget/dropped_transitions"] == 4000.0
