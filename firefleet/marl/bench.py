@@ -276,6 +276,10 @@ def train_arm(algorithm: str, env: EnvSpec, seed: int, total_frames: int, eval_s
         batch = cfg.collected_frames_per_batch(algorithm != "qmix")
         cfg.checkpoint_interval = -(-checkpoint_every // batch) * batch
         cfg.keep_checkpoints_num = 2
+        # An on-policy buffer holds only the batch the next iteration overwrites: 7.6 of the
+        # 7.9 MB of a simple_spread checkpoint at the paper's batch. Without it a checkpoint is
+        # ~0.2 MB, small enough to keep with the results and resume in a later sitting.
+        cfg.exclude_buffer_from_checkpoint = algorithm != "qmix"
     restore = latest_checkpoint(out) if resume else None
     if resume and restore is None:
         raise ValueError(f"--resume: no checkpoint under {out} (a run writes them with checkpoint_every > 0)")

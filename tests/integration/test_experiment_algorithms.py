@@ -141,6 +141,7 @@ def test_a_stopped_validation_resumes_from_its_checkpoint_with_its_optimiser_sta
     assert first is not None and first.stem == "checkpoint_96"
     steps_before = _adam_steps(torch.load(first, weights_only=False))
     assert steps_before > 0
+    assert torch.load(first, weights_only=False)["buffer_agents"] is None  # on-policy: the batch is not kept
     # the same run carried on to twice the frames: one row, one curve from frame 0, the moments kept
     assert main(["algorithms", "--quick", "--part", "validation", "--resume", "--mpe-frames", "192", "--out", str(out)]) == 0
     val = [v for v in csv.DictReader(open(out / "algorithms_validation.csv")) if v["algorithm"] == "mappo"]
