@@ -276,6 +276,7 @@ def train_arm(algorithm: str, env: EnvSpec, seed: int, total_frames: int, eval_s
         batch = cfg.collected_frames_per_batch(algorithm != "qmix")
         cfg.checkpoint_interval = -(-checkpoint_every // batch) * batch
         cfg.keep_checkpoints_num = 2
+        cfg.checkpoint_at_end = True  # the end state too, so a later `resume` to more frames loses no tail
         # An on-policy buffer holds only the batch the next iteration overwrites: 7.6 of the
         # 7.9 MB of a simple_spread checkpoint at the paper's batch. Without it a checkpoint is
         # ~0.2 MB, small enough to keep with the results and resume in a later sitting.

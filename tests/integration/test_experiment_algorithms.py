@@ -135,26 +135,27 @@ def test_a_stopped_validation_resumes_from_its_checkpoint_with_its_optimiser_sta
     from firefleet.marl.bench import latest_checkpoint
 
     out = tmp_path / "out"
-    assert main(["algorithms", "--quick", "--part", "validation", "--out", str(out)]) == 0
+    # 9 batches of 48, a checkpoint every 2: the run's end (432) is not on the interval and is kept too
+    assert main(["algorithms", "--quick", "--part", "validation", "--mpe-frames", "432", "--out", str(out)]) == 0
     run_dir = out / "benchmarl" / "mpe_mappo_48"
     first = latest_checkpoint(run_dir)
-    assert first is not None and first.stem == "checkpoint_96"
+    assert first is not None and first.stem == "checkpoint_432"
     steps_before = _adam_steps(torch.load(first, weights_only=False))
     assert steps_before > 0
     assert torch.load(first, weights_only=False)["buffer_agents"] is None  # on-policy: the batch is not kept
     # the same run carried on to twice the frames: one row, one curve from frame 0, the moments kept
-    assert main(["algorithms", "--quick", "--part", "validation", "--resume", "--mpe-frames", "192", "--out", str(out)]) == 0
+    assert main(["algorithms", "--quick", "--part", "validation", "--resume", "--mpe-frames", "864", "--out", str(out)]) == 0
     val = [v for v in csv.DictReader(open(out / "algorithms_validation.csv")) if v["algorithm"] == "mappo"]
-    assert len(val) == 1 and int(val[0]["frames"]) == 192
+    assert len(val) == 1 and int(val[0]["frames"]) == 864
     frames = [int(c["frames"]) for c in csv.DictReader(open(out / "algorithms_validation_curve.csv"))]
-    assert frames[0] == 0 and frames.count(0) == 1 and frames == sorted(frames) and frames[-1] == 192
+    assert frames[0] == 0 and frames.count(0) == 1 and frames == sorted(frames) and frames[-1] == 864
     last = latest_checkpoint(run_dir)
-    assert last.stem == "checkpoint_192" and last.parent == first.parent  # the same BenchMARL run folder
+    assert last.stem == "checkpoint_864" and last.parent == first.parent  # the same BenchMARL run folder
     assert _adam_steps(torch.load(last, weights_only=False)) == 2 * steps_before  # not restarted from fresh moments
     # fewer frames than the checkpoint holds: its policy evaluated as it is (a running run's snapshot), nothing trained
     assert main(["algorithms", "--quick", "--part", "validation", "--resume", "--mpe-frames", "48", "--out", str(out)]) == 0
     val = [v for v in csv.DictReader(open(out / "algorithms_validation.csv")) if v["algorithm"] == "mappo"]
-    assert len(val) == 1 and int(val[0]["frames"]) == 192
+    assert len(val) == 1 and int(val[0]["frames"]) == 864
     assert latest_checkpoint(run_dir) == last and _adam_steps(torch.load(last, weights_only=False)) == 2 * steps_before
 
 
