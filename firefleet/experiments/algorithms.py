@@ -435,7 +435,9 @@ def _verdict(rows: list[dict]) -> str:
         worst_ours = min(ours, key=lambda a: ci(a).mean)
         o, t = ci(worst_ours), ci(best_theirs)
         every = o.mean > t.mean
-        sep = o.n >= 2 and t.n >= 2 and math.isfinite(o.lo) and math.isfinite(t.hi) and o.lo > t.hi
+        # separated in the direction found: ours above theirs, or theirs above ours
+        lower, upper = (t, o) if every else (o, t)
+        sep = o.n >= 2 and t.n >= 2 and math.isfinite(lower.hi) and math.isfinite(upper.lo) and upper.lo > lower.hi
         verdicts.append(every)
         pair = f"({LABELS[best_theirs]}, {t.fmt(3)}; the weakest two-phase arm, {LABELS[worst_ours]}: {o.fmt(3)})"
         text += (f" At {b} steps ({', '.join(LABELS[a] for a in ours)} against {', '.join(LABELS[a] for a in theirs)}): "

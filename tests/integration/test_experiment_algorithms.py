@@ -122,6 +122,7 @@ def test_a_second_budget_is_kept_beside_the_first_and_judged_on_its_own(tmp_path
     assert "not confirmed at every budget" in text
     assert "the two-phase arm significantly above" in at_low and "the MARL baseline significantly above" in at_high
     assert "two-phase PPO − MAPPO (BenchMARL) = -50.0" in at_high
+    assert "with non-overlapping 95 % CIs" in at_low and "with non-overlapping 95 % CIs" in at_high  # either way round
     # the same budget again replaces its rows, the other budget's stay
     _merge_rows(path, [dict(r, eval_return=0.0) for r in new[:1]])
     rows = _read(path)
