@@ -113,7 +113,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "towards the paper's 20M frames across several sittings; with --mpe-frames at or below what the "
                         "checkpoint holds, its policy is evaluated and reported as it is (a snapshot of a running run)")
     p.add_argument("--mpe-batch", type=int, default=None,
-                   help="validation frames per MAPPO update (default the paper's 3200; quick: 48; a multiple of the 8 collecting envs); a run with another "
+                   help="validation frames per MAPPO update (default the paper's 3200; quick: 48; collected from gcd(batch, 128) copies in lockstep); a run with another "
                         "batch is kept beside the paper-batch one in OUT")
 
 
@@ -283,6 +283,12 @@ def _budget(r: dict) -> int:
 VALIDATION_KEY = ("algorithm", "batch", "collection")
 
 
+def _batch(r: dict) -> int:
+    """A validation row's frames per update; rows from before the column: the paper's batch (random: 0)."""
+    b = r.get("batch")
+    return int(b) if b not in (None, "") else (0 if r["algorithm"] == "random" else PAPER_MPE_BATCH)
+
+
 def _collection(r: dict) -> str:
     """How a validation row's frames were collected; rows from before the column: `SAME_SEED_COPIES`."""
     return r.get("collection") or ("-" if r["algorithm"] == "random" else SAME_SEED_COPIES)
@@ -303,8 +309,7 @@ def _merge_keyed(path: Path, rows: list[dict], key: tuple[str, ...]) -> None:
     if key == VALIDATION_KEY:  # rows written before the batch / collection columns: the paper's batch, 8 copies
         for r in rows + kept:
             r["collection"] = _collection(r)
-            if not r.get("batch"):
-                r["batch"] = "0" if r["algorithm"] == "random" else str(PAPER_MPE_BATCH)
+            r["batch"] = str(_batch(r))
         mine = {k(r) for r in rows}
         kept = [r for r in kept if k(r) not in mine]
     fields = list(dict.fromkeys([f for r in kept + rows for f in r]))
@@ -372,12 +377,9 @@ def _plots(rows: list[dict], curve: list[dict], vcurve: list[dict], vrows: list[
     if vcurve:
         fig = Figure(figsize=(5.5, 4))
         ax = fig.subplots()
-        def batch(r: dict) -> str:
-            return r.get("batch") or str(PAPER_MPE_BATCH)
-
-        for algo, b, c in sorted({(r["algorithm"], batch(r), _collection(r)) for r in vcurve}):
+        for algo, b, c in sorted({(r["algorithm"], str(_batch(r)), _collection(r)) for r in vcurve}):
             pts = sorted((int(r["frames"]), float(r["eval_return"])) for r in vcurve
-                         if r["algorithm"] == algo and batch(r) == b and _collection(r) == c)
+                         if r["algorithm"] == algo and str(_batch(r)) == b and _collection(r) == c)
             ax.plot([f for f, _ in pts], [v for _, v in pts], marker="o" if len(pts) < 20 else None,
                     ls=":" if c == SAME_SEED_COPIES else "-", label=f"{LABELS[algo]}, {b} frames/update, {c}")
         for r in vrows:
@@ -476,7 +478,7 @@ def _best_against_best(rows: list[dict], budget: int, ours: str, theirs: str, al
 def _vverdict(vrows: list[dict], vcurve: list[dict]) -> str:
     """What the longest paper-batch MAPPO run says about the baseline, in words computed from it."""
     rnd = next((float(r["eval_return"]) for r in vrows if r["algorithm"] == "random"), None)
-    runs = [r for r in vrows if r["algorithm"] == "mappo" and int(r.get("batch") or PAPER_MPE_BATCH) == PAPER_MPE_BATCH]
+    runs = [r for r in vrows if r["algorithm"] == "mappo" and _batch(r) == PAPER_MPE_BATCH]
     if rnd is None or not runs:
         return ""
     # a run whose copies played different episodes, when there is one: the same-seed runs saw 1/8 of the layouts
@@ -484,7 +486,7 @@ def _vverdict(vrows: list[dict], vcurve: list[dict]) -> str:
     r = max(runs, key=lambda r: int(r["frames"]))
     frames, ret, wall = int(r["frames"]), float(r["eval_return"]), float(r["wall_s"])
     pts = sorted((int(c["frames"]), float(c["eval_return"])) for c in vcurve
-                 if c["algorithm"] == "mappo" and int(c.get("batch") or PAPER_MPE_BATCH) == PAPER_MPE_BATCH
+                 if c["algorithm"] == "mappo" and _batch(c) == PAPER_MPE_BATCH
                  and _collection(c) == _collection(r))
     half = min(pts, key=lambda p: abs(p[0] - frames / 2)) if pts else None
     text = (f"\nThe longest run at the paper's batch ({_collection(r)}): {frames} frames ({100.0 * frames / MPE_PUBLISHED_FRAMES:.1f} % of the "
@@ -507,7 +509,7 @@ def _vtable(vrows: list[dict]) -> str:
     lines = ["| policy | frames per update | collected from | frames | evaluation return per agent | random → published gap closed, % | wall s |",
              "|---|---|---|---|---|---|---|"]
     for r in vrows:
-        b = r.get("batch") or ("0" if r["algorithm"] == "random" else str(PAPER_MPE_BATCH))
+        b = str(_batch(r))
         gap = f"{_gap_closed(float(r['eval_return']), rnd):.0f}" if rnd is not None and r["algorithm"] != "random" else "-"
         lines.append(f"| {LABELS[r['algorithm']]} | {b if b != '0' else '-'} | {_collection(r)} | {r['frames']} | {float(r['eval_return']):.2f} | "
                      f"{gap} | {float(r['wall_s']):.0f} |")
